@@ -1,0 +1,207 @@
+"""`mango-data`: the command line. Each command parses, calls one library function and prints."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from mango_data import __version__
+from mango_data.errors import MangoError
+
+
+class _Group(click.Group):
+    """Turns MangoError into a one-line `Error: ...` and exit status 1."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except MangoError as exc:
+            raise click.ClickException(str(exc)) from None
+
+
+class _Progress:
+    """A progress bar on stderr, only when stderr is a terminal."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.bar = None
+        self.shown = 0
+
+    def __call__(self, done: int, total: int) -> None:
+        if not sys.stderr.isatty():
+            return
+        if self.bar is None:
+            self.bar = click.progressbar(length=total, label=self.label, file=sys.stderr, show_eta=True)
+            self.bar.__enter__()
+        self.bar.update(done - self.shown)
+        self.shown = done
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+
+
+@click.group(cls=_Group)
+@click.version_option(__version__, prog_name="mango-data")
+def cli() -> None:
+    """Goal-conditioned multi-agent datasets: convert, inspect, validate."""
+
+
+@cli.command()
+@click.argument("source", required=False, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Dataset directory to write.")
+@click.option("--factorization", "-f", help="How agents split the robot: 2x4, 2x4d or 4x2.")
+@click.option("--recipe", help="A MangoBench recipe (see `mango-data recipes`); sets source, factorization, discount.")
+@click.option("--source-dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Where --recipe looks for <dataset>.npz [default: ~/.ogbench/data].")
+@click.option("--split", type=click.Choice(["train", "val"]), default="train", show_default=True,
+              help="With --recipe: the training file or the -val file.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the goal relabeling.")
+@click.option("--shard-rows", default=1_000_000, show_default=True, help="At most this many rows per shard.")
+@click.option("--workers", default=1, show_default=True, help="Threads writing arrays (output is identical).")
+@click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
+@click.option("--neighbour-depth", default=0, show_default=True, help="Add joint angles this many edges away.")
+@click.option("--p-cur", default=0.2, show_default=True, help="Probability the goal is the current state.")
+@click.option("--p-traj", default=0.5, show_default=True, help="Probability of a future state of the episode.")
+@click.option("--p-rand", default=0.3, show_default=True, help="Probability of a random dataset state.")
+@click.option("--offsets", type=click.Choice(["geometric", "uniform"]), default="geometric", show_default=True,
+              help="How far ahead future goals lie.")
+@click.option("--discount", type=float, help="Discount of geometric offsets [default: 0.99, or the recipe's].")
+@click.option("--reward", "reward_kind", type=click.Choice(["index", "distance"]), default="index", show_default=True,
+              help="index: hit when the goal is the current row; distance: goal xy within --reward-threshold.")
+@click.option("--reward-hit", default=0.0, show_default=True)
+@click.option("--reward-miss", default=-1.0, show_default=True)
+@click.option("--reward-threshold", default=0.5, show_default=True)
+def convert(source, out, factorization, recipe, source_dir, split, seed, shard_rows, workers, force, neighbour_depth,
+            p_cur, p_traj, p_rand, offsets, discount, reward_kind, reward_hit, reward_miss, reward_threshold) -> None:
+    """Convert SOURCE (an OGBench .npz) or a --recipe's file into a Mango dataset at --out."""
+    from mango_data.convert import ConvertOptions
+    from mango_data.convert import convert as run
+    from mango_data.recipes import find_source, get_recipe
+    from mango_data.relabel import GoalSampling, RewardSpec
+
+    rec = None
+    if recipe:
+        rec = get_recipe(recipe)
+        if factorization and factorization != rec.factorization:
+            raise MangoError(f"recipe {rec.name} uses factorization {rec.factorization}, not {factorization}")
+        factorization = rec.factorization
+        if source is None:
+            source = find_source(rec, source_dir, split)
+    if source is None:
+        raise MangoError("give a SOURCE file or --recipe NAME")
+    if not factorization:
+        raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
+    options = ConvertOptions(
+        factorization=factorization,
+        neighbour_depth=neighbour_depth,
+        seed=seed,
+        goals=GoalSampling(p_cur, p_traj, p_rand, offsets == "geometric",
+                           discount if discount is not None else (rec.discount if rec else 0.99)),
+        reward=RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold),
+        shard_rows=shard_rows,
+        workers=workers,
+        force=force,
+    )
+    bar = _Progress("converting")
+    try:
+        manifest = run(source, out, options, recipe=rec, progress=bar)
+    finally:
+        bar.close()
+    click.echo(f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
+               f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)")
+    click.echo(f"content_sha256 {manifest['content_sha256']}")
+
+
+@cli.command()
+@click.argument("path")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def inspect(path: str, as_json: bool) -> None:
+    """Summarize the dataset at PATH: agents and their columns, episodes, rows, per-array stats."""
+    from mango_data.dataset import open_dataset
+    from mango_data.summary import format_summary, summarize
+
+    s = summarize(open_dataset(path))
+    click.echo(json.dumps(s, indent=1) if as_json else format_summary(s))
+
+
+@cli.command()
+@click.argument("path")
+def validate(path: str) -> None:
+    """Check the dataset at PATH: structure, shapes, episodes, goals, rewards and every checksum."""
+    from mango_data.dataset import validate as run
+
+    report = run(path)
+    for problem in report.problems:
+        click.echo(f"invalid: {problem}", err=True)
+    if not report.ok:
+        sys.exit(1)
+    click.echo(f"ok: {path} ({report.arrays_checked} arrays checked)")
+
+
+@cli.command()
+@click.option("--json", "as_json", is_flag=True, help="Print the recipes as JSON.")
+def recipes(as_json: bool) -> None:
+    """List the 45 MangoBench locomotion recipes."""
+    from dataclasses import asdict
+
+    from mango_data.recipes import recipes as all_recipes
+
+    rs = all_recipes()
+    if as_json:
+        click.echo(json.dumps([asdict(r) for r in rs.values()], indent=1))
+        return
+    click.echo(f"{'recipe':34} {'dataset':30} {'env':22} {'family':9} {'rows':>10}")
+    for r in rs.values():
+        click.echo(f"{r.name:34} {r.dataset:30} {r.env:22} {r.family:9} {r.rows:>10,}")
+
+
+@cli.command()
+@click.argument("name")
+@click.option("--out", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--episodes", type=int, help="Number of episodes [default: the example's].")
+@click.option("--episode-rows", type=int, help="Rows per episode [default: the example's].")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--force", is_flag=True, help="Overwrite --out.")
+def example(name: str, out: Path, episodes: int | None, episode_rows: int | None, seed: int, force: bool) -> None:
+    """Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator."""
+    from mango_data.examples import EXAMPLES, make_example
+
+    if name == "list":
+        click.echo("\n".join(EXAMPLES))
+        return
+    bar = _Progress(f"simulating {name}")
+    try:
+        path = make_example(name, out, episodes, episode_rows, seed, force, progress=bar)
+    finally:
+        bar.close()
+    click.echo(f"wrote {path}")
+
+
+@cli.command()
+@click.option("--out", "-o", default="mango-demo", show_default=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option("--force", is_flag=True, help="Replace the demo's own files from an earlier run.")
+def demo(out: Path, force: bool) -> None:
+    """The embedded default: simulate a small antmaze-medium dataset with OGBench, convert it (2x4), validate, inspect."""
+    from mango_data.dataset import open_dataset
+    from mango_data.dataset import validate as check
+    from mango_data.demo import run_demo
+    from mango_data.summary import format_summary, summarize
+
+    bar = _Progress("demo")
+    try:
+        source, dataset = run_demo(out, force=force, progress=bar)
+    finally:
+        bar.close()
+    report = check(str(dataset))
+    if not report.ok:
+        raise MangoError("; ".join(report.problems))
+    click.echo(f"simulated {source}\nconverted and validated {dataset} ({report.arrays_checked} arrays checked)\n")
+    click.echo(format_summary(summarize(open_dataset(str(dataset)))))
+
+
+def main() -> None:
+    cli(prog_name="mango-data")

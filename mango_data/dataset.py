@@ -1,0 +1,310 @@
+"""Reading and validating Mango datasets (local directories or fsspec URLs)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import PurePosixPath
+
+import numpy as np
+import zarr
+
+from mango_data import format as fmt
+from mango_data.errors import MangoError
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    name: str
+    joints: tuple[str, ...]
+    obs_columns: tuple[int, ...]  # columns of data/state that make this agent's observation
+    obs_names: tuple[str, ...]
+    action_columns: tuple[int, ...]  # columns of data/action this agent controls
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    path: str
+    rows: int
+    episodes: int
+    row_offset: int  # dataset-global row of the shard's first row
+    arrays: dict  # name -> {shape, dtype, sha256}
+
+
+def _join(root: str, rel: str) -> str:
+    return root.rstrip("/") + "/" + rel
+
+
+def _is_url(path: str) -> bool:
+    return "://" in path
+
+
+def _read_text(path: str) -> str:
+    if _is_url(path):
+        import fsspec
+
+        with fsspec.open(path, "rt") as f:
+            return f.read()
+    with open(path) as f:
+        return f.read()
+
+
+def safe_relative(root: str, rel: object) -> str:
+    """A shard path from the manifest, refused if it could leave the dataset directory."""
+    if not isinstance(rel, str) or not fmt.SHARD_PATH_RE.match(rel):
+        raise MangoError(f"{root}: manifest names shard path {rel!r}; shard paths must look like shards/shard-00000.zarr")
+    p = PurePosixPath(rel)
+    assert not p.is_absolute() and ".." not in p.parts
+    return rel
+
+
+def load_manifest(root: str) -> dict:
+    where = _join(root, fmt.MANIFEST)
+    try:
+        text = _read_text(where)
+    except FileNotFoundError:
+        raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MangoError(f"{where}: cannot be read: {exc}") from None
+    try:
+        manifest = json.loads(text)
+    except ValueError as exc:
+        raise MangoError(f"{where}: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt.FORMAT:
+        raise MangoError(f"{where}: not a Mango manifest (format is not {fmt.FORMAT!r})")
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or version > fmt.FORMAT_VERSION:
+        raise MangoError(f"{where}: format_version {version!r} is newer than this mango-data reads "
+                         f"({fmt.FORMAT_VERSION}); upgrade mango-data")
+    missing = [k for k in ("content_sha256", "rows", "episodes", "agents", "shards", "params", "arrays") if k not in manifest]
+    if missing:
+        raise MangoError(f"{where}: missing key(s) {', '.join(missing)}")
+    return manifest
+
+
+class Dataset:
+    """A Mango dataset: episodes, agents and arrays, read lazily from its shards."""
+
+    def __init__(self, root: str, manifest: dict) -> None:
+        self.root = root
+        self.manifest = manifest
+        self.agents = tuple(
+            AgentInfo(a["name"], tuple(a["joints"]), tuple(a["obs_columns"]), tuple(a["obs_names"]), tuple(a["action_columns"]))
+            for a in manifest["agents"]
+        )
+        self.shards = tuple(
+            ShardInfo(safe_relative(root, s["path"]), s["rows"], s["episodes"], s["row_offset"], s["arrays"])
+            for s in manifest["shards"]
+        )
+        self._groups: dict[str, zarr.Group] = {}
+
+    def __repr__(self) -> str:
+        return (f"Dataset({self.root!r}, rows={self.num_rows}, episodes={self.num_episodes}, "
+                f"agents={[a.name for a in self.agents]}, content_sha256={self.content_sha256[:12]}…)")
+
+    @property
+    def content_sha256(self) -> str:
+        return self.manifest["content_sha256"]
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.manifest["rows"])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.manifest["episodes"])
+
+    @property
+    def array_names(self) -> list[str]:
+        return list(self.manifest["arrays"])
+
+    def group(self, shard: ShardInfo) -> zarr.Group:
+        if shard.path not in self._groups:
+            where = _join(self.root, shard.path)
+            try:
+                self._groups[shard.path] = zarr.open_group(where, mode="r", zarr_format=3)
+            except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+                raise MangoError(f"{where}: cannot open shard: {exc}") from None
+        return self._groups[shard.path]
+
+    def shard_array(self, shard: ShardInfo, name: str) -> np.ndarray:
+        try:
+            return self.group(shard)[name][...]
+        except KeyError:
+            raise MangoError(f"{_join(self.root, shard.path)}: has no array {name!r}") from None
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        """Dataset-global cumulative episode ends (int64 [E])."""
+        return self.array(fmt.EPISODE_ENDS)
+
+    def array(self, name: str) -> np.ndarray:
+        """The whole logical array ``name`` (all shards; ``meta/episode_ends`` made dataset-global)."""
+        if name not in self.manifest["arrays"]:
+            raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+        parts = []
+        for shard in self.shards:
+            part = self.shard_array(shard, name)
+            parts.append(part + shard.row_offset if name == fmt.EPISODE_ENDS else part)
+        return np.concatenate(parts)
+
+    def episode(self, index: int) -> dict[str, np.ndarray]:
+        """Every per-row array of episode ``index``, as a dict of numpy arrays."""
+        if not 0 <= index < self.num_episodes:
+            raise MangoError(f"{self.root}: episode {index} out of range (0..{self.num_episodes - 1})")
+        first = 0
+        for shard in self.shards:
+            if index < first + shard.episodes:
+                ends = self.shard_array(shard, fmt.EPISODE_ENDS)
+                e = index - first
+                lo, hi = (int(ends[e - 1]) if e else 0), int(ends[e])
+                g = self.group(shard)
+                return {name: g[name][lo:hi] for name in self.array_names if name != fmt.EPISODE_ENDS}
+            first += shard.episodes
+        raise AssertionError("episode counts in the manifest do not add up")
+
+
+def open_dataset(path: str) -> Dataset:
+    """Open the Mango dataset at ``path`` (a directory or an fsspec URL such as ``s3://bucket/ds``)."""
+    root = str(path)
+    return Dataset(root, load_manifest(root))
+
+
+@dataclass
+class ValidationReport:
+    path: str
+    problems: list[str] = field(default_factory=list)
+    arrays_checked: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def validate(path: str) -> ValidationReport:
+    """Check structure, shapes and dtypes, episode bounds, goal indices, derived arrays and every checksum."""
+    from mango_data.convert import derived_stats
+    from mango_data.factorization import load_factorization
+    from mango_data.relabel import RewardSpec, goal_reward
+
+    root = str(path)
+    report = ValidationReport(root)
+    try:
+        ds = open_dataset(root)
+    except MangoError as exc:
+        report.problems.append(str(exc))
+        return report
+    m = ds.manifest
+    problems = report.problems
+    n = ds.num_rows
+    names = fmt.joint_control_array_names(len(ds.agents))
+    if list(m["arrays"]) != names:
+        problems.append(f"{root}: manifest arrays {list(m['arrays'])} differ from the format's {names}")
+        return report
+
+    offset = 0
+    for shard in ds.shards:
+        if shard.row_offset != offset:
+            problems.append(f"{shard.path}: row_offset {shard.row_offset}, expected {offset}")
+        offset += shard.rows
+    if offset != n:
+        problems.append(f"{root}: shards hold {offset} rows, manifest says {n}")
+
+    logical = {name: hashlib.sha256() for name in names}
+    full: dict[str, np.ndarray] = {}
+    keep = {"data/state", "data/action", "data/valid", "data/goal_index", "data/goal", "data/reward", fmt.EPISODE_ENDS}
+    for name in names:
+        parts = []
+        for shard in ds.shards:
+            where = f"{_join(root, shard.path)}/{name}"
+            entry = shard.arrays.get(name)
+            if entry is None:
+                problems.append(f"{where}: missing from the manifest's shard entry")
+                continue
+            try:
+                z = ds.group(shard)[name]
+                data = z[...]
+            except KeyError:
+                problems.append(f"{where}: array missing")
+                continue
+            except MangoError as exc:
+                problems.append(str(exc))
+                continue
+            except Exception as exc:  # a corrupt chunk surfaces as whatever the codec raises
+                problems.append(f"{where}: cannot be decoded ({type(exc).__name__}: {exc})")
+                continue
+            report.arrays_checked += 1
+            if list(data.shape) != entry["shape"] or data.dtype.name != entry["dtype"]:
+                problems.append(f"{where}: shape {list(data.shape)} {data.dtype.name}, manifest says {entry['shape']} "
+                                f"{entry['dtype']}")
+                continue
+            digest = hashlib.sha256(np.ascontiguousarray(data).data).hexdigest()
+            if digest != entry["sha256"]:
+                problems.append(f"{where}: checksum mismatch (sha256 {digest[:12]}…, manifest {entry['sha256'][:12]}…)")
+            if name == fmt.EPISODE_ENDS:
+                if len(data) != shard.episodes or len(data) == 0 or data[-1] != shard.rows or np.any(np.diff(data) <= 0) \
+                        or data[0] <= 0:
+                    problems.append(f"{where}: episode ends {data[:3]}… do not cut {shard.rows} rows into "
+                                    f"{shard.episodes} increasing episodes")
+                data = data + shard.row_offset
+            elif data.shape[0] != shard.rows:
+                problems.append(f"{where}: {data.shape[0]} rows, shard has {shard.rows}")
+            logical[name].update(np.ascontiguousarray(data).data)
+            parts.append(data)
+        if name in keep and len(parts) == len(ds.shards):
+            full[name] = np.concatenate(parts)
+        if name.startswith("data/agents/") and len(parts) == len(ds.shards) and not problems:
+            _check_agent_array(root, name, np.concatenate(parts), ds, full, problems)
+
+    arrays_meta = {}
+    for name in names:
+        entry = m["arrays"][name]
+        if logical[name].hexdigest() != entry.get("sha256"):
+            problems.append(f"{root}: logical array {name} does not match its manifest checksum")
+        arrays_meta[name] = entry
+    if problems:
+        return report
+
+    ends = full[fmt.EPISODE_ENDS]
+    valid = full["data/valid"]
+    expected_valid = np.ones(n, dtype=bool)
+    expected_valid[ends - 1] = False
+    if not np.array_equal(valid, expected_valid):
+        problems.append(f"{root}: data/valid is not false exactly on each episode's last row")
+    gi = full["data/goal_index"]
+    if gi.min() < 0 or gi.max() >= n:
+        problems.append(f"{root}: data/goal_index outside 0..{n - 1}")
+        return report
+    if not np.array_equal(full["data/goal"], full["data/state"][gi]):
+        problems.append(f"{root}: data/goal is not data/state[goal_index]")
+    params = m["params"]
+    try:
+        spec = RewardSpec(**{**params["reward"], "columns": tuple(params["reward"]["columns"])})
+        reward = goal_reward(np.arange(n), gi, spec, full["data/state"])
+        if not np.array_equal(reward, full["data/reward"]):
+            problems.append(f"{root}: data/reward does not match the {spec.kind} reward of goal_index")
+        fact = load_factorization(params["factorization"], params["neighbour_depth"])
+        layout = fact.layout_for_width(full["data/state"].shape[1], root)
+        expected_agents = [a.to_json() for a in fact.agent_columns(layout)]
+        if expected_agents != m["agents"]:
+            problems.append(f"{root}: manifest agents differ from factorization {fact.name!r}")
+    except (KeyError, TypeError, MangoError) as exc:
+        problems.append(f"{root}: manifest params are unusable: {exc}")
+        return report
+    if fmt.content_sha256(params, m["agents"], arrays_meta) != ds.content_sha256:
+        problems.append(f"{root}: content_sha256 does not match the arrays and params")
+    stats = derived_stats(full["data/state"], full["data/action"], gi, full["data/reward"], ds.agents)
+    if json.loads(json.dumps(stats)) != m.get("stats"):
+        problems.append(f"{root}: stats in the manifest do not match the arrays")
+    return report
+
+
+def _check_agent_array(root: str, name: str, data: np.ndarray, ds: Dataset, full: dict, problems: list[str]) -> None:
+    k = int(name.split("/")[2])
+    agent = ds.agents[k]
+    kind = name.rsplit("/", 1)[1]
+    source, cols = {"obs": ("data/state", agent.obs_columns), "action": ("data/action", agent.action_columns),
+                    "goal": ("data/goal", agent.obs_columns)}[kind]
+    if source in full and not np.array_equal(data, full[source][:, list(cols)]):
+        problems.append(f"{root}: {name} is not {source}[:, {agent.name}'s columns]")

@@ -1,0 +1,113 @@
+"""Small datasets in OGBench's exact file format, made by running the real OGBench simulator (no downloads).
+
+OGBench's ant datasets were collected by a SAC expert that is not released, so these examples use a scripted
+controller instead: a noisy trotting gait (diagonal legs in phase, random frequency and heading per episode, Gaussian
+noise as in OGBench's generator). The physics, observation layout, episode structure and file layout are OGBench's
+(``data_gen_scripts/generate_locomaze.py``): row t holds the observation before action t, ``terminals`` is true on each
+episode's last row, ``qpos``/``qvel`` are the simulator state of that row, everything float32 except ``terminals``
+(bool), written with ``np.savez_compressed``. The behaviour is not expert behaviour.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mango_data.errors import MangoError
+
+
+@dataclass(frozen=True)
+class Example:
+    env: str  # OGBench simulator id
+    episodes: int  # default number of episodes
+    episode_rows: int  # default rows per episode (OGBench's navigate files use 1001)
+
+
+EXAMPLES = {
+    "antmaze-medium-navigate-v0": Example("antmaze-medium-v0", episodes=8, episode_rows=201),
+    "antmaze-large-navigate-v0": Example("antmaze-large-v0", episodes=8, episode_rows=201),
+    "antsoccer-arena-navigate-v0": Example("antsoccer-arena-v0", episodes=8, episode_rows=201),
+}
+
+
+def _gait_action(t: int, freq: float, phase: np.ndarray, turn: float) -> np.ndarray:
+    """Trot: hips swing and ankles lift in anti-phase for the two diagonal pairs. Actuator order is
+    hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3."""
+    s = np.sin(2 * np.pi * freq * t * 0.1 + phase)
+    c = np.cos(2 * np.pi * freq * t * 0.1 + phase)
+    a = np.empty(8)
+    a[0::2] = 0.6 * s + turn  # hips
+    a[1::2] = 0.6 * c  # ankles
+    return a
+
+
+def make_example(
+    name: str,
+    out: str | Path,
+    episodes: int | None = None,
+    episode_rows: int | None = None,
+    seed: int = 0,
+    force: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Run the simulator and write ``out`` (an .npz in OGBench's format). Returns the path."""
+    if name not in EXAMPLES:
+        raise MangoError(f"unknown example {name!r}; known: {', '.join(EXAMPLES)}")
+    spec = EXAMPLES[name]
+    episodes = spec.episodes if episodes is None else episodes
+    episode_rows = spec.episode_rows if episode_rows is None else episode_rows
+    if episodes < 1 or episode_rows < 2:
+        raise MangoError(f"an example needs at least 1 episode of at least 2 rows (got {episodes} x {episode_rows})")
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise MangoError(f"{out}: the example file must end in .npz (OGBench's format)")
+    if out.exists() and not force:
+        raise MangoError(f"{out}: already exists; pass --force to overwrite it")
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the OGBench environments)
+
+    env = gymnasium.make(spec.env, terminate_at_goal=False, max_episode_steps=episode_rows)
+    rng = np.random.default_rng(seed)
+    keys = ("observations", "actions", "terminals", "qpos", "qvel")
+    data: dict[str, list] = {k: [] for k in keys}
+    total = episodes * episode_rows
+    ob, _ = env.reset(seed=seed)
+    for ep in range(episodes):
+        if ep:
+            ob, _ = env.reset()
+        freq = rng.uniform(0.8, 1.6)
+        turn = rng.uniform(-0.25, 0.25)
+        phase = np.array([0.0, np.pi, np.pi, 0.0])  # legs 4, 1, 2, 3: diagonals (1, 4) and (2, 3) in phase
+        for t in range(episode_rows):
+            action = _gait_action(t, freq, phase, turn)
+            action = np.clip(action + rng.normal(0.0, 0.2, size=8), -1.0, 1.0)
+            next_ob, _, terminated, truncated, info = env.step(action)
+            data["observations"].append(ob)
+            data["actions"].append(action)
+            data["terminals"].append(terminated or truncated)
+            data["qpos"].append(info["prev_qpos"])
+            data["qvel"].append(info["prev_qvel"])
+            ob = next_ob
+        if progress is not None:
+            progress((ep + 1) * episode_rows, total)
+    env.close()
+    arrays = {k: np.asarray(v, dtype=bool if k == "terminals" else np.float32) for k, v in data.items()}
+    assert arrays["terminals"].sum() == episodes and arrays["terminals"][-1]
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".npz", dir=out.parent)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out

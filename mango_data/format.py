@@ -1,0 +1,78 @@
+"""Mango shard format v1: names, chunking, codecs, hashing. See docs/format.md.
+
+A dataset is a directory (or fsspec URL) holding ``manifest.json`` and ``shards/shard-00000.zarr``, ... Every shard is
+a zarr v3 group of whole episodes. Arrays are time-first and chunked along time only; each zarr shard file holds
+``CHUNKS_PER_ZARR_SHARD`` chunks of about ``TARGET_CHUNK_BYTES``, compressed with zstd (with its frame checksum).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+from collections.abc import Iterable
+
+import numpy as np
+from zarr.codecs import ZstdCodec
+
+FORMAT = "mango-shards"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+SHARD_DIR = "shards"
+DEFAULT_SHARD_ROWS = 1_000_000
+TARGET_CHUNK_BYTES = 2 << 20
+CHUNKS_PER_ZARR_SHARD = 32
+ZSTD_LEVEL = 3
+
+EPISODE_ENDS = "meta/episode_ends"
+SHARD_PATH_RE = re.compile(r"^shards/shard-\d{5,}\.zarr$")
+
+
+def shard_path(index: int) -> str:
+    return f"{SHARD_DIR}/shard-{index:05d}.zarr"
+
+
+def compressors() -> list:
+    return [ZstdCodec(level=ZSTD_LEVEL, checksum=True)]
+
+
+def chunk_rows(row_bytes: int) -> int:
+    """Rows per chunk: the power of two that brings a chunk nearest ``TARGET_CHUNK_BYTES``."""
+    rows = TARGET_CHUNK_BYTES / max(1, row_bytes)
+    return int(2 ** max(0, round(math.log2(rows))))
+
+
+def joint_control_array_names(num_agents: int) -> list[str]:
+    """Every array of a joint-control shard, in the fixed order used by hashes."""
+    names = [EPISODE_ENDS, "data/state", "data/action", "data/valid", "data/goal_index", "data/goal", "data/reward"]
+    for k in range(num_agents):
+        names += [f"data/agents/{k}/obs", f"data/agents/{k}/action", f"data/agents/{k}/goal"]
+    return names
+
+
+def array_digest(blocks: Iterable[np.ndarray]) -> str:
+    """sha256 over the C-order bytes of consecutive blocks of one array."""
+    h = hashlib.sha256()
+    for block in blocks:
+        h.update(np.ascontiguousarray(block).data)
+    return h.hexdigest()
+
+
+def canonical_json(obj: object) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
+
+
+def content_sha256(params: dict, agents: list[dict], arrays: dict[str, dict]) -> str:
+    """The dataset's identity: a hash over each logical array's decoded bytes (in the fixed order), their shapes and
+    dtypes, the agents' columns and the conversion parameters. Compression, chunking, shard size, worker count and
+    creation time do not enter it. ``arrays`` maps name -> {shape, dtype, sha256} of the logical (all-shard) array,
+    with ``meta/episode_ends`` taken dataset-global."""
+    body = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "params": params,
+        "agents": agents,
+        "arrays": [[name, a["dtype"], a["shape"], a["sha256"]] for name, a in arrays.items()],
+    }
+    return hashlib.sha256(canonical_json(body)).hexdigest()

@@ -1,0 +1,101 @@
+"""The 45 MangoBench locomotion recipes (``manifests/recipes.toml``): OGBench dataset x factorization."""
+
+from __future__ import annotations
+
+import os
+import socket
+import tomllib
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from pathlib import Path
+
+from mango_data.errors import MangoError
+from mango_data.relabel import GoalSampling
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str  # e.g. "antmaze-large-stitch-2x4d"
+    dataset: str  # OGBench dataset name, e.g. "antmaze-large-stitch-v0"; the file is <dataset>.npz
+    env: str  # simulator id used for evaluation, e.g. "antmaze-large-v0"
+    factorization: str
+    family: str  # navigate | stitch | explore: which of OGBench's hyperparameter families applies
+    episodes: int  # episodes in the training file
+    episode_rows: int  # rows per episode in the training file
+    discount: float
+    learner: dict[str, float]  # OGBench's per-dataset learner overrides
+
+    @property
+    def goals(self) -> GoalSampling:
+        """OGBench's value-goal mix with this dataset's discount."""
+        return GoalSampling(discount=self.discount)
+
+    @property
+    def rows(self) -> int:
+        return self.episodes * self.episode_rows
+
+
+@cache
+def recipes() -> dict[str, Recipe]:
+    data = tomllib.loads(resources.files("mango_data.manifests").joinpath("recipes.toml").read_text())
+    out = {}
+    for dataset, spec in data["datasets"].items():
+        for fact in data["factorizations"]:
+            name = f"{dataset.removesuffix('-v0')}-{fact}"
+            out[name] = Recipe(
+                name=name,
+                dataset=dataset,
+                env=spec["env"],
+                factorization=fact,
+                family=spec["family"],
+                episodes=spec["episodes"],
+                episode_rows=spec["episode_rows"],
+                discount=spec["discount"],
+                learner=dict(spec["learner"]),
+            )
+    return out
+
+
+def get_recipe(name: str) -> Recipe:
+    try:
+        return recipes()[name]
+    except KeyError:
+        close = [n for n in recipes() if name.split("-")[0] in n][:6]
+        hint = f" (e.g. {', '.join(close)})" if close else ""
+        raise MangoError(f"unknown recipe {name!r}; `mango-data recipes` lists the 45 recipes{hint}") from None
+
+
+DEFAULT_SOURCE_DIR = "~/.ogbench/data"
+OGBENCH_HOST = ("rail.eecs.berkeley.edu", 443)
+
+
+def _network_allows() -> bool:
+    if os.environ.get("MANGO_OFFLINE"):
+        return False
+    try:
+        with socket.create_connection(OGBENCH_HOST, timeout=3):
+            return True
+    except OSError:
+        return False
+
+
+def find_source(recipe: Recipe, source_dir: str | Path | None = None, split: str = "train") -> Path:
+    """``<dataset>.npz`` (or ``<dataset>-val.npz``) in ``source_dir``; fetched with OGBench's downloader if absent and the
+    network allows it (never when ``MANGO_OFFLINE`` is set)."""
+    directory = Path(source_dir or DEFAULT_SOURCE_DIR).expanduser()
+    filename = f"{recipe.dataset}{'-val' if split == 'val' else ''}.npz"
+    path = directory / filename
+    if path.exists():
+        return path
+    if _network_allows():
+        import ogbench
+
+        ogbench.download_datasets([recipe.dataset], dataset_dir=str(directory))
+        if path.exists():
+            return path
+    raise MangoError(
+        f"{path}: not found and it cannot be downloaded here; place OGBench's {filename} "
+        f"(from OGBench's dataset server, as `ogbench.download_datasets(['{recipe.dataset}'])` fetches it) in "
+        f"{directory}, or pass --source-dir DIR"
+    )

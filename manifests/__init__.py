@@ -1,0 +1,1 @@
+"""Task recipes and factorizations, shipped as data (TOML) with the installed package."""
