@@ -2,9 +2,9 @@
 
 __version__ = "0.1.0"
 
-from mango_data.dataset import Dataset, ValidationReport, open_dataset, validate  # noqa: E402
-from mango_data.errors import MangoError  # noqa: E402
+from mango_data.dataset import Dataset, ValidationReport, open_dataset, validate
+from mango_data.errors import MangoError
 
-open = open_dataset  # noqa: A001  (mango_data.open(path) is the public entry point)
+open = open_dataset
 
 __all__ = ["Dataset", "MangoError", "ValidationReport", "__version__", "open", "open_dataset", "validate"]

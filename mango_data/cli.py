@@ -55,10 +55,18 @@ def cli() -> None:
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Dataset directory to write.")
 @click.option("--factorization", "-f", help="How agents split the robot: 2x4, 2x4d or 4x2.")
 @click.option("--recipe", help="A MangoBench recipe (see `mango-data recipes`); sets source, factorization, discount.")
-@click.option("--source-dir", type=click.Path(file_okay=False, path_type=Path),
-              help="Where --recipe looks for <dataset>.npz [default: ~/.ogbench/data].")
-@click.option("--split", type=click.Choice(["train", "val"]), default="train", show_default=True,
-              help="With --recipe: the training file or the -val file.")
+@click.option(
+    "--source-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Where --recipe looks for <dataset>.npz [default: ~/.ogbench/data].",
+)
+@click.option(
+    "--split",
+    type=click.Choice(["train", "val"]),
+    default="train",
+    show_default=True,
+    help="With --recipe: the training file or the -val file.",
+)
 @click.option("--seed", default=0, show_default=True, help="Seed of the goal relabeling.")
 @click.option("--shard-rows", default=1_000_000, show_default=True, help="At most this many rows per shard.")
 @click.option("--workers", default=1, show_default=True, help="Threads writing arrays (output is identical).")
@@ -67,16 +75,47 @@ def cli() -> None:
 @click.option("--p-cur", default=0.2, show_default=True, help="Probability the goal is the current state.")
 @click.option("--p-traj", default=0.5, show_default=True, help="Probability of a future state of the episode.")
 @click.option("--p-rand", default=0.3, show_default=True, help="Probability of a random dataset state.")
-@click.option("--offsets", type=click.Choice(["geometric", "uniform"]), default="geometric", show_default=True,
-              help="How far ahead future goals lie.")
+@click.option(
+    "--offsets",
+    type=click.Choice(["geometric", "uniform"]),
+    default="geometric",
+    show_default=True,
+    help="How far ahead future goals lie.",
+)
 @click.option("--discount", type=float, help="Discount of geometric offsets [default: 0.99, or the recipe's].")
-@click.option("--reward", "reward_kind", type=click.Choice(["index", "distance"]), default="index", show_default=True,
-              help="index: hit when the goal is the current row; distance: goal xy within --reward-threshold.")
+@click.option(
+    "--reward",
+    "reward_kind",
+    type=click.Choice(["index", "distance"]),
+    default="index",
+    show_default=True,
+    help="index: hit when the goal is the current row; distance: goal xy within --reward-threshold.",
+)
 @click.option("--reward-hit", default=0.0, show_default=True)
 @click.option("--reward-miss", default=-1.0, show_default=True)
 @click.option("--reward-threshold", default=0.5, show_default=True)
-def convert(source, out, factorization, recipe, source_dir, split, seed, shard_rows, workers, force, neighbour_depth,
-            p_cur, p_traj, p_rand, offsets, discount, reward_kind, reward_hit, reward_miss, reward_threshold) -> None:
+def convert(
+    source,
+    out,
+    factorization,
+    recipe,
+    source_dir,
+    split,
+    seed,
+    shard_rows,
+    workers,
+    force,
+    neighbour_depth,
+    p_cur,
+    p_traj,
+    p_rand,
+    offsets,
+    discount,
+    reward_kind,
+    reward_hit,
+    reward_miss,
+    reward_threshold,
+) -> None:
     """Convert SOURCE (an OGBench .npz) or a --recipe's file into a Mango dataset at --out."""
     from mango_data.convert import ConvertOptions
     from mango_data.convert import convert as run
@@ -99,8 +138,13 @@ def convert(source, out, factorization, recipe, source_dir, split, seed, shard_r
         factorization=factorization,
         neighbour_depth=neighbour_depth,
         seed=seed,
-        goals=GoalSampling(p_cur, p_traj, p_rand, offsets == "geometric",
-                           discount if discount is not None else (rec.discount if rec else 0.99)),
+        goals=GoalSampling(
+            p_cur,
+            p_traj,
+            p_rand,
+            offsets == "geometric",
+            discount if discount is not None else (rec.discount if rec else 0.99),
+        ),
         reward=RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold),
         shard_rows=shard_rows,
         workers=workers,
@@ -111,8 +155,10 @@ def convert(source, out, factorization, recipe, source_dir, split, seed, shard_r
         manifest = run(source, out, options, recipe=rec, progress=bar)
     finally:
         bar.close()
-    click.echo(f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
-               f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)")
+    click.echo(
+        f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
+        f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
+    )
     click.echo(f"content_sha256 {manifest['content_sha256']}")
 
 
@@ -185,7 +231,7 @@ def example(name: str, out: Path, episodes: int | None, episode_rows: int | None
 @click.option("--out", "-o", default="mango-demo", show_default=True, type=click.Path(file_okay=False, path_type=Path))
 @click.option("--force", is_flag=True, help="Replace the demo's own files from an earlier run.")
 def demo(out: Path, force: bool) -> None:
-    """The embedded default: simulate a small antmaze-medium dataset with OGBench, convert it (2x4), validate, inspect."""
+    """The embedded default: simulate a small antmaze-medium dataset, convert it (2x4), validate, inspect."""
     from mango_data.dataset import open_dataset
     from mango_data.dataset import validate as check
     from mango_data.demo import run_demo
@@ -205,3 +251,7 @@ def demo(out: Path, force: bool) -> None:
 
 def main() -> None:
     cli(prog_name="mango-data")
+
+
+if __name__ == "__main__":
+    main()

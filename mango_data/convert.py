@@ -98,7 +98,9 @@ def convert(
 
     n = src.observations.shape[0]
     rows = np.arange(n, dtype=np.int64)
-    goal_index = sample_goals(rows, episode_last_rows(src.episode_ends), n, options.goals, np.random.default_rng(options.seed))
+    goal_index = sample_goals(
+        rows, episode_last_rows(src.episode_ends), n, options.goals, np.random.default_rng(options.seed)
+    )
     reward = goal_reward(rows, goal_index, reward_spec, src.observations)
     del rows
     valid = np.ones(n, dtype=bool)
@@ -161,8 +163,10 @@ def check_output(out: Path, force: bool) -> None:
         if not force:
             raise MangoError(f"{out}: already exists and is not empty; pass --force to replace it")
         if not is_mango_dataset(out):
-            raise MangoError(f"{out}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
-                             "refusing to replace it, even with --force")
+            raise MangoError(
+                f"{out}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
+                "refusing to replace it, even with --force"
+            )
 
 
 def _publish(tmp: Path, out: Path) -> None:
@@ -184,8 +188,10 @@ def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_
     too_long = np.flatnonzero(lengths > shard_rows)
     if too_long.size:
         e = int(too_long[0])
-        raise MangoError(f"{where}: episode {e} has {int(lengths[e])} rows, more than --shard-rows {shard_rows}; "
-                         "shards hold whole episodes, so raise --shard-rows")
+        raise MangoError(
+            f"{where}: episode {e} has {int(lengths[e])} rows, more than --shard-rows {shard_rows}; "
+            "shards hold whole episodes, so raise --shard-rows"
+        )
     shards: list[_Shard] = []
     first = 0
     while first < len(episode_ends):
@@ -216,7 +222,9 @@ def _joint_control_arrays(
     for k, agent in enumerate(agents):
         oc, ac = np.array(agent.obs_columns), np.array(agent.action_columns)
         arrays[f"data/agents/{k}/obs"] = _Array(np.dtype(np.float32), (len(oc),), lambda lo, hi, c=oc: obs[lo:hi][:, c])
-        arrays[f"data/agents/{k}/action"] = _Array(np.dtype(np.float32), (len(ac),), lambda lo, hi, c=ac: act[lo:hi][:, c])
+        arrays[f"data/agents/{k}/action"] = _Array(
+            np.dtype(np.float32), (len(ac),), lambda lo, hi, c=ac: act[lo:hi][:, c]
+        )
         arrays[f"data/agents/{k}/goal"] = _Array(
             np.dtype(np.float32), (len(oc),), lambda lo, hi, c=oc: obs[goal_index[lo:hi][:, None], c[None, :]]
         )
@@ -264,7 +272,9 @@ def _write_shards(
         for shard in shards:
             path = fmt.shard_path(shard.index)
             group = zarr.open_group(str(root / path), mode="w-", zarr_format=3)
-            group.attrs.update({"format": fmt.FORMAT, "format_version": fmt.FORMAT_VERSION, "row_offset": shard.row_offset})
+            group.attrs.update(
+                {"format": fmt.FORMAT, "format_version": fmt.FORMAT_VERSION, "row_offset": shard.row_offset}
+            )
             local_ends = (shard.episode_ends - shard.row_offset).astype(np.int64)
             group.create_array(fmt.EPISODE_ENDS, data=local_ends, compressors=fmt.compressors())
             for name, spec in arrays.items():
@@ -281,7 +291,9 @@ def _write_shards(
             if workers == 1:
                 results = [write_array(group, name, spec, shard) for name, spec in arrays.items()]
             else:
-                results = list(pool.map(lambda item, g=group, s=shard: write_array(g, item[0], item[1], s), arrays.items()))
+                results = list(
+                    pool.map(lambda item, g=group, s=shard: write_array(g, item[0], item[1], s), arrays.items())
+                )
             shard_arrays = {
                 fmt.EPISODE_ENDS: {
                     "shape": [len(local_ends)],
@@ -292,8 +304,13 @@ def _write_shards(
             }
             zarr.consolidate_metadata(str(root / path))
             entries.append(
-                {"path": path, "rows": shard.rows, "episodes": len(shard.episode_ends), "row_offset": shard.row_offset,
-                 "arrays": shard_arrays}
+                {
+                    "path": path,
+                    "rows": shard.rows,
+                    "episodes": len(shard.episode_ends),
+                    "row_offset": shard.row_offset,
+                    "arrays": shard_arrays,
+                }
             )
     n = int(episode_ends[-1])
     out = {fmt.EPISODE_ENDS: {"shape": [len(episode_ends)], "dtype": "int64", "sha256": ends_hash.hexdigest()}}
@@ -343,4 +360,7 @@ def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray,
         out[f"data/agents/{k}/action"] = pick(base["data/action"], agent.action_columns)
         out[f"data/agents/{k}/goal"] = pick(base["data/goal"], agent.obs_columns)
     out["data/reward"] = {k: v[0] for k, v in out["data/reward"].items()}
-    return {name: {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in s.items()} for name, s in out.items()}
+    return {
+        name: {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in s.items()}
+        for name, s in out.items()
+    }

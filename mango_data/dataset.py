@@ -53,7 +53,9 @@ def _read_text(path: str) -> str:
 def safe_relative(root: str, rel: object) -> str:
     """A shard path from the manifest, refused if it could leave the dataset directory."""
     if not isinstance(rel, str) or not fmt.SHARD_PATH_RE.match(rel):
-        raise MangoError(f"{root}: manifest names shard path {rel!r}; shard paths must look like shards/shard-00000.zarr")
+        raise MangoError(
+            f"{root}: manifest names shard path {rel!r}; shard paths must look like shards/shard-00000.zarr"
+        )
     p = PurePosixPath(rel)
     assert not p.is_absolute() and ".." not in p.parts
     return rel
@@ -75,9 +77,13 @@ def load_manifest(root: str) -> dict:
         raise MangoError(f"{where}: not a Mango manifest (format is not {fmt.FORMAT!r})")
     version = manifest.get("format_version")
     if not isinstance(version, int) or version > fmt.FORMAT_VERSION:
-        raise MangoError(f"{where}: format_version {version!r} is newer than this mango-data reads "
-                         f"({fmt.FORMAT_VERSION}); upgrade mango-data")
-    missing = [k for k in ("content_sha256", "rows", "episodes", "agents", "shards", "params", "arrays") if k not in manifest]
+        raise MangoError(
+            f"{where}: format_version {version!r} is newer than this mango-data reads "
+            f"({fmt.FORMAT_VERSION}); upgrade mango-data"
+        )
+    missing = [
+        k for k in ("content_sha256", "rows", "episodes", "agents", "shards", "params", "arrays") if k not in manifest
+    ]
     if missing:
         raise MangoError(f"{where}: missing key(s) {', '.join(missing)}")
     return manifest
@@ -90,7 +96,13 @@ class Dataset:
         self.root = root
         self.manifest = manifest
         self.agents = tuple(
-            AgentInfo(a["name"], tuple(a["joints"]), tuple(a["obs_columns"]), tuple(a["obs_names"]), tuple(a["action_columns"]))
+            AgentInfo(
+                a["name"],
+                tuple(a["joints"]),
+                tuple(a["obs_columns"]),
+                tuple(a["obs_names"]),
+                tuple(a["action_columns"]),
+            )
             for a in manifest["agents"]
         )
         self.shards = tuple(
@@ -100,8 +112,10 @@ class Dataset:
         self._groups: dict[str, zarr.Group] = {}
 
     def __repr__(self) -> str:
-        return (f"Dataset({self.root!r}, rows={self.num_rows}, episodes={self.num_episodes}, "
-                f"agents={[a.name for a in self.agents]}, content_sha256={self.content_sha256[:12]}…)")
+        return (
+            f"Dataset({self.root!r}, rows={self.num_rows}, episodes={self.num_episodes}, "
+            f"agents={[a.name for a in self.agents]}, content_sha256={self.content_sha256[:12]}…)"
+        )
 
     @property
     def content_sha256(self) -> str:
@@ -236,17 +250,26 @@ def validate(path: str) -> ValidationReport:
                 continue
             report.arrays_checked += 1
             if list(data.shape) != entry["shape"] or data.dtype.name != entry["dtype"]:
-                problems.append(f"{where}: shape {list(data.shape)} {data.dtype.name}, manifest says {entry['shape']} "
-                                f"{entry['dtype']}")
+                problems.append(
+                    f"{where}: shape {list(data.shape)} {data.dtype.name}, manifest says {entry['shape']} "
+                    f"{entry['dtype']}"
+                )
                 continue
             digest = hashlib.sha256(np.ascontiguousarray(data).data).hexdigest()
             if digest != entry["sha256"]:
                 problems.append(f"{where}: checksum mismatch (sha256 {digest[:12]}…, manifest {entry['sha256'][:12]}…)")
             if name == fmt.EPISODE_ENDS:
-                if len(data) != shard.episodes or len(data) == 0 or data[-1] != shard.rows or np.any(np.diff(data) <= 0) \
-                        or data[0] <= 0:
-                    problems.append(f"{where}: episode ends {data[:3]}… do not cut {shard.rows} rows into "
-                                    f"{shard.episodes} increasing episodes")
+                if (
+                    len(data) != shard.episodes
+                    or len(data) == 0
+                    or data[-1] != shard.rows
+                    or np.any(np.diff(data) <= 0)
+                    or data[0] <= 0
+                ):
+                    problems.append(
+                        f"{where}: episode ends {data[:3]}… do not cut {shard.rows} rows into "
+                        f"{shard.episodes} increasing episodes"
+                    )
                 data = data + shard.row_offset
             elif data.shape[0] != shard.rows:
                 problems.append(f"{where}: {data.shape[0]} rows, shard has {shard.rows}")
@@ -304,7 +327,10 @@ def _check_agent_array(root: str, name: str, data: np.ndarray, ds: Dataset, full
     k = int(name.split("/")[2])
     agent = ds.agents[k]
     kind = name.rsplit("/", 1)[1]
-    source, cols = {"obs": ("data/state", agent.obs_columns), "action": ("data/action", agent.action_columns),
-                    "goal": ("data/goal", agent.obs_columns)}[kind]
+    source, cols = {
+        "obs": ("data/state", agent.obs_columns),
+        "action": ("data/action", agent.action_columns),
+        "goal": ("data/goal", agent.obs_columns),
+    }[kind]
     if source in full and not np.array_equal(data, full[source][:, list(cols)]):
         problems.append(f"{root}: {name} is not {source}[:, {agent.name}'s columns]")

@@ -74,29 +74,41 @@ def make_example(
     import ogbench  # noqa: F401  (registers the OGBench environments)
 
     env = gymnasium.make(spec.env, terminate_at_goal=False, max_episode_steps=episode_rows)
+    env.action_space.seed(seed)
     rng = np.random.default_rng(seed)
+    free_cells = [tuple(int(x) for x in ij) for ij in np.argwhere(env.unwrapped.maze_map == 0)]
     keys = ("observations", "actions", "terminals", "qpos", "qvel")
     data: dict[str, list] = {k: [] for k in keys}
     total = episodes * episode_rows
-    ob, _ = env.reset(seed=seed)
-    for ep in range(episodes):
-        if ep:
-            ob, _ = env.reset()
-        freq = rng.uniform(0.8, 1.6)
-        turn = rng.uniform(-0.25, 0.25)
-        phase = np.array([0.0, np.pi, np.pi, 0.0])  # legs 4, 1, 2, 3: diagonals (1, 4) and (2, 3) in phase
-        for t in range(episode_rows):
-            action = _gait_action(t, freq, phase, turn)
-            action = np.clip(action + rng.normal(0.0, 0.2, size=8), -1.0, 1.0)
-            next_ob, _, terminated, truncated, info = env.step(action)
-            data["observations"].append(ob)
-            data["actions"].append(action)
-            data["terminals"].append(terminated or truncated)
-            data["qpos"].append(info["prev_qpos"])
-            data["qvel"].append(info["prev_qvel"])
-            ob = next_ob
-        if progress is not None:
-            progress((ep + 1) * episode_rows, total)
+    global_state = np.random.get_state()  # OGBench's maze draws its noise from numpy's global generator
+    np.random.seed(seed)
+    try:
+        for ep in range(episodes):
+            # As OGBench's navigate generator: start in a random free cell, with a random goal cell.
+            picks = rng.choice(len(free_cells), size=3, replace=False)
+            cells = [free_cells[i] for i in picks]
+            if "agent_init_ij" in env.unwrapped.task_infos[0]:
+                task = {"agent_init_ij": cells[0], "ball_init_ij": cells[1], "goal_ij": cells[2]}
+            else:
+                task = {"init_ij": cells[0], "goal_ij": cells[2]}
+            ob, _ = env.reset(seed=seed if ep == 0 else None, options={"task_info": task})
+            freq = rng.uniform(0.8, 1.6)
+            turn = rng.uniform(-0.25, 0.25)
+            phase = np.array([0.0, np.pi, np.pi, 0.0])  # legs 4, 1, 2, 3: diagonals (1, 4) and (2, 3) in phase
+            for t in range(episode_rows):
+                action = _gait_action(t, freq, phase, turn)
+                action = np.clip(action + rng.normal(0.0, 0.2, size=8), -1.0, 1.0)
+                next_ob, _, terminated, truncated, info = env.step(action)
+                data["observations"].append(ob)
+                data["actions"].append(action)
+                data["terminals"].append(terminated or truncated)
+                data["qpos"].append(info["prev_qpos"])
+                data["qvel"].append(info["prev_qvel"])
+                ob = next_ob
+            if progress is not None:
+                progress((ep + 1) * episode_rows, total)
+    finally:
+        np.random.set_state(global_state)
     env.close()
     arrays = {k: np.asarray(v, dtype=bool if k == "terminals" else np.float32) for k, v in data.items()}
     assert arrays["terminals"].sum() == episodes and arrays["terminals"][-1]

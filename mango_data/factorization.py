@@ -126,7 +126,9 @@ class Factorization:
 @cache
 def _body_files() -> tuple[dict, ...]:
     root = resources.files("mango_data.manifests").joinpath("factorizations")
-    return tuple(tomllib.loads(f.read_text()) for f in sorted(root.iterdir(), key=lambda p: p.name) if f.name.endswith(".toml"))
+    return tuple(
+        tomllib.loads(f.read_text()) for f in sorted(root.iterdir(), key=lambda p: p.name) if f.name.endswith(".toml")
+    )
 
 
 def factorization_names() -> list[str]:

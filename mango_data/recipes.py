@@ -81,8 +81,9 @@ def _network_allows() -> bool:
 
 
 def find_source(recipe: Recipe, source_dir: str | Path | None = None, split: str = "train") -> Path:
-    """``<dataset>.npz`` (or ``<dataset>-val.npz``) in ``source_dir``; fetched with OGBench's downloader if absent and the
-    network allows it (never when ``MANGO_OFFLINE`` is set)."""
+    """``<dataset>.npz`` (or ``<dataset>-val.npz``) in ``source_dir``.
+
+    If absent, OGBench's downloader fetches it when the network allows (never when ``MANGO_OFFLINE`` is set)."""
     directory = Path(source_dir or DEFAULT_SOURCE_DIR).expanduser()
     filename = f"{recipe.dataset}{'-val' if split == 'val' else ''}.npz"
     path = directory / filename

@@ -6,12 +6,12 @@ A goal for row ``t`` is the index of another row of the dataset. It is drawn, as
   ``t+1 .. last``), capped at the episode's last row;
 - a random state of the dataset (``p_rand``).
 
-Unlike OGBench, whose regular loader drops each episode's last observation, the last row of an episode is a goal like any
-other: it is a real state that the last transition reaches.
+Unlike OGBench, whose regular loader drops each episode's last observation, the last row of an episode is a goal like
+any other: it is a real state that the last transition reaches.
 
 Rewards are sparse goal rewards: ``index`` gives ``hit`` (0) when the goal *is* the current row (OGBench's
-``gc_negative`` reward, ``success = (t == goal_index)``) and ``miss`` (-1) otherwise; ``distance`` gives ``hit`` when the
-current state's goal columns (torso xy, or the ball's xy) are within ``threshold`` of the goal's.
+``gc_negative`` reward, ``success = (t == goal_index)``) and ``miss`` (-1) otherwise; ``distance`` gives ``hit`` when
+the current state's goal columns (torso xy, or the ball's xy) are within ``threshold`` of the goal's.
 """
 
 from __future__ import annotations
@@ -104,12 +104,16 @@ def sample_goals(
         future = rows + 1 + np.floor(offset_u * remaining).astype(np.int64)
     future = np.minimum(future, last_rows)
 
-    goals = np.where(branch < sampling.p_cur, rows, np.where(branch < sampling.p_cur + sampling.p_traj, future, random_rows))
+    goals = np.where(
+        branch < sampling.p_cur, rows, np.where(branch < sampling.p_cur + sampling.p_traj, future, random_rows)
+    )
     return goals.astype(np.int64)
 
 
-def goal_reward(rows: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, state: np.ndarray | None = None) -> np.ndarray:
-    """Sparse goal reward (float32) of each row for its goal; ``state`` (the global state) is needed for ``distance``."""
+def goal_reward(
+    rows: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, state: np.ndarray | None = None
+) -> np.ndarray:
+    """Sparse goal reward (float32) of each row for its goal; ``distance`` needs ``state``, the global state."""
     if spec.kind == "index":
         reached = np.asarray(rows) == np.asarray(goal_index)
     else:

@@ -73,7 +73,13 @@ def format_summary(s: dict) -> str:
         f"tool            {s['tool']['name']} {s['tool']['version']}, created {s['created']}",
     ]
     agent_rows = [
-        [str(k), a["name"], ", ".join(a["joints"]), str(a["action_columns"]), f"{len(a['obs_columns'])}: {_ranges(a['obs_columns'])}"]
+        [
+            str(k),
+            a["name"],
+            ", ".join(a["joints"]),
+            str(a["action_columns"]),
+            f"{len(a['obs_columns'])}: {_ranges(a['obs_columns'])}",
+        ]
         for k, a in enumerate(s["agents"])
     ]
     array_rows = []
@@ -81,13 +87,15 @@ def format_summary(s: dict) -> str:
         st = a.get("stats")
         nums = [f"{st[k]:.4g}" for k in ("mean", "std", "min", "max")] if st else ["", "", "", ""]
         array_rows.append([name, "x".join(map(str, a["shape"])), a["dtype"], *nums])
-    return "\n".join([
-        *head,
-        "",
-        _table(["#", "agent", "joints", "action columns", "obs columns (of data/state)"], agent_rows),
-        "",
-        _table(["array", "shape", "dtype", "mean", "std", "min", "max"], array_rows),
-    ])
+    return "\n".join(
+        [
+            *head,
+            "",
+            _table(["#", "agent", "joints", "action columns", "obs columns (of data/state)"], agent_rows),
+            "",
+            _table(["array", "shape", "dtype", "mean", "std", "min", "max"], array_rows),
+        ]
+    )
 
 
 def _ranges(cols: list[int]) -> str:

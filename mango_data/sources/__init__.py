@@ -30,7 +30,9 @@ class JointControlSource:
 
     files: tuple[SourceFile, ...]
     observations: np.ndarray  # float32 [T, D], the source's global observation at row t
-    actions: np.ndarray  # float32 [T, A], in the simulator's actuator order; the last row of an episode has no successor
+    actions: (
+        np.ndarray
+    )  # float32 [T, A], in the simulator's actuator order; the last row of an episode has no successor
     episode_ends: np.ndarray  # int64 [E], cumulative (exclusive) row index where each episode ends
     where: str  # the file, for error messages
 

@@ -1,7 +1,7 @@
 """OGBench's raw dataset files (``<dataset>.npz`` and ``<dataset>-val.npz``).
 
-Written by OGBench's generators with ``np.savez_compressed``: ``observations`` float32 [T, D], ``actions`` float32 [T, A],
-``terminals`` bool [T] (true on the last row of each episode), optionally ``qpos`` and ``qvel``. Row t holds the
+Written by OGBench's generators with ``np.savez_compressed``: ``observations`` float32 [T, D], ``actions`` float32
+[T, A], ``terminals`` bool [T] (true on the last row of each episode), optionally ``qpos`` and ``qvel``. Row t holds the
 observation *before* action t; the last row of an episode has an action but no successor. This module reads the raw
 file (the "compact" view of ``ogbench.utils.load_dataset``), so episodes keep all their rows.
 """
@@ -40,7 +40,9 @@ def load_npz(path: Path) -> JointControlSource:
         raise MangoError(f"{where}: not a readable .npz file (truncated or corrupt?): {exc}") from None
 
     if observations.dtype == np.uint8:
-        raise MangoError(f"{where}: 'observations' are uint8 images (a visual dataset); only state datasets are supported")
+        raise MangoError(
+            f"{where}: 'observations' are uint8 images (a visual dataset); only state datasets are supported"
+        )
     for key, arr, ndim in (("observations", observations, 2), ("actions", actions, 2), ("terminals", terminals, 1)):
         if arr.ndim != ndim:
             raise MangoError(f"{where}: '{key}' has shape {arr.shape}; expected {ndim} dimension(s)")
@@ -73,7 +75,9 @@ def load_npz(path: Path) -> JointControlSource:
 
 
 def dataset_name_of(path: Path) -> tuple[str, str]:
-    """OGBench dataset name and split of a file: ``antmaze-large-navigate-v0-val.npz`` -> (``antmaze-large-navigate-v0``, ``val``)."""
+    """OGBench dataset name and split of a file.
+
+    ``antmaze-large-navigate-v0-val.npz`` -> (``antmaze-large-navigate-v0``, ``val``)."""
     stem = path.name.removesuffix(".npz")
     if stem.endswith("-val"):
         return stem.removesuffix("-val"), "val"

@@ -1,0 +1,31 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ["MANGO_OFFLINE"] = "1"  # nothing downloads at test time
+
+import pytest
+
+from tests import helpers
+
+
+@pytest.fixture(scope="session")
+def sim_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("sim")
+
+
+@pytest.fixture(scope="session")
+def antmaze_npz(sim_root):
+    """6 episodes x 61 rows of antmaze-medium from the OGBench simulator."""
+    return helpers.simulated_npz(sim_root)
+
+
+@pytest.fixture(scope="session")
+def antsoccer_npz(sim_root):
+    """4 episodes x 51 rows of antsoccer-arena from the OGBench simulator."""
+    return helpers.simulated_npz(sim_root, "antsoccer-arena-navigate-v0", episodes=4, episode_rows=51)
+
+
+@pytest.fixture(autouse=True)
+def _hermetic_home(tmp_path, monkeypatch):
+    """Point HOME (and so ~/.ogbench/data) at the test's tmp_path."""
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
