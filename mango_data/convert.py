@@ -76,8 +76,14 @@ def convert(
     The output is written to a temporary directory beside ``out`` and renamed into place at the end, so a failure
     leaves nothing at ``out``.
     """
-    out = Path(out)
-    check_output(out, options.force)
+    remote = "://" in str(out)
+    if remote:
+        target = _RemoteTarget(str(out))
+        target.check(options.force)
+        out = Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name
+    else:
+        out = Path(out)
+        check_output(out, options.force)
     if options.shard_rows < 1:
         raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
     if options.workers < 1:
@@ -141,10 +147,16 @@ def convert(
             "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         }
         (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-        _publish(tmp, out)
+        if remote:
+            target.upload(tmp)
+        else:
+            _publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if remote:
+            shutil.rmtree(out.parent, ignore_errors=True)
     return manifest
 
 
@@ -167,6 +179,49 @@ def check_output(out: Path, force: bool) -> None:
                 f"{out}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
                 "refusing to replace it, even with --force"
             )
+
+
+class _RemoteTarget:
+    """An fsspec URL as output. Object stores have no atomic rename, so the shards are uploaded first and
+    ``manifest.json`` last: a reader sees a dataset only once it is complete. ``--force`` removes the old manifest
+    (hiding the old dataset) before replacing its files."""
+
+    def __init__(self, url: str) -> None:
+        import fsspec
+
+        self.url = url.rstrip("/")
+        self.fs, self.path = fsspec.core.url_to_fs(self.url)
+        self.name = self.path.rstrip("/").rsplit("/", 1)[-1] or "dataset"
+
+    def check(self, force: bool) -> None:
+        if not self.fs.exists(self.path):
+            return
+        if not self.fs.isdir(self.path):
+            raise MangoError(f"{self.url}: exists and is not a directory; choose another --out")
+        if not self.fs.ls(self.path):
+            return
+        if not force:
+            raise MangoError(f"{self.url}: already exists and is not empty; pass --force to replace it")
+        manifest = f"{self.path}/{fmt.MANIFEST}"
+        try:
+            is_mango = json.loads(self.fs.cat_file(manifest)).get("format") == fmt.FORMAT
+        except (OSError, ValueError, AttributeError):
+            is_mango = False
+        if not is_mango:
+            raise MangoError(
+                f"{self.url}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
+                "refusing to replace it, even with --force"
+            )
+
+    def upload(self, local: Path) -> None:
+        if self.fs.exists(f"{self.path}/{fmt.MANIFEST}"):
+            self.fs.rm(f"{self.path}/{fmt.MANIFEST}")
+        if self.fs.exists(f"{self.path}/{fmt.SHARD_DIR}"):
+            self.fs.rm(f"{self.path}/{fmt.SHARD_DIR}", recursive=True)
+        for f in sorted(p for p in local.rglob("*") if p.is_file() and p.name != fmt.MANIFEST):
+            self.fs.makedirs(f"{self.path}/{f.parent.relative_to(local).as_posix()}", exist_ok=True)
+            self.fs.put_file(str(f), f"{self.path}/{f.relative_to(local).as_posix()}")
+        self.fs.put_file(str(local / fmt.MANIFEST), f"{self.path}/{fmt.MANIFEST}")
 
 
 def _publish(tmp: Path, out: Path) -> None:

@@ -340,3 +340,26 @@ def test_failure_midway_leaves_nothing(antmaze_npz, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="disk full"):
         _convert(antmaze_npz, tmp_path / "ds")
     _assert_nothing_written(tmp_path / "ds")
+
+
+def test_write_to_an_fsspec_url(antmaze_npz, tmp_path):
+    import fsspec
+
+    url = "memory://mango-test/ds"
+    try:
+        a = _convert(antmaze_npz, url, shard_rows=130)
+        ds = mango_data.open(url)
+        assert ds.content_sha256 == a["content_sha256"] and len(ds.shards) == 3
+        np.testing.assert_array_equal(ds.array("data/state"), load_arrays(antmaze_npz)["observations"])
+        assert mango_data.validate(url).ok
+        with pytest.raises(MangoError, match="already exists and is not empty; pass --force"):
+            _convert(antmaze_npz, url)
+        b = _convert(antmaze_npz, url, seed=5, force=True)
+        assert mango_data.open(url).content_sha256 == b["content_sha256"] and len(mango_data.open(url).shards) == 1
+        assert not fsspec.filesystem("memory").exists("/mango-test/ds/shards/shard-00002.zarr")
+        fsspec.filesystem("memory").pipe("/mango-test/other/notes.txt", b"keep me")
+        with pytest.raises(MangoError, match="is not a Mango dataset"):
+            _convert(antmaze_npz, "memory://mango-test/other", force=True)
+        assert fsspec.filesystem("memory").cat("/mango-test/other/notes.txt") == b"keep me"
+    finally:
+        fsspec.filesystem("memory").rm("/mango-test", recursive=True)
