@@ -16,7 +16,9 @@ What is measured:
   peak RSS over the source file's bytes and over the decoded bytes of the arrays the converter reads (observations,
   actions, terminals), and the output's size.
 
-With ``--repeat N`` every measurement is taken N times: times are the best (smallest) of the N, peak RSS the largest.
+With ``--repeat N`` the limit and the conversions are measured in N interleaved rounds; times are medians, peak RSS
+the largest. ``limit_with_output_s`` is a second floor: decompressing the source plus writing the converter's own
+(larger) output arrays raw.
 One JSON object goes to stdout; progress goes to stderr.
 """
 
@@ -99,31 +101,57 @@ def source_file(workdir: Path, episodes: int, episode_rows: int) -> Path:
 
 @dataclass(frozen=True)
 class Limit:
-    seconds: float
+    load_s: float  # np.load decompressing every array of the source
+    write_s: float  # writing those arrays raw
     decoded_bytes: int  # of the arrays the converter reads
     rows: int
     episodes: int
 
+    @property
+    def seconds(self) -> float:
+        return self.load_s + self.write_s
+
 
 def measure_limit(source: Path, scratch: Path) -> Limit:
-    """Decompress every array of ``source`` and write each raw; time the whole."""
+    """Decompress every array of ``source`` and write each raw; time both parts."""
     out = Path(tempfile.mkdtemp(prefix="limit-", dir=scratch))
     try:
-        start = time.perf_counter()
+        load_s = write_s = 0.0
         decoded = 0
         with np.load(source, allow_pickle=False) as npz:
             for key in npz.files:
+                start = time.perf_counter()
                 array = npz[key]
+                load_s += time.perf_counter() - start
+                start = time.perf_counter()
                 np.save(out / f"{key}.npy", array)
+                write_s += time.perf_counter() - start
                 if key in CONVERTER_KEYS:
                     decoded += array.nbytes
                 if key == "terminals":
                     rows, episodes = int(array.shape[0]), int(array.sum())
                 del array
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    return Limit(load_s, write_s, decoded, rows, episodes)
+
+
+def measure_output_write(dataset: Path, scratch: Path) -> tuple[float, int]:
+    """Seconds to write the converted dataset's arrays raw (what any converter must at least write), and their
+    bytes. The arrays are read first, untimed."""
+    import mango_data
+
+    ds = mango_data.open(str(dataset))
+    arrays = {name: ds.array(name) for name in ds.array_names}
+    out = Path(tempfile.mkdtemp(prefix="output-raw-", dir=scratch))
+    try:
+        start = time.perf_counter()
+        for i, array in enumerate(arrays.values()):
+            np.save(out / f"{i}.npy", array)
         seconds = time.perf_counter() - start
     finally:
         shutil.rmtree(out, ignore_errors=True)
-    return Limit(seconds, decoded, rows, episodes)
+    return seconds, sum(a.nbytes for a in arrays.values())
 
 
 def mango_data_command() -> list[str]:
@@ -166,39 +194,30 @@ def run_child(argv: list[str], log_path: Path) -> ChildRun:
     return ChildRun(seconds, usage.ru_maxrss * 1024)  # ru_maxrss is in KiB on Linux
 
 
-def measure_convert(source: Path, workdir: Path, workers: int, repeat: int, limit: Limit, source_bytes: int) -> dict:
-    out = workdir / f"out-w{workers}"
-    argv = [
-        *mango_data_command(),
-        "convert",
-        str(source),
-        "--factorization",
-        FACTORIZATION,
-        "--out",
-        str(out),
-        "--force",
-        "--workers",
-        str(workers),
-    ]
-    runs = []
-    for i in range(repeat):
-        shutil.rmtree(out, ignore_errors=True)  # so --force has nothing to delete inside the timed run
-        run = run_child(argv, workdir / f"convert-w{workers}.log")
-        log(f"workers={workers} run {i + 1}/{repeat}: {run.seconds:.2f}s, peak RSS {run.peak_rss_bytes / MB:.0f} MiB")
-        runs.append(run)
-    wall = min(r.seconds for r in runs)
+def convert_argv(source: Path, out: Path, workers: int) -> list[str]:
+    return [*mango_data_command(), "convert", str(source), "--factorization", FACTORIZATION, "--out", str(out),
+            "--force", "--workers", str(workers)]  # fmt: skip
+
+
+def median(values: list[float]) -> float:
+    return float(np.median(values))
+
+
+def summarize_runs(workers: int, runs: list[ChildRun], limit_s: float, limit_output_s: float, rows: int,
+                   source_bytes: int, decoded_bytes: int, out: Path) -> dict:  # fmt: skip
+    wall = median([r.seconds for r in runs])
     peak = max(r.peak_rss_bytes for r in runs)
     apparent, allocated = disk_usage(out)
     return {
         "workers": workers,
-        "command": " ".join(argv[1:]),
         "wall_s": round(wall, 3),
         "wall_s_all": [round(r.seconds, 3) for r in runs],
-        "rows_per_s": round(limit.rows / wall),
+        "rows_per_s": round(rows / wall),
         "peak_rss_mb": round(peak / MB, 1),
-        "ratio_to_limit": round(wall / limit.seconds, 3),
+        "ratio_to_limit": round(wall / limit_s, 3),
+        "ratio_to_limit_with_output": round(wall / limit_output_s, 3),
         "peak_rss_over_source_bytes": round(peak / source_bytes, 3),
-        "peak_rss_over_decoded_bytes": round(peak / limit.decoded_bytes, 3),
+        "peak_rss_over_decoded_bytes": round(peak / decoded_bytes, 3),
         "output_bytes": apparent,
         "output_disk_bytes": allocated,
     }
@@ -209,7 +228,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, default=1000, help="episodes in the source file (default 1000)")
     parser.add_argument("--episode-rows", type=int, default=1001, help="rows per episode (default 1001)")
     parser.add_argument("--workdir", type=Path, help="where files are built and cached (default: a new temp dir)")
-    parser.add_argument("--repeat", type=int, default=1, help="take the best of this many runs (default 1)")
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="rounds of measurements; medians are reported (default 1)"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.episode_rows < 2 or args.repeat < 1:
         parser.error("need --episodes >= 1, --episode-rows >= 2 and --repeat >= 1")
@@ -225,13 +246,22 @@ def main(argv: list[str] | None = None) -> None:
     source = source_file(workdir, args.episodes, args.episode_rows)
     source_bytes = source.stat().st_size
 
-    limits = []
+    # Interleave the limit and the conversions, so that a noisy machine affects all of them alike; report medians.
+    limits: list[Limit] = []
+    runs: dict[int, list[ChildRun]] = {w: [] for w in WORKERS}
     for i in range(args.repeat):
         limits.append(measure_limit(source, workdir))
-        log(f"limit run {i + 1}/{args.repeat}: {limits[-1].seconds:.2f}s")
-    limit = min(limits, key=lambda x: x.seconds)
-
-    runs = [measure_convert(source, workdir, w, args.repeat, limit, source_bytes) for w in WORKERS]
+        log(f"round {i + 1}/{args.repeat}: limit {limits[-1].seconds:.2f}s")
+        for w in WORKERS:
+            out = workdir / f"out-w{w}"
+            shutil.rmtree(out, ignore_errors=True)  # so --force has nothing to delete inside the timed run
+            runs[w].append(run_child(convert_argv(source, out, w), workdir / f"convert-w{w}.log"))
+            log(f"  workers={w}: {runs[w][-1].seconds:.2f}s, peak RSS {runs[w][-1].peak_rss_bytes / MB:.0f} MiB")
+    output_write_s, output_bytes = measure_output_write(workdir / f"out-w{WORKERS[0]}", workdir)
+    limit = limits[0]
+    load_s = median([x.load_s for x in limits])
+    limit_s = median([x.seconds for x in limits])
+    limit_output_s = load_s + output_write_s
     result = {
         "benchmark": "convert",
         "source": str(source),
@@ -239,10 +269,26 @@ def main(argv: list[str] | None = None) -> None:
         "episodes": limit.episodes,
         "source_file_bytes": source_bytes,
         "source_decoded_bytes": limit.decoded_bytes,
-        "limit_s": round(limit.seconds, 3),
+        "output_decoded_bytes": output_bytes,
+        "limit": "np.load of every source array + writing them raw (median of the rounds)",
+        "limit_s": round(limit_s, 3),
         "limit_s_all": [round(x.seconds, 3) for x in limits],
+        "limit_with_output": "np.load of the source + writing the converted arrays raw",
+        "limit_with_output_s": round(limit_output_s, 3),
         "cpus": os.cpu_count(),
-        "runs": runs,
+        "runs": [
+            summarize_runs(
+                w,
+                runs[w],
+                limit_s,
+                limit_output_s,
+                limit.rows,
+                source_bytes,
+                limit.decoded_bytes,
+                workdir / f"out-w{w}",
+            )
+            for w in WORKERS
+        ],
         "goal": GOAL,
     }
     print(json.dumps(result, indent=1))

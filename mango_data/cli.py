@@ -69,7 +69,7 @@ def cli() -> None:
 )
 @click.option("--seed", default=0, show_default=True, help="Seed of the goal relabeling.")
 @click.option("--shard-rows", default=1_000_000, show_default=True, help="At most this many rows per shard.")
-@click.option("--workers", default=1, show_default=True, help="Threads writing arrays (output is identical).")
+@click.option("--workers", type=int, help="Threads writing [default: one per CPU]; output is identical.")
 @click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
 @click.option("--neighbour-depth", default=0, show_default=True, help="Add joint angles this many edges away.")
 @click.option("--p-cur", default=0.2, show_default=True, help="Probability the goal is the current state.")

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import json
 import os
 import shutil
 import tempfile
-import threading
 import warnings
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -20,9 +20,9 @@ import zarr
 from mango_data import __version__
 from mango_data import format as fmt
 from mango_data.errors import MangoError
-from mango_data.factorization import AgentColumns, load_factorization
+from mango_data.factorization import AgentColumns, Factorization, load_factorization
 from mango_data.recipes import Recipe
-from mango_data.relabel import GoalSampling, RewardSpec, episode_last_rows, goal_reward, sample_goals
+from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
 from mango_data.sources import JointControlSource, load_source
 from mango_data.sources.ogbench import dataset_name_of, env_id_of
 
@@ -40,7 +40,7 @@ class ConvertOptions:
     goals: GoalSampling = field(default_factory=GoalSampling)
     reward: RewardSpec = field(default_factory=RewardSpec)
     shard_rows: int = fmt.DEFAULT_SHARD_ROWS  # at most this many rows per shard (whole episodes); not hashed
-    workers: int = 1  # threads writing arrays; not hashed
+    workers: int | None = None  # threads handing blocks to zarr (None: one per CPU); not hashed
     force: bool = False  # replace an existing Mango dataset at the output
 
 
@@ -50,7 +50,7 @@ class _Array:
 
     dtype: np.dtype
     tail: tuple[int, ...]
-    rows: Callable[[int, int], np.ndarray]
+    rows: Callable[[_RowBlock], np.ndarray]  # this array's rows of a block
 
     def row_bytes(self) -> int:
         return int(np.dtype(self.dtype).itemsize * int(np.prod(self.tail, dtype=np.int64)))
@@ -76,20 +76,45 @@ def convert(
     The output is written to a temporary directory beside ``out`` and renamed into place at the end, so a failure
     leaves nothing at ``out``.
     """
-    remote = "://" in str(out)
-    if remote:
+    if options.shard_rows < 1:
+        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
+    if options.workers is not None and options.workers < 1:
+        raise MangoError(f"--workers must be >= 1, got {options.workers}")
+    options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
+    fact = load_factorization(options.factorization, options.neighbour_depth)
+    target = None
+    if "://" in str(out):
         target = _RemoteTarget(str(out))
         target.check(options.force)
         out = Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name
     else:
         out = Path(out)
         check_output(out, options.force)
-    if options.shard_rows < 1:
-        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
-    if options.workers < 1:
-        raise MangoError(f"--workers must be >= 1, got {options.workers}")
-    fact = load_factorization(options.factorization, options.neighbour_depth)
-    src = load_source(source)
+    background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
+    try:
+        return _convert(source, out, options, fact, recipe, progress, target, background)
+    finally:
+        background.shutdown(wait=True, cancel_futures=True)
+        if target is not None:
+            shutil.rmtree(out.parent, ignore_errors=True)
+
+
+def _convert(
+    source: str | Path,
+    out: Path,
+    options: ConvertOptions,
+    fact: Factorization,
+    recipe: Recipe | None,
+    progress: Progress | None,
+    target: _RemoteTarget | None,
+    background: ThreadPoolExecutor,
+) -> dict:
+    relabeling: list[Future] = []
+
+    def on_episodes(episode_ends: np.ndarray) -> None:
+        relabeling.append(background.submit(relabel_rows, episode_ends, options.goals, options.seed))
+
+    src = load_source(source, on_episodes)
     layout = fact.layout_for_width(src.observations.shape[1], src.where)
     if src.actions.shape[1] != len(fact.actuators):
         raise MangoError(
@@ -103,15 +128,11 @@ def convert(
     shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
 
     n = src.observations.shape[0]
-    rows = np.arange(n, dtype=np.int64)
-    goal_index = sample_goals(
-        rows, episode_last_rows(src.episode_ends), n, options.goals, np.random.default_rng(options.seed)
-    )
-    reward = goal_reward(rows, goal_index, reward_spec, src.observations)
-    del rows
+    goal_index = relabeling[0].result()
+    reward = goal_reward(np.arange(n, dtype=np.int64), goal_index, reward_spec, src.observations)
     valid = np.ones(n, dtype=bool)
     valid[src.episode_ends - 1] = False
-    arrays = _joint_control_arrays(src, agents, goal_index, reward, valid)
+    arrays = _joint_control_arrays(agents, src.observations.shape[1], src.actions.shape[1], goal_index, reward, valid)
 
     params = {
         "factorization": fact.name,
@@ -125,7 +146,8 @@ def convert(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        shard_entries, logical = _write_shards(tmp, shards, src.episode_ends, arrays, options.workers, progress)
+        stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
+        shard_entries, logical = _write_shards(tmp, shards, src, goal_index, arrays, options.workers, progress)
         agents_json = [a.to_json() for a in agents]
         manifest = {
             "format": fmt.FORMAT,
@@ -143,20 +165,17 @@ def convert(
             "agents": agents_json,
             "arrays": logical,
             "shards": shard_entries,
-            "stats": derived_stats(src.observations, src.actions, goal_index, reward, agents),
+            "stats": stats.result(),
             "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         }
         (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-        if remote:
+        if target is not None:
             target.upload(tmp)
         else:
             _publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    finally:
-        if remote:
-            shutil.rmtree(out.parent, ignore_errors=True)
     return manifest
 
 
@@ -237,7 +256,8 @@ def _publish(tmp: Path, out: Path) -> None:
 
 
 def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_Shard]:
-    """Pack whole episodes, in order, into shards of at most ``shard_rows`` rows."""
+    """Pack whole episodes, in order, into as few shards of at most ``shard_rows`` rows as greedy packing needs,
+    balanced so that no shard is a small tail (1,001,000 rows at 1,000,000 become two shards of about 500,000)."""
     starts = np.concatenate([[0], episode_ends[:-1]])
     lengths = episode_ends - starts
     too_long = np.flatnonzero(lengths > shard_rows)
@@ -247,83 +267,100 @@ def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_
             f"{where}: episode {e} has {int(lengths[e])} rows, more than --shard-rows {shard_rows}; "
             "shards hold whole episodes, so raise --shard-rows"
         )
-    shards: list[_Shard] = []
-    first = 0
-    while first < len(episode_ends):
+
+    def pack(limit: int) -> list[tuple[int, int]]:
+        out, first = [], 0
+        while first < len(episode_ends):
+            offset = int(starts[first])
+            last = max(first + 1, int(np.searchsorted(episode_ends, offset + limit, side="right")))
+            out.append((first, last))
+            first = last
+        return out
+
+    groups = pack(shard_rows)
+    total = int(episode_ends[-1])
+    target = -(-total // len(groups))  # try to balance at the same shard count
+    while target < shard_rows:
+        balanced = pack(target)
+        if len(balanced) == len(groups):
+            groups = balanced
+            break
+        target += max(1, int(lengths.max()) // 2)
+    shards = []
+    for i, (first, last) in enumerate(groups):
         offset = int(starts[first])
-        last = int(np.searchsorted(episode_ends, offset + shard_rows, side="right"))  # episodes [first, last) fit
-        shards.append(_Shard(len(shards), offset, int(episode_ends[last - 1]) - offset, episode_ends[first:last]))
-        first = last
+        shards.append(_Shard(i, offset, int(episode_ends[last - 1]) - offset, episode_ends[first:last]))
     return shards
 
 
+@dataclass(frozen=True)
+class _RowBlock:
+    """Global rows ``lo .. hi`` of the source, with the goal rows gathered once for every array that needs them."""
+
+    state: np.ndarray
+    action: np.ndarray
+    goal: np.ndarray
+    lo: int
+    hi: int
+
+
 def _joint_control_arrays(
-    src: JointControlSource,
     agents: tuple[AgentColumns, ...],
+    d: int,
+    a: int,
     goal_index: np.ndarray,
     reward: np.ndarray,
     valid: np.ndarray,
 ) -> dict[str, _Array]:
-    obs, act = src.observations, src.actions
-    d, a = obs.shape[1], act.shape[1]
+    f32, names = np.dtype(np.float32), fmt.joint_control_array_names(len(agents))
     arrays = {
-        "data/state": _Array(np.dtype(np.float32), (d,), lambda lo, hi: obs[lo:hi]),
-        "data/action": _Array(np.dtype(np.float32), (a,), lambda lo, hi: act[lo:hi]),
-        "data/valid": _Array(np.dtype(bool), (), lambda lo, hi: valid[lo:hi]),
-        "data/goal_index": _Array(np.dtype(np.int64), (), lambda lo, hi: goal_index[lo:hi]),
-        "data/goal": _Array(np.dtype(np.float32), (d,), lambda lo, hi: obs[goal_index[lo:hi]]),
-        "data/reward": _Array(np.dtype(np.float32), (), lambda lo, hi: reward[lo:hi]),
+        "data/state": _Array(f32, (d,), lambda b: b.state),
+        "data/action": _Array(f32, (a,), lambda b: b.action),
+        "data/valid": _Array(np.dtype(bool), (), lambda b: valid[b.lo : b.hi]),
+        "data/goal_index": _Array(np.dtype(np.int64), (), lambda b: goal_index[b.lo : b.hi]),
+        "data/goal": _Array(f32, (d,), lambda b: b.goal),
+        "data/reward": _Array(f32, (), lambda b: reward[b.lo : b.hi]),
     }
     for k, agent in enumerate(agents):
         oc, ac = np.array(agent.obs_columns), np.array(agent.action_columns)
-        arrays[f"data/agents/{k}/obs"] = _Array(np.dtype(np.float32), (len(oc),), lambda lo, hi, c=oc: obs[lo:hi][:, c])
-        arrays[f"data/agents/{k}/action"] = _Array(
-            np.dtype(np.float32), (len(ac),), lambda lo, hi, c=ac: act[lo:hi][:, c]
-        )
-        arrays[f"data/agents/{k}/goal"] = _Array(
-            np.dtype(np.float32), (len(oc),), lambda lo, hi, c=oc: obs[goal_index[lo:hi][:, None], c[None, :]]
-        )
-    assert list(arrays) == fmt.joint_control_array_names(len(agents))[1:]
+        arrays[f"data/agents/{k}/obs"] = _Array(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
+        arrays[f"data/agents/{k}/action"] = _Array(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
+        arrays[f"data/agents/{k}/goal"] = _Array(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
+    assert list(arrays) == names[1:]
     return arrays
 
 
 def _write_shards(
     root: Path,
     shards: list[_Shard],
-    episode_ends: np.ndarray,
+    src: JointControlSource,
+    goal_index: np.ndarray,
     arrays: dict[str, _Array],
     workers: int,
     progress: Progress | None,
 ) -> tuple[list[dict], dict[str, dict]]:
-    """Write every shard; return the manifest's shard entries and the logical arrays' {shape, dtype, sha256}."""
-    import hashlib
+    """Write every shard; return the manifest's shard entries and the logical arrays' {shape, dtype, sha256}.
 
-    total = sum(a.row_bytes() for a in arrays.values()) * int(episode_ends[-1])
+    All arrays advance together in blocks of ``fmt.BLOCK_ROWS`` rows (one zarr shard file each), so the goal rows are
+    gathered once per block. Two stages overlap: this thread builds and hashes block i+1 (in row order, so hashes do
+    not depend on ``workers``) while ``workers`` threads hand block i to zarr, which compresses its chunks in its own
+    threads. At most two blocks are in memory."""
+    n = int(src.episode_ends[-1])
+    total = sum(a.row_bytes() for a in arrays.values()) * n
     done = 0
-    lock = threading.Lock()
     logical = {name: hashlib.sha256() for name in arrays}
-    ends_hash = hashlib.sha256(np.ascontiguousarray(episode_ends, dtype=np.int64).data)
+    ends_hash = hashlib.sha256(np.ascontiguousarray(src.episode_ends, dtype=np.int64).data)
 
-    def write_array(group: zarr.Group, name: str, spec: _Array, shard: _Shard) -> dict:
-        nonlocal done
-        z = group[name]
-        step = z.shards[0] if z.shards else z.chunks[0]
-        h = hashlib.sha256()
-        for lo in range(0, shard.rows, step):
-            hi = min(lo + step, shard.rows)
-            block = np.ascontiguousarray(spec.rows(shard.row_offset + lo, shard.row_offset + hi), dtype=spec.dtype)
-            h.update(block.data)
-            logical[name].update(block.data)
-            z[lo:hi] = block
-            if progress is not None:
-                with lock:
-                    done += block.nbytes
-                    progress(done, total)
-        return {"shape": [shard.rows, *spec.tail], "dtype": spec.dtype.name, "sha256": h.hexdigest()}
+    def store(z: zarr.Array, local_lo: int, data: np.ndarray) -> None:
+        z[local_lo : local_lo + data.shape[0]] = data
 
     entries = []
-    with warnings.catch_warnings(), ThreadPoolExecutor(max_workers=workers) as pool:
-        warnings.simplefilter("ignore", category=UserWarning)
+    with (
+        warnings.catch_warnings(),
+        zarr.config.set({"array.write_empty_chunks": True}),
+        ThreadPoolExecutor(max_workers=workers) as pool,
+    ):
+        warnings.simplefilter("ignore", category=UserWarning)  # zarr: consolidated metadata is not in the v3 spec
         for shard in shards:
             path = fmt.shard_path(shard.index)
             group = zarr.open_group(str(root / path), mode="w-", zarr_format=3)
@@ -332,32 +369,43 @@ def _write_shards(
             )
             local_ends = (shard.episode_ends - shard.row_offset).astype(np.int64)
             group.create_array(fmt.EPISODE_ENDS, data=local_ends, compressors=fmt.compressors())
-            for name, spec in arrays.items():
-                rows_per_chunk = min(fmt.chunk_rows(spec.row_bytes()), max(1, shard.rows))
-                group.create_array(
-                    name,
-                    shape=(shard.rows, *spec.tail),
-                    dtype=spec.dtype,
-                    chunks=(rows_per_chunk, *spec.tail),
-                    shards=(rows_per_chunk * fmt.CHUNKS_PER_ZARR_SHARD, *spec.tail),
-                    compressors=fmt.compressors(),
-                    fill_value=0,
+            zs = {name: _create(group, name, spec, shard.rows) for name, spec in arrays.items()}
+            hashes = {name: hashlib.sha256() for name in arrays}
+            in_flight: list = []
+            for local_lo in range(0, shard.rows, fmt.BLOCK_ROWS):
+                lo = shard.row_offset + local_lo
+                hi = min(lo + fmt.BLOCK_ROWS, shard.row_offset + shard.rows)
+                block = _RowBlock(
+                    src.observations[lo:hi], src.actions[lo:hi], src.observations[goal_index[lo:hi]], lo, hi
                 )
-            if workers == 1:
-                results = [write_array(group, name, spec, shard) for name, spec in arrays.items()]
-            else:
-                results = list(
-                    pool.map(lambda item, g=group, s=shard: write_array(g, item[0], item[1], s), arrays.items())
-                )
+                datas = {
+                    name: np.ascontiguousarray(spec.rows(block), dtype=spec.dtype) for name, spec in arrays.items()
+                }
+                for name, data in datas.items():
+                    hashes[name].update(data.data)
+                    logical[name].update(data.data)
+                for f in in_flight:
+                    f.result()
+                in_flight = [pool.submit(store, zs[name], local_lo, data) for name, data in datas.items()]
+                done += sum(d.nbytes for d in datas.values())
+                if progress is not None:
+                    progress(done, total)
+            for f in in_flight:
+                f.result()
+            zarr.consolidate_metadata(str(root / path))
             shard_arrays = {
                 fmt.EPISODE_ENDS: {
                     "shape": [len(local_ends)],
                     "dtype": "int64",
                     "sha256": hashlib.sha256(local_ends.data).hexdigest(),
-                },
-                **dict(zip(arrays, results, strict=True)),
+                }
             }
-            zarr.consolidate_metadata(str(root / path))
+            for name, spec in arrays.items():
+                shard_arrays[name] = {
+                    "shape": [shard.rows, *spec.tail],
+                    "dtype": spec.dtype.name,
+                    "sha256": hashes[name].hexdigest(),
+                }
             entries.append(
                 {
                     "path": path,
@@ -367,44 +415,78 @@ def _write_shards(
                     "arrays": shard_arrays,
                 }
             )
-    n = int(episode_ends[-1])
-    out = {fmt.EPISODE_ENDS: {"shape": [len(episode_ends)], "dtype": "int64", "sha256": ends_hash.hexdigest()}}
+    out = {fmt.EPISODE_ENDS: {"shape": [len(src.episode_ends)], "dtype": "int64", "sha256": ends_hash.hexdigest()}}
     for name, spec in arrays.items():
         out[name] = {"shape": [n, *spec.tail], "dtype": spec.dtype.name, "sha256": logical[name].hexdigest()}
     return entries, out
 
 
-def _column_stats(blocks) -> dict:
-    count, total, total_sq = 0, None, None
-    lo = hi = None
-    for b in blocks:
-        b = b.astype(np.float64).reshape(b.shape[0], -1)
-        count += b.shape[0]
-        s, sq, mn, mx = b.sum(0), (b * b).sum(0), b.min(0), b.max(0)
-        total = s if total is None else total + s
-        total_sq = sq if total_sq is None else total_sq + sq
-        lo = mn if lo is None else np.minimum(lo, mn)
-        hi = mx if hi is None else np.maximum(hi, mx)
-    mean = total / count
-    std = np.sqrt(np.maximum(total_sq / count - mean * mean, 0.0))
-    return {"mean": mean, "std": std, "min": lo, "max": hi}
+def _create(group: zarr.Group, name: str, spec: _Array, rows: int) -> zarr.Array:
+    """A time-chunked array: chunks of about ``TARGET_CHUNK_BYTES``, one zarr shard file per ``BLOCK_ROWS`` rows."""
+    chunk = min(fmt.chunk_rows(spec.row_bytes()), fmt.BLOCK_ROWS)
+    return group.create_array(
+        name,
+        shape=(rows, *spec.tail),
+        dtype=spec.dtype,
+        chunks=(chunk, *spec.tail),
+        shards=(fmt.BLOCK_ROWS, *spec.tail),
+        compressors=fmt.compressors(),
+        fill_value=0,
+    )
+
+
+class _ColumnStats:
+    """Per-column (weighted) sums in float64, accumulated block by block in a fixed order."""
+
+    def __init__(self) -> None:
+        self.count = 0.0
+        self.total: np.ndarray | float = 0.0
+        self.total_sq: np.ndarray | float = 0.0
+        self.lo: np.ndarray | None = None
+        self.hi: np.ndarray | None = None
+
+    def add(self, b: np.ndarray, weight: np.ndarray | None = None) -> None:
+        """Add a float64 block [rows, columns]; ``weight`` counts how often each row occurs."""
+        if weight is None:
+            self.count += b.shape[0]
+            self.total = self.total + b.sum(0)
+            self.total_sq = self.total_sq + np.einsum("ij,ij->j", b, b)
+        else:
+            keep = weight > 0
+            if not keep.any():
+                return
+            w = weight.astype(np.float64)
+            self.count += float(w.sum())
+            self.total = self.total + np.einsum("i,ij->j", w, b)
+            self.total_sq = self.total_sq + np.einsum("i,ij,ij->j", w, b, b)
+            b = b[keep]
+        mn, mx = b.min(0), b.max(0)
+        self.lo = mn if self.lo is None else np.minimum(self.lo, mn)
+        self.hi = mx if self.hi is None else np.maximum(self.hi, mx)
+
+    def result(self) -> dict[str, np.ndarray]:
+        mean = np.asarray(self.total) / self.count
+        std = np.sqrt(np.maximum(np.asarray(self.total_sq) / self.count - mean * mean, 0.0))
+        assert self.lo is not None and self.hi is not None
+        return {"mean": mean, "std": std, "min": self.lo, "max": self.hi}
 
 
 def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray, reward: np.ndarray, agents) -> dict:
     """Per-column mean/std/min/max of the float arrays, over fixed blocks (independent of sharding and workers).
 
+    ``data/goal`` = ``state[goal_index]``, so its stats are the state's weighted by how often each row is a goal.
     ``agents`` are anything with ``obs_columns`` and ``action_columns``; their arrays' stats are column picks."""
     n = state.shape[0]
-
-    def blocks(f):
-        return (f(lo, min(lo + STATS_BLOCK_ROWS, n)) for lo in range(0, n, STATS_BLOCK_ROWS))
-
-    base = {
-        "data/state": _column_stats(blocks(lambda lo, hi: state[lo:hi])),
-        "data/action": _column_stats(blocks(lambda lo, hi: action[lo:hi])),
-        "data/goal": _column_stats(blocks(lambda lo, hi: state[goal_index[lo:hi]])),
-        "data/reward": _column_stats(blocks(lambda lo, hi: reward[lo:hi])),
-    }
+    goal_weight = np.bincount(goal_index, minlength=n)
+    acc = {name: _ColumnStats() for name in ("data/state", "data/action", "data/goal", "data/reward")}
+    for lo in range(0, n, STATS_BLOCK_ROWS):
+        hi = min(lo + STATS_BLOCK_ROWS, n)
+        block = state[lo:hi].astype(np.float64)
+        acc["data/state"].add(block)
+        acc["data/goal"].add(block, goal_weight[lo:hi])
+        acc["data/action"].add(action[lo:hi].astype(np.float64))
+        acc["data/reward"].add(reward[lo:hi].astype(np.float64)[:, None])
+    base = {name: a.result() for name, a in acc.items()}
 
     def pick(s: dict, cols) -> dict:
         return {k: v[list(cols)] for k, v in s.items()}
@@ -414,8 +496,5 @@ def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray,
         out[f"data/agents/{k}/obs"] = pick(base["data/state"], agent.obs_columns)
         out[f"data/agents/{k}/action"] = pick(base["data/action"], agent.action_columns)
         out[f"data/agents/{k}/goal"] = pick(base["data/goal"], agent.obs_columns)
-    out["data/reward"] = {k: v[0] for k, v in out["data/reward"].items()}
-    return {
-        name: {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in s.items()}
-        for name, s in out.items()
-    }
+    out["data/reward"] = {k: float(v[0]) for k, v in out["data/reward"].items()}
+    return {name: {k: np.asarray(v).tolist() for k, v in st.items()} for name, st in out.items()}

@@ -318,7 +318,7 @@ def validate(path: str) -> ValidationReport:
     if fmt.content_sha256(params, m["agents"], arrays_meta) != ds.content_sha256:
         problems.append(f"{root}: content_sha256 does not match the arrays and params")
     stats = derived_stats(full["data/state"], full["data/action"], gi, full["data/reward"], ds.agents)
-    if json.loads(json.dumps(stats)) != m.get("stats"):
+    if not _stats_match(stats, m.get("stats")):
         problems.append(f"{root}: stats in the manifest do not match the arrays")
     return report
 
@@ -334,3 +334,18 @@ def _check_agent_array(root: str, name: str, data: np.ndarray, ds: Dataset, full
     }[kind]
     if source in full and not np.array_equal(data, full[source][:, list(cols)]):
         problems.append(f"{root}: {name} is not {source}[:, {agent.name}'s columns]")
+
+
+def _stats_match(computed: dict, stored: object) -> bool:
+    """Equal up to float64 rounding (summation order can differ between CPUs' SIMD paths)."""
+    if not isinstance(stored, dict) or stored.keys() != computed.keys():
+        return False
+    for name, st in computed.items():
+        other = stored[name]
+        if not isinstance(other, dict) or other.keys() != st.keys():
+            return False
+        for k, v in st.items():
+            a, b = np.asarray(v, dtype=np.float64), np.asarray(other[k], dtype=np.float64)
+            if a.shape != b.shape or not np.allclose(a, b, rtol=1e-9, atol=1e-12):
+                return False
+    return True

@@ -110,6 +110,14 @@ def sample_goals(
     return goals.astype(np.int64)
 
 
+def relabel_rows(episode_ends: np.ndarray, sampling: GoalSampling, seed: int) -> np.ndarray:
+    """The goal row of every row of a dataset with these episodes: ``sample_goals`` over all rows, with
+    ``numpy.random.default_rng(seed)``. This is the draw the converter materializes as ``data/goal_index``."""
+    n = int(episode_ends[-1])
+    rows = np.arange(n, dtype=np.int64)
+    return sample_goals(rows, episode_last_rows(episode_ends), n, sampling, np.random.default_rng(seed))
+
+
 def goal_reward(
     rows: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, state: np.ndarray | None = None
 ) -> np.ndarray:

@@ -7,6 +7,7 @@ import pytest
 import zarr
 
 import mango_data
+from mango_data import format as fmt
 from mango_data.convert import ConvertOptions, convert
 from mango_data.errors import MangoError
 from mango_data.factorization import load_factorization
@@ -88,7 +89,7 @@ def test_chunks_are_about_two_megabytes(tmp_path):
         a = g[name]
         chunk_bytes = a.chunks[0] * a.chunks[1] * 4
         assert 1 << 20 <= chunk_bytes <= 4 << 20, (name, a.chunks)
-        assert a.shards[0] == 32 * a.chunks[0]
+        assert a.shards[0] == fmt.BLOCK_ROWS  # one zarr shard file per block of rows
 
 
 def test_same_content_hash_for_any_workers_and_shard_rows(antmaze_npz, tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,8 +48,9 @@ def file_identity(path: Path, fmt: str) -> SourceFile:
     return SourceFile(name=path.name, sha256=digest.hexdigest(), bytes=size, format=fmt)
 
 
-def load_source(path: str | Path) -> JointControlSource:
-    """Read a source file, picking its format from the name."""
+def load_source(path: str | Path, on_episodes: Callable[[np.ndarray], None] | None = None) -> JointControlSource:
+    """Read a source file, picking its format from the name. ``on_episodes(episode_ends)`` is called as soon as the
+    episode structure is known (before the large arrays are read)."""
     path = Path(path)
     if not path.exists():
         raise MangoError(f"{path}: no such file")
@@ -57,12 +59,14 @@ def load_source(path: str | Path) -> JointControlSource:
     if path.suffix == ".npz":
         from mango_data.sources.ogbench import load_npz
 
-        return load_npz(path)
+        return load_npz(path, on_episodes)
     raise MangoError(f"{path}: unknown source format {path.suffix!r}; expected an OGBench .npz file")
 
 
 def check_finite(array: np.ndarray, key: str, where: str) -> None:
     """A MangoError naming the first row holding NaN or inf."""
+    if np.isfinite(np.sum(array, dtype=np.float64)):  # exact: float32 values cannot overflow a float64 sum
+        return
     bad = ~np.isfinite(array)
     if bad.any():
         row = int(np.argmax(bad.reshape(bad.shape[0], -1).any(axis=1)))
