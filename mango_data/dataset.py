@@ -138,7 +138,9 @@ class Dataset:
             where = _join(self.root, shard.path)
             try:
                 self._groups[shard.path] = zarr.open_group(where, mode="r", zarr_format=3)
-            except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+            except FileNotFoundError:
+                raise MangoError(f"{where}: shard is missing") from None
+            except (ValueError, KeyError, OSError) as exc:
                 raise MangoError(f"{where}: cannot open shard: {exc}") from None
         return self._groups[shard.path]
 
@@ -225,6 +227,16 @@ def validate(path: str) -> ValidationReport:
     if offset != n:
         problems.append(f"{root}: shards hold {offset} rows, manifest says {n}")
 
+    unreadable = []
+    for shard in ds.shards:
+        try:
+            ds.group(shard)
+        except MangoError as exc:
+            unreadable.append(str(exc))
+    if unreadable:
+        problems.extend(unreadable)
+        return report
+
     logical = {name: hashlib.sha256() for name in names}
     full: dict[str, np.ndarray] = {}
     keep = {"data/state", "data/action", "data/valid", "data/goal_index", "data/goal", "data/reward", fmt.EPISODE_ENDS}
@@ -280,6 +292,8 @@ def validate(path: str) -> ValidationReport:
         if name.startswith("data/agents/") and len(parts) == len(ds.shards) and not problems:
             _check_agent_array(root, name, np.concatenate(parts), ds, full, problems)
 
+    if problems:
+        return report
     arrays_meta = {}
     for name in names:
         entry = m["arrays"][name]

@@ -364,3 +364,10 @@ def test_write_to_an_fsspec_url(antmaze_npz, tmp_path):
         assert fsspec.filesystem("memory").cat("/mango-test/other/notes.txt") == b"keep me"
     finally:
         fsspec.filesystem("memory").rm("/mango-test", recursive=True)
+
+
+def test_validate_names_a_missing_shard_once(antmaze_npz, tmp_path):
+    _convert(antmaze_npz, tmp_path / "ds", shard_rows=130)
+    shutil.rmtree(tmp_path / "ds" / "shards" / "shard-00002.zarr")
+    problems = mango_data.validate(str(tmp_path / "ds")).problems
+    assert len(problems) == 1 and "shard-00002.zarr: shard is missing" in problems[0]
