@@ -50,18 +50,6 @@ def log(message: str) -> None:
     print(f"[bench convert] {message}", file=sys.stderr, flush=True)
 
 
-def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """``np.savez_compressed`` to a temporary name beside ``path``, then rename, so a cache file is never partial."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def simulated_block(workdir: Path, episodes: int, episode_rows: int) -> Path:
     """A small file of real simulated episodes (cached)."""
     from mango_data.examples import make_example
@@ -94,7 +82,9 @@ def source_file(workdir: Path, episodes: int, episode_rows: int) -> Path:
     terminals = arrays["terminals"]
     assert int(terminals.sum()) == episodes and terminals[-1] and terminals[episode_rows - 1 :: episode_rows].all()
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_savez(path, arrays)
+    from mango_data.examples import save_ogbench_npz
+
+    save_ogbench_npz(path, arrays)
     log(f"wrote {path} ({path.stat().st_size / MB:.0f} MiB) in {time.perf_counter() - start:.1f}s")
     return path
 

@@ -113,6 +113,13 @@ def make_example(
     arrays = {k: np.asarray(v, dtype=bool if k == "terminals" else np.float32) for k, v in data.items()}
     assert arrays["terminals"].sum() == episodes and arrays["terminals"][-1]
 
+    save_ogbench_npz(out, arrays)
+    return out
+
+
+def save_ogbench_npz(out: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` as OGBench's generators do (``np.savez_compressed``), to a temporary name beside ``out`` that
+    is renamed at the end, so ``out`` is never partial."""
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".npz", dir=out.parent)
     os.close(fd)
@@ -122,4 +129,3 @@ def make_example(
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return out
