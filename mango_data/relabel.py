@@ -16,8 +16,9 @@ the current state's goal columns (torso xy, or the ball's xy) are within ``thres
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -77,6 +78,36 @@ def episode_last_rows(episode_ends: np.ndarray) -> np.ndarray:
     return np.repeat(ends - 1, lengths)
 
 
+@dataclass(frozen=True)
+class GoalDraw:
+    """Goal rows drawn for a batch of rows (numpy arrays or torch tensors, as given)."""
+
+    index: Any  # int64 goal row of each row
+    future: Any  # bool: the goal came from the trajectory branch (a future row of the same episode)
+
+
+def goals_from_uniforms(
+    rows: Any, last_rows: Any, n_rows: int, sampling: GoalSampling, branch: Any, offset: Any, pick: Any
+) -> GoalDraw:
+    """The goal rows for ``rows`` given three uniform [0, 1) draws per row; works on numpy arrays and torch tensors
+    alike (the converter uses numpy, the learner draws on its training device).
+
+    ``last_rows[i]`` is the last row of the episode holding ``rows[i]``. ``branch`` picks current / future / random,
+    ``offset`` sets how far ahead a future goal lies, ``pick`` chooses the random row ``floor(pick * n_rows)``."""
+    xp = _namespace(rows)
+    if sampling.geometric:
+        # Inverse CDF of Geometric(p = 1 - discount) on {1, 2, ...}, capped so it cannot overflow.
+        k = xp.floor(xp.log1p(-offset) / math.log(sampling.discount)) + 1.0
+        future = rows + _as_int(xp.minimum(k, k * 0 + float(n_rows)))
+    else:
+        future = rows + 1 + _as_int(xp.floor(offset * (last_rows - rows)))
+    future = xp.minimum(future, last_rows)
+    random_rows = xp.minimum(_as_int(xp.floor(pick * n_rows)), rows * 0 + (n_rows - 1))
+    is_future = (branch >= sampling.p_cur) & (branch < sampling.p_cur + sampling.p_traj)
+    index = xp.where(branch < sampling.p_cur, rows, xp.where(is_future, future, random_rows))
+    return GoalDraw(index, is_future)
+
+
 def sample_goals(
     rows: np.ndarray,
     last_rows: np.ndarray,
@@ -84,30 +115,16 @@ def sample_goals(
     sampling: GoalSampling,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Goal row for each of ``rows`` (int64), vectorized.
+    """Goal row for each of ``rows`` (int64), vectorized, with a numpy generator.
 
-    ``last_rows[i]`` is the last row of the episode holding ``rows[i]``; random goals are drawn from ``0 .. n_rows-1``.
-    The draws are made in a fixed order (branch, offset, random row), so the same generator state gives the same goals.
-    """
+    The draws are made in a fixed order (branch, offset, random pick), so the same generator state gives the same
+    goals."""
     rows = np.asarray(rows, dtype=np.int64)
     n = rows.shape[0]
-    branch = rng.random(n)
-    offset_u = rng.random(n)
-    random_rows = rng.integers(0, n_rows, size=n, dtype=np.int64)
-
-    if sampling.geometric:
-        # Inverse CDF of Geometric(p = 1 - discount) on {1, 2, ...}.
-        k = np.floor(np.log1p(-offset_u) / np.log(sampling.discount)) + 1.0
-        future = rows + np.minimum(k, np.float64(n_rows)).astype(np.int64)
-    else:
-        remaining = last_rows - rows  # number of rows after t in the episode
-        future = rows + 1 + np.floor(offset_u * remaining).astype(np.int64)
-    future = np.minimum(future, last_rows)
-
-    goals = np.where(
-        branch < sampling.p_cur, rows, np.where(branch < sampling.p_cur + sampling.p_traj, future, random_rows)
-    )
-    return goals.astype(np.int64)
+    branch, offset, pick = rng.random(n), rng.random(n), rng.random(n)
+    return goals_from_uniforms(
+        rows, np.asarray(last_rows, dtype=np.int64), n_rows, sampling, branch, offset, pick
+    ).index
 
 
 def relabel_rows(episode_ends: np.ndarray, sampling: GoalSampling, seed: int) -> np.ndarray:
@@ -118,16 +135,32 @@ def relabel_rows(episode_ends: np.ndarray, sampling: GoalSampling, seed: int) ->
     return sample_goals(rows, episode_last_rows(episode_ends), n, sampling, np.random.default_rng(seed))
 
 
-def goal_reward(
-    rows: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, state: np.ndarray | None = None
-) -> np.ndarray:
-    """Sparse goal reward (float32) of each row for its goal; ``distance`` needs ``state``, the global state."""
+def goal_reached(rows: Any, goal_index: Any, spec: RewardSpec, state: Any = None) -> Any:
+    """Whether each row has reached its goal under ``spec`` (numpy or torch, as given)."""
     if spec.kind == "index":
-        reached = np.asarray(rows) == np.asarray(goal_index)
-    else:
-        assert state is not None and spec.columns, "distance reward needs the state and its goal columns"
-        cols = list(spec.columns)
-        here = state[rows][:, cols].astype(np.float64)
-        there = state[goal_index][:, cols].astype(np.float64)
-        reached = np.linalg.norm(here - there, axis=1) <= spec.threshold
-    return np.where(reached, np.float32(spec.hit), np.float32(spec.miss)).astype(np.float32)
+        return rows == goal_index
+    assert state is not None and spec.columns, "distance reward needs the state and its goal columns"
+    cols = list(spec.columns)
+    diff = state[goal_index][:, cols] - state[rows][:, cols]
+    diff = diff.astype(np.float64) if isinstance(diff, np.ndarray) else diff.double()
+    return (diff * diff).sum(-1) <= spec.threshold * spec.threshold
+
+
+def goal_reward(rows: Any, goal_index: Any, spec: RewardSpec, state: Any = None) -> Any:
+    """Sparse goal reward (float32) of each row for its goal; ``distance`` needs ``state``, the global state."""
+    reached = goal_reached(rows, goal_index, spec, state)
+    if isinstance(reached, np.ndarray):
+        return np.where(reached, np.float32(spec.hit), np.float32(spec.miss)).astype(np.float32)
+    return (reached.float() * (spec.hit - spec.miss) + spec.miss).float()
+
+
+def _namespace(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return np
+    import torch
+
+    return torch
+
+
+def _as_int(x: Any) -> Any:
+    return x.astype(np.int64) if isinstance(x, np.ndarray) else x.long()

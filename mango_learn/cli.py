@@ -1,15 +1,97 @@
-"""`mango-learn`: training and evaluation (the commands arrive with the learner)."""
+"""`mango-learn`: the command line. Each command parses, calls one library function and prints."""
+
+from __future__ import annotations
+
+import sys
+import time
 
 import click
 
+from mango_data.errors import MangoError
 from mango_learn import __version__
 
 
-@click.group()
+class _Group(click.Group):
+    """Turns MangoError into a one-line `Error: ...` and exit status 1."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except MangoError as exc:
+            raise click.ClickException(str(exc)) from None
+
+
+class _TrainingBar:
+    """Steps/s and the main losses on stderr, only when stderr is a terminal."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.first_step: int | None = None
+        self.enabled = sys.stderr.isatty()
+
+    def __call__(self, step: int, total: int, metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        if self.first_step is None:
+            self.first_step, self.start = step, time.perf_counter()
+            return
+        rate = (step - self.first_step) / max(time.perf_counter() - self.start, 1e-9)
+        losses = "  ".join(f"{k.split('/')[-1] if '/' in k else k}={v:.4g}" for k, v in metrics.items()
+                           if k.endswith("_loss"))  # fmt: skip
+        width = 30
+        done = int(width * step / total)
+        sys.stderr.write(f"\r[{'#' * done}{'-' * (width - done)}] {step}/{total}  {rate:.1f} steps/s  {losses}\x1b[K")
+        if step == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+@click.group(cls=_Group)
 @click.version_option(__version__, prog_name="mango-learn")
 def cli() -> None:
     """Train and evaluate goal-conditioned multi-agent baselines on Mango datasets."""
 
 
+@cli.command()
+@click.argument("algo")
+@click.argument("dataset", required=False)
+@click.option("--out", "-o", required=True, help="Run directory.")
+@click.option("--steps", type=int, help="Gradient steps in all [default: 1,000,000].")
+@click.option("--batch-size", type=int, help="Rows per batch [default: 1024].")
+@click.option("--hidden", help="MLP widths, e.g. 512,512,512.")
+@click.option("--lr", type=float, help="Adam learning rate [default: 3e-4].")
+@click.option("--seed", type=int, help="Seed [default: 0].")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="[default: auto]")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="bf16 autocast [default: fp32].")
+@click.option("--goals", type=click.Choice(["relabel", "stored"]), help="Relabel each batch, or the shards' goals.")
+@click.option("--log-every", type=int, help="Log metrics every N steps [default: 1000].")
+@click.option("--checkpoint-every", type=int, help="Keep a checkpoint every N steps [default: 100,000].")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any agent/sampler/train field.")
+@click.option("--resume", is_flag=True, help="Continue the run at --out to --steps.")
+def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precision, goals, log_every,
+        checkpoint_every, sets, resume) -> None:  # fmt: skip
+    """Train ALGO (gcmbc, icrl, ihiql, igcivl) on the Mango dataset DATASET into the run directory --out."""
+    from mango_learn.config import parse_sets
+    from mango_learn.train import fit as run_fit
+
+    overrides = parse_sets(sets)
+    for key, value in (("hidden", hidden), ("lr", lr), ("goals", goals)):
+        if value is not None:
+            overrides[key] = str(value)
+    given = dict(batch_size=batch_size, seed=seed, device=device, precision=precision, log_every=log_every,
+                 checkpoint_every=checkpoint_every)  # fmt: skip
+    train = {k: v for k, v in given.items() if v is not None}
+    if not resume and dataset is None:
+        raise MangoError("give the DATASET to train on (or --resume an existing run)")
+    run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, sets=overrides, progress=_TrainingBar(),
+                  announce=lambda text: click.echo(text, err=True), **train)  # fmt: skip
+    click.echo(f"trained {run.config.algo} to step {run.step} in {out} "
+               f"(dataset {run.dataset['name']}, {run.dataset['content_sha256'][:12]}…)")  # fmt: skip
+
+
 def main() -> None:
     cli(prog_name="mango-learn")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""IGCIVL: independent goal-conditioned implicit V-learning (OGBench's GCIVL per agent; HIQL's value, one actor).
+
+Per agent i, an ensemble of two values V_{i,k}(o_i, g_i) with target copies V'_{i,k}. With the value goal's sparse
+reward r and mask m (0 at the goal):
+
+    A   = r + γ m min_k V'_k(o', g) − mean_k V'_k(o, g)                        (target nets; only a weight)
+    L_V = Σ_k E[ |τ − 1(A < 0)| (r + γ m V'_k(o', g) − V_k(o, g))² ]           (τ = expectile, 0.9)
+
+and an AWR actor on the actor goal g_a, with the online value held fixed:
+
+    L_π = −E[ min(exp(α (mean_k V(o', g_a) − mean_k V(o, g_a))), 100) · log π_i(a_i | o_i, g_a) ]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+
+from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_weight, make_target, soft_update
+from mango_learn.data import AgentDims, Batch
+from mango_learn.nets import GaussianActor, StackedMLP, repeat_members
+
+ENSEMBLE = 2
+
+
+@dataclass
+class IGCIVLConfig:
+    lr: float = 3e-4  # Adam learning rate
+    hidden: tuple[int, ...] = (512, 512, 512)  # value and actor MLP widths
+    layer_norm: bool = True  # LayerNorm in the value MLPs
+    discount: float = 0.99  # γ
+    tau: float = 0.005  # target update rate
+    expectile: float = 0.9  # expectile of the value loss
+    alpha: float = 10.0  # AWR inverse temperature
+
+
+class IGCIVL(Agent):
+    Config = IGCIVLConfig
+    sampler_defaults: ClassVar[dict[str, Any]] = {
+        "value_p_cur": 0.2,
+        "value_p_traj": 0.5,
+        "value_p_rand": 0.3,
+        "value_geometric": True,
+    }
+
+    def __init__(self, config: IGCIVLConfig, dims: AgentDims) -> None:
+        super().__init__(config, dims)
+        n, do = dims.n_agents, dims.obs_dim
+        self.value = StackedMLP(n * ENSEMBLE, 2 * do, config.hidden, 1, layer_norm=config.layer_norm)
+        self.target_value = make_target(self.value)
+        self.actor = GaussianActor(n, 2 * do, config.hidden, dims.action_dim)
+
+    def values(self, net: StackedMLP, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """[N, B, Do] inputs → [N, ENSEMBLE, B] values."""
+        v = net(repeat_members(cat(obs, goal), ENSEMBLE)).squeeze(-1)
+        return v.reshape(self.dims.n_agents, ENSEMBLE, -1)
+
+    def value_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        c = self.config
+        r, m = batch.reward, batch.mask  # [B], shared by the agents
+        with torch.no_grad():
+            next_v_t = self.values(self.target_value, batch.next_obs, batch.value_goal)  # [N, E, B]
+            v_t = self.values(self.target_value, batch.obs, batch.value_goal).mean(1)
+            adv = r + c.discount * m * next_v_t.min(1).values - v_t  # [N, B]
+            q = r + c.discount * m * next_v_t  # [N, E, B]
+        v = self.values(self.value, batch.obs, batch.value_goal)
+        loss = (expectile_weight(adv, c.expectile)[:, None] * (q - v) ** 2).mean(-1).sum(1).mean()
+        return loss, {"value_loss": loss, "v_mean": v.mean(), "v_max": v.max(), "v_min": v.min()}
+
+    def actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        with torch.no_grad():
+            v = self.values(self.value, batch.obs, batch.actor_goal).mean(1)
+            next_v = self.values(self.value, batch.next_obs, batch.actor_goal).mean(1)
+            weight = awr_weight(next_v - v, self.config.alpha)
+        mean = self.actor(cat(batch.obs, batch.actor_goal))
+        log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)
+        loss = -(weight * log_prob).mean()
+        return loss, {"actor_loss": loss, "adv": (next_v - v).mean(), "bc_log_prob": log_prob.mean()}
+
+    def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        value_loss, value_info = self.value_loss(batch)
+        actor_loss, actor_info = self.actor_loss(batch)
+        info = {f"value/{k}": v for k, v in value_info.items()} | {f"actor/{k}": v for k, v in actor_info.items()}
+        return value_loss + actor_loss, info
+
+    def after_step(self) -> None:
+        soft_update(self.target_value, self.value, self.config.tau)
+
+    def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.actor(cat(obs, goal)).clamp(-1.0, 1.0) * self.action_mask

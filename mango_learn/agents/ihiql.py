@@ -1,0 +1,126 @@
+"""IHIQL: HIQL for every agent independently (OGBench's HIQL on each agent's (o_i, a_i, g_i)).
+
+Per agent i:
+- a goal representation φ_i([o; g]) → 10-d, length-normalized (x / ‖x‖ · √10);
+- a value ensemble V_{i,k}(o, φ_i([o; g])) with target copies, trained with GCIVL's expectile loss (expectile 0.7).
+  φ_i is trained **only** through this loss: the target values use the same φ_i without gradient;
+- a low actor π^l_i(a | o, stopgrad φ_i([o; w])), w = the state ``subgoal_steps`` ahead, with AWR weight
+  exp(α_l (mean V(o', w) − mean V(o, w)));
+- a high actor π^h_i(z | o, g), a Gaussian over representations, with target z = φ_i([o; t]) (no gradient),
+  t = the state ``subgoal_steps`` toward g, and AWR weight exp(α_h (mean V(t, g) − mean V(o, g))).
+All advantages use the online networks without gradient. Acting: z = mean π^h(o, g), normalized; a = mean π^l(o, z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+
+from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_weight, make_target, soft_update
+from mango_learn.data import AgentDims, Batch
+from mango_learn.nets import GaussianActor, StackedMLP, length_normalize, repeat_members
+
+ENSEMBLE = 2
+
+
+@dataclass
+class IHIQLConfig:
+    lr: float = 3e-4  # Adam learning rate
+    hidden: tuple[int, ...] = (512, 512, 512)  # widths of every MLP
+    layer_norm: bool = True  # LayerNorm in the value and representation MLPs
+    discount: float = 0.99  # γ
+    tau: float = 0.005  # target update rate
+    expectile: float = 0.7  # expectile of the value loss
+    low_alpha: float = 3.0  # AWR inverse temperature of the low actor
+    high_alpha: float = 3.0  # AWR inverse temperature of the high actor
+    rep_dim: int = 10  # goal representation width
+    low_actor_rep_grad: bool = False  # let the low actor's loss train φ too (OGBench: only for pixels)
+
+
+class IHIQL(Agent):
+    Config = IHIQLConfig
+    sampler_defaults: ClassVar[dict[str, Any]] = {
+        "value_p_cur": 0.2,
+        "value_p_traj": 0.5,
+        "value_p_rand": 0.3,
+        "value_geometric": True,
+    }
+    hierarchical = True
+
+    def __init__(self, config: IHIQLConfig, dims: AgentDims) -> None:
+        super().__init__(config, dims)
+        n, do, h, z = dims.n_agents, dims.obs_dim, config.hidden, config.rep_dim
+        self.goal_rep = StackedMLP(n, 2 * do, h, z, layer_norm=config.layer_norm)
+        self.value = StackedMLP(n * ENSEMBLE, do + z, h, 1, layer_norm=config.layer_norm)
+        self.target_value = make_target(self.value)
+        self.low_actor = GaussianActor(n, do + z, h, dims.action_dim)
+        self.high_actor = GaussianActor(n, 2 * do, h, z)
+        self.register_buffer("rep_mask", torch.ones(1, 1, z))
+
+    def rep(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return length_normalize(self.goal_rep(cat(obs, goal)))
+
+    def values(self, net: StackedMLP, obs: torch.Tensor, rep: torch.Tensor) -> torch.Tensor:
+        """[N, B, Do] observations and [N, B, z] goal representations → [N, ENSEMBLE, B]."""
+        v = net(repeat_members(cat(obs, rep), ENSEMBLE)).squeeze(-1)
+        return v.reshape(self.dims.n_agents, ENSEMBLE, -1)
+
+    @torch.no_grad()
+    def mean_value(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.values(self.value, obs, self.rep(obs, goal)).mean(1)
+
+    def value_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        c = self.config
+        r, m = batch.reward, batch.mask
+        with torch.no_grad():
+            next_v_t = self.values(self.target_value, batch.next_obs, self.rep(batch.next_obs, batch.value_goal))
+            v_t = self.values(self.target_value, batch.obs, self.rep(batch.obs, batch.value_goal)).mean(1)
+            adv = r + c.discount * m * next_v_t.min(1).values - v_t
+            q = r + c.discount * m * next_v_t
+        v = self.values(self.value, batch.obs, self.rep(batch.obs, batch.value_goal))
+        loss = (expectile_weight(adv, c.expectile)[:, None] * (q - v) ** 2).mean(-1).sum(1).mean()
+        return loss, {"value_loss": loss, "v_mean": v.mean(), "v_max": v.max(), "v_min": v.min()}
+
+    def low_actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        assert batch.low_goal is not None
+        with torch.no_grad():
+            adv = self.mean_value(batch.next_obs, batch.low_goal) - self.mean_value(batch.obs, batch.low_goal)
+            weight = awr_weight(adv, self.config.low_alpha)
+        rep = self.rep(batch.obs, batch.low_goal)
+        if not self.config.low_actor_rep_grad:
+            rep = rep.detach()
+        mean = self.low_actor(cat(batch.obs, rep))
+        log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)
+        loss = -(weight * log_prob).mean()
+        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+
+    def high_actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        assert batch.high_target is not None
+        with torch.no_grad():
+            adv = self.mean_value(batch.high_target, batch.actor_goal) - self.mean_value(batch.obs, batch.actor_goal)
+            weight = awr_weight(adv, self.config.high_alpha)
+            target = self.rep(batch.obs, batch.high_target)
+        mean = self.high_actor(cat(batch.obs, batch.actor_goal))
+        log_prob = GaussianActor.log_prob(mean, target, self.rep_mask)
+        loss = -(weight * log_prob).mean()
+        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+
+    def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        value_loss, value_info = self.value_loss(batch)
+        low_loss, low_info = self.low_actor_loss(batch)
+        high_loss, high_info = self.high_actor_loss(batch)
+        info = (
+            {f"value/{k}": v for k, v in value_info.items()}
+            | {f"low_actor/{k}": v for k, v in low_info.items()}
+            | {f"high_actor/{k}": v for k, v in high_info.items()}
+        )
+        return value_loss + low_loss + high_loss, info
+
+    def after_step(self) -> None:
+        soft_update(self.target_value, self.value, self.config.tau)
+
+    def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        z = length_normalize(self.high_actor(cat(obs, goal)))
+        return self.low_actor(cat(obs, z)).clamp(-1.0, 1.0) * self.action_mask

@@ -1,0 +1,143 @@
+"""Run configuration: the algorithm's config, the sampler's, the training loop's; OGBench's per-dataset overrides;
+``--set key=value`` parsing."""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Literal
+
+from mango_data.errors import MangoError
+from mango_data.recipes import recipes
+from mango_learn.data import SamplerConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1_000_000  # gradient steps
+    batch_size: int = 1024  # rows per batch (for every agent)
+    seed: int = 0  # network initialization and batch sampling
+    device: str = "auto"  # auto | cpu | cuda
+    precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast the forward passes (AMX on this CPU)
+    log_every: int = 1000  # write metrics.jsonl every this many steps (and at the last step)
+    checkpoint_every: int = 100_000  # keep checkpoints/step-N.pt every this many steps
+
+
+@dataclass
+class RunConfig:
+    algo: str
+    agent: Any  # the algorithm's config dataclass
+    sampler: SamplerConfig
+    train: TrainConfig
+    overrides: dict[str, Any] = field(default_factory=dict)  # what the dataset's family changed, for the record
+
+    def to_json(self) -> dict:
+        return {
+            "algo": self.algo,
+            "agent": asdict(self.agent),
+            "sampler": asdict(self.sampler),
+            "train": asdict(self.train),
+            "overrides": self.overrides,
+        }
+
+
+def dataset_overrides(algo: str, manifest: dict) -> dict[str, Any]:
+    """OGBench's per-dataset hyperparameters (impls/hyperparameters.sh) for the dataset this manifest came from, as
+    ``section.field`` → value. GCBC never gets overrides; everyone else takes the giant discount and the stitch /
+    explore actor goals; HIQL's alphas rise to 10 on explore; CRL's alpha is per family."""
+    dataset = (manifest.get("dataset") or {}).get("name") or ""
+    recipe = next((r for r in recipes().values() if r.dataset == dataset), None)
+    if recipe is None or algo == "gcmbc":
+        return {}
+    learner = recipe.learner
+    out: dict[str, Any] = {
+        "sampler.actor_p_traj": learner["actor_p_trajgoal"],
+        "sampler.actor_p_rand": learner["actor_p_randomgoal"],
+        "sampler.discount": recipe.discount,
+        "agent.discount": recipe.discount,
+    }
+    if algo == "ihiql":
+        out["agent.high_alpha"] = learner["hiql_high_alpha"]
+        out["agent.low_alpha"] = learner["hiql_low_alpha"]
+    if algo == "icrl":
+        out["agent.alpha"] = learner["crl_alpha"]
+    return out
+
+
+def build_config(algo: str, agent_cls: type, manifest: dict, sets: dict[str, str], train: TrainConfig) -> RunConfig:
+    """Defaults → the algorithm's sampler defaults → the dataset's overrides → the user's ``--set`` values."""
+    cfg = RunConfig(algo, agent_cls.Config(), replace(SamplerConfig(), **agent_cls.sampler_defaults), train)
+    overrides = dataset_overrides(algo, manifest)
+    for key, value in overrides.items():
+        cfg = _assign(cfg, key, value)
+    cfg.overrides = dict(overrides)
+    for key, text in sets.items():
+        if key == "discount" and hasattr(cfg.agent, "discount"):  # one γ: the agent's and its goal offsets'
+            for qualified in ("agent.discount", "sampler.discount"):
+                cfg = _assign(cfg, qualified, text, parse=True)
+            continue
+        cfg = _assign(cfg, _qualify(cfg, key), text, parse=True)
+    return cfg
+
+
+def parse_sets(items: tuple[str, ...]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise MangoError(f"--set {item!r}: expected key=value")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _sections(cfg: RunConfig) -> dict[str, Any]:
+    return {"agent": cfg.agent, "sampler": cfg.sampler, "train": cfg.train}
+
+
+def _qualify(cfg: RunConfig, key: str) -> str:
+    """``high_alpha`` → ``agent.high_alpha``; ``sampler.discount`` stays. Ambiguous or unknown keys are errors."""
+    sections = _sections(cfg)
+    if "." in key:
+        return key
+    owners = [name for name, obj in sections.items() if key in {f.name for f in fields(obj)}]
+    if not owners:
+        known = sorted(f"{s}.{f.name}" for s, obj in sections.items() for f in fields(obj))
+        raise MangoError(f"--set {key}: unknown setting for {cfg.algo}; known: {', '.join(known)}")
+    if len(owners) > 1:
+        raise MangoError(f"--set {key}: ambiguous, say {' or '.join(f'{o}.{key}' for o in owners)}")
+    return f"{owners[0]}.{key}"
+
+
+def _assign(cfg: RunConfig, key: str, value: Any, parse: bool = False) -> RunConfig:
+    section, _, name = key.partition(".")
+    sections = _sections(cfg)
+    if section not in sections or name not in {f.name for f in fields(sections[section])}:
+        raise MangoError(f"--set {key}: unknown setting for {cfg.algo}")
+    obj = sections[section]
+    if parse:
+        value = _parse(key, value, typing.get_type_hints(type(obj))[name])
+    new = replace(obj, **{name: value})
+    return RunConfig(cfg.algo, *(new if s == section else o for s, o in sections.items()), cfg.overrides)
+
+
+def _parse(key: str, text: str, hint: Any) -> Any:
+    """A command-line value for a field annotated ``hint`` (bool, int, float, str, a Literal, or a tuple of ints)."""
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            return {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}[text.lower()]
+        if hint in (int, float, str):
+            return hint(text)
+        if origin is tuple:
+            return tuple(int(x) for x in text.split(",") if x.strip())
+        if origin is Literal and text in typing.get_args(hint):
+            return text
+    except (KeyError, ValueError):
+        pass
+    if origin is Literal:
+        expected = " or ".join(map(str, typing.get_args(hint)))
+    elif origin is tuple:
+        expected = "comma-separated integers, e.g. 512,512,512"
+    else:
+        expected = getattr(hint, "__name__", str(hint))
+    raise MangoError(f"--set {key}={text}: expected {expected}")

@@ -1,0 +1,196 @@
+"""The sampler: a Mango dataset held as tensors on the training device, and batches drawn for all agents at once.
+
+Goal relabeling and rewards come from ``mango_data.relabel`` (the same code the converter used), evaluated on
+tensors: every draw is vectorized over the batch, and every agent's local view is one gather through a column index
+``[N, D_agent]`` (agents with fewer columns are padded with a constant-zero column).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from mango_data.dataset import Dataset
+from mango_data.errors import MangoError
+from mango_data.relabel import GoalSampling, RewardSpec, episode_last_rows, goal_reached, goals_from_uniforms
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """How batches are drawn (OGBench's GCDataset / HGCDataset settings)."""
+
+    value_p_cur: float = 0.2  # value goals: probability of the current state
+    value_p_traj: float = 0.5  # value goals: probability of a future state of the same episode
+    value_p_rand: float = 0.3  # value goals: probability of a random dataset state
+    value_geometric: bool = True  # value goals: geometric future offsets (else uniform)
+    actor_p_traj: float = 1.0  # actor goals: probability of a future state (the rest: random states)
+    actor_p_rand: float = 0.0  # actor goals: probability of a random dataset state
+    actor_geometric: bool = False  # actor goals: geometric future offsets (else uniform, OGBench's default)
+    discount: float = 0.99  # sets the mean geometric offset, 1 / (1 - discount); the agents' discount too
+    subgoal_steps: int = 25  # HIQL: the low-level subgoal lies this many rows ahead
+    goals: Literal["relabel", "stored"] = "relabel"  # stored: train on the goals materialized in the shards
+
+    def value_sampling(self) -> GoalSampling:
+        return GoalSampling(self.value_p_cur, self.value_p_traj, self.value_p_rand, self.value_geometric, self.discount)
+
+    def actor_sampling(self) -> GoalSampling:
+        return GoalSampling(0.0, self.actor_p_traj, self.actor_p_rand, self.actor_geometric, self.discount)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Batch:
+    """One batch for every agent. Agent tensors are [N, B, ...]; global ones [B, ...]."""
+
+    obs: torch.Tensor  # [N, B, Do] local observations o_i
+    next_obs: torch.Tensor  # [N, B, Do]
+    action: torch.Tensor  # [N, B, Da] local actions a_i (padded columns are 0)
+    value_goal: torch.Tensor  # [N, B, Do] local value goals
+    actor_goal: torch.Tensor  # [N, B, Do] local actor goals
+    reward: torch.Tensor  # [B] goal reward of the value goal
+    mask: torch.Tensor  # [B] 0 where the value goal is reached, else 1
+    state: torch.Tensor  # [B, D] global state
+    next_state: torch.Tensor  # [B, D]
+    joint_action: torch.Tensor  # [B, A] in actuator order
+    value_goal_state: torch.Tensor  # [B, D] global value goal
+    actor_goal_state: torch.Tensor  # [B, D] global actor goal
+    low_goal: torch.Tensor | None = None  # [N, B, Do] HIQL: the state subgoal_steps ahead (capped at episode end)
+    high_target: torch.Tensor | None = None  # [N, B, Do] HIQL: the high actor's target (toward the actor goal)
+    high_target_state: torch.Tensor | None = None  # [B, D]
+
+
+@dataclass(frozen=True)
+class AgentDims:
+    """What the networks need to know about the agents."""
+
+    n_agents: int
+    obs_dim: int  # local observation width (the widest agent; narrower ones are zero-padded)
+    action_dim: int  # local action width (padded likewise)
+    state_dim: int
+    joint_action_dim: int
+    action_mask: torch.Tensor  # [N, 1, Da], 1 on each agent's real action columns
+
+
+@dataclass(frozen=True)
+class AgentLayout:
+    """Where each agent's columns sit in the global state and the joint action, as gather indices."""
+
+    obs_index: torch.Tensor  # [N, Do] columns of the (zero-padded) state; padding points at the zero column D
+    act_index: torch.Tensor  # [N, Da] columns of the (zero-padded) joint action
+    dims: AgentDims
+
+    @staticmethod
+    def of(agents: list[dict], state_dim: int, joint_action_dim: int, device: torch.device) -> AgentLayout:
+        """From a manifest's ``agents`` entries."""
+        do = max(len(a["obs_columns"]) for a in agents)
+        da = max(len(a["action_columns"]) for a in agents)
+        obs = [list(a["obs_columns"]) + [state_dim] * (do - len(a["obs_columns"])) for a in agents]
+        act = [list(a["action_columns"]) + [joint_action_dim] * (da - len(a["action_columns"])) for a in agents]
+        mask = torch.tensor([[1.0] * len(a["action_columns"]) + [0.0] * (da - len(a["action_columns"]))
+                             for a in agents])  # fmt: skip
+        dims = AgentDims(len(agents), do, da, state_dim, joint_action_dim, mask[:, None, :].to(device))
+        return AgentLayout(torch.tensor(obs, device=device), torch.tensor(act, device=device), dims)
+
+    def local(self, state: torch.Tensor) -> torch.Tensor:
+        """[B, D] global states → [N, B, Do] local views."""
+        padded = torch.cat([state, torch.zeros_like(state[:, :1])], dim=1)
+        return padded[:, self.obs_index].transpose(0, 1)
+
+    def joint_action(self, local_action: torch.Tensor) -> torch.Tensor:
+        """[N, B, Da] local actions → [B, A] joint action in actuator order."""
+        _, b, _ = local_action.shape
+        out = torch.zeros(b, self.dims.joint_action_dim + 1, dtype=local_action.dtype, device=local_action.device)
+        out[:, self.act_index.reshape(-1)] = local_action.transpose(0, 1).reshape(b, -1)
+        return out[:, :-1]
+
+
+class Sampler:
+    """Draws batches from a Mango dataset held on ``device``."""
+
+    def __init__(self, dataset: Dataset, config: SamplerConfig, device: torch.device, seed: int) -> None:
+        if dataset.manifest.get("kind") != "joint-control":
+            raise MangoError(f"{dataset.root}: a {dataset.manifest.get('kind')!r} dataset; the learner reads "
+                             "joint-control datasets")  # fmt: skip
+        config.value_sampling(), config.actor_sampling()  # validates the probabilities
+        if config.subgoal_steps < 1:
+            raise MangoError(f"subgoal_steps must be >= 1, got {config.subgoal_steps}")
+        self.config = config
+        self.device = device
+        state = dataset.array("data/state")
+        n, d = state.shape
+        self.n_rows = n
+        zero = np.zeros((n, 1), np.float32)
+        action = dataset.array("data/action")
+        self.state = torch.from_numpy(np.concatenate([state, zero], axis=1)).to(device)  # last column: padding
+        self.action = torch.from_numpy(np.concatenate([action, zero], axis=1)).to(device)
+        ends = dataset.episode_ends
+        self.last_row = torch.from_numpy(episode_last_rows(ends)).to(device)
+        valid = dataset.array("data/valid")
+        self.valid_rows = torch.from_numpy(np.flatnonzero(valid).astype(np.int64)).to(device)
+        if self.valid_rows.numel() == 0:
+            raise MangoError(f"{dataset.root}: has no valid transitions (every episode is one row long)")
+        self.stored_goal = torch.from_numpy(dataset.array("data/goal_index")).to(device)
+        self.stored_reward = torch.from_numpy(dataset.array("data/reward")).to(device)
+        params = dataset.manifest["params"]
+        r = params["reward"]
+        self.reward_spec = RewardSpec(r["kind"], r["hit"], r["miss"], r["threshold"], tuple(r["columns"]))
+
+        self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device)
+        self.obs_index, self.act_index, self.dims = self.layout.obs_index, self.layout.act_index, self.layout.dims
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(seed)
+        self._value = config.value_sampling()
+        self._actor = config.actor_sampling()
+
+    def sample(self, batch_size: int, hierarchical: bool = False) -> Batch:
+        """A batch of ``batch_size`` valid rows with goals, rewards and (``hierarchical``) HIQL's subgoals."""
+        u = torch.rand(7, batch_size, generator=self.generator, device=self.device, dtype=torch.float64)
+        nv = self.valid_rows.numel()
+        i = self.valid_rows[torch.clamp((u[0] * nv).long(), max=nv - 1)]
+        last = self.last_row[i]
+        if self.config.goals == "stored":
+            value_goal = actor_goal = self.stored_goal[i]
+            reward = self.stored_reward[i]
+            future = (actor_goal > i) & (actor_goal <= last)
+        else:
+            value_goal = goals_from_uniforms(i, last, self.n_rows, self._value, u[1], u[2], u[3]).index
+            draw = goals_from_uniforms(i, last, self.n_rows, self._actor, u[4], u[5], u[6])
+            actor_goal, future = draw.index, draw.future
+            reward = None
+        reached = goal_reached(i, value_goal, self.reward_spec, self.state)
+        if reward is None:
+            reward = reached.float() * (self.reward_spec.hit - self.reward_spec.miss) + self.reward_spec.miss
+        rows = [i, i + 1, value_goal, actor_goal]
+        if hierarchical:
+            k = self.config.subgoal_steps
+            low = torch.minimum(i + k, last)
+            target = torch.where(future, torch.minimum(i + k, actor_goal), low)
+            rows += [low, target]
+        everything = torch.cat(rows)
+        states = self.state[everything]  # one gather of global rows...
+        local = states[:, self.obs_index].transpose(0, 1).reshape(self.dims.n_agents, len(rows), batch_size, -1)
+        b = batch_size
+        batch = Batch(
+            obs=local[:, 0],
+            next_obs=local[:, 1],
+            action=self.action[i][:, self.act_index].transpose(0, 1),
+            value_goal=local[:, 2],
+            actor_goal=local[:, 3],
+            reward=reward.float(),
+            mask=1.0 - reached.float(),
+            state=states[:b, :-1],
+            next_state=states[b : 2 * b, :-1],
+            joint_action=self.action[i, :-1],
+            value_goal_state=states[2 * b : 3 * b, :-1],
+            actor_goal_state=states[3 * b : 4 * b, :-1],
+        )
+        if hierarchical:
+            batch.low_goal = local[:, 4]
+            batch.high_target = local[:, 5]
+            batch.high_target_state = states[5 * b :, :-1]
+        return batch

@@ -1,0 +1,85 @@
+"""Acting with a trained run: each agent's local observation and local goal in, the joint action out."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mango_data.errors import MangoError
+from mango_learn.agents.base import Agent
+from mango_learn.data import AgentLayout
+
+
+class Policy:
+    """Decentralized execution: agent i sees only (o_i, g_i); the agents' actions are assembled in actuator order."""
+
+    def __init__(self, agent: Agent, layout: AgentLayout, config: dict) -> None:
+        self.agent = agent.eval()
+        self.layout = layout
+        self.config = config
+        self.device = layout.obs_index.device
+
+    @property
+    def n_agents(self) -> int:
+        return self.layout.dims.n_agents
+
+    @torch.no_grad()
+    def act(self, obs: list[np.ndarray] | np.ndarray, goal: list[np.ndarray] | np.ndarray) -> np.ndarray:
+        """Joint actions [B, A] (float32, in [-1, 1]) from per-agent local observations and goals: a list of N arrays
+        [B, D_i] (or [D_i] for one step), or one array [N, B, Do]."""
+        o, single = self._stack(obs, "obs")
+        g, _ = self._stack(goal, "goal")
+        joint = self.layout.joint_action(self.agent.act(o, g)).cpu().numpy().astype(np.float32)
+        return joint[0] if single else joint
+
+    @torch.no_grad()
+    def act_from_state(self, state: np.ndarray, goal_state: np.ndarray) -> np.ndarray:
+        """Joint actions from global states and goals [B, D], each agent given only its projection."""
+        s = torch.as_tensor(np.atleast_2d(state), dtype=torch.float32, device=self.device)
+        g = torch.as_tensor(np.atleast_2d(goal_state), dtype=torch.float32, device=self.device)
+        joint = self.layout.joint_action(self.agent.act(self.layout.local(s), self.layout.local(g)))
+        out = joint.cpu().numpy().astype(np.float32)
+        return out[0] if np.ndim(state) == 1 else out
+
+    def _stack(self, x: list[np.ndarray] | np.ndarray, what: str) -> tuple[torch.Tensor, bool]:
+        n, do = self.n_agents, self.layout.dims.obs_dim
+        if isinstance(x, np.ndarray) and x.ndim == 3:
+            t = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+            return t, False
+        if len(x) != n:
+            raise MangoError(f"policy {what}: expected {n} agents' arrays, got {len(x)}")
+        single = np.ndim(x[0]) == 1
+        parts = []
+        for k, a in enumerate(x):
+            a = np.atleast_2d(np.asarray(a, dtype=np.float32))
+            want = int((self.layout.obs_index[k] < self.layout.dims.state_dim).sum())
+            if a.shape[1] != want:
+                raise MangoError(f"policy {what}: agent {k} has {a.shape[1]} columns, expected {want}")
+            parts.append(np.pad(a, ((0, 0), (0, do - a.shape[1]))))
+        return torch.as_tensor(np.stack(parts), device=self.device), single
+
+
+def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | None = None) -> Policy:
+    """The policy of the run directory ``run`` (its latest checkpoint unless ``checkpoint`` is given)."""
+    from mango_learn.train import CHECKPOINT, CONFIG, get_agent_class
+
+    run = Path(run)
+    try:
+        config = json.loads((run / CONFIG).read_text())
+    except FileNotFoundError:
+        raise MangoError(f"{run}: not a mango-learn run (no {CONFIG})") from None
+    path = Path(checkpoint) if checkpoint else run / CHECKPOINT
+    if not path.exists():
+        raise MangoError(f"{path}: no checkpoint")
+    dev = torch.device(device)
+    ds = config["dataset"]
+    layout = AgentLayout.of(ds["agents"], ds["state_dim"], ds["joint_action_dim"], dev)
+    agent_cls = get_agent_class(config["algo"])
+    fields_ = {k: tuple(v) if isinstance(v, list) else v for k, v in config["agent"].items()}
+    agent = agent_cls(agent_cls.Config(**fields_), layout.dims).to(dev)
+    state = torch.load(path, map_location=dev, weights_only=True)
+    agent.load_state_dict(state["agent"])
+    return Policy(agent, layout, config)

@@ -1,0 +1,240 @@
+"""`mango-learn fit`: the training loop, the run directory, checkpoints and exact resume.
+
+A run directory holds ``config.json`` (the resolved config, the dataset's name and ``content_sha256``),
+``metrics.jsonl`` (one JSON object per logged step), ``checkpoint.pt`` (the latest: parameters, optimizer and RNG
+states; ``torch.load(weights_only=True)``) and ``checkpoints/step-N.pt`` every ``checkpoint_every`` steps. On CPU a
+resumed run equals an uninterrupted one bit for bit: the batch generator's state is part of the checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import mango_data
+from mango_data.errors import MangoError
+from mango_learn import __version__
+from mango_learn.agents import AGENTS
+from mango_learn.agents.base import Agent
+from mango_learn.config import RunConfig, TrainConfig, build_config
+from mango_learn.data import Sampler, SamplerConfig
+
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+CHECKPOINT = "checkpoint.pt"
+Progress = Callable[[int, int, dict[str, float]], None]  # (step, total steps, latest metrics)
+
+
+@dataclass
+class Run:
+    path: Path
+    config: RunConfig
+    agent: Agent
+    sampler: Sampler
+    optimizer: torch.optim.Optimizer
+    step: int
+    dataset: dict  # {path, name, content_sha256}
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise MangoError("--device cuda: no CUDA device is available (torch.cuda.is_available() is false)")
+    if name not in ("cpu", "cuda"):
+        raise MangoError(f"--device {name!r}: expected auto, cpu or cuda")
+    return torch.device(name)
+
+
+def get_agent_class(algo: str) -> type[Agent]:
+    if algo not in AGENTS:
+        raise MangoError(f"unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
+    return AGENTS[algo]
+
+
+def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
+    device = resolve_device(cfg.train.device)
+    torch.manual_seed(cfg.train.seed)
+    sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1)
+    agent = get_agent_class(algo)(cfg.agent, sampler.dims).to(device)
+    optimizer = torch.optim.Adam(agent.trainable_parameters(), lr=cfg.agent.lr, foreach=True)
+    info = {
+        "path": ds.root if "://" in ds.root else str(Path(ds.root).resolve()),
+        "name": ds.manifest["name"],
+        "content_sha256": ds.content_sha256,
+        "env": (ds.manifest.get("dataset") or {}).get("env"),
+        "factorization": ds.manifest["params"]["factorization"],
+        "agents": ds.manifest["agents"],
+        "state_dim": sampler.dims.state_dim,
+        "joint_action_dim": sampler.dims.joint_action_dim,
+    }
+    return Run(out, cfg, agent, sampler, optimizer, 0, info)
+
+
+def start(algo: str, dataset: str, out: str | Path, train: TrainConfig, sets: dict[str, str] | None = None) -> Run:
+    """A new run at ``out`` (which must not hold one already)."""
+    agent_cls = get_agent_class(algo)
+    out = Path(out)
+    if (out / CONFIG).exists():
+        raise MangoError(f"{out}: already holds a run; pass --resume to continue it, or choose another --out")
+    ds = mango_data.open(dataset)
+    cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
+    run = _build(algo, ds, cfg, out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / CONFIG, {"mango_learn": __version__, "dataset": run.dataset, **cfg.to_json()})
+    return run
+
+
+def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -> Run:
+    """Reopen the run at ``out`` from its latest checkpoint, optionally with a new total of ``steps``."""
+    out = Path(out)
+    try:
+        saved = json.loads((out / CONFIG).read_text())
+    except FileNotFoundError:
+        raise MangoError(f"{out}: no run to resume (no {CONFIG})") from None
+    if algo is not None and algo != saved["algo"]:
+        raise MangoError(f"{out}: holds a {saved['algo']} run, not {algo}")
+    if steps is not None and steps < 1:
+        raise MangoError(f"--steps must be >= 1, got {steps}")
+    algo = saved["algo"]
+    agent_cls = get_agent_class(algo)
+    ds = mango_data.open(saved["dataset"]["path"])
+    if ds.content_sha256 != saved["dataset"]["content_sha256"]:
+        raise MangoError(f"{ds.root}: content_sha256 {ds.content_sha256[:12]}… differs from the one {out} was "
+                         f"trained on ({saved['dataset']['content_sha256'][:12]}…)")  # fmt: skip
+    train = TrainConfig(**saved["train"])
+    if steps is not None:
+        train = replace(train, steps=steps)
+    agent_fields = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
+    cfg = RunConfig(algo, agent_cls.Config(**agent_fields), SamplerConfig(**saved["sampler"]), train,
+                    saved.get("overrides", {}))  # fmt: skip
+    run = _build(algo, ds, cfg, out)
+    ckpt_path = out / CHECKPOINT
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=run.sampler.device, weights_only=True)
+        run.agent.load_state_dict(ckpt["agent"])
+        run.optimizer.load_state_dict(ckpt["optimizer"])
+        run.sampler.generator.set_state(ckpt["sampler_rng"].cpu() if run.sampler.device.type == "cpu"
+                                        else ckpt["sampler_rng"])  # fmt: skip
+        run.step = int(ckpt["step"])
+    _truncate_metrics(out / METRICS, run.step)
+    if steps is not None:
+        _write_json(out / CONFIG, {**saved, "train": asdict(train)})
+    return run
+
+
+def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
+    """Train ``run`` up to ``run.config.train.steps``; returns the last logged metrics."""
+    tc = run.config.train
+    agent, sampler, optimizer = run.agent, run.sampler, run.optimizer
+    autocast = (
+        torch.autocast(device_type=sampler.device.type, dtype=torch.bfloat16)
+        if tc.precision == "bf16"
+        else contextlib.nullcontext()
+    )
+    hierarchical = type(agent).hierarchical
+    last: dict[str, float] = {}
+    agent.train()
+    with open(run.path / METRICS, "a") as log:
+        while run.step < tc.steps:
+            batch = sampler.sample(tc.batch_size, hierarchical)
+            with autocast:
+                loss, metrics = agent.total_loss(batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            agent.after_step()
+            run.step += 1
+            final = run.step == tc.steps
+            if run.step % tc.log_every == 0 or final:
+                last = {k: float(v.detach()) for k, v in metrics.items()}
+                log.write(json.dumps({"step": run.step, "loss": float(loss.detach()), **last}) + "\n")
+                log.flush()
+            if progress is not None and (run.step % 10 == 0 or final):
+                progress(run.step, tc.steps, last)
+            if run.step % tc.checkpoint_every == 0 or final:
+                save_checkpoint(run, periodic=run.step % tc.checkpoint_every == 0)
+    return last
+
+
+def save_checkpoint(run: Run, periodic: bool = False) -> None:
+    state = {
+        "step": run.step,
+        "algo": run.config.algo,
+        "agent": run.agent.state_dict(),
+        "optimizer": run.optimizer.state_dict(),
+        "sampler_rng": run.sampler.generator.get_state(),
+    }
+    _atomic_save(state, run.path / CHECKPOINT)
+    if periodic:
+        (run.path / "checkpoints").mkdir(exist_ok=True)
+        _atomic_save(state, run.path / "checkpoints" / f"step-{run.step:08d}.pt")
+
+
+def fit(
+    algo: str,
+    dataset: str,
+    out: str | Path,
+    steps: int | None = None,
+    resume_run: bool = False,
+    sets: dict[str, str] | None = None,
+    progress: Progress | None = None,
+    announce: Callable[[str], None] | None = None,
+    **train_settings: Any,
+) -> Run:
+    """Train ``algo`` on ``dataset`` into the run directory ``out`` (``resume_run``: continue it to ``steps``).
+
+    ``train_settings`` are TrainConfig fields (batch_size, seed, device, precision, log_every, checkpoint_every);
+    ``sets`` are ``--set`` style overrides of any agent or sampler field."""
+    if resume_run:
+        if sets or train_settings:
+            raise MangoError("--resume continues a run with its own config; only --steps may change")
+        run = resume(out, steps, algo=algo or None)
+    else:
+        tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **train_settings)
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
+            if getattr(tc, name) < 1:
+                raise MangoError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(tc, name)}")
+        run = start(algo, dataset, out, tc, sets)
+    if announce is not None:
+        announce(describe(run))
+    train(run, progress)
+    return run
+
+
+def describe(run: Run) -> str:
+    """What is about to be trained, with the dataset-family overrides spelled out."""
+    c = run.config
+    overrides = ", ".join(f"{k}={v}" for k, v in c.overrides.items()) or "none"
+    return (
+        f"{c.algo} on {run.dataset['name']} ({run.sampler.dims.n_agents} agents, {run.sampler.n_rows:,} rows) "
+        f"on {run.sampler.device}, {c.train.precision}, step {run.step} → {c.train.steps:,}, "
+        f"batch {c.train.batch_size}\nOGBench overrides for this dataset: {overrides}"
+    )
+
+
+def _atomic_save(state: dict, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop lines logged after ``step`` (by a run that stopped before its next checkpoint)."""
+    if not path.exists():
+        return
+    keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+    path.write_text("".join(line + "\n" for line in keep))
