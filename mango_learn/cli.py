@@ -68,8 +68,9 @@ def cli() -> None:
 @click.option("--checkpoint-every", type=int, help="Keep a checkpoint every N steps [default: 100,000].")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any agent/sampler/train field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out to --steps.")
+@click.option("--force", is_flag=True, help="Replace an existing run at --out.")
 def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precision, goals, log_every,
-        checkpoint_every, sets, resume) -> None:  # fmt: skip
+        checkpoint_every, sets, resume, force) -> None:  # fmt: skip
     """Train ALGO (gcmbc, icrl, ihiql, igcivl) on the Mango dataset DATASET into the run directory --out."""
     from mango_learn.config import parse_sets
     from mango_learn.train import fit as run_fit
@@ -83,7 +84,8 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
     train = {k: v for k, v in given.items() if v is not None}
     if not resume and dataset is None:
         raise MangoError("give the DATASET to train on (or --resume an existing run)")
-    run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, sets=overrides, progress=_TrainingBar(),
+    run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, force=force, sets=overrides,
+                  progress=_TrainingBar(),
                   announce=lambda text: click.echo(text, err=True), **train)  # fmt: skip
     click.echo(f"trained {run.config.algo} to step {run.step} in {out} "
                f"(dataset {run.dataset['name']}, {run.dataset['content_sha256'][:12]}…)")  # fmt: skip

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -78,15 +79,33 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
     return Run(out, cfg, agent, sampler, optimizer, 0, info)
 
 
-def start(algo: str, dataset: str, out: str | Path, train: TrainConfig, sets: dict[str, str] | None = None) -> Run:
-    """A new run at ``out`` (which must not hold one already)."""
+def start(
+    algo: str,
+    dataset: str,
+    out: str | Path,
+    train: TrainConfig,
+    sets: dict[str, str] | None = None,
+    force: bool = False,
+) -> Run:
+    """A new run at ``out``. An existing run there is refused, or with ``force`` replaced; anything else that is not
+    an empty directory is refused."""
     agent_cls = get_agent_class(algo)
     out = Path(out)
-    if (out / CONFIG).exists():
-        raise MangoError(f"{out}: already holds a run; pass --resume to continue it, or choose another --out")
+    if out.exists() and not out.is_dir():
+        raise MangoError(f"{out}: exists and is not a directory; choose another --out")
+    is_run = (out / CONFIG).exists()
+    if is_run and not force:
+        raise MangoError(f"{out}: already holds a run; pass --resume to continue it, --force to replace it, "
+                         "or choose another --out")  # fmt: skip
+    if out.is_dir() and any(out.iterdir()) and not is_run:
+        raise MangoError(f"{out}: is not empty and holds no mango-learn run; choose another --out")
     ds = mango_data.open(dataset)
     cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
     run = _build(algo, ds, cfg, out)
+    if is_run:  # --force on a run: remove exactly the files a run writes
+        for name in (CONFIG, METRICS, CHECKPOINT):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "checkpoints", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / CONFIG, {"mango_learn": __version__, "dataset": run.dataset, **cfg.to_json()})
     return run
@@ -184,6 +203,7 @@ def fit(
     out: str | Path,
     steps: int | None = None,
     resume_run: bool = False,
+    force: bool = False,
     sets: dict[str, str] | None = None,
     progress: Progress | None = None,
     announce: Callable[[str], None] | None = None,
@@ -202,7 +222,7 @@ def fit(
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(tc, name) < 1:
                 raise MangoError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(tc, name)}")
-        run = start(algo, dataset, out, tc, sets)
+        run = start(algo, dataset, out, tc, sets, force=force)
     if announce is not None:
         announce(describe(run))
     train(run, progress)

@@ -29,3 +29,24 @@ def antsoccer_npz(sim_root):
 def _hermetic_home(tmp_path, monkeypatch):
     """Point HOME (and so ~/.ogbench/data) at the test's tmp_path."""
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
+
+
+@pytest.fixture(scope="session")
+def antmaze_2x4(sim_root, antmaze_npz):
+    """The simulated antmaze file converted under 2x4 (shared, read-only)."""
+    from mango_data.convert import ConvertOptions, convert
+
+    out = sim_root / "antmaze-2x4"
+    if not out.exists():
+        convert(antmaze_npz, out, ConvertOptions("2x4"))
+    return out
+
+
+@pytest.fixture(scope="session")
+def antmaze_4x2(sim_root, antmaze_npz):
+    from mango_data.convert import ConvertOptions, convert
+
+    out = sim_root / "antmaze-4x2"
+    if not out.exists():
+        convert(antmaze_npz, out, ConvertOptions("4x2"))
+    return out

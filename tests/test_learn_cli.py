@@ -1,0 +1,96 @@
+"""`mango-learn fit` from the command line, the run directory, errors, and the per-dataset overrides."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import torch
+from click.testing import CliRunner
+
+from mango_learn.agents import AGENTS
+from mango_learn.agents.ihiql import IHIQL
+from mango_learn.cli import cli
+from mango_learn.config import TrainConfig, build_config, dataset_overrides
+
+
+def learn(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "mango_learn.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env={**os.environ, "MANGO_OFFLINE": "1"})  # fmt: skip
+
+
+def test_fit_writes_a_run_directory(antmaze_4x2, tmp_path):
+    run = tmp_path / "run"
+    r = CliRunner().invoke(cli, ["fit", "igcivl", str(antmaze_4x2), "--out", str(run), "--steps", "6", "--batch-size",
+                                 "16", "--hidden", "16,16", "--lr", "1e-3", "--seed", "4", "--log-every", "2",
+                                 "--set", "expectile=0.8", "--set", "sampler.subgoal_steps=5"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "trained igcivl to step 6" in r.output
+    config = json.loads((run / "config.json").read_text())
+    assert config["algo"] == "igcivl" and config["agent"]["hidden"] == [16, 16] and config["agent"]["lr"] == 1e-3
+    assert config["agent"]["expectile"] == 0.8 and config["sampler"]["subgoal_steps"] == 5
+    assert config["train"]["seed"] == 4 and config["train"]["batch_size"] == 16
+    assert config["dataset"]["content_sha256"] and config["dataset"]["factorization"] == "4x2"
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6]
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 6 and set(ckpt) == {"step", "algo", "agent", "optimizer", "sampler_rng"}
+
+    r = CliRunner().invoke(cli, ["fit", "igcivl", "--out", str(run), "--steps", "8", "--resume"])
+    assert r.exit_code == 0 and "to step 8" in r.output
+    r = CliRunner().invoke(cli, ["fit", "igcivl", str(antmaze_4x2), "--out", str(run), "--steps", "2"])
+    assert r.exit_code == 1 and "already holds a run" in r.output
+    r = CliRunner().invoke(cli, ["fit", "gcmbc", str(antmaze_4x2), "--out", str(run), "--steps", "2", "--force",
+                                 "--hidden", "8"])  # fmt: skip
+    assert r.exit_code == 0 and json.loads((run / "config.json").read_text())["algo"] == "gcmbc"
+    assert not (run / "checkpoints").exists() or not any((run / "checkpoints").iterdir())
+
+
+def test_errors_are_one_line(antmaze_2x4, tmp_path):
+    cases = [
+        (["fit", "hiql", str(antmaze_2x4), "--out", tmp_path / "a"], "unknown algorithm 'hiql'; known: gcmbc"),
+        (["fit", "gcmbc", tmp_path / "nowhere", "--out", tmp_path / "b"], "not a Mango dataset"),
+        (["fit", "gcmbc", str(antmaze_2x4), "--out", tmp_path / "c", "--set", "nonsense=1"], "unknown setting"),
+        (["fit", "gcmbc", str(antmaze_2x4), "--out", tmp_path / "d", "--set", "hidden=wide"], "comma-separated"),
+        (["fit", "ihiql", str(antmaze_2x4), "--out", tmp_path / "e", "--set", "discount=2"], "discount must lie"),
+        (["fit", "gcmbc", "--out", tmp_path / "f", "--resume"], "no run to resume"),
+        (["fit", "gcmbc", str(antmaze_2x4), "--out", tmp_path / "g", "--steps", "0"], "--steps must be >= 1"),
+    ]
+    for args, message in cases:
+        p = learn(*args)
+        assert p.returncode == 1, (args, p.stderr)
+        assert message in p.stderr and p.stderr.startswith("Error: ") and "Traceback" not in p.stderr, p.stderr
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "keep.txt").write_text("mine")
+    p = learn("fit", "gcmbc", antmaze_2x4, "--out", tmp_path / "notes", "--force")
+    assert p.returncode == 1 and "holds no mango-learn run" in p.stderr
+    assert (tmp_path / "notes" / "keep.txt").read_text() == "mine"
+
+
+def test_a_dataset_of_another_kind_is_refused(antmaze_2x4, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(antmaze_2x4, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["kind"] = "multi-entity"
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    p = learn("fit", "gcmbc", other, "--out", tmp_path / "run")
+    assert p.returncode == 1 and "'multi-entity' dataset" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_ogbench_overrides_follow_the_dataset():
+    def manifest(name):
+        return {"dataset": {"name": name}}
+
+    assert dataset_overrides("gcmbc", manifest("antmaze-large-explore-v0")) == {}
+    explore = dataset_overrides("ihiql", manifest("antmaze-large-explore-v0"))
+    assert explore["agent.high_alpha"] == explore["agent.low_alpha"] == 10.0
+    assert explore["sampler.actor_p_rand"] == 1.0 and explore["sampler.actor_p_traj"] == 0.0
+    giant = dataset_overrides("igcivl", manifest("antmaze-giant-stitch-v0"))
+    assert giant["agent.discount"] == giant["sampler.discount"] == 0.995 and giant["sampler.actor_p_rand"] == 0.5
+    assert dataset_overrides("icrl", manifest("antsoccer-arena-navigate-v0"))["agent.alpha"] == 0.3
+    assert dataset_overrides("icrl", manifest("antmaze-medium-explore-v0"))["agent.alpha"] == 0.003
+    assert dataset_overrides("ihiql", manifest("my-own-robot")) == {}
+    cfg = build_config("ihiql", IHIQL, manifest("antmaze-giant-navigate-v0"), {"high_alpha": "5"}, TrainConfig())
+    assert cfg.agent.discount == 0.995 and cfg.agent.high_alpha == 5.0 and cfg.agent.low_alpha == 3.0
+    assert set(AGENTS) == {"gcmbc", "icrl", "ihiql", "igcivl"}

@@ -1,0 +1,108 @@
+"""The contract every registered algorithm meets: shapes, finite losses, learning, save/load, exact resume."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import mango_data
+import mango_learn
+from mango_learn.agents import AGENTS
+from mango_learn.config import TrainConfig
+from mango_learn.train import resume, start, train
+
+SMALL = {"hidden": "32,32"}
+TRAIN = dict(batch_size=32, log_every=3, checkpoint_every=4, seed=3)
+
+
+@pytest.mark.parametrize("algo", sorted(AGENTS))
+@pytest.mark.parametrize("dataset", ["antmaze_2x4", "antmaze_4x2"])
+def test_losses_shapes_and_learning(algo, dataset, request, tmp_path):
+    path = request.getfixturevalue(dataset)
+    ds = mango_data.open(str(path))
+    run = start(algo, str(path), tmp_path / "run", TrainConfig(steps=8, **TRAIN), SMALL)
+    n, do, da = len(ds.agents), run.sampler.dims.obs_dim, run.sampler.dims.action_dim
+    batch = run.sampler.sample(32, type(run.agent).hierarchical)
+    assert batch.obs.shape == (n, 32, do) and batch.action.shape == (n, 32, da) and batch.reward.shape == (32,)
+    loss, metrics = run.agent.total_loss(batch)
+    assert loss.ndim == 0 and math.isfinite(float(loss.detach()))
+    assert metrics and all(math.isfinite(float(v.detach())) for v in metrics.values())
+    before = {k: v.clone() for k, v in run.agent.state_dict().items()}
+    train(run)
+    assert run.step == 8
+    changed = [k for k, v in run.agent.state_dict().items() if not torch.equal(v, before[k])]
+    assert changed, "no parameter moved"
+    assert not any(k.startswith("target_") for k in changed) or algo in ("ihiql", "igcivl")
+    with torch.no_grad():
+        action = run.agent.act(batch.obs, batch.value_goal)
+    assert action.shape == (n, 32, da) and float(action.abs().max()) <= 1.0
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [3, 6, 8]  # every log_every steps, and the last step
+    assert all(math.isfinite(v) for x in lines for v in x.values())
+
+
+@pytest.mark.parametrize("algo", sorted(AGENTS))
+def test_save_load_gives_the_same_actions(algo, antmaze_2x4, tmp_path):
+    run = mango_learn.fit(algo, str(antmaze_2x4), tmp_path / "run", steps=5, sets=SMALL, **TRAIN)
+    policy = mango_learn.load_policy(tmp_path / "run")
+    ds = mango_data.open(str(antmaze_2x4))
+    state, goal = ds.array("data/state")[:16], ds.array("data/goal")[:16]
+    joint = policy.act_from_state(state, goal)
+    assert joint.shape == (16, 8) and joint.dtype == np.float32
+    with torch.no_grad():
+        local = run.agent.act(
+            run.sampler.layout.local(torch.from_numpy(state)), run.sampler.layout.local(torch.from_numpy(goal))
+        )
+        expected = run.sampler.layout.joint_action(local).numpy()
+    np.testing.assert_array_equal(joint, expected)
+    # per-agent inputs, in each agent's own columns, give the same joint action
+    obs = [state[:, list(a.obs_columns)] for a in ds.agents]
+    goals = [goal[:, list(a.obs_columns)] for a in ds.agents]
+    np.testing.assert_array_equal(policy.act(obs, goals), joint)
+    one_step = policy.act([o[0] for o in obs], [g[0] for g in goals])  # a batch of one: other matmul kernels
+    np.testing.assert_allclose(one_step, joint[0], rtol=1e-5, atol=1e-6)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 5 and ckpt["algo"] == algo
+
+
+@pytest.mark.parametrize("algo", sorted(AGENTS))
+def test_resume_equals_an_uninterrupted_run(algo, antmaze_2x4, tmp_path):
+    straight = mango_learn.fit(algo, str(antmaze_2x4), tmp_path / "a", steps=10, sets=SMALL, **TRAIN)
+    mango_learn.fit(algo, str(antmaze_2x4), tmp_path / "b", steps=6, sets=SMALL, **TRAIN)
+    resumed = mango_learn.fit(algo, "", tmp_path / "b", steps=10, resume_run=True)
+    assert resumed.step == 10
+    a, b = straight.agent.state_dict(), resumed.agent.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
+    sa, sb = straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    assert sorted(p.name for p in (tmp_path / "b" / "checkpoints").iterdir()) == [
+        "step-00000004.pt",
+        "step-00000008.pt",
+    ]
+
+
+def test_resume_after_a_crash_drops_metrics_past_the_checkpoint(antmaze_2x4, tmp_path):
+    mango_learn.fit("gcmbc", str(antmaze_2x4), tmp_path / "a", steps=10, sets=SMALL, **TRAIN)
+    mango_learn.fit("gcmbc", str(antmaze_2x4), tmp_path / "b", steps=6, sets=SMALL, **TRAIN)
+    with open(tmp_path / "b" / "metrics.jsonl", "a") as f:  # a step logged after the last checkpoint, then a crash
+        f.write(json.dumps({"step": 7, "loss": 1.0}) + "\n")
+    mango_learn.fit("gcmbc", "", tmp_path / "b", steps=10, resume_run=True)
+    assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
+
+
+def test_bf16_autocast_trains(antmaze_2x4, tmp_path):
+    run = mango_learn.fit("ihiql", str(antmaze_2x4), tmp_path / "run", steps=3, sets=SMALL, precision="bf16",
+                          batch_size=32)  # fmt: skip
+    line = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert line["step"] == 3 and math.isfinite(line["loss"])
+    assert all(p.dtype == torch.float32 for p in run.agent.parameters())  # autocast keeps fp32 master weights
+
+
+def test_resume_reads_the_dataset_by_absolute_path(antmaze_2x4, tmp_path, monkeypatch):
+    monkeypatch.chdir(antmaze_2x4.parent)
+    mango_learn.fit("gcmbc", antmaze_2x4.name, tmp_path / "run", steps=2, sets=SMALL, **TRAIN)
+    monkeypatch.chdir(tmp_path)
+    assert resume(tmp_path / "run", 3).step == 2
