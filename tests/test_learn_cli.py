@@ -94,3 +94,26 @@ def test_ogbench_overrides_follow_the_dataset():
     cfg = build_config("ihiql", IHIQL, manifest("antmaze-giant-navigate-v0"), {"high_alpha": "5"}, TrainConfig())
     assert cfg.agent.discount == 0.995 and cfg.agent.high_alpha == 5.0 and cfg.agent.low_alpha == 3.0
     assert set(AGENTS) == {"gcmbc", "icrl", "ihiql", "igcivl"}
+
+
+def test_training_progress_bar_on_a_terminal(monkeypatch):
+    import io
+
+    from mango_learn.cli import _TrainingBar
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    quiet = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    _TrainingBar()(10, 20, {"value/value_loss": 1.0})
+    assert quiet.getvalue() == ""
+    tty = Tty()
+    monkeypatch.setattr(sys, "stderr", tty)
+    bar = _TrainingBar()
+    for step in (10, 20):
+        bar(step, 20, {"value/value_loss": 0.25, "value/v_mean": -3.0, "actor/actor_loss": 1.5})
+    out = tty.getvalue()
+    assert "20/20" in out and "steps/s" in out and "value_loss=0.25" in out and "actor_loss=1.5" in out
+    assert "v_mean" not in out and out.endswith("\n")
