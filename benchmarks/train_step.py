@@ -141,17 +141,16 @@ def evaluations(algo: str, agent: nn.Module) -> list[Evaluation]:
     if algo == "ihiql":
         rep_grad = bool(agent.config.low_actor_rep_grad)  # type: ignore[attr-defined]
         return [
+            e("goal_rep", True, what="value_loss: φ(o, g_v), trained through V (reused, detached, for V')"),
             e("goal_rep", False, what="value_loss: φ(o', g_v) for V'"),
             e("target_value", False, what="value_loss: V'(o', φ)"),
-            e("goal_rep", False, what="value_loss: φ(o, g_v) for V'"),
             e("target_value", False, what="value_loss: V'(o, φ)"),
-            e("goal_rep", True, what="value_loss: φ(o, g_v), trained through V"),
             e("value", True, True, "value_loss: V(o, φ), gradient into φ"),
+            e("goal_rep", False, what="low_actor_loss: φ(o, w), for the advantage and the actor's input"),
             e("goal_rep", False, what="low_actor_loss: mean_value φ(o', w)"),
             e("value", False, what="low_actor_loss: mean_value V(o', φ)"),
-            e("goal_rep", False, what="low_actor_loss: mean_value φ(o, w)"),
-            e("value", False, what="low_actor_loss: mean_value V(o, φ)"),
-            e("goal_rep", rep_grad, what="low_actor_loss: φ(o, w), detached unless low_actor_rep_grad"),
+            e("value", False, what="low_actor_loss: V(o, φ(o, w))"),
+            *([e("goal_rep", True, what="low_actor_loss: φ(o, w) again, with gradient")] if rep_grad else []),
             e("low_actor", True, rep_grad, "low_actor_loss: π_l(o, φ)"),
             e("goal_rep", False, what="high_actor_loss: mean_value φ(t, g_a)"),
             e("value", False, what="high_actor_loss: mean_value V(t, φ)"),

@@ -54,14 +54,15 @@ class Batch:
     actor_goal: torch.Tensor  # [N, B, Do] local actor goals
     reward: torch.Tensor  # [B] goal reward of the value goal
     mask: torch.Tensor  # [B] 0 where the value goal is reached, else 1
-    state: torch.Tensor  # [B, D] global state
-    next_state: torch.Tensor  # [B, D]
     joint_action: torch.Tensor  # [B, A] in actuator order
-    value_goal_state: torch.Tensor  # [B, D] global value goal
-    actor_goal_state: torch.Tensor  # [B, D] global actor goal
     low_goal: torch.Tensor | None = None  # [N, B, Do] HIQL: the state subgoal_steps ahead (capped at episode end)
     high_target: torch.Tensor | None = None  # [N, B, Do] HIQL: the high actor's target (toward the actor goal)
-    high_target_state: torch.Tensor | None = None  # [B, D]
+    # Global views (``sample(..., global_views=True)``, for centralized critics): [B, D] each.
+    state: torch.Tensor | None = None
+    next_state: torch.Tensor | None = None
+    value_goal_state: torch.Tensor | None = None
+    actor_goal_state: torch.Tensor | None = None
+    high_target_state: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -142,20 +143,27 @@ class Sampler:
 
         self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device)
         self.obs_index, self.act_index, self.dims = self.layout.obs_index, self.layout.act_index, self.layout.dims
+        # Every agent's columns laid out once, [T, N * Do] and [T, N * Da]: a batch is then row gathers only
+        # (index_select), never a column gather.
+        self.local_table = self.state[:, self.obs_index.reshape(-1)].contiguous()
+        self.action_table = self.action[:, self.act_index.reshape(-1)].contiguous()
+        self.global_state = self.state[:, :-1].contiguous()
+        self.global_action = self.action[:, :-1].contiguous()
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(seed)
         self._value = config.value_sampling()
         self._actor = config.actor_sampling()
 
-    def sample(self, batch_size: int, hierarchical: bool = False) -> Batch:
-        """A batch of ``batch_size`` valid rows with goals, rewards and (``hierarchical``) HIQL's subgoals."""
+    def sample(self, batch_size: int, hierarchical: bool = False, global_views: bool = False) -> Batch:
+        """A batch of ``batch_size`` valid rows with goals, rewards, (``hierarchical``) HIQL's subgoals and
+        (``global_views``) the global states of every row involved."""
         u = torch.rand(7, batch_size, generator=self.generator, device=self.device, dtype=torch.float64)
         nv = self.valid_rows.numel()
-        i = self.valid_rows[torch.clamp((u[0] * nv).long(), max=nv - 1)]
-        last = self.last_row[i]
+        i = self.valid_rows.index_select(0, torch.clamp((u[0] * nv).long(), max=nv - 1))
+        last = self.last_row.index_select(0, i)
         if self.config.goals == "stored":
-            value_goal = actor_goal = self.stored_goal[i]
-            reward = self.stored_reward[i]
+            value_goal = actor_goal = self.stored_goal.index_select(0, i)
+            reward = self.stored_reward.index_select(0, i)
             future = (actor_goal > i) & (actor_goal <= last)
         else:
             value_goal = goals_from_uniforms(i, last, self.n_rows, self._value, u[1], u[2], u[3]).index
@@ -172,25 +180,24 @@ class Sampler:
             target = torch.where(future, torch.minimum(i + k, actor_goal), low)
             rows += [low, target]
         everything = torch.cat(rows)
-        states = self.state[everything]  # one gather of global rows...
-        local = states[:, self.obs_index].transpose(0, 1).reshape(self.dims.n_agents, len(rows), batch_size, -1)
-        b = batch_size
+        r, b, n, do, da = len(rows), batch_size, self.dims.n_agents, self.dims.obs_dim, self.dims.action_dim
+        local = self.local_table.index_select(0, everything).view(r, b, n, do).permute(2, 0, 1, 3)  # [N, R, B, Do]
         batch = Batch(
             obs=local[:, 0],
             next_obs=local[:, 1],
-            action=self.action[i][:, self.act_index].transpose(0, 1),
+            action=self.action_table.index_select(0, i).view(b, n, da).transpose(0, 1),
             value_goal=local[:, 2],
             actor_goal=local[:, 3],
             reward=reward.float(),
             mask=1.0 - reached.float(),
-            state=states[:b, :-1],
-            next_state=states[b : 2 * b, :-1],
-            joint_action=self.action[i, :-1],
-            value_goal_state=states[2 * b : 3 * b, :-1],
-            actor_goal_state=states[3 * b : 4 * b, :-1],
+            joint_action=self.global_action.index_select(0, i),
         )
         if hierarchical:
             batch.low_goal = local[:, 4]
             batch.high_target = local[:, 5]
-            batch.high_target_state = states[5 * b :, :-1]
+        if global_views:
+            states = self.global_state.index_select(0, everything).view(r, b, -1)
+            batch.state, batch.next_state, batch.value_goal_state, batch.actor_goal_state = states[:4]
+            if hierarchical:
+                batch.high_target_state = states[5]
         return batch

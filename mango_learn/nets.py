@@ -42,7 +42,7 @@ class StackedLayerNorm(nn.Module):
         self.shift = nn.Parameter(torch.zeros(members, 1, dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, x.shape[-1:], eps=1e-6) * self.scale + self.shift
+        return torch.addcmul(self.shift, F.layer_norm(x, x.shape[-1:], eps=1e-6), self.scale)
 
 
 class StackedMLP(nn.Module):

@@ -25,7 +25,7 @@ def _rows(sampler: Sampler, batch) -> np.ndarray:
 
 def test_batch_matches_the_dataset(ds):
     s = Sampler(ds, SamplerConfig(), CPU, seed=0)
-    b = s.sample(256, hierarchical=True)
+    b = s.sample(256, hierarchical=True, global_views=True)
     rows = _rows(s, b)
     state, action = ds.array("data/state"), ds.array("data/action")
     valid = ds.array("data/valid")
@@ -48,7 +48,7 @@ def _goal_rows(s: Sampler, goal_states: torch.Tensor) -> np.ndarray:
 
 def test_value_goal_mix_rewards_and_masks(ds):
     s = Sampler(ds, SamplerConfig(discount=0.9), CPU, seed=1)
-    b = s.sample(4000)
+    b = s.sample(4000, global_views=True)
     rows, goals = _rows(s, b), _goal_rows(s, b.value_goal_state)
     ends = ds.episode_ends
     last = np.repeat(ends - 1, np.diff(ends, prepend=0))[rows]
@@ -65,7 +65,7 @@ def test_value_goal_mix_rewards_and_masks(ds):
 def test_actor_goals_and_hiql_targets(ds):
     cfg = SamplerConfig(actor_p_traj=1.0, actor_p_rand=0.0, subgoal_steps=7)
     s = Sampler(ds, cfg, CPU, seed=2)
-    b = s.sample(2000, hierarchical=True)
+    b = s.sample(2000, hierarchical=True, global_views=True)
     rows = _rows(s, b)
     ends = ds.episode_ends
     last = np.repeat(ends - 1, np.diff(ends, prepend=0))[rows]
@@ -81,7 +81,7 @@ def test_actor_goals_and_hiql_targets(ds):
     np.testing.assert_array_equal(target, np.minimum(rows + 7, actor))
 
     s = Sampler(ds, SamplerConfig(actor_p_traj=0.0, actor_p_rand=1.0, subgoal_steps=7), CPU, seed=2)
-    b = s.sample(2000, hierarchical=True)
+    b = s.sample(2000, hierarchical=True, global_views=True)
     rows = _rows(s, b)
     last = np.repeat(ends - 1, np.diff(ends, prepend=0))[rows]
     np.testing.assert_array_equal(_goal_rows(s, b.high_target_state), np.minimum(rows + 7, last))
@@ -90,7 +90,7 @@ def test_actor_goals_and_hiql_targets(ds):
 
 def test_stored_goals(ds):
     s = Sampler(ds, SamplerConfig(goals="stored"), CPU, seed=3)
-    b = s.sample(500)
+    b = s.sample(500, global_views=True)
     rows = _rows(s, b)
     stored = ds.array("data/goal_index")[rows]
     np.testing.assert_array_equal(_goal_rows(s, b.value_goal_state), stored)

@@ -74,23 +74,25 @@ class IHIQL(Agent):
     def value_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         c = self.config
         r, m = batch.reward, batch.mask
+        rep = self.rep(batch.obs, batch.value_goal)  # trained by this loss only
         with torch.no_grad():
             next_v_t = self.values(self.target_value, batch.next_obs, self.rep(batch.next_obs, batch.value_goal))
-            v_t = self.values(self.target_value, batch.obs, self.rep(batch.obs, batch.value_goal)).mean(1)
+            v_t = self.values(self.target_value, batch.obs, rep.detach()).mean(1)
             adv = r + c.discount * m * next_v_t.min(1).values - v_t
             q = r + c.discount * m * next_v_t
-        v = self.values(self.value, batch.obs, self.rep(batch.obs, batch.value_goal))
+        v = self.values(self.value, batch.obs, rep)
         loss = (expectile_weight(adv, c.expectile)[:, None] * (q - v) ** 2).mean(-1).sum(1).mean()
         return loss, {"value_loss": loss, "v_mean": v.mean(), "v_max": v.max(), "v_min": v.min()}
 
     def low_actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         assert batch.low_goal is not None
         with torch.no_grad():
-            adv = self.mean_value(batch.next_obs, batch.low_goal) - self.mean_value(batch.obs, batch.low_goal)
+            rep = self.rep(batch.obs, batch.low_goal)
+            next_v = self.mean_value(batch.next_obs, batch.low_goal)
+            adv = next_v - self.values(self.value, batch.obs, rep).mean(1)
             weight = awr_weight(adv, self.config.low_alpha)
-        rep = self.rep(batch.obs, batch.low_goal)
-        if not self.config.low_actor_rep_grad:
-            rep = rep.detach()
+        if self.config.low_actor_rep_grad:
+            rep = self.rep(batch.obs, batch.low_goal)
         mean = self.low_actor(cat(batch.obs, rep))
         log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)
         loss = -(weight * log_prob).mean()
