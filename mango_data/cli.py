@@ -12,8 +12,8 @@ from mango_data import __version__
 from mango_data.errors import MangoError
 
 
-class _Group(click.Group):
-    """Turns MangoError into a one-line `Error: ...` and exit status 1."""
+class MangoGroup(click.Group):
+    """A command group that turns MangoError into a one-line `Error: ...` and exit status 1 (no traceback)."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -44,7 +44,7 @@ class _Progress:
             self.bar.__exit__(None, None, None)
 
 
-@click.group(cls=_Group)
+@click.group(cls=MangoGroup)
 @click.version_option(__version__, prog_name="mango-data")
 def cli() -> None:
     """Goal-conditioned multi-agent datasets: convert, inspect, validate."""

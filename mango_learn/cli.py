@@ -7,18 +7,9 @@ import time
 
 import click
 
+from mango_data.cli import MangoGroup
 from mango_data.errors import MangoError
 from mango_learn import __version__
-
-
-class _Group(click.Group):
-    """Turns MangoError into a one-line `Error: ...` and exit status 1."""
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except MangoError as exc:
-            raise click.ClickException(str(exc)) from None
 
 
 class _TrainingBar:
@@ -46,7 +37,7 @@ class _TrainingBar:
         sys.stderr.flush()
 
 
-@click.group(cls=_Group)
+@click.group(cls=MangoGroup)
 @click.version_option(__version__, prog_name="mango-learn")
 def cli() -> None:
     """Train and evaluate goal-conditioned multi-agent baselines on Mango datasets."""

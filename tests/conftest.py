@@ -31,22 +31,22 @@ def _hermetic_home(tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
 
 
-@pytest.fixture(scope="session")
-def antmaze_2x4(sim_root, antmaze_npz):
-    """The simulated antmaze file converted under 2x4 (shared, read-only)."""
+def _converted(sim_root, source, factorization):
     from mango_data.convert import ConvertOptions, convert
 
-    out = sim_root / "antmaze-2x4"
+    out = sim_root / f"antmaze-{factorization}"
     if not out.exists():
-        convert(antmaze_npz, out, ConvertOptions("2x4"))
+        convert(source, out, ConvertOptions(factorization))
     return out
+
+
+@pytest.fixture(scope="session")
+def antmaze_2x4(sim_root, antmaze_npz):
+    """The simulated antmaze file converted under 2x4 (shared: do not modify)."""
+    return _converted(sim_root, antmaze_npz, "2x4")
 
 
 @pytest.fixture(scope="session")
 def antmaze_4x2(sim_root, antmaze_npz):
-    from mango_data.convert import ConvertOptions, convert
-
-    out = sim_root / "antmaze-4x2"
-    if not out.exists():
-        convert(antmaze_npz, out, ConvertOptions("4x2"))
-    return out
+    """The simulated antmaze file converted under 4x2 (shared: do not modify)."""
+    return _converted(sim_root, antmaze_npz, "4x2")

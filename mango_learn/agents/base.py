@@ -65,6 +65,19 @@ def expectile_weight(adv: torch.Tensor, expectile: float) -> torch.Tensor:
     return torch.where(adv >= 0, expectile, 1.0 - expectile)
 
 
+def expectile_value_loss(
+    v: torch.Tensor, v_target: torch.Tensor, next_v_target: torch.Tensor, reward: torch.Tensor, mask: torch.Tensor,
+    discount: float, expectile: float,
+) -> torch.Tensor:  # fmt: skip
+    """GCIVL's (and HIQL's) value loss. ``v`` and ``next_v_target`` are [N, E, B] (online V_k(o, g) and target
+    V'_k(o', g)), ``v_target`` is [N, E, B] target V'_k(o, g); ``reward`` and ``mask`` [B]. With
+    A = r + γ m min_k V'_k(o', g) − mean_k V'_k(o, g), the loss is Σ_k E[|τ − 1(A < 0)| (r + γ m V'_k(o', g) − V_k)²],
+    averaged over agents."""
+    adv = reward + discount * mask * next_v_target.min(1).values - v_target.mean(1)  # [N, B]
+    q = reward + discount * mask * next_v_target
+    return (expectile_weight(adv, expectile)[:, None] * (q - v) ** 2).mean(-1).sum(1).mean()
+
+
 def awr_weight(adv: torch.Tensor, alpha: float) -> torch.Tensor:
     return torch.clamp(torch.exp(alpha * adv), max=100.0)
 

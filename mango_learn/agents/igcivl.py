@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_weight, make_target, soft_update
+from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_value_loss, make_target, soft_update
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, repeat_members
 
@@ -58,15 +58,12 @@ class IGCIVL(Agent):
         return v.reshape(self.dims.n_agents, ENSEMBLE, -1)
 
     def value_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        c = self.config
-        r, m = batch.reward, batch.mask  # [B], shared by the agents
         with torch.no_grad():
             next_v_t = self.values(self.target_value, batch.next_obs, batch.value_goal)  # [N, E, B]
-            v_t = self.values(self.target_value, batch.obs, batch.value_goal).mean(1)
-            adv = r + c.discount * m * next_v_t.min(1).values - v_t  # [N, B]
-            q = r + c.discount * m * next_v_t  # [N, E, B]
+            v_t = self.values(self.target_value, batch.obs, batch.value_goal)
         v = self.values(self.value, batch.obs, batch.value_goal)
-        loss = (expectile_weight(adv, c.expectile)[:, None] * (q - v) ** 2).mean(-1).sum(1).mean()
+        c = self.config
+        loss = expectile_value_loss(v, v_t, next_v_t, batch.reward, batch.mask, c.discount, c.expectile)
         return loss, {"value_loss": loss, "v_mean": v.mean(), "v_max": v.max(), "v_min": v.min()}
 
     def actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:

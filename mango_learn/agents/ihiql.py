@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_weight, make_target, soft_update
+from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_value_loss, make_target, soft_update
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, length_normalize, repeat_members
 
@@ -72,16 +72,13 @@ class IHIQL(Agent):
         return self.values(self.value, obs, self.rep(obs, goal)).mean(1)
 
     def value_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        c = self.config
-        r, m = batch.reward, batch.mask
         rep = self.rep(batch.obs, batch.value_goal)  # trained by this loss only
         with torch.no_grad():
             next_v_t = self.values(self.target_value, batch.next_obs, self.rep(batch.next_obs, batch.value_goal))
-            v_t = self.values(self.target_value, batch.obs, rep.detach()).mean(1)
-            adv = r + c.discount * m * next_v_t.min(1).values - v_t
-            q = r + c.discount * m * next_v_t
+            v_t = self.values(self.target_value, batch.obs, rep.detach())
         v = self.values(self.value, batch.obs, rep)
-        loss = (expectile_weight(adv, c.expectile)[:, None] * (q - v) ** 2).mean(-1).sum(1).mean()
+        c = self.config
+        loss = expectile_value_loss(v, v_t, next_v_t, batch.reward, batch.mask, c.discount, c.expectile)
         return loss, {"value_loss": loss, "v_mean": v.mean(), "v_max": v.max(), "v_min": v.min()}
 
     def low_actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
