@@ -1,8 +1,12 @@
 """Small datasets in OGBench's exact file format, made by running the real OGBench simulator (no downloads).
 
-OGBench's ant datasets were collected by a SAC expert that is not released, so these examples use a scripted
+OGBench's ant datasets were collected by a SAC expert that is not released, so the ant examples use a scripted
 controller instead: a noisy trotting gait (diagonal legs in phase, random frequency and heading per episode, Gaussian
-noise as in OGBench's generator). The physics, observation layout, episode structure and file layout are OGBench's
+noise as in OGBench's generator). PointMaze uses OGBench's own kind of oracle: the unit direction toward the next
+waypoint on the maze's shortest path to the goal (``get_oracle_subgoal``) plus N(0, 0.5²) noise, with a new random goal
+cell whenever the current one is reached (the navigate protocol), so its data is goal-directed.
+
+The physics, observation layout, episode structure and file layout are OGBench's
 (``data_gen_scripts/generate_locomaze.py``): row t holds the observation before action t, ``terminals`` is true on each
 episode's last row, ``qpos``/``qvel`` are the simulator state of that row, everything float32 except ``terminals``
 (bool), written with ``np.savez_compressed``. The behaviour is not expert behaviour.
@@ -26,13 +30,28 @@ class Example:
     env: str  # OGBench simulator id
     episodes: int  # default number of episodes
     episode_rows: int  # default rows per episode (OGBench's navigate files use 1001)
+    controller: str = "gait"  # gait (ant) or oracle (point mass)
 
 
 EXAMPLES = {
     "antmaze-medium-navigate-v0": Example("antmaze-medium-v0", episodes=8, episode_rows=201),
     "antmaze-large-navigate-v0": Example("antmaze-large-v0", episodes=8, episode_rows=201),
     "antsoccer-arena-navigate-v0": Example("antsoccer-arena-v0", episodes=8, episode_rows=201),
+    "pointmaze-medium-navigate-v0": Example("pointmaze-medium-v0", episodes=40, episode_rows=1001, controller="oracle"),
 }
+POINT_GOAL_TOLERANCE = 1.0  # OGBench's success radius for the point mass
+
+
+def oracle_action(env, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """Unit direction toward the next waypoint on the maze's shortest path to ``goal_xy`` (the goal itself once the
+    waypoint is the goal's cell), plus Gaussian noise."""
+    maze = env.unwrapped
+    waypoint, _ = maze.get_oracle_subgoal(xy, goal_xy)
+    if maze.xy_to_ij(waypoint) == maze.xy_to_ij(goal_xy):
+        waypoint = goal_xy
+    direction = np.asarray(waypoint) - xy
+    direction = direction / max(float(np.linalg.norm(direction)), 1e-6)
+    return np.clip(direction + rng.normal(0.0, noise, size=2), -1.0, 1.0)
 
 
 def _gait_action(t: int, freq: float, phase: np.ndarray, turn: float) -> np.ndarray:
@@ -96,8 +115,14 @@ def make_example(
             turn = rng.uniform(-0.25, 0.25)
             phase = np.array([0.0, np.pi, np.pi, 0.0])  # legs 4, 1, 2, 3: diagonals (1, 4) and (2, 3) in phase
             for t in range(episode_rows):
-                action = _gait_action(t, freq, phase, turn)
-                action = np.clip(action + rng.normal(0.0, 0.2, size=8), -1.0, 1.0)
+                if spec.controller == "oracle":
+                    goal_xy = np.asarray(env.unwrapped.cur_goal_xy)
+                    if np.linalg.norm(ob[:2] - goal_xy) <= POINT_GOAL_TOLERANCE:  # reached: a new goal cell
+                        env.unwrapped.set_goal(goal_ij=free_cells[int(rng.integers(len(free_cells)))])
+                        goal_xy = np.asarray(env.unwrapped.cur_goal_xy)
+                    action = oracle_action(env, ob[:2], goal_xy, rng, noise=0.5)
+                else:
+                    action = np.clip(_gait_action(t, freq, phase, turn) + rng.normal(0.0, 0.2, size=8), -1.0, 1.0)
                 next_ob, _, terminated, truncated, info = env.step(action)
                 data["observations"].append(ob)
                 data["actions"].append(action)

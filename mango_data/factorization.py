@@ -25,6 +25,7 @@ class Layout:
     shared: tuple[tuple[str, int, int], ...]  # (block name, first column, end column) given to every agent
     goal_xy: tuple[int, ...]  # columns a `distance` reward compares (torso xy or ball xy)
     envs: tuple[str, ...]  # simulator ids with this layout
+    joint_columns: tuple[str, ...] = ("angle", "velocity")  # which per-joint columns an agent gets for its joints
 
 
 @dataclass(frozen=True)
@@ -91,11 +92,13 @@ class Factorization:
         for agent_name, own in self.agents:
             cols = list(shared_cols)
             names = list(shared_names)
-            cols += [joint[j].qpos for j in own]
-            names += [f"{j}.angle" for j in own]
-            cols += [layout.nq + joint[j].dof for j in own]
-            names += [f"{j}.velocity" for j in own]
-            for j in self._neighbours(own):
+            if "angle" in layout.joint_columns:
+                cols += [joint[j].qpos for j in own]
+                names += [f"{j}.angle" for j in own]
+            if "velocity" in layout.joint_columns:
+                cols += [layout.nq + joint[j].dof for j in own]
+                names += [f"{j}.velocity" for j in own]
+            for j in self._neighbours(own) if "angle" in layout.joint_columns else ():
                 cols.append(joint[j].qpos)
                 names.append(f"{j}.angle")
             actions = tuple(self.actuators.index(j) for j in own)
@@ -151,6 +154,7 @@ def load_factorization(name: str, neighbour_depth: int = 0) -> Factorization:
                 shared=tuple((b, lo, hi) for b, lo, hi in lay["shared"]),
                 goal_xy=tuple(lay["goal_xy"]),
                 envs=tuple(lay["envs"]),
+                joint_columns=tuple(lay.get("joint_columns", ("angle", "velocity"))),
             )
             for lname, lay in body["layouts"].items()
         )

@@ -82,6 +82,39 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
                f"(dataset {run.dataset['name']}, {run.dataset['content_sha256'][:12]}…)")  # fmt: skip
 
 
+@cli.command("eval")
+@click.argument("run")
+@click.option("--env", "env_id", help="Simulator id [default: the run's dataset's, e.g. antmaze-large-v0].")
+@click.option("--tasks", default="1,2,3,4,5", show_default=True, help="Task ids to evaluate.")
+@click.option("--episodes", default=50, show_default=True, help="Episodes per task.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--out", help="Write the result here as JSON.")
+def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None) -> None:
+    """Evaluate RUN on each task's goal in the simulator (OGBench's protocol) and print the success rates."""
+    from mango_learn.evaluate import evaluate as run_eval
+
+    try:
+        task_ids = tuple(int(t) for t in tasks.split(",") if t.strip())
+    except ValueError:
+        raise MangoError(f"--tasks {tasks!r}: expected comma-separated task ids, e.g. 1,2,3,4,5") from None
+    bar = _EpisodeBar()
+    result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar)
+    for t in result["tasks"]:
+        click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
+                   f"mean length {t['mean_length']:.1f}")  # fmt: skip
+    click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
+               f"{result['step']}, {result['wall_s']:.1f}s)")  # fmt: skip
+
+
+class _EpisodeBar:
+    """Episodes done, on stderr, only when stderr is a terminal."""
+
+    def __call__(self, done: int, total: int) -> None:
+        if sys.stderr.isatty():
+            sys.stderr.write(f"\revaluating: {done}/{total} episodes" + ("\n" if done == total else ""))
+            sys.stderr.flush()
+
+
 def main() -> None:
     cli(prog_name="mango-learn")
 

@@ -26,6 +26,10 @@ class Policy:
     def n_agents(self) -> int:
         return self.layout.dims.n_agents
 
+    @property
+    def state_dim(self) -> int:
+        return self.layout.dims.state_dim
+
     @torch.no_grad()
     def act(self, obs: list[np.ndarray] | np.ndarray, goal: list[np.ndarray] | np.ndarray) -> np.ndarray:
         """Joint actions [B, A] (float32, in [-1, 1]) from per-agent local observations and goals: a list of N arrays

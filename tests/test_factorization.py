@@ -15,7 +15,16 @@ ANTSOCCER_SHARED = [0, 1, 2, 3, 4, 5, 6, 22, 23, 24, 25, 26, 27, 15, 16, 17, 36,
 
 
 def test_known_names():
-    assert factorization_names() == ["2x4", "2x4d", "4x2"]
+    assert factorization_names() == ["2x4", "2x4d", "4x2", "2x1"]
+
+
+def test_pointmaze_2x1():
+    fact = load_factorization("2x1")
+    agents = fact.agent_columns(fact.layout_for_width(2, "p.npz"))
+    assert [list(a.obs_columns) for a in agents] == [[0, 1], [0, 1]]
+    assert [list(a.action_columns) for a in agents] == [[0], [1]]
+    with pytest.raises(MangoError, match="expected 2 \\(pointmaze\\)"):
+        fact.layout_for_width(29, "a.npz")
 
 
 @pytest.mark.parametrize("name", ["2x4", "2x4d", "4x2"])
@@ -97,7 +106,7 @@ def test_neighbour_depth_adds_angles_on_the_mamujoco_graph():
 
 
 def test_unknown_factorization_and_width_errors():
-    with pytest.raises(MangoError, match=r"unknown factorization '3x3'; known: 2x4, 2x4d, 4x2"):
+    with pytest.raises(MangoError, match=r"unknown factorization '3x3'; known: 2x4, 2x4d, 4x2, 2x1"):
         load_factorization("3x3")
     with pytest.raises(
         MangoError, match=r"f\.npz: observations have 30 columns.*expected 29 \(antmaze\), 42 \(antsoccer\)"

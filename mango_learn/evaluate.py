@@ -1,0 +1,150 @@
+"""Multi-goal evaluation in the real simulator (OGBench's protocol), vectorized over episodes.
+
+For each task k of the env (1..5): ``reset(options=dict(task_id=k))``, goal = ``info['goal']``; every agent acts from
+its own projection of the observation and of the goal (decentralized execution), deterministic actions clipped to
+[-1, 1], until the env terminates (goal reached) or truncates (1000 steps); the score is ``info['success']`` at the
+last step. All episodes of a task step together: one batched policy call per step for all episodes and agents.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from mango_data.errors import MangoError
+
+Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
+
+
+class ActsFromState(Protocol):
+    state_dim: int
+
+    def act_from_state(self, state: np.ndarray, goal_state: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    task_id: int
+    episodes: int
+    success: float  # fraction of episodes whose last step has info['success']
+    mean_length: float  # mean episode length in steps
+
+
+def make_env(env_id: str):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the environments)
+
+    try:
+        return gymnasium.make(env_id)
+    except gymnasium.error.Error as exc:
+        raise MangoError(f"--env {env_id}: not an environment OGBench provides ({exc})") from None
+
+
+def run_tasks(
+    policy: ActsFromState,
+    env_id: str,
+    tasks: tuple[int, ...] = (1, 2, 3, 4, 5),
+    episodes: int = 50,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> list[TaskResult]:
+    """Evaluate ``policy`` on ``tasks`` of ``env_id``, ``episodes`` episodes each."""
+    if episodes < 1:
+        raise MangoError(f"--episodes must be >= 1, got {episodes}")
+    envs = [make_env(env_id) for _ in range(episodes)]
+    width = envs[0].observation_space.shape[0]
+    if width != policy.state_dim:
+        raise MangoError(f"{env_id}: observations have {width} columns, but the run's factorization was built for "
+                         f"{policy.state_dim}; pass --env with an environment of that layout")  # fmt: skip
+    n_tasks = envs[0].unwrapped.num_tasks
+    bad = [k for k in tasks if not 1 <= k <= n_tasks]
+    if bad:
+        raise MangoError(f"{env_id}: no task {bad[0]}; tasks are 1..{n_tasks}")
+    results, done_episodes = [], 0
+    global_state = np.random.get_state()  # OGBench's mazes draw their start/goal noise from numpy's global generator
+    try:
+        for k in tasks:
+            np.random.seed(seed * 1000 + k)
+            obs, goals = [], []
+            for e, env in enumerate(envs):
+                ob, info = env.reset(seed=seed * 100_000 + k * 1000 + e, options={"task_id": k})
+                obs.append(ob)
+                goals.append(info["goal"])
+            state, goal = np.asarray(obs, np.float32), np.asarray(goals, np.float32)
+            active = np.ones(episodes, dtype=bool)
+            success = np.zeros(episodes, dtype=bool)
+            length = np.zeros(episodes, dtype=np.int64)
+            while active.any():
+                idx = np.flatnonzero(active)
+                actions = np.clip(policy.act_from_state(state[idx], goal[idx]), -1.0, 1.0)
+                for j, e in enumerate(idx):
+                    ob, _, terminated, truncated, info = envs[e].step(actions[j])
+                    state[e] = ob
+                    length[e] += 1
+                    if terminated or truncated:
+                        active[e] = False
+                        success[e] = bool(info["success"])
+                        done_episodes += 1
+                        if progress is not None:
+                            progress(done_episodes, episodes * len(tasks))
+            results.append(TaskResult(k, episodes, float(success.mean()), float(length.mean())))
+    finally:
+        np.random.set_state(global_state)
+        for env in envs:
+            env.close()
+    return results
+
+
+def evaluate(
+    run: str | Path,
+    env_id: str | None = None,
+    tasks: tuple[int, ...] = (1, 2, 3, 4, 5),
+    episodes: int = 50,
+    seed: int = 0,
+    out: str | Path | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result."""
+    from mango_learn.policy import load_policy
+    from mango_learn.train import CHECKPOINT
+
+    run = Path(run)
+    policy = load_policy(run)
+    env_id = env_id or policy.config["dataset"].get("env")
+    if not env_id:
+        raise MangoError(f"{run}: its dataset names no simulator; pass --env (e.g. antmaze-medium-v0)")
+    start = time.perf_counter()
+    results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
+    ckpt = run / CHECKPOINT
+    import torch
+
+    step = int(torch.load(ckpt, weights_only=True)["step"])
+    result = {
+        "tasks": [asdict(r) for r in results],
+        "overall_success": float(np.mean([r.success for r in results])),
+        "env": env_id,
+        "episodes_per_task": episodes,
+        "seed": seed,
+        "algo": policy.config["algo"],
+        "step": step,
+        "run": str(run),
+        "checkpoint_sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(),
+        "dataset": {k: policy.config["dataset"][k] for k in ("name", "content_sha256", "factorization")},
+        "wall_s": round(time.perf_counter() - start, 3),
+    }
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(out.suffix + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1) + "\n")
+        os.replace(tmp, out)
+    return result

@@ -1,0 +1,96 @@
+"""Evaluation: task selection, episode counts and success bookkeeping against scripted policies."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mango_learn
+from mango_data.errors import MangoError
+from mango_data.examples import oracle_action
+from mango_learn.evaluate import make_env, run_tasks
+
+
+class Oracle:
+    """Steers the point mass along the maze's shortest path to the goal: known to reach every PointMaze goal."""
+
+    state_dim = 2
+
+    def __init__(self, env_id: str) -> None:
+        self.env = make_env(env_id)
+        self.rng = np.random.default_rng(0)
+
+    def act_from_state(self, state, goal_state):
+        pairs = zip(state, goal_state, strict=True)
+        return np.stack([oracle_action(self.env, s[:2], g[:2], self.rng, noise=0.0) for s, g in pairs])
+
+
+class Still:
+    state_dim = 2
+
+    def act_from_state(self, state, goal_state):
+        return np.zeros((len(state), 2), np.float32)
+
+
+def test_an_oracle_reaches_every_goal_and_standing_still_none():
+    results = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(1, 3, 5), episodes=3)
+    assert [r.task_id for r in results] == [1, 3, 5] and all(r.episodes == 3 for r in results)
+    assert all(r.success == 1.0 for r in results)
+    assert all(10 < r.mean_length < 1000 for r in results)  # terminated at the goal, before the time limit
+    still = run_tasks(Still(), "pointmaze-medium-v0", tasks=(2,), episodes=2)
+    assert still[0].success == 0.0 and still[0].mean_length == 1000.0  # ran to the time limit
+
+
+def test_evaluation_is_seeded():
+    a = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4,), episodes=2, seed=3)
+    b = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4,), episodes=2, seed=3)
+    assert a == b
+
+
+def test_layout_and_task_errors():
+    with pytest.raises(MangoError, match="observations have 29 columns, but the run's factorization was built for 2"):
+        run_tasks(Still(), "antmaze-medium-v0", episodes=1)
+    with pytest.raises(MangoError, match=r"no task 6; tasks are 1\.\.5"):
+        run_tasks(Still(), "pointmaze-medium-v0", tasks=(6,), episodes=1)
+    with pytest.raises(MangoError, match="not an environment"):
+        make_env("pointmaze-huge-v9")
+
+
+@pytest.fixture(scope="module")
+def pointmaze_2x1(sim_root):
+    from mango_data.convert import ConvertOptions, convert
+    from tests.helpers import simulated_npz
+
+    src = simulated_npz(sim_root, "pointmaze-medium-navigate-v0", episodes=4, episode_rows=201)
+    out = sim_root / "pointmaze-2x1"
+    if not out.exists():
+        convert(src, out, ConvertOptions("2x1"))
+    return out
+
+
+@pytest.mark.parametrize("algo", sorted(mango_learn.agents.AGENTS))
+def test_every_algorithm_evaluates(algo, pointmaze_2x1, tmp_path):
+    mango_learn.fit(algo, str(pointmaze_2x1), tmp_path / "run", steps=2, batch_size=16, sets={"hidden": "16"})
+    out = tmp_path / "result.json"
+    result = mango_learn.evaluate(tmp_path / "run", tasks=(1, 2), episodes=2, out=out)
+    assert json.loads(out.read_text()) == result
+    assert result["env"] == "pointmaze-medium-v0" and result["algo"] == algo and result["step"] == 2
+    assert [t["task_id"] for t in result["tasks"]] == [1, 2] and all(t["episodes"] == 2 for t in result["tasks"])
+    assert result["overall_success"] == np.mean([t["success"] for t in result["tasks"]])
+    assert len(result["checkpoint_sha256"]) == 64 and result["dataset"]["factorization"] == "2x1"
+
+
+def test_eval_cli(pointmaze_2x1, tmp_path):
+    mango_learn.fit("gcmbc", str(pointmaze_2x1), tmp_path / "run", steps=2, batch_size=16, sets={"hidden": "16"})
+    env = {**os.environ, "MANGO_OFFLINE": "1"}
+    args = ["eval", str(tmp_path / "run"), "--tasks", "3", "--episodes", "2", "--out", str(tmp_path / "r.json")]
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", *args], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    assert "task 3: success" in p.stdout and "overall success" in p.stdout
+    assert json.loads((tmp_path / "r.json").read_text())["tasks"][0]["task_id"] == 3
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", "eval", str(tmp_path / "run"), "--env",
+                        "antmaze-medium-v0", "--episodes", "1"], capture_output=True, text=True, env=env)  # fmt: skip
+    assert p.returncode == 1 and "observations have 29 columns" in p.stderr and "Traceback" not in p.stderr
