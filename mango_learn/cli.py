@@ -57,11 +57,13 @@ def cli() -> None:
 @click.option("--goals", type=click.Choice(["relabel", "stored"]), help="Relabel each batch, or the shards' goals.")
 @click.option("--log-every", type=int, help="Log metrics every N steps [default: 1000].")
 @click.option("--checkpoint-every", type=int, help="Keep a checkpoint every N steps [default: 100,000].")
+@click.option("--eval-every", type=int, help="Evaluate in the simulator every N steps [default: never].")
+@click.option("--eval-episodes", type=int, help="Episodes per task in those evaluations [default: 10].")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any agent/sampler/train field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out to --steps.")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
 def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precision, goals, log_every,
-        checkpoint_every, sets, resume, force) -> None:  # fmt: skip
+        checkpoint_every, eval_every, eval_episodes, sets, resume, force) -> None:  # fmt: skip
     """Train ALGO (gcmbc, icrl, ihiql, igcivl) on the Mango dataset DATASET into the run directory --out."""
     from mango_learn.config import parse_sets
     from mango_learn.train import fit as run_fit
@@ -71,7 +73,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
         if value is not None:
             overrides[key] = str(value)
     given = dict(batch_size=batch_size, seed=seed, device=device, precision=precision, log_every=log_every,
-                 checkpoint_every=checkpoint_every)  # fmt: skip
+                 checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)  # fmt: skip
     train = {k: v for k, v in given.items() if v is not None}
     if not resume and dataset is None:
         raise MangoError("give the DATASET to train on (or --resume an existing run)")
@@ -104,6 +106,17 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
                    f"mean length {t['mean_length']:.1f}")  # fmt: skip
     click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
                f"{result['step']}, {result['wall_s']:.1f}s)")  # fmt: skip
+
+
+@cli.command()
+@click.argument("runs", nargs=-1, required=True)
+@click.option("--out", help="Write the table: .md (the paper's layout) or .csv.")
+@click.option("--plot", "plot_path", help="Draw per-goal success bars to this .png.")
+def report(runs: tuple[str, ...], out: str | None, plot_path: str | None) -> None:
+    """Aggregate the latest evaluations of RUNS (mean ± std over seeds, per goal and overall) and print the table."""
+    from mango_learn.report import report as run_report
+
+    click.echo(run_report(list(runs), out, plot_path))
 
 
 class _EpisodeBar:

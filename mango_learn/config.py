@@ -21,6 +21,9 @@ class TrainConfig:
     precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast the forward passes (AMX on this CPU)
     log_every: int = 1000  # write metrics.jsonl every this many steps (and at the last step)
     checkpoint_every: int = 100_000  # keep checkpoints/step-N.pt every this many steps
+    eval_every: int = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
+    eval_episodes: int = 10  # episodes per task in those evaluations
+    eval_env: str = ""  # simulator for them [default: the dataset's]
 
 
 @dataclass

@@ -141,10 +141,16 @@ def evaluate(
         "dataset": {k: policy.config["dataset"][k] for k in ("name", "content_sha256", "factorization")},
         "wall_s": round(time.perf_counter() - start, 3),
     }
+    from mango_learn.report import EVAL_PREFIX
+
+    _write(run / f"{EVAL_PREFIX}{step}.json", result)  # what `mango-learn report` aggregates
     if out is not None:
-        out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(out.suffix + ".tmp")
-        tmp.write_text(json.dumps(result, indent=1) + "\n")
-        os.replace(tmp, out)
+        _write(Path(out), result)
     return result
+
+
+def _write(out: Path, result: dict) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1) + "\n")
+    os.replace(tmp, out)

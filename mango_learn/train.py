@@ -176,11 +176,36 @@ def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
                 last = {k: float(v.detach()) for k, v in metrics.items()}
                 log.write(json.dumps({"step": run.step, "loss": float(loss.detach()), **last}) + "\n")
                 log.flush()
+            if tc.eval_every and (run.step % tc.eval_every == 0 or final):
+                scores = evaluate_now(run)
+                last = {**last, **scores}
+                log.write(json.dumps({"step": run.step, **scores}) + "\n")
+                log.flush()
             if progress is not None and (run.step % 10 == 0 or final):
                 progress(run.step, tc.steps, last)
             if run.step % tc.checkpoint_every == 0 or final:
                 save_checkpoint(run, periodic=run.step % tc.checkpoint_every == 0)
     return last
+
+
+def evaluate_now(run: Run) -> dict[str, float]:
+    """Success rates of the current networks on the env's tasks (``eval_episodes`` each); training state is not
+    touched (the policy is deterministic, the simulator's randomness is its own)."""
+    from mango_learn.evaluate import run_tasks
+    from mango_learn.policy import Policy
+
+    tc = run.config.train
+    env_id = tc.eval_env or run.dataset.get("env")
+    if not env_id:
+        raise MangoError(f"{run.dataset['name']}: names no simulator; set train.eval_env to evaluate during fit")
+    policy = Policy(run.agent, run.sampler.layout, {"algo": run.config.algo, "dataset": run.dataset})
+    try:
+        results = run_tasks(policy, env_id, episodes=tc.eval_episodes, seed=run.step)
+    finally:
+        run.agent.train()
+    scores = {f"eval/task_{r.task_id}": r.success for r in results}
+    scores["eval/overall_success"] = sum(r.success for r in results) / len(results)
+    return scores
 
 
 def save_checkpoint(run: Run, periodic: bool = False) -> None:
@@ -219,6 +244,8 @@ def fit(
         run = resume(out, steps, algo=algo or None)
     else:
         tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **train_settings)
+        if tc.eval_every < 0 or tc.eval_episodes < 1:
+            raise MangoError("--eval-every must be >= 0 and --eval-episodes >= 1")
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(tc, name) < 1:
                 raise MangoError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(tc, name)}")

@@ -94,3 +94,52 @@ def test_eval_cli(pointmaze_2x1, tmp_path):
     p = subprocess.run([sys.executable, "-m", "mango_learn.cli", "eval", str(tmp_path / "run"), "--env",
                         "antmaze-medium-v0", "--episodes", "1"], capture_output=True, text=True, env=env)  # fmt: skip
     assert p.returncode == 1 and "observations have 29 columns" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_periodic_evaluation_is_logged_and_keeps_resume_exact(pointmaze_2x1, tmp_path):
+    import torch
+
+    settings = dict(batch_size=16, sets={"hidden": "16"}, eval_every=3, eval_episodes=1, log_every=3)
+    a = mango_learn.fit("gcmbc", str(pointmaze_2x1), tmp_path / "a", steps=6, **settings)
+    lines = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    evals = [x for x in lines if "eval/overall_success" in x]
+    assert [x["step"] for x in evals] == [3, 6]
+    assert all(set(x) == {"step", "eval/overall_success", *(f"eval/task_{k}" for k in range(1, 6))} for x in evals)
+    mango_learn.fit("gcmbc", str(pointmaze_2x1), tmp_path / "b", steps=3, **settings)
+    b = mango_learn.fit("gcmbc", "", tmp_path / "b", steps=6, resume_run=True)
+    assert all(torch.equal(v, b.agent.state_dict()[k]) for k, v in a.agent.state_dict().items())
+    assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
+
+
+def _result(name, algo, successes):
+    tasks = [{"task_id": k + 1, "episodes": 10, "success": s, "mean_length": 100.0} for k, s in enumerate(successes)]
+    return {"tasks": tasks, "overall_success": float(np.mean(successes)), "algo": algo,
+            "dataset": {"name": name, "factorization": "2x4", "content_sha256": "0" * 64}}  # fmt: skip
+
+
+def test_report_aggregates_seeds(tmp_path):
+    from PIL import Image
+
+    from mango_learn.report import report
+
+    files = []
+    for i, (algo, s) in enumerate([("ihiql", [1.0, 0.5]), ("ihiql", [0.8, 0.3]), ("gcmbc", [0.2, 0.0])]):
+        run = tmp_path / f"run{i}"
+        run.mkdir()
+        (run / "eval-step-10.json").write_text(json.dumps(_result("antmaze-medium-navigate-2x4", algo, [0.0, 0.0])))
+        (run / "eval-step-200.json").write_text(json.dumps(_result("antmaze-medium-navigate-2x4", algo, s)))
+        files.append(run)
+    text = report(files, tmp_path / "t.md", tmp_path / "bars.png")
+    assert "| task | gcmbc | ihiql |" in text
+    assert "| antmaze-medium-navigate-2x4 (2x4) | 10.0 ± 0.0 | 65.0 ± 10.0 |" in text  # overall: 75 and 55 → 65 ± 10
+    assert "| ihiql | 90.0 ± 10.0 | 40.0 ± 10.0 | 65.0 ± 10.0 |" in text  # per goal: the latest evaluation of each run
+    assert (tmp_path / "t.md").read_text().startswith("| task |")
+    report(files, tmp_path / "t.csv")
+    rows = (tmp_path / "t.csv").read_text().splitlines()
+    assert rows[0] == "task,algo,goal,success_mean,success_std,runs" and len(rows) == 1 + 2 * 3
+    assert "antmaze-medium-navigate-2x4 (2x4),ihiql,task 1,90.00,10.00,2" in rows
+    assert Image.open(tmp_path / "bars.png").size[0] == 720
+    with pytest.raises(MangoError, match="no evaluation yet"):
+        report([tmp_path])
+    with pytest.raises(MangoError, match=r"must end in \.md or \.csv"):
+        report(files, tmp_path / "t.txt")
