@@ -91,7 +91,9 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 @click.option("--episodes", default=50, show_default=True, help="Episodes per task.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--out", help="Write the result here as JSON.")
-def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None) -> None:
+@click.option("--video", help="Also render one unscored episode per task into this directory (task-<k>.gif).")
+def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
+             video: str | None) -> None:  # fmt: skip
     """Evaluate RUN on each task's goal in the simulator (OGBench's protocol) and print the success rates."""
     from mango_learn.evaluate import evaluate as run_eval
 
@@ -100,7 +102,7 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     except ValueError:
         raise MangoError(f"--tasks {tasks!r}: expected comma-separated task ids, e.g. 1,2,3,4,5") from None
     bar = _EpisodeBar()
-    result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar)
+    result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video)
     for t in result["tasks"]:
         click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
                    f"mean length {t['mean_length']:.1f}")  # fmt: skip

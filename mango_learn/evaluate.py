@@ -104,6 +104,45 @@ def run_tasks(
     return results
 
 
+def record_videos(policy: ActsFromState, env_id: str, tasks: tuple[int, ...], directory: Path, seed: int = 0,
+                  size: int = 200, every: int = 2) -> list[Path]:  # fmt: skip
+    """One extra, unscored episode per task rendered by the simulator (as OGBench adds one video episode per task),
+    written as ``task-<k>.gif`` (every ``every``-th frame, ``size`` pixels square)."""
+    import gymnasium
+    from PIL import Image
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    env = gymnasium.make(env_id, render_mode="rgb_array", width=size, height=size)
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    global_state = np.random.get_state()
+    try:
+        for k in tasks:
+            np.random.seed(seed * 1000 + k)
+            ob, info = env.reset(seed=seed * 100_000 + k * 1000 + 999, options={"task_id": k})
+            goal = np.asarray(info["goal"], np.float32)[None]
+            frames, done, t = [], False, 0
+            while not done:
+                if t % every == 0:
+                    frames.append(Image.fromarray(env.render()))
+                action = np.clip(policy.act_from_state(np.asarray(ob, np.float32)[None], goal), -1.0, 1.0)[0]
+                ob, _, terminated, truncated, _ = env.step(action)
+                done, t = terminated or truncated, t + 1
+            frames.append(Image.fromarray(env.render()))
+            path = directory / f"task-{k}.gif"
+            frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 * 0.1 * every), loop=0)
+            paths.append(path)
+    except Exception as exc:  # no OpenGL (EGL/OSMesa) on this machine: say so on one line
+        if isinstance(exc, MangoError):
+            raise
+        raise MangoError(f"--video: the simulator cannot render here ({type(exc).__name__}: {exc}); "
+                         "set MUJOCO_GL=egl or osmesa, or drop --video") from None  # fmt: skip
+    finally:
+        np.random.set_state(global_state)
+        env.close()
+    return paths
+
+
 def evaluate(
     run: str | Path,
     env_id: str | None = None,
@@ -112,6 +151,7 @@ def evaluate(
     seed: int = 0,
     out: str | Path | None = None,
     progress: Progress | None = None,
+    video: str | Path | None = None,
 ) -> dict:
     """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result."""
     from mango_learn.policy import load_policy
@@ -124,6 +164,7 @@ def evaluate(
         raise MangoError(f"{run}: its dataset names no simulator; pass --env (e.g. antmaze-medium-v0)")
     start = time.perf_counter()
     results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
+    videos = [str(p) for p in record_videos(policy, env_id, tasks, Path(video), seed)] if video else []
     ckpt = run / CHECKPOINT
     import torch
 
@@ -140,6 +181,7 @@ def evaluate(
         "checkpoint_sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(),
         "dataset": {k: policy.config["dataset"][k] for k in ("name", "content_sha256", "factorization")},
         "wall_s": round(time.perf_counter() - start, 3),
+        "videos": videos,
     }
     from mango_learn.report import EVAL_PREFIX
 

@@ -143,3 +143,31 @@ def test_report_aggregates_seeds(tmp_path):
         report([tmp_path])
     with pytest.raises(MangoError, match=r"must end in \.md or \.csv"):
         report(files, tmp_path / "t.txt")
+
+
+def test_video_of_one_episode_per_task(tmp_path):
+    from PIL import Image
+
+    from mango_learn.evaluate import record_videos
+
+    try:
+        paths = record_videos(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", (2,), tmp_path / "v", size=48)
+    except MangoError as exc:
+        pytest.skip(str(exc))  # no OpenGL on this machine
+    assert [p.name for p in paths] == ["task-2.gif"]
+    gif = Image.open(paths[0])
+    assert gif.size == (48, 48) and gif.n_frames > 5
+
+
+@pytest.mark.parametrize(("env_id", "width"), [("antmaze-medium-v0", 29), ("antsoccer-arena-v0", 42)])
+def test_ant_envs_run_the_protocol(env_id, width):
+    class StillAnt:
+        state_dim = width
+
+        def act_from_state(self, state, goal_state):
+            assert state.shape == goal_state.shape == (2, width)
+            return np.zeros((len(state), 8), np.float32)
+
+    [result] = run_tasks(StillAnt(), env_id, tasks=(3,), episodes=2)
+    assert result.task_id == 3 and result.episodes == 2
+    assert result.success == 0.0 and result.mean_length == 1000.0
