@@ -99,8 +99,7 @@ class AgentLayout:
 
     def local(self, state: torch.Tensor) -> torch.Tensor:
         """[B, D] global states → [N, B, Do] local views."""
-        padded = torch.cat([state, torch.zeros_like(state[:, :1])], dim=1)
-        return padded[:, self.obs_index].transpose(0, 1)
+        return _pad(state)[:, self.obs_index].transpose(0, 1)
 
     def joint_action(self, local_action: torch.Tensor) -> torch.Tensor:
         """[N, B, Da] local actions → [B, A] joint action in actuator order."""
@@ -125,10 +124,9 @@ class Sampler:
         state = dataset.array("data/state")
         n, d = state.shape
         self.n_rows = n
-        zero = np.zeros((n, 1), np.float32)
         action = dataset.array("data/action")
-        self.state = torch.from_numpy(np.concatenate([state, zero], axis=1)).to(device)  # last column: padding
-        self.action = torch.from_numpy(np.concatenate([action, zero], axis=1)).to(device)
+        self.global_state = torch.from_numpy(state).to(device)  # [T, D]
+        self.global_action = torch.from_numpy(action).to(device)  # [T, A], actuator order
         ends = dataset.episode_ends
         self.last_row = torch.from_numpy(episode_last_rows(ends)).to(device)
         valid = dataset.array("data/valid")
@@ -143,12 +141,10 @@ class Sampler:
 
         self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device)
         self.obs_index, self.act_index, self.dims = self.layout.obs_index, self.layout.act_index, self.layout.dims
-        # Every agent's columns laid out once, [T, N * Do] and [T, N * Da]: a batch is then row gathers only
-        # (index_select), never a column gather.
-        self.local_table = self.state[:, self.obs_index.reshape(-1)].contiguous()
-        self.action_table = self.action[:, self.act_index.reshape(-1)].contiguous()
-        self.global_state = self.state[:, :-1].contiguous()
-        self.global_action = self.action[:, :-1].contiguous()
+        # Every agent's columns laid out once, [T, N * Do] and [T, N * Da] (padding reads an appended zero column): a
+        # batch is then row gathers only (index_select), never a column gather.
+        self.local_table = _pad(self.global_state)[:, self.obs_index.reshape(-1)].contiguous()
+        self.action_table = _pad(self.global_action)[:, self.act_index.reshape(-1)].contiguous()
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(seed)
         self._value = config.value_sampling()
@@ -170,7 +166,7 @@ class Sampler:
             draw = goals_from_uniforms(i, last, self.n_rows, self._actor, u[4], u[5], u[6])
             actor_goal, future = draw.index, draw.future
             reward = None
-        reached = goal_reached(i, value_goal, self.reward_spec, self.state)
+        reached = goal_reached(i, value_goal, self.reward_spec, self.global_state)
         if reward is None:
             reward = reached.float() * (self.reward_spec.hit - self.reward_spec.miss) + self.reward_spec.miss
         rows = [i, i + 1, value_goal, actor_goal]
@@ -201,3 +197,8 @@ class Sampler:
             if hierarchical:
                 batch.high_target_state = states[5]
         return batch
+
+
+def _pad(x: torch.Tensor) -> torch.Tensor:
+    """[T, C] → [T, C + 1] with a zero last column (what padded agent columns point at)."""
+    return torch.cat([x, torch.zeros_like(x[:, :1])], dim=1)

@@ -18,7 +18,7 @@ def ds(antmaze_2x4):
 
 def _rows(sampler: Sampler, batch) -> np.ndarray:
     """Recover each batch row's dataset row from its global state (rows are unique in simulator data)."""
-    state = sampler.state[:, :-1].numpy()
+    state = sampler.global_state.numpy()
     lookup = {s.tobytes(): i for i, s in enumerate(state)}
     return np.array([lookup[s.tobytes()] for s in batch.state.numpy()])
 
@@ -41,7 +41,7 @@ def test_batch_matches_the_dataset(ds):
 
 
 def _goal_rows(s: Sampler, goal_states: torch.Tensor) -> np.ndarray:
-    state = s.state[:, :-1].numpy()
+    state = s.global_state.numpy()
     lookup = {g.tobytes(): i for i, g in enumerate(state)}
     return np.array([lookup[g.tobytes()] for g in goal_states.numpy()])
 
