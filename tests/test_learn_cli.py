@@ -117,3 +117,24 @@ def test_training_progress_bar_on_a_terminal(monkeypatch):
     out = tty.getvalue()
     assert "20/20" in out and "steps/s" in out and "value_loss=0.25" in out and "actor_loss=1.5" in out
     assert "v_mean" not in out and out.endswith("\n")
+
+
+def test_episode_bar_only_on_a_terminal(monkeypatch):
+    import io
+
+    from mango_learn.cli import _EpisodeBar
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    quiet = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    _EpisodeBar()(1, 4)
+    assert quiet.getvalue() == ""
+    tty = Tty()
+    monkeypatch.setattr(sys, "stderr", tty)
+    bar = _EpisodeBar()
+    bar(3, 4)
+    bar(4, 4)
+    assert tty.getvalue() == "\revaluating: 3/4 episodes\revaluating: 4/4 episodes\n"
