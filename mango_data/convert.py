@@ -191,13 +191,18 @@ def check_output(out: Path, force: bool) -> None:
     if out.is_file() or out.is_symlink():
         raise MangoError(f"{out}: exists and is not a directory; choose another --out")
     if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise MangoError(f"{out}: already exists and is not empty; pass --force to replace it")
-        if not is_mango_dataset(out):
-            raise MangoError(
-                f"{out}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
-                "refusing to replace it, even with --force"
-            )
+        refuse_to_replace(str(out), force, is_mango_dataset(out))
+
+
+def refuse_to_replace(where: str, force: bool, is_mango: bool) -> None:
+    """The rule for a non-empty output: only ``force`` replaces it, and only a Mango dataset."""
+    if not force:
+        raise MangoError(f"{where}: already exists and is not empty; pass --force to replace it")
+    if not is_mango:
+        raise MangoError(
+            f"{where}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
+            "refusing to replace it, even with --force"
+        )
 
 
 class _RemoteTarget:
@@ -219,18 +224,11 @@ class _RemoteTarget:
             raise MangoError(f"{self.url}: exists and is not a directory; choose another --out")
         if not self.fs.ls(self.path):
             return
-        if not force:
-            raise MangoError(f"{self.url}: already exists and is not empty; pass --force to replace it")
-        manifest = f"{self.path}/{fmt.MANIFEST}"
         try:
-            is_mango = json.loads(self.fs.cat_file(manifest)).get("format") == fmt.FORMAT
+            is_mango = json.loads(self.fs.cat_file(f"{self.path}/{fmt.MANIFEST}")).get("format") == fmt.FORMAT
         except (OSError, ValueError, AttributeError):
             is_mango = False
-        if not is_mango:
-            raise MangoError(
-                f"{self.url}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
-                "refusing to replace it, even with --force"
-            )
+        refuse_to_replace(self.url, force, is_mango)
 
     def upload(self, local: Path) -> None:
         if self.fs.exists(f"{self.path}/{fmt.MANIFEST}"):

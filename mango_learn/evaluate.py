@@ -166,9 +166,6 @@ def evaluate(
     results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
     videos = [str(p) for p in record_videos(policy, env_id, tasks, Path(video), seed)] if video else []
     ckpt = run / CHECKPOINT
-    import torch
-
-    step = int(torch.load(ckpt, weights_only=True)["step"])
     result = {
         "tasks": [asdict(r) for r in results],
         "overall_success": float(np.mean([r.success for r in results])),
@@ -176,7 +173,7 @@ def evaluate(
         "episodes_per_task": episodes,
         "seed": seed,
         "algo": policy.config["algo"],
-        "step": step,
+        "step": policy.step,
         "run": str(run),
         "checkpoint_sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(),
         "dataset": {k: policy.config["dataset"][k] for k in ("name", "content_sha256", "factorization")},
@@ -185,7 +182,7 @@ def evaluate(
     }
     from mango_learn.report import EVAL_PREFIX
 
-    _write(run / f"{EVAL_PREFIX}{step}.json", result)  # what `mango-learn report` aggregates
+    _write(run / f"{EVAL_PREFIX}{policy.step}.json", result)  # what `mango-learn report` aggregates
     if out is not None:
         _write(Path(out), result)
     return result

@@ -10,13 +10,15 @@ import torch
 
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent
+from mango_learn.config import agent_config
 from mango_learn.data import AgentLayout
 
 
 class Policy:
     """Decentralized execution: agent i sees only (o_i, g_i); the agents' actions are assembled in actuator order."""
 
-    def __init__(self, agent: Agent, layout: AgentLayout, config: dict) -> None:
+    def __init__(self, agent: Agent, layout: AgentLayout, config: dict, step: int | None = None) -> None:
+        self.step = step  # the training step of the checkpoint it was loaded from
         self.agent = agent.eval()
         self.layout = layout
         self.config = config
@@ -82,8 +84,7 @@ def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | N
     ds = config["dataset"]
     layout = AgentLayout.of(ds["agents"], ds["state_dim"], ds["joint_action_dim"], dev)
     agent_cls = get_agent_class(config["algo"])
-    fields_ = {k: tuple(v) if isinstance(v, list) else v for k, v in config["agent"].items()}
-    agent = agent_cls(agent_cls.Config(**fields_), layout.dims).to(dev)
+    agent = agent_cls(agent_config(agent_cls, config["agent"]), layout.dims).to(dev)
     state = torch.load(path, map_location=dev, weights_only=True)
     agent.load_state_dict(state["agent"])
-    return Policy(agent, layout, config)
+    return Policy(agent, layout, config, step=int(state["step"]))

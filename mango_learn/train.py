@@ -24,7 +24,7 @@ from mango_data.errors import MangoError
 from mango_learn import __version__
 from mango_learn.agents import AGENTS
 from mango_learn.agents.base import Agent
-from mango_learn.config import RunConfig, TrainConfig, build_config
+from mango_learn.config import RunConfig, TrainConfig, agent_config, build_config
 from mango_learn.data import Sampler, SamplerConfig
 
 CONFIG = "config.json"
@@ -131,8 +131,7 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
     train = TrainConfig(**saved["train"])
     if steps is not None:
         train = replace(train, steps=steps)
-    agent_fields = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
-    cfg = RunConfig(algo, agent_cls.Config(**agent_fields), SamplerConfig(**saved["sampler"]), train,
+    cfg = RunConfig(algo, agent_config(agent_cls, saved["agent"]), SamplerConfig(**saved["sampler"]), train,
                     saved.get("overrides", {}))  # fmt: skip
     run = _build(algo, ds, cfg, out)
     ckpt_path = out / CHECKPOINT
