@@ -154,6 +154,29 @@ def goal_reward(rows: Any, goal_index: Any, spec: RewardSpec, state: Any = None)
     return (reached.float() * (spec.hit - spec.miss) + spec.miss).float()
 
 
+def shaped_goal_reward(
+    rows: Any, goal_index: Any, spec: RewardSpec, state: Any, columns: tuple[int, ...], radius: float
+) -> Any:  # fmt: skip
+    """A denser reward than the goal reward, for experiments on reward sparsity (the MangoBench paper's §5.4): ``hit``
+    where the goal is reached (as ``goal_reached`` decides), else ``hit + (miss − hit) · min(d / radius, 1)``, d the
+    Euclidean distance between the row's and the goal's ``columns`` (the torso or ball xy). A small ``radius`` makes it
+    dense only near the goal; a radius as wide as the maze makes it dense everywhere. float32, numpy or torch."""
+    if radius <= 0:
+        raise MangoError(f"shaped reward radius must be > 0, got {radius}")
+    if not columns:
+        raise MangoError("shaped reward needs the goal columns (the layout's goal_xy)")
+    cols = list(columns)
+    diff = state[goal_index][:, cols] - state[rows][:, cols]
+    xp = _namespace(diff)
+    distance = xp.sqrt((diff * diff).sum(-1))
+    ramp = xp.clip(distance / radius, 0.0, 1.0) if xp is np else distance.div(radius).clamp(0.0, 1.0)
+    shaped = spec.hit + (spec.miss - spec.hit) * ramp
+    reached = goal_reached(rows, goal_index, spec, state)
+    if xp is np:
+        return np.where(reached, spec.hit, shaped).astype(np.float32)
+    return xp.where(reached, xp.full_like(shaped, spec.hit), shaped).float()
+
+
 def _namespace(x: Any) -> Any:
     if isinstance(x, np.ndarray):
         return np

@@ -64,7 +64,9 @@ def cli() -> None:
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
 def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precision, goals, log_every,
         checkpoint_every, eval_every, eval_episodes, sets, resume, force) -> None:  # fmt: skip
-    """Train ALGO (gcmbc, icrl, ihiql, igcivl) on the Mango dataset DATASET into the run directory --out."""
+    """Train ALGO on the Mango dataset DATASET into the run directory --out.
+
+    ALGO: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde."""
     from mango_learn.config import parse_sets
     from mango_learn.train import fit as run_fit
 

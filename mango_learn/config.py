@@ -59,7 +59,7 @@ def dataset_overrides(algo: str, manifest: dict) -> dict[str, Any]:
         "sampler.discount": recipe.discount,
         "agent.discount": recipe.discount,
     }
-    if algo == "ihiql":
+    if algo in ("ihiql", "hiql-ctde"):
         out["agent.high_alpha"] = learner["hiql_high_alpha"]
         out["agent.low_alpha"] = learner["hiql_low_alpha"]
     if algo == "icrl":

@@ -15,7 +15,15 @@ import torch
 
 from mango_data.dataset import Dataset
 from mango_data.errors import MangoError
-from mango_data.relabel import GoalSampling, RewardSpec, episode_last_rows, goal_reached, goals_from_uniforms
+from mango_data.factorization import load_factorization
+from mango_data.relabel import (
+    GoalSampling,
+    RewardSpec,
+    episode_last_rows,
+    goal_reached,
+    goals_from_uniforms,
+    shaped_goal_reward,
+)
 
 
 @dataclass(frozen=True)
@@ -32,6 +40,8 @@ class SamplerConfig:
     discount: float = 0.99  # sets the mean geometric offset, 1 / (1 - discount); the agents' discount too
     subgoal_steps: int = 25  # HIQL: the low-level subgoal lies this many rows ahead
     goals: Literal["relabel", "stored"] = "relabel"  # stored: train on the goals materialized in the shards
+    reward: Literal["sparse", "shaped"] = "sparse"  # shaped: mango_data.relabel.shaped_goal_reward (experiments)
+    shaped_radius: float = 10.0  # shaped reward: the xy distance at which it reaches the miss value
 
     def value_sampling(self) -> GoalSampling:
         return GoalSampling(self.value_p_cur, self.value_p_traj, self.value_p_rand, self.value_geometric, self.discount)
@@ -55,6 +65,7 @@ class Batch:
     reward: torch.Tensor  # [B] goal reward of the value goal
     mask: torch.Tensor  # [B] 0 where the value goal is reached, else 1
     joint_action: torch.Tensor  # [B, A] in actuator order
+    generator: torch.Generator | None = None  # the sampler's (checkpointed) generator, for losses that draw noise
     low_goal: torch.Tensor | None = None  # [N, B, Do] HIQL: the state subgoal_steps ahead (capped at episode end)
     high_target: torch.Tensor | None = None  # [N, B, Do] HIQL: the high actor's target (toward the actor goal)
     # Global views (``sample(..., global_views=True)``, for centralized critics): [B, D] each.
@@ -62,6 +73,7 @@ class Batch:
     next_state: torch.Tensor | None = None
     value_goal_state: torch.Tensor | None = None
     actor_goal_state: torch.Tensor | None = None
+    low_goal_state: torch.Tensor | None = None
     high_target_state: torch.Tensor | None = None
 
 
@@ -138,6 +150,10 @@ class Sampler:
         params = dataset.manifest["params"]
         r = params["reward"]
         self.reward_spec = RewardSpec(r["kind"], r["hit"], r["miss"], r["threshold"], tuple(r["columns"]))
+        self.goal_xy: tuple[int, ...] = self.reward_spec.columns or _layout_goal_xy(params, d)
+        if config.reward == "shaped" and (config.shaped_radius <= 0 or not self.goal_xy):
+            raise MangoError(f"{dataset.root}: the shaped reward needs shaped_radius > 0 and the layout's goal "
+                             "columns")  # fmt: skip
 
         self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device)
         self.obs_index, self.act_index, self.dims = self.layout.obs_index, self.layout.act_index, self.layout.dims
@@ -167,7 +183,10 @@ class Sampler:
             actor_goal, future = draw.index, draw.future
             reward = None
         reached = goal_reached(i, value_goal, self.reward_spec, self.global_state)
-        if reward is None:
+        if reward is None and self.config.reward == "shaped":
+            reward = shaped_goal_reward(i, value_goal, self.reward_spec, self.global_state, self.goal_xy,
+                                        self.config.shaped_radius)  # fmt: skip
+        elif reward is None:
             reward = reached.float() * (self.reward_spec.hit - self.reward_spec.miss) + self.reward_spec.miss
         rows = [i, i + 1, value_goal, actor_goal]
         if hierarchical:
@@ -187,6 +206,7 @@ class Sampler:
             reward=reward.float(),
             mask=1.0 - reached.float(),
             joint_action=self.global_action.index_select(0, i),
+            generator=self.generator,
         )
         if hierarchical:
             batch.low_goal = local[:, 4]
@@ -195,8 +215,17 @@ class Sampler:
             states = self.global_state.index_select(0, everything).view(r, b, -1)
             batch.state, batch.next_state, batch.value_goal_state, batch.actor_goal_state = states[:4]
             if hierarchical:
-                batch.high_target_state = states[5]
+                batch.low_goal_state, batch.high_target_state = states[4], states[5]
         return batch
+
+
+def _layout_goal_xy(params: dict, width: int) -> tuple[int, ...]:
+    """The goal columns (torso or ball xy) of the dataset's observation layout; () when it is not known."""
+    try:
+        factorization = load_factorization(params["factorization"])
+        return factorization.layout_for_width(width, "").goal_xy
+    except (MangoError, KeyError):
+        return ()
 
 
 def _pad(x: torch.Tensor) -> torch.Tensor:

@@ -57,8 +57,14 @@ class StackedMLP(nn.Module):
         layer_norm: bool = False,
         activate_final: bool = False,
         final_init_scale: float = 1.0,
+        activation: str = "gelu",
+        input_batch_norm: bool = False,
     ) -> None:
         super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation {activation!r}: expected one of {', '.join(ACTIVATIONS)}")
+        self.activation = ACTIVATIONS[activation]
+        self.input_norm = StackedBatchNorm(members, fan_in) if input_batch_norm else nn.Identity()
         sizes = [fan_in, *hidden] + ([out] if out is not None else [])
         self.layers = nn.ModuleList(
             StackedLinear(members, a, b, final_init_scale if (out is not None and i == len(sizes) - 2) else 1.0)
@@ -72,11 +78,61 @@ class StackedMLP(nn.Module):
         self.out_dim = sizes[-1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.input_norm(x)
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < self.activated:
-                x = self.norms[i](F.gelu(x))
+                x = self.norms[i](self.activation(x))
         return x
+
+
+ACTIVATIONS = {"gelu": F.gelu, "relu": F.relu}
+
+
+class StackedBatchNorm(nn.Module):
+    """``BatchNorm1d`` of every member's [B, D] input separately (OMAR's input normalization): batch statistics in
+    training mode, the running ones in eval mode."""
+
+    def __init__(self, members: int, dim: int) -> None:
+        super().__init__()
+        self.norm = nn.BatchNorm1d(members * dim)
+        self.members, self.dim = members, dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        m, b, d = x.shape
+        flat = x.transpose(0, 1).reshape(b, m * d)
+        return self.norm(flat).reshape(b, m, d).transpose(0, 1)
+
+
+class TanhGaussianActor(nn.Module):
+    """OMIGA's actor: ReLU MLP → a mean and a state-dependent log std (clipped to [-5, 2]); actions are tanh of a
+    Gaussian sample. The deterministic action is tanh of the mean (clipped to [-9, 9])."""
+
+    LOG_STD = (-5.0, 2.0)
+    MEAN = (-9.0, 9.0)
+    EPS = 1e-7  # dataset actions are clipped to ±(1 − EPS) before atanh
+
+    def __init__(self, members: int, fan_in: int, hidden: tuple[int, ...], action_dim: int) -> None:
+        super().__init__()
+        self.trunk = StackedMLP(members, fan_in, hidden, None, activation="relu")
+        self.head = StackedLinear(members, hidden[-1], 2 * action_dim)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log std), each [M, B, Da], clipped."""
+        mean, log_std = self.head(self.trunk(x)).chunk(2, dim=-1)
+        return mean.clamp(*self.MEAN), log_std.clamp(*self.LOG_STD)
+
+    def deterministic(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(x)[0])
+
+    def log_prob(self, x: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """log π(action | x) [M, B] of actions in (-1, 1): the Gaussian density at atanh(action) with the tanh
+        change of variables, log(1 − tanh²u) = 2 (log 2 − u − softplus(−2u)); padded dimensions are ignored."""
+        mean, log_std = self(x)
+        u = torch.atanh(action.clamp(-1.0 + self.EPS, 1.0 - self.EPS))
+        gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        jacobian = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+        return ((gaussian - jacobian) * mask).sum(-1)
 
 
 def repeat_members(x: torch.Tensor, copies: int) -> torch.Tensor:

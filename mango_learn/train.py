@@ -39,7 +39,7 @@ class Run:
     config: RunConfig
     agent: Agent
     sampler: Sampler
-    optimizer: torch.optim.Optimizer
+    optimizers: dict[str, torch.optim.Optimizer]  # one Adam per optimizer group of the agent
     step: int
     dataset: dict  # {path, name, content_sha256}
 
@@ -65,7 +65,10 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
     torch.manual_seed(cfg.train.seed)
     sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1)
     agent = get_agent_class(algo)(cfg.agent, sampler.dims).to(device)
-    optimizer = torch.optim.Adam(agent.trainable_parameters(), lr=cfg.agent.lr, foreach=True)
+    optimizers = {
+        group: torch.optim.Adam(params, lr=cfg.agent.lr, foreach=True)
+        for group, params in agent.optimizer_groups().items()
+    }
     info = {
         "path": ds.root if "://" in ds.root else str(Path(ds.root).resolve()),
         "name": ds.manifest["name"],
@@ -76,7 +79,7 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "state_dim": sampler.dims.state_dim,
         "joint_action_dim": sampler.dims.joint_action_dim,
     }
-    return Run(out, cfg, agent, sampler, optimizer, 0, info)
+    return Run(out, cfg, agent, sampler, optimizers, 0, info)
 
 
 def start(
@@ -138,7 +141,8 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, map_location=run.sampler.device, weights_only=True)
         run.agent.load_state_dict(ckpt["agent"])
-        run.optimizer.load_state_dict(ckpt["optimizer"])
+        for group, optimizer in run.optimizers.items():
+            optimizer.load_state_dict(ckpt["optimizers"][group])
         run.sampler.generator.set_state(ckpt["sampler_rng"].cpu() if run.sampler.device.type == "cpu"
                                         else ckpt["sampler_rng"])  # fmt: skip
         run.step = int(ckpt["step"])
@@ -151,24 +155,19 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
 def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
     """Train ``run`` up to ``run.config.train.steps``; returns the last logged metrics."""
     tc = run.config.train
-    agent, sampler, optimizer = run.agent, run.sampler, run.optimizer
+    agent, sampler, optimizers = run.agent, run.sampler, run.optimizers
     autocast = (
         torch.autocast(device_type=sampler.device.type, dtype=torch.bfloat16)
         if tc.precision == "bf16"
         else contextlib.nullcontext()
     )
-    hierarchical = type(agent).hierarchical
+    kind = type(agent)
     last: dict[str, float] = {}
     agent.train()
     with open(run.path / METRICS, "a") as log:
         while run.step < tc.steps:
-            batch = sampler.sample(tc.batch_size, hierarchical)
-            with autocast:
-                loss, metrics = agent.total_loss(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            agent.after_step()
+            batch = sampler.sample(tc.batch_size, kind.hierarchical, kind.global_views)
+            loss, metrics = gradient_step(agent, optimizers, batch, autocast)
             run.step += 1
             final = run.step == tc.steps
             if run.step % tc.log_every == 0 or final:
@@ -185,6 +184,33 @@ def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
             if run.step % tc.checkpoint_every == 0 or final:
                 save_checkpoint(run, periodic=run.step % tc.checkpoint_every == 0)
     return last
+
+
+def gradient_step(
+    agent: Agent, optimizers: dict[str, torch.optim.Optimizer], batch: Any, autocast: Any = None
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One gradient step: every update the agent yields, minimized in order by its group's optimizer, then the
+    agent's target updates. Returns the summed loss and all metrics."""
+    autocast = autocast if autocast is not None else contextlib.nullcontext()
+    updates = agent.updates(batch)
+    total: torch.Tensor | None = None
+    metrics: dict[str, torch.Tensor] = {}
+    while True:
+        with autocast:
+            item = next(updates, None)
+        if item is None:
+            break
+        group, loss, info = item
+        optimizer = optimizers[group]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        agent.before_step(group)
+        optimizer.step()
+        total = loss.detach() if total is None else total + loss.detach()
+        metrics.update(info)
+    agent.after_step()
+    assert total is not None, "an agent's updates() yielded nothing"
+    return total, metrics
 
 
 def evaluate_now(run: Run) -> dict[str, float]:
@@ -212,7 +238,7 @@ def save_checkpoint(run: Run, periodic: bool = False) -> None:
         "step": run.step,
         "algo": run.config.algo,
         "agent": run.agent.state_dict(),
-        "optimizer": run.optimizer.state_dict(),
+        "optimizers": {group: opt.state_dict() for group, opt in run.optimizers.items()},
         "sampler_rng": run.sampler.generator.get_state(),
     }
     _atomic_save(state, run.path / CHECKPOINT)
@@ -242,7 +268,8 @@ def fit(
             raise MangoError("--resume continues a run with its own config; only --steps may change")
         run = resume(out, steps, algo=algo or None)
     else:
-        tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **train_settings)
+        defaults = get_agent_class(algo).train_defaults
+        tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **{**defaults, **train_settings})
         if tc.eval_every < 0 or tc.eval_episodes < 1:
             raise MangoError("--eval-every must be >= 0 and --eval-episodes >= 1")
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):

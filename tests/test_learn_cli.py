@@ -35,7 +35,7 @@ def test_fit_writes_a_run_directory(antmaze_4x2, tmp_path):
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4, 6]
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
-    assert ckpt["step"] == 6 and set(ckpt) == {"step", "algo", "agent", "optimizer", "sampler_rng"}
+    assert ckpt["step"] == 6 and set(ckpt) == {"step", "algo", "agent", "optimizers", "sampler_rng"}
 
     r = CliRunner().invoke(cli, ["fit", "igcivl", "--out", str(run), "--steps", "8", "--resume"])
     assert r.exit_code == 0 and "to step 8" in r.output
@@ -93,7 +93,11 @@ def test_ogbench_overrides_follow_the_dataset():
     assert dataset_overrides("ihiql", manifest("my-own-robot")) == {}
     cfg = build_config("ihiql", IHIQL, manifest("antmaze-giant-navigate-v0"), {"high_alpha": "5"}, TrainConfig())
     assert cfg.agent.discount == 0.995 and cfg.agent.high_alpha == 5.0 and cfg.agent.low_alpha == 3.0
-    assert set(AGENTS) == {"gcmbc", "icrl", "ihiql", "igcivl"}
+    ctde = dataset_overrides("hiql-ctde", manifest("antmaze-large-explore-v0"))
+    assert ctde["agent.high_alpha"] == 10.0 and ctde["sampler.actor_p_rand"] == 1.0
+    omiga = dataset_overrides("gcomiga", manifest("antmaze-giant-navigate-v0"))
+    assert omiga["agent.discount"] == 0.995 and "agent.high_alpha" not in omiga
+    assert set(AGENTS) == {"gcmbc", "icrl", "ihiql", "hiql-ctde", "gcomiga", "gcomar", "igcivl", "gcivl-ctde"}
 
 
 def test_training_progress_bar_on_a_terminal(monkeypatch):

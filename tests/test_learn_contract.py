@@ -24,17 +24,28 @@ def test_losses_shapes_and_learning(algo, dataset, request, tmp_path):
     ds = mango_data.open(str(path))
     run = start(algo, str(path), tmp_path / "run", TrainConfig(steps=8, **TRAIN), SMALL)
     n, do, da = len(ds.agents), run.sampler.dims.obs_dim, run.sampler.dims.action_dim
-    batch = run.sampler.sample(32, type(run.agent).hierarchical)
+    kind = type(run.agent)
+    batch = run.sampler.sample(32, kind.hierarchical, kind.global_views)
     assert batch.obs.shape == (n, 32, do) and batch.action.shape == (n, 32, da) and batch.reward.shape == (32,)
     loss, metrics = run.agent.total_loss(batch)
     assert loss.ndim == 0 and math.isfinite(float(loss.detach()))
     assert metrics and all(math.isfinite(float(v.detach())) for v in metrics.values())
+    updates = list(run.agent.updates(batch))
+    groups = run.agent.optimizer_groups()
+    assert [g for g, _, _ in updates] == list(groups)  # every optimizer group is stepped, each once
+    owned = [id(p) for params in groups.values() for p in params]
+    assert len(owned) == len(set(owned)) and set(owned) == {id(p) for p in run.agent.trainable_parameters()}
+    assert all(u.ndim == 0 and math.isfinite(float(u.detach())) for _, u, _ in updates)
     before = {k: v.clone() for k, v in run.agent.state_dict().items()}
     train(run)
     assert run.step == 8
     changed = [k for k, v in run.agent.state_dict().items() if not torch.equal(v, before[k])]
     assert changed, "no parameter moved"
-    assert not any(k.startswith("target_") for k in changed) or algo in ("ihiql", "igcivl")
+    has_targets = any(k.startswith("target_") for k in before)
+    assert has_targets or not any(k.startswith("target_") for k in changed)
+    if has_targets:  # soft updates moved the targets
+        assert any(k.startswith("target_") for k in changed)
+    run.agent.eval()
     with torch.no_grad():
         action = run.agent.act(batch.obs, batch.value_goal)
     assert action.shape == (n, 32, da) and float(action.abs().max()) <= 1.0
@@ -51,6 +62,7 @@ def test_save_load_gives_the_same_actions(algo, antmaze_2x4, tmp_path):
     state, goal = ds.array("data/state")[:16], ds.array("data/goal")[:16]
     joint = policy.act_from_state(state, goal)
     assert joint.shape == (16, 8) and joint.dtype == np.float32
+    run.agent.eval()
     with torch.no_grad():
         local = run.agent.act(
             run.sampler.layout.local(torch.from_numpy(state)), run.sampler.layout.local(torch.from_numpy(goal))
@@ -76,8 +88,10 @@ def test_resume_equals_an_uninterrupted_run(algo, antmaze_2x4, tmp_path):
     a, b = straight.agent.state_dict(), resumed.agent.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
-    sa, sb = straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
-    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    assert straight.optimizers.keys() == resumed.optimizers.keys()
+    for group in straight.optimizers:
+        sa, sb = straight.optimizers[group].state_dict()["state"], resumed.optimizers[group].state_dict()["state"]
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
     assert sorted(p.name for p in (tmp_path / "b" / "checkpoints").iterdir()) == [
         "step-00000004.pt",
         "step-00000008.pt",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterator
 from typing import Any, ClassVar
 
 import torch
@@ -12,15 +13,23 @@ from torch.func import functional_call
 from mango_learn.data import AgentDims, Batch
 
 Metrics = dict[str, torch.Tensor]  # scalar tensors, detached by the trainer only when it logs
+Update = tuple[str, torch.Tensor, Metrics]  # (optimizer group, loss, metrics): one optimizer step
 
 
 class Agent(nn.Module):
     """One algorithm for all N agents at once. Subclasses define ``Config``, one ``*_loss(batch)`` per network they
-    train (each returning ``(loss, metrics)``), ``total_loss`` and ``act``."""
+    train (each returning ``(loss, metrics)``), ``total_loss`` and ``act``.
+
+    One gradient step is the sequence ``updates(batch)`` yields: each item is minimized by its optimizer group's own
+    Adam (after ``before_step`` may clip its gradients) before the next item is computed, so a later loss sees the
+    parameters an earlier one just changed (OMAR's actor sees the critic it just updated). By default that is one
+    group, ``all``, minimizing ``total_loss``."""
 
     Config: ClassVar[type]
     sampler_defaults: ClassVar[dict[str, Any]] = {}  # the algorithm's own goal-sampling defaults (OGBench's)
+    train_defaults: ClassVar[dict[str, Any]] = {}  # TrainConfig fields of the reference code (e.g. its batch size)
     hierarchical: ClassVar[bool] = False  # needs HIQL's subgoals and high-level targets in its batches
+    global_views: ClassVar[bool] = False  # needs the global state of every row in its batches (centralized critics)
 
     def __init__(self, config: Any, dims: AgentDims) -> None:
         super().__init__()
@@ -35,11 +44,29 @@ class Agent(nn.Module):
         """Deterministic local actions [N, B, Da] from local observations and goals [N, B, Do], clipped to [-1, 1]."""
         raise NotImplementedError
 
+    def updates(self, batch: Batch) -> Iterator[Update]:
+        """The optimizer steps of one gradient step, in order (see the class docstring)."""
+        loss, metrics = self.total_loss(batch)
+        yield "all", loss, metrics
+
+    def optimizer_groups(self) -> dict[str, list[nn.Parameter]]:
+        """The parameters each optimizer group steps (one Adam per group)."""
+        return {"all": self.trainable_parameters()}
+
+    def before_step(self, group: str) -> None:
+        """Called between a group's backward pass and its optimizer step (gradient clipping)."""
+
     def after_step(self) -> None:
-        """Called after every optimizer step (target-network updates)."""
+        """Called after every gradient step (target-network updates)."""
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for name, p in self.named_parameters() if not name.startswith("target_")]
+
+
+def summed(updates: Iterator[Update]) -> tuple[torch.Tensor, Metrics]:
+    """All of a staged agent's losses on its current parameters (no optimizer step in between), summed."""
+    items = list(updates)
+    return torch.stack([loss for _, loss, _ in items]).sum(), {k: v for *_, info in items for k, v in info.items()}
 
 
 def make_target(module: nn.Module) -> nn.Module:
@@ -59,6 +86,21 @@ def frozen(module: nn.Module, *args: torch.Tensor) -> torch.Tensor:
     """``module(*args)`` with its parameters held fixed: gradients reach the inputs but not the module."""
     params = {name: p.detach() for name, p in module.named_parameters()}
     return functional_call(module, params, args)
+
+
+@torch.no_grad()
+def clip_grad_norm_per_agent(modules: list[nn.Module], n_agents: int, max_norm: float) -> torch.Tensor:
+    """``torch.nn.utils.clip_grad_norm_`` for each agent separately, as if every agent had its own networks and
+    optimizer (OMAR's independent agents). Stacked parameters hold agent k's weights in the k-th slice of the first
+    axis (agent-major, also for ensemble copies). Returns the agents' norms before clipping, [N]."""
+    grads = [p.grad.view(n_agents, -1) for m in modules for p in m.parameters() if p.grad is not None]
+    if not grads:
+        return torch.zeros(n_agents)
+    norms = torch.stack([g.pow(2).sum(1) for g in grads]).sum(0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(scale[:, None])
+    return norms
 
 
 def expectile_weight(adv: torch.Tensor, expectile: float) -> torch.Tensor:
