@@ -18,7 +18,10 @@ What is measured:
   2·M·B·in·out for the forward pass of every stacked Linear layer of M members on B rows, once more for the weight
   gradient when the network is trained, and once more for the input gradient where a gradient flows through it (so
   3x forward for a trained network, 1x for one evaluated without gradient), plus ICRL's B x B logits ``bmm``
-  (forward and both input gradients). ``flops_counted`` is ``torch.utils.flop_counter`` on one real step, as a check;
+  (forward and both input gradients). The CTDE and offline-MARL agents (hiql-ctde, gcivl-ctde, gcomiga, gcomar:
+  ``flops_source`` says so) take their count from ``torch.utils.flop_counter`` on one real step instead (OMAR's CQL
+  and CEM samples make a hand count fragile). ``flops_counted`` is ``torch.utils.flop_counter`` on one real step, as
+  a check;
   ``flops_per_step_3x_all`` is the cruder 3x-forward-of-everything count. ``ratio_to_limit = measured / limit``.
 - The sampler: batches/s and ms per batch of ``Sampler.sample(1024, hierarchical=...)`` (IHIQL's sampler config),
   2000 timed calls after 50 warm-up calls, on each dataset, with and without HIQL's subgoals.
@@ -116,8 +119,9 @@ class Evaluation:
     what: str = ""
 
 
-def evaluations(algo: str, agent: nn.Module) -> list[Evaluation]:
-    """Every network evaluation ``agent.total_loss`` makes, from the agent files (``mango_learn/agents``)."""
+def evaluations(algo: str, agent: nn.Module) -> list[Evaluation] | None:
+    """Every network evaluation ``agent.total_loss`` makes, from the agent files (``mango_learn/agents``); None for
+    the algorithms whose FLOPs are taken from ``torch.utils.flop_counter`` instead (``counted_flops``)."""
     e = Evaluation
     if algo == "gcmbc":
         return [e("actor", True, what="actor_loss: π(o, g_a)")]
@@ -159,7 +163,7 @@ def evaluations(algo: str, agent: nn.Module) -> list[Evaluation]:
             e("goal_rep", False, what="high_actor_loss: target φ(o, t)"),
             e("high_actor", True, what="high_actor_loss: π_h(o, g_a)"),
         ]
-    raise SystemExit(f"no FLOP count for algorithm {algo!r}: add it to evaluations()")
+    return None
 
 
 def linear_layers(module: nn.Module) -> list[tuple[int, int, int]]:
@@ -183,10 +187,13 @@ def evaluation_flops(layers: list[tuple[int, int, int]], ev: Evaluation, rows: i
     return forward, total
 
 
-def step_flops(algo: str, agent: nn.Module, rows: int) -> dict[str, Any]:
-    """Matmul FLOPs of one gradient step of ``agent`` on batches of ``rows``."""
+def step_flops(algo: str, agent: nn.Module, rows: int) -> dict[str, Any] | None:
+    """Matmul FLOPs of one gradient step of ``agent`` on batches of ``rows``; None where they are not hand-counted."""
     forward = total = 0
-    for ev in evaluations(algo, agent):
+    counted = evaluations(algo, agent)
+    if counted is None:
+        return None
+    for ev in counted:
         f, t = evaluation_flops(linear_layers(agent.get_submodule(ev.net)), ev, rows)
         forward += f
         total += t
@@ -196,19 +203,21 @@ def step_flops(algo: str, agent: nn.Module, rows: int) -> dict[str, Any]:
         f = 2 * members * rows * rows * latent
         forward += f
         total += 3 * f
-    return {"flops_per_step": total, "flops_per_step_3x_all": 3 * forward, "forward_flops": forward}
+    return {"flops_per_step": total, "flops_per_step_3x_all": 3 * forward, "forward_flops": forward,
+            "flops_source": "layer sizes"}  # fmt: skip
 
 
 def counted_flops(run: Any) -> int:
     """``torch.utils.flop_counter``'s count of one real loss + backward (a check of ``step_flops``)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    batch = run.sampler.sample(run.config.train.batch_size, type(run.agent).hierarchical)
+    kind = type(run.agent)
+    batch = run.sampler.sample(run.config.train.batch_size, kind.hierarchical, kind.global_views)
     counter = FlopCounterMode(display=False)
     with counter:
         loss, _ = run.agent.total_loss(batch)
         loss.backward()
-    run.optimizer.zero_grad(set_to_none=True)
+    run.agent.zero_grad(set_to_none=True)
     return int(counter.get_total_flops())
 
 
@@ -278,10 +287,15 @@ def time_training(algo: str, dataset: Path, factorization: str, precision: str, 
             "wall_s": round(wall, 3),
             "wall_with_checkpoint_s": round(end - begin, 3),
             "steps_per_s": round(steps / wall, 3),
-            **step_flops(algo, run.agent, BATCH),
         }
-        if check_flops:
-            result["flops_counted"] = counted_flops(run)
+        by_layers = step_flops(algo, run.agent, BATCH)
+        if by_layers is None:  # the staged offline-MARL agents: CEM and CQL samples make hand counts fragile
+            result["flops_per_step"] = result["flops_counted"] = counted_flops(run)
+            result["flops_source"] = "torch.utils.flop_counter"
+        else:
+            result.update(by_layers)
+            if check_flops:
+                result["flops_counted"] = counted_flops(run)
         return result
     finally:
         shutil.rmtree(out, ignore_errors=True)

@@ -171,3 +171,23 @@ def test_ant_envs_run_the_protocol(env_id, width):
     [result] = run_tasks(StillAnt(), env_id, tasks=(3,), episodes=2)
     assert result.task_id == 3 and result.episodes == 2
     assert result.success == 0.0 and result.mean_length == 1000.0
+
+
+@pytest.mark.parametrize("algo", ["hiql-ctde", "gcivl-ctde", "gcomiga", "gcomar"])
+def test_ctde_and_offline_marl_baselines_from_the_command_line(algo, pointmaze_2x1, tmp_path):
+    """fit → eval → report through the CLI; the offline-MARL baselines bring their reference batch size."""
+    from click.testing import CliRunner
+
+    from mango_learn.cli import cli
+
+    run = tmp_path / algo
+    r = CliRunner().invoke(cli, ["fit", algo, str(pointmaze_2x1), "--out", str(run), "--steps", "3", "--hidden", "16"])
+    assert r.exit_code == 0, r.output
+    config = json.loads((run / "config.json").read_text())
+    assert config["train"]["batch_size"] == {"gcomiga": 128, "gcomar": 256}.get(algo, 1024)
+    r = CliRunner().invoke(cli, ["eval", str(run), "--tasks", "2", "--episodes", "2"])
+    assert r.exit_code == 0, r.output
+    assert "task 2: success" in r.output
+    r = CliRunner().invoke(cli, ["report", str(run), "--out", str(tmp_path / "table.csv")])
+    assert r.exit_code == 0, r.output
+    assert algo in (tmp_path / "table.csv").read_text()

@@ -107,8 +107,9 @@ def test_resume_after_a_crash_drops_metrics_past_the_checkpoint(antmaze_2x4, tmp
     assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
 
 
-def test_bf16_autocast_trains(antmaze_2x4, tmp_path):
-    run = mango_learn.fit("ihiql", str(antmaze_2x4), tmp_path / "run", steps=3, sets=SMALL, precision="bf16",
+@pytest.mark.parametrize("algo", sorted(AGENTS))
+def test_bf16_autocast_trains(algo, antmaze_2x4, tmp_path):
+    run = mango_learn.fit(algo, str(antmaze_2x4), tmp_path / "run", steps=3, sets=SMALL, precision="bf16",
                           batch_size=32)  # fmt: skip
     line = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
     assert line["step"] == 3 and math.isfinite(line["loss"])
