@@ -23,7 +23,7 @@ from mango_data.errors import MangoError
 from mango_data.factorization import AgentColumns, Factorization, load_factorization
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
-from mango_data.sources import JointControlSource, load_source
+from mango_data.sources import load_source
 from mango_data.sources.ogbench import dataset_name_of, env_id_of
 
 Progress = Callable[[int, int], None]  # (bytes done, bytes total)
@@ -147,7 +147,14 @@ def _convert(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
-        shard_entries, logical = _write_shards(tmp, shards, src, goal_index, arrays, options.workers, progress)
+        obs, act = src.observations, src.actions
+
+        def block(lo: int, hi: int) -> _RowBlock:
+            return _RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
+
+        shard_entries, logical = write_shards(
+            tmp, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress
+        )
         agents_json = [a.to_json() for a in agents]
         manifest = {
             "format": fmt.FORMAT,
@@ -293,7 +300,7 @@ def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_
 
 @dataclass(frozen=True)
 class _RowBlock:
-    """Global rows ``lo .. hi`` of the source, with the goal rows gathered once for every array that needs them."""
+    """Global rows ``lo .. hi`` of a joint-control source, with the goal rows gathered once for every array."""
 
     state: np.ndarray
     action: np.ndarray
@@ -328,26 +335,28 @@ def _joint_control_arrays(
     return arrays
 
 
-def _write_shards(
+def write_shards(
     root: Path,
     shards: list[_Shard],
-    src: JointControlSource,
-    goal_index: np.ndarray,
+    episode_ends: np.ndarray,
     arrays: dict[str, _Array],
+    make_block: Callable[[int, int], object],
+    block_rows: int,
     workers: int,
     progress: Progress | None,
 ) -> tuple[list[dict], dict[str, dict]]:
     """Write every shard; return the manifest's shard entries and the logical arrays' {shape, dtype, sha256}.
 
-    All arrays advance together in blocks of ``fmt.BLOCK_ROWS`` rows (one zarr shard file each), so the goal rows are
-    gathered once per block. Two stages overlap: this thread builds and hashes block i+1 (in row order, so hashes do
-    not depend on ``workers``) while ``workers`` threads hand block i to zarr, which compresses its chunks in its own
-    threads. At most two blocks are in memory."""
-    n = int(src.episode_ends[-1])
+    All arrays advance together in blocks of ``block_rows`` rows (one zarr shard file each): ``make_block(lo, hi)``
+    builds what the arrays' ``rows`` read (e.g. the goal rows, gathered once per block). Two stages overlap: this
+    thread builds and hashes block i+1 (in row order, so hashes do not depend on ``workers``) while ``workers``
+    threads hand block i to zarr, which compresses its chunks in its own threads. At most two blocks are in
+    memory."""
+    n = int(episode_ends[-1])
     total = sum(a.row_bytes() for a in arrays.values()) * n
     done = 0
     logical = {name: hashlib.sha256() for name in arrays}
-    ends_hash = hashlib.sha256(np.ascontiguousarray(src.episode_ends, dtype=np.int64).data)
+    ends_hash = hashlib.sha256(np.ascontiguousarray(episode_ends, dtype=np.int64).data)
 
     def store(z: zarr.Array, local_lo: int, data: np.ndarray) -> None:
         z[local_lo : local_lo + data.shape[0]] = data
@@ -367,15 +376,13 @@ def _write_shards(
             )
             local_ends = (shard.episode_ends - shard.row_offset).astype(np.int64)
             group.create_array(fmt.EPISODE_ENDS, data=local_ends, compressors=fmt.compressors())
-            zs = {name: _create(group, name, spec, shard.rows) for name, spec in arrays.items()}
+            zs = {name: _create(group, name, spec, shard.rows, block_rows) for name, spec in arrays.items()}
             hashes = {name: hashlib.sha256() for name in arrays}
             in_flight: list = []
-            for local_lo in range(0, shard.rows, fmt.BLOCK_ROWS):
+            for local_lo in range(0, shard.rows, block_rows):
                 lo = shard.row_offset + local_lo
-                hi = min(lo + fmt.BLOCK_ROWS, shard.row_offset + shard.rows)
-                block = _RowBlock(
-                    src.observations[lo:hi], src.actions[lo:hi], src.observations[goal_index[lo:hi]], lo, hi
-                )
+                hi = min(lo + block_rows, shard.row_offset + shard.rows)
+                block = make_block(lo, hi)
                 datas = {
                     name: np.ascontiguousarray(spec.rows(block), dtype=spec.dtype) for name, spec in arrays.items()
                 }
@@ -413,21 +420,21 @@ def _write_shards(
                     "arrays": shard_arrays,
                 }
             )
-    out = {fmt.EPISODE_ENDS: {"shape": [len(src.episode_ends)], "dtype": "int64", "sha256": ends_hash.hexdigest()}}
+    out = {fmt.EPISODE_ENDS: {"shape": [len(episode_ends)], "dtype": "int64", "sha256": ends_hash.hexdigest()}}
     for name, spec in arrays.items():
         out[name] = {"shape": [n, *spec.tail], "dtype": spec.dtype.name, "sha256": logical[name].hexdigest()}
     return entries, out
 
 
-def _create(group: zarr.Group, name: str, spec: _Array, rows: int) -> zarr.Array:
-    """A time-chunked array: chunks of about ``TARGET_CHUNK_BYTES``, one zarr shard file per ``BLOCK_ROWS`` rows."""
-    chunk = min(fmt.chunk_rows(spec.row_bytes()), fmt.BLOCK_ROWS)
+def _create(group: zarr.Group, name: str, spec: _Array, rows: int, block_rows: int) -> zarr.Array:
+    """A time-chunked array: chunks of about ``TARGET_CHUNK_BYTES``, one zarr shard file per ``block_rows`` rows."""
+    chunk = min(fmt.chunk_rows(spec.row_bytes()), block_rows)
     return group.create_array(
         name,
         shape=(rows, *spec.tail),
         dtype=spec.dtype,
         chunks=(chunk, *spec.tail),
-        shards=(fmt.BLOCK_ROWS, *spec.tail),
+        shards=(block_rows, *spec.tail),
         compressors=fmt.compressors(),
         fill_value=0,
     )
@@ -483,7 +490,7 @@ def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray,
         acc["data/state"].add(block)
         acc["data/goal"].add(block, goal_weight[lo:hi])
         acc["data/action"].add(action[lo:hi].astype(np.float64))
-        acc["data/reward"].add(reward[lo:hi].astype(np.float64)[:, None])
+        acc["data/reward"].add(reward[lo:hi].astype(np.float64).reshape(hi - lo, -1))
     base = {name: a.result() for name, a in acc.items()}
 
     def pick(s: dict, cols) -> dict:
@@ -494,5 +501,6 @@ def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray,
         out[f"data/agents/{k}/obs"] = pick(base["data/state"], agent.obs_columns)
         out[f"data/agents/{k}/action"] = pick(base["data/action"], agent.action_columns)
         out[f"data/agents/{k}/goal"] = pick(base["data/goal"], agent.obs_columns)
-    out["data/reward"] = {k: float(v[0]) for k, v in out["data/reward"].items()}
+    if reward.ndim == 1:
+        out["data/reward"] = {k: float(v[0]) for k, v in out["data/reward"].items()}
     return {name: {k: np.asarray(v).tolist() for k, v in st.items()} for name, st in out.items()}

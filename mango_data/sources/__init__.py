@@ -38,6 +38,48 @@ class JointControlSource:
     where: str  # the file, for error messages
 
 
+@dataclass(frozen=True)
+class Camera:
+    """One camera stream of a manipulation source."""
+
+    name: str
+    agent: int | None  # index of the agent whose camera it is (``head_camera_agent<i>``); None: a global camera
+    height: int
+    width: int
+
+
+class FrameReader:
+    """Reads one episode's frames of one camera, uint8 [rows, H, W, 3] (one per dataset row of the episode).
+    Implementations hold only paths and names, so they can be sent to worker processes; each process opens the
+    files itself."""
+
+    def read(self, camera: str, episode: int) -> np.ndarray:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class MultiEntitySource:
+    """Episodes of several robots (arms), each with its own proprioception, action and camera.
+
+    One row per observation: rows ``valid`` have an action leading to the next row; a row without one (the final
+    observation of a ManiSkill trajectory) has a zero action."""
+
+    files: tuple[SourceFile, ...]
+    agent_names: tuple[str, ...]  # e.g. panda-0, panda-1 (as the source names them)
+    obs: tuple[np.ndarray, ...]  # per agent float32 [R, D_k]: its proprioception
+    obs_names: tuple[tuple[str, ...], ...]  # per agent, D_k column names
+    actions: tuple[np.ndarray, ...]  # per agent float32 [R, A_k]
+    valid: np.ndarray  # bool [R]
+    success: np.ndarray  # bool [R]: the task's success flag at this observation (False where the source has none)
+    episode_ends: np.ndarray  # int64 [E], cumulative (exclusive)
+    cameras: tuple[Camera, ...]
+    frames: FrameReader
+    env_id: str | None  # the simulator the demos were recorded in, when the source says
+    name: str  # a dataset name derived from the file name(s)
+    format: str
+    where: str  # the file(s), for error messages
+
+
 def file_identity(path: Path, fmt: str) -> SourceFile:
     digest = hashlib.sha256()
     size = 0
@@ -46,6 +88,37 @@ def file_identity(path: Path, fmt: str) -> SourceFile:
             digest.update(block)
             size += len(block)
     return SourceFile(name=path.name, sha256=digest.hexdigest(), bytes=size, format=fmt)
+
+
+MANIPULATION_SUFFIXES = (".h5", ".zarr")
+
+
+def is_manipulation_source(path: str | Path) -> bool:
+    """A ManiSkill / RoboFactory trajectory file (.h5) or RoboFactory Diffusion Policy zarr."""
+    return Path(path).suffix in MANIPULATION_SUFFIXES
+
+
+def load_entity_source(paths: list[str | Path]) -> MultiEntitySource:
+    """Read a manipulation source: one ManiSkill/RoboFactory ``.h5`` (with its ``.json``), or RoboFactory's
+    per-agent Diffusion Policy zarr files given together."""
+    paths = [Path(p) for p in paths]
+    for p in paths:
+        if not p.exists():
+            raise MangoError(f"{p}: no such file")
+    suffixes = {p.suffix for p in paths}
+    if suffixes == {".h5"}:
+        if len(paths) != 1:
+            raise MangoError(f"{', '.join(map(str, paths))}: convert one trajectory .h5 file at a time")
+        from mango_data.sources.maniskill import load_h5
+
+        return load_h5(paths[0])
+    if suffixes == {".zarr"}:
+        from mango_data.sources.robofactory import load_dp_zarr
+
+        return load_dp_zarr(paths)
+    raise MangoError(
+        f"{', '.join(map(str, paths))}: expected one ManiSkill .h5 file or RoboFactory's per-agent .zarr files"
+    )
 
 
 def load_source(path: str | Path, on_episodes: Callable[[np.ndarray], None] | None = None) -> JointControlSource:

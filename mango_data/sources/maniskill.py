@@ -1,0 +1,221 @@
+"""ManiSkill3 trajectory files (``.h5`` with its ``.json``), as ManiSkill's ``RecordEpisode`` and RoboFactory's
+``RecordEpisodeMA`` write them.
+
+One group per episode, ``traj_<n>``. Multi-agent files (RoboFactory): ``actions/<uid>`` (T, A) per agent (often
+float64), ``obs/agent/<uid>/qpos|qvel`` (T+1, D), ``obs/sensor_data/<camera>/rgb`` (T+1, H, W, 3) uint8 (gzip),
+``success``/``terminated``/``truncated`` (T,) bool. Single-agent files (ManiSkill) have a flat ``actions`` (T, A) and
+``obs/agent/qpos|qvel``. Observation t is before action t; the T+1-th is the final state. The ``.json`` beside the
+file holds ``env_info.env_id`` and one entry per episode. Agents are the keys of ``actions`` (any uids, any count);
+camera ``head_camera_agent<i>`` belongs to agent i (the i-th uid in order), every other camera is global.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from mango_data.errors import MangoError
+from mango_data.sources import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
+
+FORMAT = "maniskill-h5"
+TRAJECTORY = re.compile(r"^traj_(\d+)$")
+AGENT_CAMERA = re.compile(r"^head_camera_agent(\d+)$")
+SINGLE_AGENT = "agent"  # the name of the one agent of a single-agent (flat ``actions``) file
+
+
+def _natural(name: str) -> tuple:
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name))
+
+
+def _read_json(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise MangoError(f"{path}: not a readable ManiSkill episode .json ({exc})") from None
+    if not isinstance(meta, dict):
+        raise MangoError(f"{path}: not a ManiSkill episode .json (expected an object)")
+    return meta
+
+
+def _dataset(group: h5py.Group, key: str, where: str) -> h5py.Dataset:
+    try:
+        item = group[key]
+    except KeyError:
+        raise MangoError(f"{where}: missing '{key}'") from None
+    except (OSError, RuntimeError) as exc:
+        raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+    if not isinstance(item, h5py.Dataset):
+        raise MangoError(f"{where}: '{key}' is a group, expected an array")
+    return item
+
+
+def _read(group: h5py.Group, key: str, where: str) -> np.ndarray:
+    ds = _dataset(group, key, where)
+    try:
+        return ds[...]
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+
+
+def _agents(traj: h5py.Group, where: str) -> tuple[tuple[str, ...], bool]:
+    """(agent uids, multi-agent?) from the keys of ``actions``."""
+    if "actions" not in traj:
+        raise MangoError(f"{where}: missing 'actions'")
+    actions = traj["actions"]
+    if isinstance(actions, h5py.Dataset):
+        return (SINGLE_AGENT,), False
+    uids = tuple(sorted(actions.keys(), key=_natural))
+    if not uids:
+        raise MangoError(f"{where}: 'actions' holds no agent")
+    return uids, True
+
+
+def _camera_names(traj: h5py.Group) -> list[str]:
+    data = traj.get("obs/sensor_data")
+    if not isinstance(data, h5py.Group):
+        return []
+    return sorted((k for k in data if isinstance(data[k], h5py.Group) and "rgb" in data[k]), key=_natural)
+
+
+@dataclass(frozen=True)
+class H5Frames(FrameReader):
+    """Frames of ``obs/sensor_data/<camera>/rgb`` of trajectory group ``groups[episode]``."""
+
+    path: str
+    groups: tuple[str, ...]
+
+    def read(self, camera: str, episode: int) -> np.ndarray:
+        where = f"{self.path} {self.groups[episode]}"
+        with h5py.File(self.path, "r") as f:
+            return _read(f[self.groups[episode]], f"obs/sensor_data/{camera}/rgb", where)
+
+
+def load_h5(path: Path) -> MultiEntitySource:
+    where = str(path)
+    meta = _read_json(path.with_suffix(".json"))
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise MangoError(f"{where}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+    with f:
+        numbered = [(TRAJECTORY.match(k), k) for k in f]
+        groups = [k for _, k in sorted((int(m.group(1)), k) for m, k in numbered if m)]
+        if not groups:
+            raise MangoError(f"{where}: holds no traj_<n> groups; not a ManiSkill trajectory file")
+        if meta is not None and isinstance(meta.get("episodes"), list) and len(meta["episodes"]) != len(groups):
+            raise MangoError(f"{path.with_suffix('.json')}: lists {len(meta['episodes'])} episodes but {where} holds "
+                             f"{len(groups)} trajectories")  # fmt: skip
+        uids, multi = _agents(f[groups[0]], f"{where} {groups[0]}")
+        camera_names = _camera_names(f[groups[0]])
+        owner = {}
+        for cam in camera_names:
+            m = AGENT_CAMERA.match(cam)
+            if m:
+                i = int(m.group(1))
+                if i >= len(uids):
+                    raise MangoError(f"{where} {groups[0]}: camera '{cam}' names agent {i}, but the file has "
+                                     f"{len(uids)} agent(s): {', '.join(uids)}")  # fmt: skip
+                owner[cam] = i
+        if owner and len(owner) != len(uids):
+            missing = [f"head_camera_agent{i}" for i in range(len(uids)) if f"head_camera_agent{i}" not in owner]
+            raise MangoError(f"{where} {groups[0]}: no camera for agent(s) {', '.join(missing)} "
+                             "(obs/sensor_data/<camera>/rgb)")  # fmt: skip
+        obs: list[list[np.ndarray]] = [[] for _ in uids]
+        actions: list[list[np.ndarray]] = [[] for _ in uids]
+        valid, success, lengths = [], [], []
+        widths: dict[int, tuple[int, int]] = {}
+        shapes: dict[str, tuple[int, int]] = {}
+        for g in groups:
+            traj, here = f[g], f"{where} {g}"
+            found, _ = _agents(traj, here)
+            if found != uids:
+                raise MangoError(f"{here}: agents {', '.join(found)} differ from the first trajectory's "
+                                 f"({', '.join(uids)})")  # fmt: skip
+            t = None
+            for k, uid in enumerate(uids):
+                akey = f"actions/{uid}" if multi else "actions"
+                a = _read(traj, akey, here)
+                if a.ndim != 2:
+                    raise MangoError(f"{here}: '{akey}' has shape {a.shape}; expected (T, action dims)")
+                t = a.shape[0] if t is None else t
+                if a.shape[0] != t:
+                    raise MangoError(f"{here}: '{akey}' has {a.shape[0]} steps but 'actions/{uids[0]}' has {t}")
+                prefix = f"obs/agent/{uid}" if multi else "obs/agent"
+                parts = []
+                for name in ("qpos", "qvel"):
+                    x = _read(traj, f"{prefix}/{name}", here)
+                    if x.ndim != 2 or x.shape[0] != t + 1:
+                        raise MangoError(f"{here}: '{prefix}/{name}' has shape {x.shape}; expected ({t + 1}, D): one "
+                                         f"more observation than the {t} actions")  # fmt: skip
+                    parts.append(x.astype(np.float32))
+                if widths.setdefault(k, (parts[0].shape[1], parts[1].shape[1])) != (parts[0].shape[1],
+                                                                                   parts[1].shape[1]):
+                    raise MangoError(f"{here}: '{prefix}/qpos|qvel' widths differ from the first trajectory's")
+                if k in widths and actions[k] and actions[k][0].shape[1] != a.shape[1]:
+                    raise MangoError(f"{here}: '{akey}' has {a.shape[1]} action dims, the first trajectory "
+                                     f"{actions[k][0].shape[1]}")  # fmt: skip
+                o = np.concatenate(parts, axis=1)
+                check_finite(o, f"{prefix}/qpos|qvel", here)
+                a32 = a.astype(np.float32)
+                check_finite(a32, akey, here)
+                obs[k].append(o)
+                actions[k].append(np.concatenate([a32, np.zeros((1, a.shape[1]), np.float32)]))
+            assert t is not None
+            if t < 1:
+                raise MangoError(f"{here}: has no steps")
+            for cam in camera_names:
+                key = f"obs/sensor_data/{cam}/rgb"
+                rgb = _dataset(traj, key, here)
+                if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != t + 1 or rgb.shape[3] != 3:
+                    raise MangoError(f"{here}: '{key}' is {rgb.dtype} {rgb.shape}; expected uint8 ({t + 1}, H, W, 3)")
+                if shapes.setdefault(cam, rgb.shape[1:3]) != rgb.shape[1:3]:
+                    raise MangoError(f"{here}: '{key}' frames are {rgb.shape[1:3]}, earlier ones {shapes[cam]}")
+            row_success = np.zeros(t + 1, dtype=bool)
+            if "success" in traj:
+                s = _read(traj, "success", here)
+                if s.shape != (t,):
+                    raise MangoError(f"{here}: 'success' has shape {s.shape}; expected ({t},)")
+                row_success[1:] = s.astype(bool)
+            v = np.ones(t + 1, dtype=bool)
+            v[-1] = False
+            valid.append(v)
+            success.append(row_success)
+            lengths.append(t + 1)
+        for g in groups[1:]:
+            missing = [c for c in camera_names if f"obs/sensor_data/{c}/rgb" not in f[g]]
+            if missing:
+                raise MangoError(f"{where} {g}: missing 'obs/sensor_data/{missing[0]}/rgb'")
+    env_id = None
+    if meta is not None and isinstance(meta.get("env_info"), dict):
+        env_id = meta["env_info"].get("env_id")
+    obs_names = tuple(
+        tuple(f"{uid}/qpos_{i}" for i in range(widths[k][0])) + tuple(f"{uid}/qvel_{i}" for i in range(widths[k][1]))
+        for k, uid in enumerate(uids)
+    )
+    files = (file_identity(path, FORMAT),)
+    json_path = path.with_suffix(".json")
+    if json_path.exists():
+        files += (file_identity(json_path, "maniskill-json"),)
+    return MultiEntitySource(
+        files=files,
+        agent_names=uids,
+        obs=tuple(np.concatenate(o) for o in obs),
+        obs_names=obs_names,
+        actions=tuple(np.concatenate(a) for a in actions),
+        valid=np.concatenate(valid),
+        success=np.concatenate(success),
+        episode_ends=np.cumsum(lengths).astype(np.int64),
+        cameras=tuple(Camera(c, owner.get(c), *shapes[c]) for c in camera_names),
+        frames=H5Frames(str(path), tuple(groups)),
+        env_id=env_id,
+        name=path.stem,
+        format=FORMAT,
+        where=where,
+    )
