@@ -51,9 +51,9 @@ def cli() -> None:
 
 
 @cli.command()
-@click.argument("source", required=False, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("sources", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Dataset directory to write.")
-@click.option("--factorization", "-f", help="How agents split the robot: 2x4, 2x4d or 4x2.")
+@click.option("--factorization", "-f", help="How agents split the robot: 2x4, 2x4d or 4x2 (OGBench sources).")
 @click.option("--recipe", help="A MangoBench recipe (see `mango-data recipes`); sets source, factorization, discount.")
 @click.option(
     "--source-dir",
@@ -94,8 +94,10 @@ def cli() -> None:
 @click.option("--reward-hit", default=0.0, show_default=True)
 @click.option("--reward-miss", default=-1.0, show_default=True)
 @click.option("--reward-threshold", default=0.5, show_default=True)
+@click.option("--image-size", type=int, help="Manipulation: camera frames become SxS [default: 64, or the recipe's].")
+@click.option("--goal-stages", help="Manipulation: sequential goals, e.g. 0.2,0.4,0.6,0.8,1 or success.")
 def convert(
-    source,
+    sources,
     out,
     factorization,
     recipe,
@@ -115,12 +117,16 @@ def convert(
     reward_hit,
     reward_miss,
     reward_threshold,
+    image_size,
+    goal_stages,
 ) -> None:
-    """Convert SOURCE (an OGBench .npz) or a --recipe's file into a Mango dataset at --out."""
+    """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
+    (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, or a --recipe's file."""
     from mango_data.convert import ConvertOptions
     from mango_data.convert import convert as run
     from mango_data.recipes import find_source, get_recipe
-    from mango_data.relabel import GoalSampling, RewardSpec
+    from mango_data.relabel import GoalSampling, GoalStages, RewardSpec
+    from mango_data.sources import is_manipulation_source
 
     rec = None
     if recipe:
@@ -128,33 +134,43 @@ def convert(
         if factorization and factorization != rec.factorization:
             raise MangoError(f"recipe {rec.name} uses factorization {rec.factorization}, not {factorization}")
         factorization = rec.factorization
-        if source is None:
-            source = find_source(rec, source_dir, split)
-    if source is None:
+        if not sources:
+            sources = (find_source(rec, source_dir, split),)
+    if not sources:
         raise MangoError("give a SOURCE file or --recipe NAME")
-    if not factorization:
-        raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
-    options = ConvertOptions(
-        factorization=factorization,
-        neighbour_depth=neighbour_depth,
-        seed=seed,
-        goals=GoalSampling(
-            p_cur,
-            p_traj,
-            p_rand,
-            offsets == "geometric",
-            discount if discount is not None else (rec.discount if rec else 0.99),
-        ),
-        reward=RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold),
-        shard_rows=shard_rows,
-        workers=workers,
-        force=force,
-    )
+    goals = GoalSampling(p_cur, p_traj, p_rand, offsets == "geometric",
+                         discount if discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
+    reward = RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold)
     bar = _Progress("converting")
-    try:
-        manifest = run(source, out, options, recipe=rec, progress=bar)
-    finally:
-        bar.close()
+    if (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
+        from mango_data.entities import FACTORIZATION, EntityOptions, convert_entities
+
+        if factorization not in (None, FACTORIZATION):
+            raise MangoError(f"manipulation sources have one agent per robot; drop --factorization {factorization}")
+        stages = goal_stages or (rec.goal_stages if rec else None)
+        entity_options = EntityOptions(
+            image_size=image_size if image_size is not None else (rec.image_size if rec else 64),
+            seed=seed, goals=goals, reward=reward, goal_stages=GoalStages.parse(stages) if stages else None,
+            shard_rows=shard_rows, workers=workers, force=force,
+        )  # fmt: skip
+        try:
+            manifest = convert_entities(list(sources), out, entity_options, recipe=rec, progress=bar)
+        finally:
+            bar.close()
+    else:
+        if image_size is not None or goal_stages:
+            raise MangoError("--image-size and --goal-stages apply to manipulation sources (.h5, .zarr)")
+        if len(sources) != 1:
+            raise MangoError(f"{', '.join(map(str, sources))}: convert one OGBench .npz file at a time")
+        if not factorization:
+            raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
+        options = ConvertOptions(factorization=factorization, neighbour_depth=neighbour_depth, seed=seed,
+                                 goals=goals, reward=reward, shard_rows=shard_rows, workers=workers,
+                                 force=force)  # fmt: skip
+        try:
+            manifest = run(sources[0], out, options, recipe=rec, progress=bar)
+        finally:
+            bar.close()
     click.echo(
         f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
         f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
@@ -191,7 +207,7 @@ def validate(path: str) -> None:
 @cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Print the recipes as JSON.")
 def recipes(as_json: bool) -> None:
-    """List the 45 MangoBench locomotion recipes."""
+    """List the 47 MangoBench recipes (45 locomotion, 2 manipulation)."""
     from dataclasses import asdict
 
     from mango_data.recipes import recipes as all_recipes
@@ -200,9 +216,10 @@ def recipes(as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps([asdict(r) for r in rs.values()], indent=1))
         return
-    click.echo(f"{'recipe':34} {'dataset':30} {'env':22} {'family':9} {'rows':>10}")
+    click.echo(f"{'recipe':34} {'dataset':30} {'env':22} {'family':12} {'rows':>10}")
     for r in rs.values():
-        click.echo(f"{r.name:34} {r.dataset:30} {r.env:22} {r.family:9} {r.rows:>10,}")
+        size = f"{r.rows:>10,}" if r.kind == "locomotion" else f"{r.episodes:>6} eps"
+        click.echo(f"{r.name:34} {r.dataset:30} {r.env:22} {r.family:12} {size}")
 
 
 @cli.command()

@@ -45,7 +45,7 @@ class ConvertOptions:
 
 
 @dataclass(frozen=True)
-class _Array:
+class ArraySpec:
     """A logical (all-shard) array, produced block by block from global row ranges."""
 
     dtype: np.dtype
@@ -84,7 +84,7 @@ def convert(
     fact = load_factorization(options.factorization, options.neighbour_depth)
     target = None
     if "://" in str(out):
-        target = _RemoteTarget(str(out))
+        target = RemoteTarget(str(out))
         target.check(options.force)
         out = Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name
     else:
@@ -106,7 +106,7 @@ def _convert(
     fact: Factorization,
     recipe: Recipe | None,
     progress: Progress | None,
-    target: _RemoteTarget | None,
+    target: RemoteTarget | None,
     background: ThreadPoolExecutor,
 ) -> dict:
     relabeling: list[Future] = []
@@ -179,7 +179,7 @@ def _convert(
         if target is not None:
             target.upload(tmp)
         else:
-            _publish(tmp, out)
+            publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -212,7 +212,7 @@ def refuse_to_replace(where: str, force: bool, is_mango: bool) -> None:
         )
 
 
-class _RemoteTarget:
+class RemoteTarget:
     """An fsspec URL as output. Object stores have no atomic rename, so the shards are uploaded first and
     ``manifest.json`` last: a reader sees a dataset only once it is complete. ``--force`` removes the old manifest
     (hiding the old dataset) before replacing its files."""
@@ -248,7 +248,7 @@ class _RemoteTarget:
         self.fs.put_file(str(local / fmt.MANIFEST), f"{self.path}/{fmt.MANIFEST}")
 
 
-def _publish(tmp: Path, out: Path) -> None:
+def publish(tmp: Path, out: Path) -> None:
     if out.is_dir() and not any(out.iterdir()):
         out.rmdir()
     old = None
@@ -316,21 +316,21 @@ def _joint_control_arrays(
     goal_index: np.ndarray,
     reward: np.ndarray,
     valid: np.ndarray,
-) -> dict[str, _Array]:
+) -> dict[str, ArraySpec]:
     f32, names = np.dtype(np.float32), fmt.joint_control_array_names(len(agents))
     arrays = {
-        "data/state": _Array(f32, (d,), lambda b: b.state),
-        "data/action": _Array(f32, (a,), lambda b: b.action),
-        "data/valid": _Array(np.dtype(bool), (), lambda b: valid[b.lo : b.hi]),
-        "data/goal_index": _Array(np.dtype(np.int64), (), lambda b: goal_index[b.lo : b.hi]),
-        "data/goal": _Array(f32, (d,), lambda b: b.goal),
-        "data/reward": _Array(f32, (), lambda b: reward[b.lo : b.hi]),
+        "data/state": ArraySpec(f32, (d,), lambda b: b.state),
+        "data/action": ArraySpec(f32, (a,), lambda b: b.action),
+        "data/valid": ArraySpec(np.dtype(bool), (), lambda b: valid[b.lo : b.hi]),
+        "data/goal_index": ArraySpec(np.dtype(np.int64), (), lambda b: goal_index[b.lo : b.hi]),
+        "data/goal": ArraySpec(f32, (d,), lambda b: b.goal),
+        "data/reward": ArraySpec(f32, (), lambda b: reward[b.lo : b.hi]),
     }
     for k, agent in enumerate(agents):
         oc, ac = np.array(agent.obs_columns), np.array(agent.action_columns)
-        arrays[f"data/agents/{k}/obs"] = _Array(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
-        arrays[f"data/agents/{k}/action"] = _Array(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
-        arrays[f"data/agents/{k}/goal"] = _Array(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
+        arrays[f"data/agents/{k}/obs"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
+        arrays[f"data/agents/{k}/action"] = ArraySpec(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
+        arrays[f"data/agents/{k}/goal"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
     assert list(arrays) == names[1:]
     return arrays
 
@@ -339,7 +339,7 @@ def write_shards(
     root: Path,
     shards: list[_Shard],
     episode_ends: np.ndarray,
-    arrays: dict[str, _Array],
+    arrays: dict[str, ArraySpec],
     make_block: Callable[[int, int], object],
     block_rows: int,
     workers: int,
@@ -426,7 +426,7 @@ def write_shards(
     return entries, out
 
 
-def _create(group: zarr.Group, name: str, spec: _Array, rows: int, block_rows: int) -> zarr.Array:
+def _create(group: zarr.Group, name: str, spec: ArraySpec, rows: int, block_rows: int) -> zarr.Array:
     """A time-chunked array: chunks of about ``TARGET_CHUNK_BYTES``, one zarr shard file per ``block_rows`` rows."""
     chunk = min(fmt.chunk_rows(spec.row_bytes()), block_rows)
     return group.create_array(

@@ -21,6 +21,7 @@ class AgentInfo:
     obs_columns: tuple[int, ...]  # columns of data/state that make this agent's observation
     obs_names: tuple[str, ...]
     action_columns: tuple[int, ...]  # columns of data/action this agent controls
+    camera: str | None = None  # multi-entity: the camera whose frames are data/agents/<k>/image
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,7 @@ class Dataset:
                 tuple(a["obs_columns"]),
                 tuple(a["obs_names"]),
                 tuple(a["action_columns"]),
+                a.get("camera"),
             )
             for a in manifest["agents"]
         )
@@ -214,7 +216,12 @@ def validate(path: str) -> ValidationReport:
     m = ds.manifest
     problems = report.problems
     n = ds.num_rows
-    names = fmt.joint_control_array_names(len(ds.agents))
+    multi = m.get("kind") == "multi-entity"
+    try:
+        names = fmt.expected_array_names(m)
+    except (KeyError, TypeError) as exc:
+        problems.append(f"{root}: manifest agents or params are unusable: {exc}")
+        return report
     if list(m["arrays"]) != names:
         problems.append(f"{root}: manifest arrays {list(m['arrays'])} differ from the format's {names}")
         return report
@@ -239,7 +246,8 @@ def validate(path: str) -> ValidationReport:
 
     logical = {name: hashlib.sha256() for name in names}
     full: dict[str, np.ndarray] = {}
-    keep = {"data/state", "data/action", "data/valid", "data/goal_index", "data/goal", "data/reward", fmt.EPISODE_ENDS}
+    keep = {"data/state", "data/action", "data/valid", "data/goal_index", "data/goal", "data/reward", fmt.EPISODE_ENDS,
+            "data/success", "data/stage_goal_index"}  # fmt: skip
     for name in names:
         parts = []
         for shard in ds.shards:
@@ -286,10 +294,11 @@ def validate(path: str) -> ValidationReport:
             elif data.shape[0] != shard.rows:
                 problems.append(f"{where}: {data.shape[0]} rows, shard has {shard.rows}")
             logical[name].update(np.ascontiguousarray(data).data)
-            parts.append(data)
+            if not _is_image(name):  # images are only hashed, never held whole
+                parts.append(data)
         if name in keep and len(parts) == len(ds.shards):
             full[name] = np.concatenate(parts)
-        if name.startswith("data/agents/") and len(parts) == len(ds.shards) and not problems:
+        if name.startswith("data/agents/") and not _is_image(name) and len(parts) == len(ds.shards) and not problems:
             _check_agent_array(root, name, np.concatenate(parts), ds, full, problems)
 
     if problems:
@@ -318,15 +327,21 @@ def validate(path: str) -> ValidationReport:
     params = m["params"]
     try:
         spec = RewardSpec(**{**params["reward"], "columns": tuple(params["reward"]["columns"])})
-        reward = goal_reward(np.arange(n), gi, spec, full["data/state"])
+        if multi:
+            from mango_data.entities import entity_rewards
+
+            reward = entity_rewards(full["data/state"], gi, spec, m["agents"])
+            _check_entity_layout(root, m, full, ends, problems)
+        else:
+            reward = goal_reward(np.arange(n), gi, spec, full["data/state"])
+            fact = load_factorization(params["factorization"], params["neighbour_depth"])
+            layout = fact.layout_for_width(full["data/state"].shape[1], root)
+            expected_agents = [a.to_json() for a in fact.agent_columns(layout)]
+            if expected_agents != m["agents"]:
+                problems.append(f"{root}: manifest agents differ from factorization {fact.name!r}")
         if not np.array_equal(reward, full["data/reward"]):
             problems.append(f"{root}: data/reward does not match the {spec.kind} reward of goal_index")
-        fact = load_factorization(params["factorization"], params["neighbour_depth"])
-        layout = fact.layout_for_width(full["data/state"].shape[1], root)
-        expected_agents = [a.to_json() for a in fact.agent_columns(layout)]
-        if expected_agents != m["agents"]:
-            problems.append(f"{root}: manifest agents differ from factorization {fact.name!r}")
-    except (KeyError, TypeError, MangoError) as exc:
+    except (KeyError, TypeError, ValueError, MangoError) as exc:
         problems.append(f"{root}: manifest params are unusable: {exc}")
         return report
     if fmt.content_sha256(params, m["agents"], arrays_meta) != ds.content_sha256:
@@ -335,6 +350,27 @@ def validate(path: str) -> ValidationReport:
     if not _stats_match(stats, m.get("stats")):
         problems.append(f"{root}: stats in the manifest do not match the arrays")
     return report
+
+
+def _is_image(name: str) -> bool:
+    return name.startswith("data/images/") or name.endswith("/image")
+
+
+def _check_entity_layout(root: str, m: dict, full: dict, ends: np.ndarray, problems: list[str]) -> None:
+    """Multi-entity: the agents' columns tile data/state and data/action in order; stage goals stay in their
+    episode, in order."""
+    d, a = full["data/state"].shape[1], full["data/action"].shape[1]
+    obs = [c for agent in m["agents"] for c in agent["obs_columns"]]
+    act = [c for agent in m["agents"] for c in agent["action_columns"]]
+    if obs != list(range(d)) or act != list(range(a)):
+        problems.append(f"{root}: the agents' columns do not tile data/state ({d}) and data/action ({a}) in order")
+    stages = full.get("data/stage_goal_index")
+    if stages is not None:
+        starts = np.repeat(np.concatenate([[0], ends[:-1]]), np.diff(ends, prepend=0))
+        last = np.repeat(ends - 1, np.diff(ends, prepend=0))
+        inside = (stages >= starts[:, None]) & (stages <= last[:, None])
+        if not inside.all() or np.any(np.diff(stages, axis=1) < 0):
+            problems.append(f"{root}: data/stage_goal_index leaves its episode or goes backwards")
 
 
 def _check_agent_array(root: str, name: str, data: np.ndarray, ds: Dataset, full: dict, problems: list[str]) -> None:

@@ -51,6 +51,34 @@ def joint_control_array_names(num_agents: int) -> list[str]:
     return names
 
 
+IMAGE_BLOCK_ROWS = 1 << 12  # rows per zarr shard file (and per write) in datasets with images: ~48 MiB at 64x64
+
+
+def multi_entity_array_names(agents: list[dict], global_cameras: list[str], stages: bool) -> list[str]:
+    """Every array of a multi-entity (manipulation) shard, in the fixed order used by hashes. ``agents`` are the
+    manifest's agent entries (``camera`` set for those with an image)."""
+    names = [EPISODE_ENDS, "data/state", "data/action", "data/valid", "data/success", "data/goal_index", "data/goal",
+             "data/reward"]  # fmt: skip
+    if stages:
+        names.append("data/stage_goal_index")
+    for k, agent in enumerate(agents):
+        names += [f"data/agents/{k}/obs", f"data/agents/{k}/action", f"data/agents/{k}/goal"]
+        if agent.get("camera"):
+            names.append(f"data/agents/{k}/image")
+    names += [f"data/images/{c}" for c in global_cameras]
+    return names
+
+
+def expected_array_names(manifest: dict) -> list[str]:
+    """The arrays a manifest's kind and agents call for."""
+    if manifest.get("kind") == "multi-entity":
+        params = manifest.get("params", {})
+        return multi_entity_array_names(
+            manifest["agents"], list(params.get("global_cameras", [])), bool(params.get("goal_stages"))
+        )
+    return joint_control_array_names(len(manifest["agents"]))
+
+
 def array_digest(blocks: Iterable[np.ndarray]) -> str:
     """sha256 over the C-order bytes of consecutive blocks of one array."""
     h = hashlib.sha256()

@@ -1,4 +1,5 @@
-"""The 45 MangoBench locomotion recipes (``manifests/recipes.toml``): OGBench dataset x factorization."""
+"""The 47 MangoBench recipes (``manifests/recipes.toml``): 45 locomotion tasks (OGBench dataset x factorization)
+and the two RoboFactory manipulation tasks."""
 
 from __future__ import annotations
 
@@ -25,6 +26,13 @@ class Recipe:
     episode_rows: int  # rows per episode in the training file
     discount: float
     learner: dict[str, float]  # OGBench's per-dataset learner overrides
+    kind: str = "locomotion"  # locomotion (an OGBench .npz) | manipulation (a RoboFactory .h5)
+    image_size: int = 0  # manipulation: camera frames resized to this size
+    goal_stages: str | None = None  # manipulation: --goal-stages of the task's sequential goals
+
+    @property
+    def source_file(self) -> str:
+        return f"{self.dataset}.h5" if self.kind == "manipulation" else f"{self.dataset}.npz"
 
     @property
     def goals(self) -> GoalSampling:
@@ -54,6 +62,21 @@ def recipes() -> dict[str, Recipe]:
                 discount=spec["discount"],
                 learner=dict(spec["learner"]),
             )
+    for name, spec in data.get("manipulation", {}).items():
+        out[name] = Recipe(
+            name=name,
+            dataset=spec["dataset"],
+            env=spec["env"],
+            factorization="per-robot",
+            family=spec["family"],
+            episodes=spec["episodes"],
+            episode_rows=0,
+            discount=spec["discount"],
+            learner={},
+            kind="manipulation",
+            image_size=spec["image_size"],
+            goal_stages=spec["goal_stages"],
+        )
     return out
 
 
@@ -63,10 +86,11 @@ def get_recipe(name: str) -> Recipe:
     except KeyError:
         close = [n for n in recipes() if name.split("-")[0] in n][:6]
         hint = f" (e.g. {', '.join(close)})" if close else ""
-        raise MangoError(f"unknown recipe {name!r}; `mango-data recipes` lists the 45 recipes{hint}") from None
+        raise MangoError(f"unknown recipe {name!r}; `mango-data recipes` lists the 47 recipes{hint}") from None
 
 
 DEFAULT_SOURCE_DIR = "~/.ogbench/data"
+DEFAULT_MANIPULATION_DIR = "data/h5_data"  # where RoboFactory's pipeline keeps <TaskName>.h5
 OGBENCH_HOST = ("rail.eecs.berkeley.edu", 443)
 
 
@@ -84,6 +108,16 @@ def find_source(recipe: Recipe, source_dir: str | Path | None = None, split: str
     """``<dataset>.npz`` (or ``<dataset>-val.npz``) in ``source_dir``.
 
     If absent, OGBench's downloader fetches it when the network allows (never when ``MANGO_OFFLINE`` is set)."""
+    if recipe.kind == "manipulation":
+        directory = Path(source_dir or DEFAULT_MANIPULATION_DIR).expanduser()
+        path = directory / recipe.source_file
+        if path.exists():
+            return path
+        raise MangoError(
+            f"{path}: not found; RoboFactory's demos are generated, not downloaded: run its motion planner "
+            f"(`python script/generate_data.py --config configs/table/<task>.yaml --num {recipe.episodes}`) and "
+            f"place {recipe.source_file} with its .json in {directory}, or pass --source-dir DIR"
+        )
     directory = Path(source_dir or DEFAULT_SOURCE_DIR).expanduser()
     filename = f"{recipe.dataset}{'-val' if split == 'val' else ''}.npz"
     path = directory / filename

@@ -71,6 +71,52 @@ class RewardSpec:
         return out
 
 
+DEFAULT_STAGE_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+@dataclass(frozen=True)
+class GoalStages:
+    """The sequential goals of a manipulation task (the paper evaluates five per task), taken from each demo's
+    progress: stage k of an episode is its row at ``fractions[k]`` of the way from its first row to its anchor,
+    the episode's final observation (``episode``) or its first success frame (``success``; episodes that never
+    succeed use their final observation). ``--goal-stages`` spells it ``0.2,0.4,0.6,0.8,1``, ``success`` (five
+    equal steps to the first success) or ``success:0.5,1``."""
+
+    anchor: Literal["episode", "success"] = "success"
+    fractions: tuple[float, ...] = DEFAULT_STAGE_FRACTIONS
+
+    @staticmethod
+    def parse(text: str) -> GoalStages:
+        anchor, _, rest = text.partition(":")
+        if anchor not in ("episode", "success"):
+            anchor, rest = "episode", text
+        try:
+            fractions = tuple(float(x) for x in rest.split(",")) if rest.strip() else DEFAULT_STAGE_FRACTIONS
+        except ValueError:
+            raise MangoError(f"--goal-stages {text!r}: expected fractions like 0.2,0.4,0.6,0.8,1, 'success' or "
+                             "'success:0.5,1'") from None  # fmt: skip
+        if not fractions or any(not 0.0 <= f <= 1.0 for f in fractions) or list(fractions) != sorted(fractions):
+            raise MangoError(f"--goal-stages {text!r}: fractions must increase within [0, 1]")
+        return GoalStages(anchor, fractions)  # type: ignore[arg-type]
+
+    def to_json(self) -> dict:
+        return {"anchor": self.anchor, "fractions": list(self.fractions)}
+
+    def rows(self, episode_ends: np.ndarray, success: np.ndarray) -> np.ndarray:
+        """int64 [R, K]: every row's K stage goal rows (those of its episode)."""
+        ends = np.asarray(episode_ends, dtype=np.int64)
+        starts = np.concatenate([[0], ends[:-1]])
+        anchor = ends - 1
+        if self.anchor == "success":
+            for e, (lo, hi) in enumerate(zip(starts, ends, strict=True)):
+                hits = np.flatnonzero(success[lo:hi])
+                if hits.size:
+                    anchor[e] = lo + hits[0]
+        f = np.asarray(self.fractions, dtype=np.float64)
+        per_episode = starts[:, None] + np.rint(f[None, :] * (anchor - starts)[:, None]).astype(np.int64)
+        return np.repeat(per_episode, ends - starts, axis=0)
+
+
 def episode_last_rows(episode_ends: np.ndarray) -> np.ndarray:
     """For every row, the index of the last row of its episode (``episode_ends`` cumulative, exclusive)."""
     ends = np.asarray(episode_ends, dtype=np.int64)

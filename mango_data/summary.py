@@ -72,11 +72,20 @@ def format_summary(s: dict) -> str:
         + (f" (goal columns {r['columns']} within {r['threshold']})" if r["kind"] == "distance" else ""),
         f"tool            {s['tool']['name']} {s['tool']['version']}, created {s['created']}",
     ]
+    if s.get("kind") == "multi-entity":
+        stages = p.get("goal_stages")
+        head.insert(-1, f"images          {p['image_size']}x{p['image_size']} per agent camera"
+                        + (f", global {', '.join(p['global_cameras'])}" if p.get("global_cameras") else "")
+                        + f" ({p['image_resize']})" if p.get("image_size") else "images          none")
+        if stages:
+            head.insert(-1, f"goal stages     {len(stages['fractions'])} per episode at {stages['fractions']} of the "
+                            f"way to its {'first success' if stages['anchor'] == 'success' else 'end'}")
+        head[4] = f"agents          one per robot ({s['params']['layout']} source)"
     agent_rows = [
         [
             str(k),
             a["name"],
-            ", ".join(a["joints"]),
+            ", ".join(a["joints"]) or (a.get("camera") or "-"),
             str(a["action_columns"]),
             f"{len(a['obs_columns'])}: {_ranges(a['obs_columns'])}",
         ]
@@ -91,7 +100,10 @@ def format_summary(s: dict) -> str:
         [
             *head,
             "",
-            _table(["#", "agent", "joints", "action columns", "obs columns (of data/state)"], agent_rows),
+            _table([
+                "#", "agent", "camera" if s.get("kind") == "multi-entity" else "joints", "action columns",
+                "obs columns (of data/state)",
+            ], agent_rows),
             "",
             _table(["array", "shape", "dtype", "mean", "std", "min", "max"], array_rows),
         ]

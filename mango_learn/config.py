@@ -52,6 +52,8 @@ def dataset_overrides(algo: str, manifest: dict) -> dict[str, Any]:
     recipe = next((r for r in recipes().values() if r.dataset == dataset), None)
     if recipe is None or algo == "gcmbc":
         return {}
+    if recipe.kind != "locomotion":
+        return {"sampler.discount": recipe.discount, "agent.discount": recipe.discount}
     learner = recipe.learner
     out: dict[str, Any] = {
         "sampler.actor_p_traj": learner["actor_p_trajgoal"],

@@ -65,3 +65,91 @@ def uneven_episodes(path: Path, lengths: list[int], width: int = 29, seed: int =
         qpos=obs[:, :nq],
         qvel=obs[:, nq:],
     )
+
+
+def maniskill_h5(
+    path: Path,
+    steps: list[int],
+    uids: tuple[str, ...] = ("panda-0", "panda-1"),
+    cameras: tuple[str, ...] = ("head_camera_agent0", "head_camera_agent1", "head_camera_global"),
+    height: int = 24,
+    width: int = 32,
+    seed: int = 0,
+    env_id: str = "LiftBarrier-rf",
+    single_agent: bool = False,
+) -> Path:
+    """A trajectory file written exactly as RoboFactory's ``RecordEpisodeMA`` (or, ``single_agent``, ManiSkill's
+    ``RecordEpisode``) lays it out, with its ``.json``: ``traj_<n>`` groups, ``actions/<uid>`` (T, 8) float64,
+    ``obs/agent/<uid>/qpos|qvel`` (T+1, 9) float32, ``obs/sensor_param`` and ``obs/sensor_data/<cam>/rgb``
+    (T+1, H, W, 3) uint8 gzip 5, ``terminated``/``truncated``/``success`` (T,) bool. Values drawn at random; the
+    frames are smooth gradients so resizing has something to average."""
+    import json
+
+    import h5py
+
+    rng = np.random.default_rng(seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    episodes = []
+    with h5py.File(path, "w") as f:
+        for n, t in enumerate(steps):
+            g = f.create_group(f"traj_{n}")
+            if single_agent:
+                g.create_dataset("actions", data=rng.uniform(-1, 1, (t, 8)).astype(np.float32))
+                g.create_dataset("obs/agent/qpos", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
+                g.create_dataset("obs/agent/qvel", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
+            else:
+                for uid in uids:
+                    g.create_dataset(f"actions/{uid}", data=rng.uniform(-1, 1, (t, 8)))  # float64, as the planner
+                    g.create_dataset(f"obs/agent/{uid}/qpos", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
+                    g.create_dataset(f"obs/agent/{uid}/qvel", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
+            g.create_group("obs/extra")
+            yy, xx = np.mgrid[0:height, 0:width]
+            for c, cam in enumerate(cameras):
+                base = (xx * 255 // max(width - 1, 1) + yy * 3 + 40 * c) % 256
+                frames = np.stack([np.stack([base, (base + i) % 256, (255 - base)], -1) for i in range(t + 1)])
+                g.create_dataset(f"obs/sensor_data/{cam}/rgb", data=frames.astype(np.uint8), compression="gzip",
+                                 compression_opts=5)  # fmt: skip
+                for key, shape in (("extrinsic_cv", (3, 4)), ("cam2world_gl", (4, 4)), ("intrinsic_cv", (3, 3))):
+                    g.create_dataset(f"obs/sensor_param/{cam}/{key}", data=np.zeros((t + 1, *shape), np.float32))
+            success = np.zeros(t, dtype=bool)
+            success[max(0, t - 3) :] = True  # the demo succeeds 3 steps before its end
+            g.create_dataset("success", data=success)
+            g.create_dataset("terminated", data=success.copy())
+            truncated = np.zeros(t, dtype=bool)
+            g.create_dataset("truncated", data=truncated)
+            control = "pd_joint_pos" if single_agent else {uid: "pd_joint_pos" for uid in uids}
+            episodes.append({"episode_id": n, "episode_seed": n, "control_mode": control, "elapsed_steps": t,
+                             "reset_kwargs": {"options": {}, "seed": n}, "success": True})  # fmt: skip
+    meta = {"env_info": {"env_id": env_id, "env_kwargs": {"obs_mode": "rgb", "control_mode": "pd_joint_pos"},
+                         "max_episode_steps": 500},
+            "commit_info": None, "episodes": episodes, "source_type": "motionplanning"}  # fmt: skip
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    return path
+
+
+def robofactory_zarr(
+    directory: Path, episode_lengths: list[int], agents: int = 2, task: str = "LiftBarrier-rf", height: int = 24,
+    width: int = 32, seed: int = 0,
+) -> list[Path]:  # fmt: skip
+    """RoboFactory's per-agent Diffusion Policy zarr files, written as ``parse_pkl_to_zarr_dp.py`` does (zarr format
+    2, Blosc zstd level 3 with shuffle): ``data/head_camera`` (N, 3, H, W) uint8, ``data/state``, ``data/action``,
+    ``data/tcp_action`` (N, 8) float32 (the same commanded action) and ``meta/episode_ends`` (M,) int64."""
+    import zarr
+    from numcodecs import Blosc
+
+    rng = np.random.default_rng(seed)
+    n = sum(episode_lengths)
+    ends = np.cumsum(episode_lengths).astype(np.int64)
+    paths = []
+    for i in range(agents):
+        path = directory / f"{task}_Agent{i}_{len(episode_lengths)}.zarr"
+        g = zarr.open_group(str(path), mode="w", zarr_format=2)
+        blosc = Blosc(cname="zstd", clevel=3, shuffle=1)
+        action = rng.uniform(-1, 1, (n, 8)).astype(np.float32)
+        camera = rng.integers(0, 256, (n, 3, height, width), dtype=np.uint8)
+        g.create_array("data/head_camera", data=camera, chunks=(100, 3, height, width), compressors=blosc)
+        for key in ("state", "action", "tcp_action"):
+            g.create_array(f"data/{key}", data=action, chunks=(100, 8), compressors=blosc)
+        g.create_array("meta/episode_ends", data=ends, chunks=(100,), compressors=blosc)
+        paths.append(path)
+    return paths

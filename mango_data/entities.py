@@ -1,0 +1,300 @@
+"""Converting manipulation demonstrations (ManiSkill / RoboFactory) into multi-entity Mango datasets.
+
+One row per observation: a ManiSkill trajectory of T actions gives T+1 rows, the last with a zero action and
+``data/valid`` false, so the final state (where a successful demo reaches its goal) can be a goal. Per agent k:
+``data/agents/k/obs`` its proprioception (qpos ‖ qvel), ``action``, ``goal`` (its obs at ``goal_index``) and
+``image`` (its camera at ``--image-size``, see ``mango_data.images``); global cameras go to ``data/images/<name>``;
+``data/reward`` is [R, N], one goal reward per agent (``distance``: within the threshold on the agent's own
+observation columns). Image goals are given by ``goal_index``, not copied. See docs/format.md.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import tempfile
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from mango_data import __version__
+from mango_data import format as fmt
+from mango_data.convert import (
+    ArraySpec,
+    Progress,
+    RemoteTarget,
+    check_output,
+    derived_stats,
+    plan_shards,
+    publish,
+    write_shards,
+)
+from mango_data.errors import MangoError
+from mango_data.images import RESIZE, resize_frames
+from mango_data.recipes import Recipe
+from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, goal_reward, relabel_rows
+from mango_data.sources import FrameReader, MultiEntitySource, load_entity_source
+
+FACTORIZATION = "per-robot"  # the agents are the source's robots; nothing to factorize
+
+
+@dataclass(frozen=True)
+class EntityOptions:
+    """Everything that decides a manipulation conversion's output (besides the sources)."""
+
+    image_size: int = 64  # S: every camera frame becomes S×S (0: no images)
+    seed: int = 0  # seed of the goal relabeling
+    goals: GoalSampling = field(default_factory=GoalSampling)
+    reward: RewardSpec = field(default_factory=RewardSpec)
+    goal_stages: GoalStages | None = None  # the task's sequential goals, as data/stage_goal_index
+    shard_rows: int = fmt.DEFAULT_SHARD_ROWS  # not hashed
+    workers: int | None = None  # threads decoding and resizing frames, and writing (None: one per CPU); not hashed
+    force: bool = False
+
+
+@dataclass(frozen=True)
+class _EntityBlock:
+    state: np.ndarray
+    action: np.ndarray
+    goal: np.ndarray
+    images: dict[str, np.ndarray]
+    lo: int
+    hi: int
+
+
+def _episode_frames(reader: FrameReader, cameras: tuple[str, ...], episode: int, size: int) -> dict[str, np.ndarray]:
+    """One episode's frames of every camera at ``size`` (run in a worker thread: PIL and the zarr codecs release
+    the GIL)."""
+    return {c: resize_frames(reader.read(c, episode), size) for c in cameras}
+
+
+class _Frames:
+    """Resized frames by row range, read episode by episode (``workers`` threads, a few episodes ahead)."""
+
+    AHEAD = 4  # episodes read ahead per worker
+
+    def __init__(self, src: MultiEntitySource, size: int, pool: ThreadPoolExecutor | None, workers: int) -> None:
+        self.src, self.size, self.pool = src, size, pool
+        self.ahead = self.AHEAD * workers
+        self.cameras = tuple(c.name for c in src.cameras)
+        self.ends = src.episode_ends
+        self.pending: dict[int, Future] = {}
+        self.done: dict[int, dict[str, np.ndarray]] = {}
+        self.next_to_submit = 0
+
+    def _get(self, episode: int) -> dict[str, np.ndarray]:
+        if episode in self.done:
+            return self.done[episode]
+        if self.pool is None:
+            frames = _episode_frames(self.src.frames, self.cameras, episode, self.size)
+        else:
+            window = episode + self.ahead
+            while self.next_to_submit < min(window, len(self.ends)):
+                e = self.next_to_submit
+                self.pending[e] = self.pool.submit(_episode_frames, self.src.frames, self.cameras, e, self.size)
+                self.next_to_submit += 1
+            frames = self.pending.pop(episode).result()
+        self.done[episode] = frames
+        return frames
+
+    def rows(self, lo: int, hi: int) -> dict[str, np.ndarray]:
+        first = int(np.searchsorted(self.ends, lo, side="right"))
+        last = int(np.searchsorted(self.ends, hi - 1, side="right"))
+        for e in [e for e in self.done if e < first]:
+            del self.done[e]
+        parts: dict[str, list[np.ndarray]] = {c: [] for c in self.cameras}
+        for e in range(first, last + 1):
+            start = int(self.ends[e - 1]) if e else 0
+            frames = self._get(e)
+            a, b = max(lo, start) - start, min(hi, int(self.ends[e])) - start
+            for c in self.cameras:
+                parts[c].append(frames[c][a:b])
+        return {c: np.concatenate(p) for c, p in parts.items()}
+
+
+def convert_entities(
+    sources: list[str | Path],
+    out: str | Path,
+    options: EntityOptions,
+    recipe: Recipe | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """Convert manipulation ``sources`` (one ManiSkill .h5, or RoboFactory's per-agent .zarr files) into a
+    multi-entity Mango dataset at ``out``; returns its manifest. Written to a temporary directory and renamed."""
+    if options.shard_rows < 1:
+        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
+    if options.workers is not None and options.workers < 1:
+        raise MangoError(f"--workers must be >= 1, got {options.workers}")
+    if options.image_size < 0 or options.image_size > 1024:
+        raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
+    options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
+    target = None
+    if "://" in str(out):
+        target = RemoteTarget(str(out))
+        target.check(options.force)
+        out = Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name
+    else:
+        out = Path(out)
+        check_output(out, options.force)
+    src = load_entity_source(list(sources))
+    try:
+        return _convert(src, out, options, recipe, progress, target)
+    finally:
+        if target is not None:
+            shutil.rmtree(out.parent, ignore_errors=True)
+
+
+def _agents_json(src: MultiEntitySource, image: bool) -> list[dict]:
+    agents, col, acol = [], 0, 0
+    cams = {c.agent: c.name for c in src.cameras if c.agent is not None}
+    for k, name in enumerate(src.agent_names):
+        d, a = src.obs[k].shape[1], src.actions[k].shape[1]
+        agents.append({
+            "name": name,
+            "joints": [],
+            "obs_columns": list(range(col, col + d)),
+            "obs_names": list(src.obs_names[k]),
+            "action_columns": list(range(acol, acol + a)),
+            "camera": cams.get(k) if image else None,
+        })  # fmt: skip
+        col, acol = col + d, acol + a
+    return agents
+
+
+def entity_rewards(state: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, agents: list[dict]) -> np.ndarray:
+    """float32 [R, N]: each agent's goal reward; ``distance`` compares the agent's own observation columns."""
+    rows = np.arange(state.shape[0], dtype=np.int64)
+    out = []
+    for agent in agents:
+        agent_spec = replace(spec, columns=tuple(agent["obs_columns"])) if spec.kind == "distance" else spec
+        out.append(goal_reward(rows, goal_index, agent_spec, state))
+    return np.stack(out, axis=1).astype(np.float32)
+
+
+def _convert(
+    src: MultiEntitySource,
+    out: Path,
+    options: EntityOptions,
+    recipe: Recipe | None,
+    progress: Progress | None,
+    target: RemoteTarget | None,
+) -> dict:
+    size = options.image_size
+    image = size > 0 and bool(src.cameras)
+    agents = _agents_json(src, image)
+    global_cameras = [c.name for c in src.cameras if c.agent is None] if image else []
+    state = np.concatenate(src.obs, axis=1)
+    action = np.concatenate(src.actions, axis=1)
+    n = state.shape[0]
+    goal_index = relabel_rows(src.episode_ends, options.goals, options.seed)
+    reward = entity_rewards(state, goal_index, options.reward, agents)
+    stages = options.goal_stages.rows(src.episode_ends, src.success) if options.goal_stages else None
+    shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
+
+    f32, d, a = np.dtype(np.float32), state.shape[1], action.shape[1]
+    arrays: dict[str, ArraySpec] = {
+        "data/state": ArraySpec(f32, (d,), lambda b: b.state),
+        "data/action": ArraySpec(f32, (a,), lambda b: b.action),
+        "data/valid": ArraySpec(np.dtype(bool), (), lambda b: src.valid[b.lo : b.hi]),
+        "data/success": ArraySpec(np.dtype(bool), (), lambda b: src.success[b.lo : b.hi]),
+        "data/goal_index": ArraySpec(np.dtype(np.int64), (), lambda b: goal_index[b.lo : b.hi]),
+        "data/goal": ArraySpec(f32, (d,), lambda b: b.goal),
+        "data/reward": ArraySpec(f32, (len(agents),), lambda b: reward[b.lo : b.hi]),
+    }
+    if stages is not None:
+        k_stages = stages.shape[1]
+        arrays["data/stage_goal_index"] = ArraySpec(np.dtype(np.int64), (k_stages,), lambda b: stages[b.lo : b.hi])
+    u8 = np.dtype(np.uint8)
+    for k, agent in enumerate(agents):
+        oc, ac = np.array(agent["obs_columns"]), np.array(agent["action_columns"])
+        arrays[f"data/agents/{k}/obs"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
+        arrays[f"data/agents/{k}/action"] = ArraySpec(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
+        arrays[f"data/agents/{k}/goal"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
+        if agent["camera"]:
+            arrays[f"data/agents/{k}/image"] = ArraySpec(u8, (size, size, 3), lambda b, c=agent["camera"]: b.images[c])
+    for cam in global_cameras:
+        arrays[f"data/images/{cam}"] = ArraySpec(u8, (size, size, 3), lambda b, c=cam: b.images[c])
+    assert list(arrays) == fmt.multi_entity_array_names(agents, global_cameras, stages is not None)[1:]
+
+    params = {
+        "factorization": FACTORIZATION,
+        "neighbour_depth": 0,
+        "layout": src.format,
+        "seed": options.seed,
+        "goals": options.goals.to_json(),
+        "reward": options.reward.to_json(),
+        "image_size": size if image else 0,
+        "image_resize": RESIZE if image else None,
+        "global_cameras": global_cameras,
+        "goal_stages": options.goal_stages.to_json() if options.goal_stages else None,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    pool: ThreadPoolExecutor | None = None
+    if image and options.workers > 1:
+        pool = ThreadPoolExecutor(options.workers)
+    try:
+        frames = _Frames(src, size, pool, options.workers) if image else None
+
+        def block(lo: int, hi: int) -> _EntityBlock:
+            images = frames.rows(lo, hi) if frames is not None else {}
+            return _EntityBlock(state[lo:hi], action[lo:hi], state[goal_index[lo:hi]], images, lo, hi)
+
+        with ThreadPoolExecutor(max_workers=1) as background:
+            stats = background.submit(derived_stats, state, action, goal_index, reward,
+                                      [_Columns(x) for x in agents])  # fmt: skip
+            block_rows = fmt.IMAGE_BLOCK_ROWS if image else fmt.BLOCK_ROWS
+            shard_entries, logical = write_shards(tmp, shards, src.episode_ends, arrays, block, block_rows,
+                                                  options.workers, progress)  # fmt: skip
+            stats_result = stats.result()
+        manifest = {
+            "format": fmt.FORMAT,
+            "format_version": fmt.FORMAT_VERSION,
+            "name": recipe.name if recipe else out.name,
+            "content_sha256": fmt.content_sha256(params, agents, logical),
+            "kind": "multi-entity",
+            "rows": n,
+            "episodes": len(src.episode_ends),
+            "dataset": {"name": src.name, "split": "train", "env": recipe.env if recipe else src.env_id},
+            "recipe": recipe.name if recipe else None,
+            "source": [f.to_json() for f in src.files],
+            "tool": {"name": "mango-data", "version": __version__},
+            "params": params,
+            "agents": agents,
+            "arrays": logical,
+            "shards": shard_entries,
+            "stats": stats_result,
+            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        }
+        (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+        if target is not None:
+            target.upload(tmp)
+        else:
+            publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    return manifest
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """A manifest agent entry as ``derived_stats`` reads it."""
+
+    entry: dict
+
+    @property
+    def obs_columns(self) -> list[int]:
+        return self.entry["obs_columns"]
+
+    @property
+    def action_columns(self) -> list[int]:
+        return self.entry["action_columns"]
+
