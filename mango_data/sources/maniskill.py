@@ -136,6 +136,10 @@ def load_h5(path: Path) -> MultiEntitySource:
             traj, here = f[g], f"{where} {g}"
             found, _ = _agents(traj, here)
             if found != uids:
+                missing = [u for u in uids if u not in found]
+                if missing and multi:
+                    raise MangoError(f"{here}: missing 'actions/{missing[0]}' (the first trajectory's agents are "
+                                     f"{', '.join(uids)})")  # fmt: skip
                 raise MangoError(f"{here}: agents {', '.join(found)} differ from the first trajectory's "
                                  f"({', '.join(uids)})")  # fmt: skip
             t = None

@@ -1,0 +1,257 @@
+"""Manipulation sources (ManiSkill / RoboFactory .h5, RoboFactory's per-agent DP zarr) into multi-entity shards:
+exact values against the source, images, rewards, goal stages, determinism, and bad input."""
+
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from PIL import Image
+
+import mango_data
+from mango_data.entities import EntityOptions, convert_entities
+from mango_data.errors import MangoError
+from mango_data.images import resize_frames
+from mango_data.recipes import find_source, get_recipe, recipes
+from mango_data.relabel import GoalStages
+from tests import helpers
+
+STEPS = [5, 7, 4]
+
+
+@pytest.fixture
+def h5_file(tmp_path):
+    return helpers.maniskill_h5(tmp_path / "src" / "LiftBarrier-rf.h5", STEPS)
+
+
+def convert(sources, out, **kw):
+    return convert_entities([str(s) for s in sources], out, EntityOptions(**{"image_size": 16, "workers": 1, **kw}))
+
+
+def test_h5_rows_match_the_source_exactly(h5_file, tmp_path):
+    m = convert([h5_file], tmp_path / "ds", goal_stages=GoalStages.parse("success"))
+    assert m["kind"] == "multi-entity" and m["rows"] == sum(t + 1 for t in STEPS) and m["episodes"] == 3
+    assert [a["name"] for a in m["agents"]] == ["panda-0", "panda-1"]
+    assert [a["camera"] for a in m["agents"]] == ["head_camera_agent0", "head_camera_agent1"]
+    assert m["params"]["global_cameras"] == ["head_camera_global"] and m["dataset"]["env"] == "LiftBarrier-rf"
+    ds = mango_data.open(str(tmp_path / "ds"))
+    np.testing.assert_array_equal(ds.episode_ends, np.cumsum([t + 1 for t in STEPS]))
+    state, action = ds.array("data/state"), ds.array("data/action")
+    with h5py.File(h5_file) as f:
+        for e, t in enumerate(STEPS):
+            lo = sum(s + 1 for s in STEPS[:e])
+            g = f[f"traj_{e}"]
+            for k, uid in enumerate(("panda-0", "panda-1")):
+                obs = np.concatenate([g[f"obs/agent/{uid}/qpos"][...], g[f"obs/agent/{uid}/qvel"][...]], axis=1)
+                np.testing.assert_array_equal(state[lo : lo + t + 1, 18 * k : 18 * (k + 1)], obs)
+                np.testing.assert_array_equal(action[lo : lo + t, 8 * k : 8 * (k + 1)],
+                                              g[f"actions/{uid}"][...].astype(np.float32))  # fmt: skip
+                np.testing.assert_array_equal(ds.array(f"data/agents/{k}/obs")[lo : lo + t + 1], obs)
+                frames = g[f"obs/sensor_data/head_camera_agent{k}/rgb"][...]
+                np.testing.assert_array_equal(ds.array(f"data/agents/{k}/image")[lo : lo + t + 1],
+                                              resize_frames(frames, 16))  # fmt: skip
+            assert not action[lo + t].any()  # the final observation has no action
+            np.testing.assert_array_equal(ds.array("data/success")[lo + 1 : lo + t + 1], g["success"][...])
+            glob = g["obs/sensor_data/head_camera_global/rgb"][...]
+            np.testing.assert_array_equal(ds.array("data/images/head_camera_global")[lo : lo + t + 1],
+                                          resize_frames(glob, 16))  # fmt: skip
+    valid = ds.array("data/valid")
+    assert valid.sum() == sum(STEPS) and not valid[ds.episode_ends - 1].any()
+    gi = ds.array("data/goal_index")
+    np.testing.assert_array_equal(ds.array("data/goal"), state[gi])
+    np.testing.assert_array_equal(ds.array("data/agents/1/goal"), state[gi][:, 18:36])
+    reward = ds.array("data/reward")
+    assert reward.shape == (ds.num_rows, 2)
+    np.testing.assert_array_equal(reward[:, 0], np.where(gi == np.arange(ds.num_rows), 0.0, -1.0))
+    stages = ds.array("data/stage_goal_index")
+    # episode 0: 6 rows, success from row 3 on (the last 3 of 5 steps): stages at 0.2..1.0 of the way to row 3
+    np.testing.assert_array_equal(stages[0], [1, 1, 2, 2, 3])
+    assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+def test_output_is_identical_whatever_the_workers_and_shard_size(h5_file, tmp_path):
+    a = convert([h5_file], tmp_path / "a", workers=1)
+    b = convert([h5_file], tmp_path / "b", workers=3, shard_rows=9)
+    assert len(b["shards"]) > 1 and a["content_sha256"] == b["content_sha256"]
+    for name in a["arrays"]:
+        assert a["arrays"][name]["sha256"] == b["arrays"][name]["sha256"], name
+    assert mango_data.validate(str(tmp_path / "b")).ok
+
+
+def test_agents_are_discovered_from_the_keys(tmp_path):
+    uids = ("left_arm-7", "mid_arm-8", "right_arm-9")  # neither two agents nor a panda- prefix
+    cams = ("head_camera_agent0", "head_camera_agent1", "head_camera_agent2", "overview")
+    src = helpers.maniskill_h5(tmp_path / "three.h5", [3, 4], uids=uids, cameras=cams)
+    m = convert([src], tmp_path / "ds")
+    assert [a["name"] for a in m["agents"]] == list(uids)
+    assert [a["camera"] for a in m["agents"]] == list(cams[:3]) and m["params"]["global_cameras"] == ["overview"]
+    assert [a["action_columns"][0] for a in m["agents"]] == [0, 8, 16]
+    assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+def test_single_agent_maniskill_layout(tmp_path):
+    src = helpers.maniskill_h5(tmp_path / "PickCube-v1.h5", [4, 3], cameras=("base_camera",), single_agent=True,
+                               env_id="PickCube-v1")  # fmt: skip
+    m = convert([src], tmp_path / "ds")
+    assert [a["name"] for a in m["agents"]] == ["agent"] and m["agents"][0]["camera"] is None
+    assert m["params"]["global_cameras"] == ["base_camera"] and m["dataset"]["env"] == "PickCube-v1"
+    ds = mango_data.open(str(tmp_path / "ds"))
+    with h5py.File(src) as f:
+        np.testing.assert_array_equal(ds.array("data/action")[:4], f["traj_0/actions"][...])
+
+
+def test_no_images_with_image_size_zero(h5_file, tmp_path):
+    m = convert([h5_file], tmp_path / "ds", image_size=0)
+    assert not any("image" in name for name in m["arrays"]) and m["params"]["image_size"] == 0
+    assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+def test_distance_reward_is_per_agent(h5_file, tmp_path):
+    from mango_data.relabel import RewardSpec
+
+    m = convert([h5_file], tmp_path / "ds", reward=RewardSpec("distance", threshold=6.0))
+    ds = mango_data.open(str(tmp_path / "ds"))
+    state, gi, reward = ds.array("data/state"), ds.array("data/goal_index"), ds.array("data/reward")
+    for k, agent in enumerate(m["agents"]):
+        cols = agent["obs_columns"]
+        d = np.linalg.norm(state[gi][:, cols].astype(np.float64) - state[:, cols], axis=1)
+        np.testing.assert_array_equal(reward[:, k], np.where(d <= 6.0, 0.0, -1.0))
+    assert (reward[:, 0] != reward[:, 1]).any()  # local rewards differ between the arms
+    assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+def test_robofactory_dp_zarr_files_together(tmp_path):
+    paths = helpers.robofactory_zarr(tmp_path / "zarr", [5, 6, 4])
+    m = convert(list(reversed(paths)), tmp_path / "ds")  # any order
+    assert m["rows"] == 15 and [a["name"] for a in m["agents"]] == ["Agent0", "Agent1"]
+    assert m["dataset"] == {"name": "LiftBarrier-rf", "split": "train", "env": "LiftBarrier-rf"}
+    ds = mango_data.open(str(tmp_path / "ds"))
+    import zarr
+
+    for k, p in enumerate(paths):
+        g = zarr.open_group(str(p), mode="r")
+        np.testing.assert_array_equal(ds.array(f"data/agents/{k}/obs"), g["data/state"][...])
+        np.testing.assert_array_equal(ds.array(f"data/agents/{k}/action"), g["data/action"][...])
+        nhwc = g["data/head_camera"][...].transpose(0, 2, 3, 1)
+        np.testing.assert_array_equal(ds.array(f"data/agents/{k}/image"), resize_frames(nhwc, 16))
+    assert ds.array("data/valid").tolist() == [True] * 4 + [False] + [True] * 5 + [False] + [True] * 3 + [False]
+    assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+def test_resize_is_an_area_average():
+    frame = np.zeros((1, 4, 4, 3), dtype=np.uint8)
+    frame[0, :2, :2] = 200  # one 2x2 block bright
+    frame[0, 2:, 2:] = [10, 20, 30]
+    out = resize_frames(frame, 2)
+    assert out.shape == (1, 2, 2, 3) and out.dtype == np.uint8
+    np.testing.assert_array_equal(out[0, 0, 0], [200, 200, 200])
+    np.testing.assert_array_equal(out[0, 1, 1], [10, 20, 30])
+    np.testing.assert_array_equal(out[0, 0, 1], [0, 0, 0])
+    big = np.random.default_rng(0).integers(0, 256, (2, 24, 32, 3), dtype=np.uint8)
+    expected = np.asarray(Image.fromarray(big[1]).resize((8, 8), Image.Resampling.BOX))
+    np.testing.assert_array_equal(resize_frames(big, 8)[1], expected)
+    assert resize_frames(big[:, :8, :8], 8).tobytes() == big[:, :8, :8].tobytes()  # already the size: unchanged
+
+
+def test_goal_stages():
+    ends = np.array([6, 11])
+    success = np.zeros(11, dtype=bool)
+    success[3:6] = True  # episode 0 succeeds at row 3; episode 1 never
+    np.testing.assert_array_equal(GoalStages.parse("success").rows(ends, success)[[0, 6]],
+                                  [[1, 1, 2, 2, 3], [7, 8, 8, 9, 10]])  # fmt: skip
+    np.testing.assert_array_equal(GoalStages.parse("0,0.5,1").rows(ends, success)[0], [0, 2, 5])
+    assert GoalStages.parse("success:0.5,1") == GoalStages("success", (0.5, 1.0))
+    with pytest.raises(MangoError, match="fractions must increase"):
+        GoalStages.parse("1,0.5")
+    with pytest.raises(MangoError, match="expected fractions"):
+        GoalStages.parse("half")
+
+
+def test_recipes_for_the_two_manipulation_tasks(tmp_path):
+    assert len(recipes()) == 47
+    lift = get_recipe("lift-barrier")
+    assert (lift.kind, lift.env, lift.image_size, lift.goal_stages) == ("manipulation", "LiftBarrier-rf", 64, "success")
+    assert get_recipe("place-food").family == "asynchronous"
+    with pytest.raises(MangoError, match=r"PlaceFood-rf\.h5: not found; RoboFactory's demos are generated"):
+        find_source(get_recipe("place-food"), tmp_path)
+    helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", [3])
+    assert find_source(lift, tmp_path) == tmp_path / "LiftBarrier-rf.h5"
+
+
+def mango(*args):
+    return subprocess.run([sys.executable, "-m", "mango_data.cli", *map(str, args)], capture_output=True, text=True,
+                          env={**os.environ, "MANGO_OFFLINE": "1"})  # fmt: skip
+
+
+def test_cli_converts_inspects_and_validates(h5_file, tmp_path):
+    p = mango("convert", "--recipe", "lift-barrier", "--source-dir", h5_file.parent, "--out", tmp_path / "ds",
+              "--image-size", "8")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert m["recipe"] == "lift-barrier" and m["params"]["goal_stages"]["anchor"] == "success"
+    assert m["arrays"]["data/agents/0/image"]["shape"] == [m["rows"], 8, 8, 3]
+    p = mango("inspect", tmp_path / "ds")
+    assert p.returncode == 0 and "goal stages     5 per episode" in p.stdout and "head_camera_agent1" in p.stdout
+    assert mango("validate", tmp_path / "ds").returncode == 0
+    p = mango("convert", h5_file, "--out", tmp_path / "x", "-f", "2x4")
+    assert p.returncode == 1 and "drop --factorization 2x4" in p.stderr and "Traceback" not in p.stderr
+
+
+def _broken(tmp_path, edit):
+    src = helpers.maniskill_h5(tmp_path / "bad" / "LiftBarrier-rf.h5", [4, 5])
+    with h5py.File(src, "a") as f:
+        edit(f)
+    return src
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda f: f.__delitem__("traj_1/actions/panda-1"), "traj_1: missing 'actions/panda-1'"),
+        (lambda f: (f.__delitem__("traj_1/obs/agent/panda-0/qpos"),
+                    f.create_dataset("traj_1/obs/agent/panda-0/qpos", data=np.zeros((5, 9), np.float32))),
+         "traj_1: 'obs/agent/panda-0/qpos' has shape (5, 9); expected (6, D)"),
+        (lambda f: f.__delitem__("traj_0/obs/sensor_data/head_camera_agent1"),
+         "traj_0: no camera for agent(s) head_camera_agent1"),
+        (lambda f: f.__delitem__("traj_1/obs/sensor_data/head_camera_global/rgb"),
+         "traj_1: missing 'obs/sensor_data/head_camera_global/rgb'"),
+        (lambda f: (f.__delitem__("traj_0/actions/panda-0"),
+                    f.create_dataset("traj_0/actions/panda-0", data=np.zeros(4))),  # RecordEpisodeMA's (T,) bug
+         "traj_0: 'actions/panda-0' has shape (4,); expected (T, action dims)"),
+        (lambda f: f["traj_1/actions/panda-0"].__setitem__((2, 3), np.nan), "'actions/panda-0' holds NaN"),
+    ],
+)  # fmt: skip
+def test_bad_trajectories_give_one_line_errors(tmp_path, edit, message):
+    src = _broken(tmp_path, edit)
+    with pytest.raises(MangoError) as err:
+        convert([src], tmp_path / "out")
+    assert message in str(err.value) and str(src) in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out.tmp-*"))
+
+
+def test_corrupt_or_truncated_h5_and_bad_zarr_sets(h5_file, tmp_path):
+    data = h5_file.read_bytes()
+    cut = tmp_path / "cut" / "LiftBarrier-rf.h5"
+    cut.parent.mkdir()
+    cut.write_bytes(data[: len(data) // 3])
+    p = mango("convert", cut, "--out", tmp_path / "o1")
+    assert p.returncode == 1 and str(cut) in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "o1").exists()
+    garbage = tmp_path / "junk.h5"
+    garbage.write_bytes(b"not hdf5 at all" * 100)
+    with pytest.raises(MangoError, match="not a readable HDF5 file"):
+        convert([garbage], tmp_path / "o2")
+    paths = helpers.robofactory_zarr(tmp_path / "z", [3, 3])
+    with pytest.raises(MangoError, match="give every agent's file of one task once"):
+        convert(paths[1:], tmp_path / "o3")
+    other = helpers.robofactory_zarr(tmp_path / "z2", [2, 4])
+    with pytest.raises(MangoError, match="differ from"):
+        convert([paths[0], other[1]], tmp_path / "o4")
+    odd = tmp_path / "z" / "something.zarr"
+    odd.mkdir()
+    with pytest.raises(MangoError, match="not named like RoboFactory's per-agent zarr"):
+        convert([odd], tmp_path / "o5")
+    assert not any((tmp_path / f"o{i}").exists() for i in range(1, 6))
