@@ -230,11 +230,12 @@ def recipes(as_json: bool) -> None:
 @click.option("--seed", default=0, show_default=True)
 @click.option("--force", is_flag=True, help="Overwrite --out.")
 def example(name: str, out: Path, episodes: int | None, episode_rows: int | None, seed: int, force: bool) -> None:
-    """Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator."""
-    from mango_data.examples import EXAMPLES, make_example
+    """Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator (or, for
+    maniskill-two-robot, a ManiSkill3 multi-agent .h5 + .json; needs the maniskill extra and Vulkan)."""
+    from mango_data.examples import EXAMPLES, MANISKILL_EXAMPLE, make_example
 
     if name == "list":
-        click.echo("\n".join(EXAMPLES))
+        click.echo("\n".join([*EXAMPLES, MANISKILL_EXAMPLE]))
         return
     bar = _Progress(f"simulating {name}")
     try:

@@ -40,6 +40,7 @@ EXAMPLES = {
     "pointmaze-medium-navigate-v0": Example("pointmaze-medium-v0", episodes=40, episode_rows=1001, controller="oracle"),
 }
 POINT_GOAL_TOLERANCE = 1.0  # OGBench's success radius for the point mass
+MANISKILL_EXAMPLE = "maniskill-two-robot"  # a ManiSkill3 multi-agent .h5 (needs the maniskill extra)
 
 
 def oracle_action(env, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
@@ -75,8 +76,13 @@ def make_example(
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Run the simulator and write ``out`` (an .npz in OGBench's format). Returns the path."""
+    if name == MANISKILL_EXAMPLE:  # ManiSkill3's TwoRobotStackCube-v1, an .h5 + .json (mango_data.maniskill_example)
+        from mango_data.maniskill_example import make_maniskill_example
+
+        return make_maniskill_example(out, 2 if episodes is None else episodes,
+                                      20 if episode_rows is None else episode_rows, seed, force, progress)  # fmt: skip
     if name not in EXAMPLES:
-        raise MangoError(f"unknown example {name!r}; known: {', '.join(EXAMPLES)}")
+        raise MangoError(f"unknown example {name!r}; known: {', '.join([*EXAMPLES, MANISKILL_EXAMPLE])}")
     spec = EXAMPLES[name]
     episodes = spec.episodes if episodes is None else episodes
     episode_rows = spec.episode_rows if episode_rows is None else episode_rows

@@ -24,6 +24,7 @@ from mango_data.relabel import (
     goals_from_uniforms,
     shaped_goal_reward,
 )
+from mango_learn.nets import IMAGE_FEATURES
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class SamplerConfig:
     discount: float = 0.99  # sets the mean geometric offset, 1 / (1 - discount); the agents' discount too
     subgoal_steps: int = 25  # HIQL: the low-level subgoal lies this many rows ahead
     goals: Literal["relabel", "stored"] = "relabel"  # stored: train on the goals materialized in the shards
+    images: bool = True  # multi-entity datasets: give the agents their camera images (when the dataset has them)
     reward: Literal["sparse", "shaped"] = "sparse"  # shaped: mango_data.relabel.shaped_goal_reward (experiments)
     shaped_radius: float = 10.0  # shaped reward: the xy distance at which it reaches the miss value
 
@@ -51,6 +53,18 @@ class SamplerConfig:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+@dataclass
+class BatchImages:
+    """Each agent's camera image at the batch's rows: uint8 [N, B, S, S, 3] each."""
+
+    obs: torch.Tensor
+    next_obs: torch.Tensor
+    value_goal: torch.Tensor
+    actor_goal: torch.Tensor
+    low_goal: torch.Tensor | None = None
+    high_target: torch.Tensor | None = None
 
 
 @dataclass
@@ -66,6 +80,7 @@ class Batch:
     mask: torch.Tensor  # [B] 0 where the value goal is reached, else 1
     joint_action: torch.Tensor  # [B, A] in actuator order
     generator: torch.Generator | None = None  # the sampler's (checkpointed) generator, for losses that draw noise
+    images: BatchImages | None = None  # the agents' camera images (multi-entity datasets with images)
     low_goal: torch.Tensor | None = None  # [N, B, Do] HIQL: the state subgoal_steps ahead (capped at episode end)
     high_target: torch.Tensor | None = None  # [N, B, Do] HIQL: the high actor's target (toward the actor goal)
     # Global views (``sample(..., global_views=True)``, for centralized critics): [B, D] each.
@@ -87,6 +102,13 @@ class AgentDims:
     state_dim: int
     joint_action_dim: int
     action_mask: torch.Tensor  # [N, 1, Da], 1 on each agent's real action columns
+    image_size: int = 0  # S of each agent's camera images [S, S, 3]; 0: no images
+    image_features: int = 0  # width of an encoded image (ImageEncoder), appended to the observation
+
+    @property
+    def input_dim(self) -> int:
+        """What an agent's networks see of one observation (or goal): its columns, plus its image's features."""
+        return self.obs_dim + self.image_features
 
 
 @dataclass(frozen=True)
@@ -98,15 +120,18 @@ class AgentLayout:
     dims: AgentDims
 
     @staticmethod
-    def of(agents: list[dict], state_dim: int, joint_action_dim: int, device: torch.device) -> AgentLayout:
-        """From a manifest's ``agents`` entries."""
+    def of(agents: list[dict], state_dim: int, joint_action_dim: int, device: torch.device,
+           image_size: int = 0) -> AgentLayout:  # fmt: skip
+        """From a manifest's ``agents`` entries (``image_size``: the agents see their camera images too)."""
         do = max(len(a["obs_columns"]) for a in agents)
         da = max(len(a["action_columns"]) for a in agents)
         obs = [list(a["obs_columns"]) + [state_dim] * (do - len(a["obs_columns"])) for a in agents]
         act = [list(a["action_columns"]) + [joint_action_dim] * (da - len(a["action_columns"])) for a in agents]
         mask = torch.tensor([[1.0] * len(a["action_columns"]) + [0.0] * (da - len(a["action_columns"]))
                              for a in agents])  # fmt: skip
-        dims = AgentDims(len(agents), do, da, state_dim, joint_action_dim, mask[:, None, :].to(device))
+        features = IMAGE_FEATURES if image_size else 0
+        dims = AgentDims(len(agents), do, da, state_dim, joint_action_dim, mask[:, None, :].to(device), image_size,
+                         features)  # fmt: skip
         return AgentLayout(torch.tensor(obs, device=device), torch.tensor(act, device=device), dims)
 
     def local(self, state: torch.Tensor) -> torch.Tensor:
@@ -125,9 +150,10 @@ class Sampler:
     """Draws batches from a Mango dataset held on ``device``."""
 
     def __init__(self, dataset: Dataset, config: SamplerConfig, device: torch.device, seed: int) -> None:
-        if dataset.manifest.get("kind") != "joint-control":
-            raise MangoError(f"{dataset.root}: a {dataset.manifest.get('kind')!r} dataset; the learner reads "
-                             "joint-control datasets")  # fmt: skip
+        kind = dataset.manifest.get("kind")
+        if kind not in ("joint-control", "multi-entity"):
+            raise MangoError(f"{dataset.root}: a {kind!r} dataset; the learner reads joint-control and "
+                             "multi-entity datasets")  # fmt: skip
         config.value_sampling(), config.actor_sampling()  # validates the probabilities
         if config.subgoal_steps < 1:
             raise MangoError(f"subgoal_steps must be >= 1, got {config.subgoal_steps}")
@@ -155,7 +181,16 @@ class Sampler:
             raise MangoError(f"{dataset.root}: the shaped reward needs shaped_radius > 0 and the layout's goal "
                              "columns")  # fmt: skip
 
-        self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device)
+        if kind == "multi-entity" and self.reward_spec.kind != "index":
+            raise MangoError(f"{dataset.root}: per-agent {self.reward_spec.kind} rewards; the learner relabels "
+                             "multi-entity datasets with the index reward (convert with --reward index)")  # fmt: skip
+        self.image_table: torch.Tensor | None = None  # [T, N, S, S, 3] uint8
+        cameras = [a.get("camera") for a in dataset.manifest["agents"]]
+        image_size = int(params.get("image_size") or 0) if config.images and all(cameras) else 0
+        if image_size:
+            frames = [dataset.array(f"data/agents/{k}/image") for k in range(len(cameras))]
+            self.image_table = torch.from_numpy(np.stack(frames, axis=1)).to(device)
+        self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device, image_size)
         self.obs_index, self.act_index, self.dims = self.layout.obs_index, self.layout.act_index, self.layout.dims
         # Every agent's columns laid out once, [T, N * Do] and [T, N * Da] (padding reads an appended zero column): a
         # batch is then row gathers only (index_select), never a column gather.
@@ -211,6 +246,13 @@ class Sampler:
         if hierarchical:
             batch.low_goal = local[:, 4]
             batch.high_target = local[:, 5]
+        if self.image_table is not None:
+            s = self.dims.image_size
+            rows_images = self.image_table.index_select(0, everything).view(r, b, n, s, s, 3)
+            images = rows_images.permute(2, 0, 1, 3, 4, 5)  # [N, R, B, S, S, 3]
+            batch.images = BatchImages(images[:, 0], images[:, 1], images[:, 2], images[:, 3])
+            if hierarchical:
+                batch.images.low_goal, batch.images.high_target = images[:, 4], images[:, 5]
         if global_views:
             states = self.global_state.index_select(0, everything).view(r, b, -1)
             batch.state, batch.next_state, batch.value_goal_state, batch.actor_goal_state = states[:4]

@@ -162,3 +162,46 @@ class GaussianActor(nn.Module):
         """Diagonal Gaussian with std 1: [M, B]."""
         per_dim = -0.5 * (action - mean) ** 2 - 0.5 * math.log(2 * math.pi)
         return (per_dim * mask).sum(-1)
+
+
+IMAGE_FEATURES = 512  # width of an encoded camera image
+
+
+class ImageEncoder(nn.Module):
+    """A per-agent IMPALA-small encoder (OGBench's ``impala_small``: stacks of 16, 32, 32 channels, each a 3×3 conv,
+    a 3×3 max-pool of stride 2 and one residual block; then ReLU, flatten and a 512-wide GELU layer), with every
+    agent's weights stacked: the N agents' images are N channel groups of one grouped convolution. uint8
+    [M, B, S, S, 3] → [M, B, features]."""
+
+    STACKS = (16, 32, 32)
+
+    def __init__(self, members: int, size: int, features: int = IMAGE_FEATURES) -> None:
+        super().__init__()
+        self.members = members
+        layers: list[nn.Module] = []
+        channels = 3
+        side = size
+        for width in self.STACKS:
+            layers.append(nn.Conv2d(members * channels, members * width, 3, padding=1, groups=members))
+            layers.append(nn.MaxPool2d(3, stride=2, padding=1))
+            layers.append(_Residual(members * width, members))
+            channels, side = width, (side + 1) // 2
+        self.convs = nn.Sequential(*layers)
+        self.flat = channels * side * side
+        self.out = StackedLinear(members, self.flat, features)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        m, b, s, _, c = images.shape
+        x = images.permute(1, 0, 4, 2, 3).reshape(b, m * c, s, s).float() / 255.0  # [B, M·3, S, S]
+        x = F.relu(self.convs(x)).reshape(b, m, self.flat).transpose(0, 1)  # [M, B, flat]
+        return F.gelu(self.out(x))
+
+
+class _Residual(nn.Module):
+    def __init__(self, channels: int, groups: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1, groups=groups)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, groups=groups)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))

@@ -33,13 +33,21 @@ class Policy:
         return self.layout.dims.state_dim
 
     @torch.no_grad()
-    def act(self, obs: list[np.ndarray] | np.ndarray, goal: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    def act(
+        self,
+        obs: list[np.ndarray] | np.ndarray,
+        goal: list[np.ndarray] | np.ndarray,
+        obs_image: np.ndarray | None = None,
+        goal_image: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Joint actions [B, A] (float32, in [-1, 1]) from per-agent local observations and goals: a list of N arrays
-        [B, D_i] (or [D_i] for one step), or one array [N, B, Do]."""
+        [B, D_i] (or [D_i] for one step), or one array [N, B, Do]; a policy trained on camera images also takes each
+        agent's current and goal image, uint8 [N, B, S, S, 3] (or [N, S, S, 3] for one step)."""
         o, single = self._stack(obs, "obs")
         g, _ = self._stack(goal, "goal")
-        joint = self.layout.joint_action(self.agent.act(o, g)).cpu().numpy().astype(np.float32)
-        return joint[0] if single else joint
+        joint = self.layout.joint_action(self.agent.act_on(o, g, *self._images(obs_image, goal_image, single)))
+        out = joint.cpu().numpy().astype(np.float32)
+        return out[0] if single else out
 
     @torch.no_grad()
     def act_from_state(self, state: np.ndarray, goal_state: np.ndarray) -> np.ndarray:
@@ -49,6 +57,15 @@ class Policy:
         joint = self.layout.joint_action(self.agent.act(self.layout.local(s), self.layout.local(g)))
         out = joint.cpu().numpy().astype(np.float32)
         return out[0] if np.ndim(state) == 1 else out
+
+    def _images(self, obs_image: np.ndarray | None, goal_image: np.ndarray | None, single: bool) -> tuple:
+        if obs_image is None or goal_image is None:
+            return None, None
+        out = []
+        for x in (obs_image, goal_image):
+            t = torch.as_tensor(np.asarray(x, dtype=np.uint8), device=self.device)
+            out.append(t[:, None] if single else t)
+        return tuple(out)
 
     def _stack(self, x: list[np.ndarray] | np.ndarray, what: str) -> tuple[torch.Tensor, bool]:
         n, do = self.n_agents, self.layout.dims.obs_dim
@@ -82,7 +99,7 @@ def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | N
         raise MangoError(f"{path}: no checkpoint")
     dev = torch.device(device)
     ds = config["dataset"]
-    layout = AgentLayout.of(ds["agents"], ds["state_dim"], ds["joint_action_dim"], dev)
+    layout = AgentLayout.of(ds["agents"], ds["state_dim"], ds["joint_action_dim"], dev, ds.get("image_size", 0))
     agent_cls = get_agent_class(config["algo"])
     agent = agent_cls(agent_config(agent_cls, config["agent"]), layout.dims).to(dev)
     state = torch.load(path, map_location=dev, weights_only=True)

@@ -78,6 +78,7 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "agents": ds.manifest["agents"],
         "state_dim": sampler.dims.state_dim,
         "joint_action_dim": sampler.dims.joint_action_dim,
+        "image_size": sampler.dims.image_size,
     }
     return Run(out, cfg, agent, sampler, optimizers, 0, info)
 
@@ -192,6 +193,8 @@ def gradient_step(
     """One gradient step: every update the agent yields, minimized in order by its group's optimizer, then the
     agent's target updates. Returns the summed loss and all metrics."""
     autocast = autocast if autocast is not None else contextlib.nullcontext()
+    with autocast:
+        batch = agent.encode(batch)
     updates = agent.updates(batch)
     total: torch.Tensor | None = None
     metrics: dict[str, torch.Tensor] = {}

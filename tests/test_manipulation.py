@@ -255,3 +255,57 @@ def test_corrupt_or_truncated_h5_and_bad_zarr_sets(h5_file, tmp_path):
     with pytest.raises(MangoError, match="not named like RoboFactory's per-agent zarr"):
         convert([odd], tmp_path / "o5")
     assert not any((tmp_path / f"o{i}").exists() for i in range(1, 6))
+
+
+@pytest.fixture(scope="module")
+def manipulation_ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("manip")
+    src = helpers.maniskill_h5(root / "LiftBarrier-rf.h5", [12, 15, 10, 14], height=24, width=32)
+    out = root / "ds"
+    convert_entities([str(src)], out, EntityOptions(image_size=16, workers=1, goal_stages=GoalStages.parse("success")))
+    return out
+
+
+IMAGE_ALGOS = ["gcmbc", "icrl", "ihiql", "igcivl", "hiql-ctde", "gcivl-ctde"]
+SMALL = {"hidden": "32,32"}
+
+
+@pytest.mark.parametrize("algo", IMAGE_ALGOS)
+def test_learners_fit_on_images_and_resume_exactly(algo, manipulation_ds, tmp_path):
+    import torch
+
+    import mango_learn
+
+    kw = dict(sets=SMALL, batch_size=16, log_every=2, checkpoint_every=3, seed=2)
+    straight = mango_learn.fit(algo, str(manipulation_ds), tmp_path / "a", steps=5, **kw)
+    assert straight.agent.encoder is not None and straight.sampler.dims.image_size == 16
+    mango_learn.fit(algo, str(manipulation_ds), tmp_path / "b", steps=3, **kw)
+    resumed = mango_learn.fit(algo, "", tmp_path / "b", steps=5, resume_run=True)
+    a, b = straight.agent.state_dict(), resumed.agent.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(k.startswith("encoder.") for k in a)
+    lines = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(v) for x in lines for v in x.values())
+    policy = mango_learn.load_policy(tmp_path / "a")
+    ds = mango_data.open(str(manipulation_ds))
+    obs = [ds.array(f"data/agents/{k}/obs")[:4] for k in range(2)]
+    gi = ds.array("data/goal_index")[:4]
+    goals = [ds.array(f"data/agents/{k}/obs")[gi] for k in range(2)]
+    images = np.stack([ds.array(f"data/agents/{k}/image")[:4] for k in range(2)])
+    goal_images = np.stack([ds.array(f"data/agents/{k}/image")[gi] for k in range(2)])
+    joint = policy.act(obs, goals, images, goal_images)
+    assert joint.shape == (4, 16) and np.abs(joint).max() <= 1.0
+    other = policy.act(obs, goals, images[:, ::-1].copy(), goal_images)
+    assert not np.array_equal(joint, other)  # the images matter
+    with pytest.raises(MangoError, match="give obs_image and goal_image"):
+        policy.act(obs, goals)
+
+
+def test_offline_marl_baselines_refuse_images_but_train_on_proprioception(manipulation_ds, tmp_path):
+    import mango_learn
+
+    with pytest.raises(MangoError, match="does not learn from images"):
+        mango_learn.fit("gcomiga", str(manipulation_ds), tmp_path / "a", steps=2, sets=SMALL, batch_size=16)
+    run = mango_learn.fit("gcomar", str(manipulation_ds), tmp_path / "b", steps=2, batch_size=16,
+                          sets={**SMALL, "images": "false"})  # fmt: skip
+    assert run.agent.encoder is None and run.step == 2

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Iterator
+from dataclasses import replace
 from typing import Any, ClassVar
 
 import torch
 from torch import nn
 from torch.func import functional_call
 
+from mango_data.errors import MangoError
 from mango_learn.data import AgentDims, Batch
+from mango_learn.nets import ImageEncoder
 
 Metrics = dict[str, torch.Tensor]  # scalar tensors, detached by the trainer only when it logs
 Update = tuple[str, torch.Tensor, Metrics]  # (optimizer group, loss, metrics): one optimizer step
@@ -30,12 +33,42 @@ class Agent(nn.Module):
     train_defaults: ClassVar[dict[str, Any]] = {}  # TrainConfig fields of the reference code (e.g. its batch size)
     hierarchical: ClassVar[bool] = False  # needs HIQL's subgoals and high-level targets in its batches
     global_views: ClassVar[bool] = False  # needs the global state of every row in its batches (centralized critics)
+    takes_images: ClassVar[bool] = True  # can learn from camera images (through the shared per-agent encoder)
 
     def __init__(self, config: Any, dims: AgentDims) -> None:
         super().__init__()
         self.config = config
         self.dims = dims
         self.register_buffer("action_mask", dims.action_mask.clone())
+        self.encoder: ImageEncoder | None = None
+        if dims.image_size:
+            if not self.takes_images:
+                raise MangoError(f"{type(self).__name__.lower()} does not learn from images; train it on a dataset "
+                                 "without them or with --set images=false")  # fmt: skip
+            self.encoder = ImageEncoder(dims.n_agents, dims.image_size, dims.image_features)
+
+    def encode(self, batch: Batch) -> Batch:
+        """With camera images: every observation and goal of the batch with its image's features appended (one
+        encoder per agent, shared by the agent's networks and trained by all of its losses). Without: the batch."""
+        if self.encoder is None or batch.images is None:
+            return batch
+        im = batch.images
+        pairs = {"obs": im.obs, "next_obs": im.next_obs, "value_goal": im.value_goal, "actor_goal": im.actor_goal,
+                 "low_goal": im.low_goal, "high_target": im.high_target}  # fmt: skip
+        present = {k: v for k, v in pairs.items() if v is not None}
+        features = self.encoder(torch.cat(list(present.values()), dim=1)).split(batch.obs.shape[1], dim=1)
+        return replace(batch, **{k: cat(getattr(batch, k), f) for k, f in zip(present, features, strict=True)})
+
+    def act_on(self, obs: torch.Tensor, goal: torch.Tensor, obs_image: torch.Tensor | None = None,
+               goal_image: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        """``act`` from raw local observations and goals [N, B, Do] and, for image agents, their camera images
+        uint8 [N, B, S, S, 3]."""
+        if self.encoder is not None:
+            if obs_image is None or goal_image is None:
+                raise MangoError("this policy sees camera images: give obs_image and goal_image")
+            features = self.encoder(torch.cat([obs_image, goal_image], dim=1)).split(obs.shape[1], dim=1)
+            obs, goal = cat(obs, features[0]), cat(goal, features[1])
+        return self.act(obs, goal)
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         raise NotImplementedError

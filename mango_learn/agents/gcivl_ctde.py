@@ -56,7 +56,7 @@ class GCIVLCTDE(Agent):
         super().__init__(config, dims)
         self.value = StackedMLP(ENSEMBLE, 2 * dims.state_dim, config.hidden, 1, layer_norm=config.layer_norm)
         self.target_value = make_target(self.value)
-        self.actor = GaussianActor(dims.n_agents, 2 * dims.obs_dim, config.hidden, dims.action_dim)
+        self.actor = GaussianActor(dims.n_agents, 2 * dims.input_dim, config.hidden, dims.action_dim)
 
     def values(self, net: StackedMLP, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """[B, D] global states and goals → [1, ENSEMBLE, B] (one 'agent': the team)."""

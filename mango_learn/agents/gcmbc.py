@@ -28,7 +28,7 @@ class GCMBC(Agent):
 
     def __init__(self, config: GCMBCConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        self.actor = GaussianActor(dims.n_agents, 2 * dims.obs_dim, config.hidden, dims.action_dim)
+        self.actor = GaussianActor(dims.n_agents, 2 * dims.input_dim, config.hidden, dims.action_dim)
 
     def actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         mean = self.actor(cat(batch.obs, batch.actor_goal))

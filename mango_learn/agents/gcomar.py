@@ -117,11 +117,12 @@ class GCOMAR(Agent):
         "value_p_rand": 0.3,
         "value_geometric": True,
     }
+    takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 256}  # OMAR's MaMuJoCo setting
 
     def __init__(self, config: GCOMARConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        n, do, da, h, bn = dims.n_agents, dims.obs_dim, dims.action_dim, config.hidden, config.batch_norm
+        n, do, da, h, bn = dims.n_agents, dims.input_dim, dims.action_dim, config.hidden, config.batch_norm
         self.actor = StackedMLP(n, 2 * do, h, da, activation="relu", input_batch_norm=bn, final_init_scale=1e-3)
         self.target_actor = make_target(self.actor)
         self.critic = StackedMLP(n * TWIN, 2 * do + da, h, 1, activation="relu", input_batch_norm=bn)

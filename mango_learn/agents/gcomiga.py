@@ -71,12 +71,13 @@ class GCOMIGA(Agent):
         "value_p_rand": 0.3,
         "value_geometric": True,
     }
+    takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 128}  # OMIGA's
     global_views = True
 
     def __init__(self, config: GCOMIGAConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        n, do, da, h = dims.n_agents, dims.obs_dim, dims.action_dim, config.hidden
+        n, do, da, h = dims.n_agents, dims.input_dim, dims.action_dim, config.hidden
         self.q = StackedMLP(n, 2 * do + da, h, 1, activation="relu")
         self.target_q = make_target(self.q)
         self.v = StackedMLP(n, 2 * do, h, 1, activation="relu")

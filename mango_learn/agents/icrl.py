@@ -46,7 +46,7 @@ class ICRL(Agent):
 
     def __init__(self, config: ICRLConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        n, do, da, h = dims.n_agents, dims.obs_dim, dims.action_dim, config.hidden
+        n, do, da, h = dims.n_agents, dims.input_dim, dims.action_dim, config.hidden
         self.phi = StackedMLP(n * ENSEMBLE, do + da, h, config.latent_dim, layer_norm=config.layer_norm)
         self.psi = StackedMLP(n * ENSEMBLE, do, h, config.latent_dim, layer_norm=config.layer_norm)
         self.actor = GaussianActor(n, 2 * do, h, da)

@@ -47,7 +47,7 @@ class IGCIVL(Agent):
 
     def __init__(self, config: IGCIVLConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        n, do = dims.n_agents, dims.obs_dim
+        n, do = dims.n_agents, dims.input_dim
         self.value = StackedMLP(n * ENSEMBLE, 2 * do, config.hidden, 1, layer_norm=config.layer_norm)
         self.target_value = make_target(self.value)
         self.actor = GaussianActor(n, 2 * do, config.hidden, dims.action_dim)

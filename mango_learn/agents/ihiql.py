@@ -51,7 +51,7 @@ class IHIQL(Agent):
 
     def __init__(self, config: IHIQLConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        n, do, h, z = dims.n_agents, dims.obs_dim, config.hidden, config.rep_dim
+        n, do, h, z = dims.n_agents, dims.input_dim, config.hidden, config.rep_dim
         self.goal_rep = StackedMLP(n, 2 * do, h, z, layer_norm=config.layer_norm)
         self.value = StackedMLP(n * ENSEMBLE, do + z, h, 1, layer_norm=config.layer_norm)
         self.target_value = make_target(self.value)
