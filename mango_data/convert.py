@@ -82,14 +82,7 @@ def convert(
         raise MangoError(f"--workers must be >= 1, got {options.workers}")
     options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
     fact = load_factorization(options.factorization, options.neighbour_depth)
-    target = None
-    if "://" in str(out):
-        target = RemoteTarget(str(out))
-        target.check(options.force)
-        out = Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name
-    else:
-        out = Path(out)
-        check_output(out, options.force)
+    out, target = prepare_output(out, options.force)
     background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
     try:
         return _convert(source, out, options, fact, recipe, progress, target, background)
@@ -156,34 +149,69 @@ def _convert(
             tmp, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress
         )
         agents_json = [a.to_json() for a in agents]
-        manifest = {
-            "format": fmt.FORMAT,
-            "format_version": fmt.FORMAT_VERSION,
-            "name": recipe.name if recipe else out.name,
-            "content_sha256": fmt.content_sha256(params, agents_json, logical),
-            "kind": "joint-control",
-            "rows": n,
-            "episodes": len(src.episode_ends),
-            "dataset": {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)},
-            "recipe": recipe.name if recipe else None,
-            "source": [f.to_json() for f in src.files],
-            "tool": {"name": "mango-data", "version": __version__},
-            "params": params,
-            "agents": agents_json,
-            "arrays": logical,
-            "shards": shard_entries,
-            "stats": stats.result(),
-            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        }
-        (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-        if target is not None:
-            target.upload(tmp)
-        else:
-            publish(tmp, out)
+        dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
+        manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
+                                 shard_entries, stats.result(), len(src.episode_ends), dataset, recipe, src.files)
+        finish(tmp, out, manifest, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def prepare_output(out: str | Path, force: bool) -> tuple[Path, RemoteTarget | None]:
+    """Where to build the dataset: ``out`` itself (checked: nothing there, or ``force`` and a Mango dataset), or for
+    an fsspec URL a local staging directory and the remote target to upload it to."""
+    if "://" in str(out):
+        target = RemoteTarget(str(out))
+        target.check(force)
+        return Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name, target
+    check_output(Path(out), force)
+    return Path(out), None
+
+
+def make_manifest(
+    kind: str,
+    name: str,
+    params: dict,
+    agents: list[dict],
+    logical: dict[str, dict],
+    shard_entries: list[dict],
+    stats: dict,
+    episodes: int,
+    dataset: dict,
+    recipe: Recipe | None,
+    files: tuple,
+) -> dict:
+    """The manifest of a dataset whose shards are written (``logical``: the arrays' {shape, dtype, sha256})."""
+    return {
+        "format": fmt.FORMAT,
+        "format_version": fmt.FORMAT_VERSION,
+        "name": name,
+        "content_sha256": fmt.content_sha256(params, agents, logical),
+        "kind": kind,
+        "rows": sum(e["rows"] for e in shard_entries),
+        "episodes": episodes,
+        "dataset": dataset,
+        "recipe": recipe.name if recipe else None,
+        "source": [f.to_json() for f in files],
+        "tool": {"name": "mango-data", "version": __version__},
+        "params": params,
+        "agents": agents,
+        "arrays": logical,
+        "shards": shard_entries,
+        "stats": stats,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def finish(tmp: Path, out: Path, manifest: dict, target: RemoteTarget | None) -> None:
+    """Write the manifest last, then rename ``tmp`` into place (or upload it, manifest last)."""
+    (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    if target is not None:
+        target.upload(tmp)
+    else:
+        publish(tmp, out)
 
 
 def is_mango_dataset(path: Path) -> bool:

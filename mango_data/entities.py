@@ -10,8 +10,6 @@ observation columns). Image goals are given by ``goal_index``, not copied. See d
 
 from __future__ import annotations
 
-import datetime as dt
-import json
 import os
 import shutil
 import tempfile
@@ -21,16 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data import __version__
 from mango_data import format as fmt
 from mango_data.convert import (
     ArraySpec,
     Progress,
     RemoteTarget,
-    check_output,
     derived_stats,
+    finish,
+    make_manifest,
     plan_shards,
-    publish,
+    prepare_output,
     write_shards,
 )
 from mango_data.errors import MangoError
@@ -132,14 +130,7 @@ def convert_entities(
     if options.image_size < 0 or options.image_size > 1024:
         raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
     options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
-    target = None
-    if "://" in str(out):
-        target = RemoteTarget(str(out))
-        target.check(options.force)
-        out = Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name
-    else:
-        out = Path(out)
-        check_output(out, options.force)
+    out, target = prepare_output(out, options.force)
     src = load_entity_source(list(sources))
     try:
         return _convert(src, out, options, recipe, progress, target)
@@ -189,7 +180,6 @@ def _convert(
     global_cameras = [c.name for c in src.cameras if c.agent is None] if image else []
     state = np.concatenate(src.obs, axis=1)
     action = np.concatenate(src.actions, axis=1)
-    n = state.shape[0]
     goal_index = relabel_rows(src.episode_ends, options.goals, options.seed)
     reward = entity_rewards(state, goal_index, options.reward, agents)
     stages = options.goal_stages.rows(src.episode_ends, src.success) if options.goal_stages else None
@@ -251,30 +241,10 @@ def _convert(
             shard_entries, logical = write_shards(tmp, shards, src.episode_ends, arrays, block, block_rows,
                                                   options.workers, progress)  # fmt: skip
             stats_result = stats.result()
-        manifest = {
-            "format": fmt.FORMAT,
-            "format_version": fmt.FORMAT_VERSION,
-            "name": recipe.name if recipe else out.name,
-            "content_sha256": fmt.content_sha256(params, agents, logical),
-            "kind": "multi-entity",
-            "rows": n,
-            "episodes": len(src.episode_ends),
-            "dataset": {"name": src.name, "split": "train", "env": recipe.env if recipe else src.env_id},
-            "recipe": recipe.name if recipe else None,
-            "source": [f.to_json() for f in src.files],
-            "tool": {"name": "mango-data", "version": __version__},
-            "params": params,
-            "agents": agents,
-            "arrays": logical,
-            "shards": shard_entries,
-            "stats": stats_result,
-            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        }
-        (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-        if target is not None:
-            target.upload(tmp)
-        else:
-            publish(tmp, out)
+        dataset = {"name": src.name, "split": "train", "env": recipe.env if recipe else src.env_id}
+        manifest = make_manifest("multi-entity", recipe.name if recipe else out.name, params, agents, logical,
+                                 shard_entries, stats_result, len(src.episode_ends), dataset, recipe, src.files)
+        finish(tmp, out, manifest, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

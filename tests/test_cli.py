@@ -79,16 +79,18 @@ def test_validate_exit_status(antmaze_npz, tmp_path):
 
 def test_recipes():
     rs = recipes()
-    assert len(rs) == 45
-    assert {r.factorization for r in rs.values()} == {"2x4", "2x4d", "4x2"}
-    assert len({r.dataset for r in rs.values()}) == 15
+    assert len(rs) == 47
+    locomotion = [r for r in rs.values() if r.kind == "locomotion"]
+    assert len(locomotion) == 45 and {r.factorization for r in locomotion} == {"2x4", "2x4d", "4x2"}
+    assert len({r.dataset for r in locomotion}) == 15
+    assert sorted(r.name for r in rs.values() if r.kind == "manipulation") == ["lift-barrier", "place-food"]
     giant = get_recipe("antmaze-giant-stitch-4x2")
     assert giant.discount == 0.995 and giant.env == "antmaze-giant-v0" and giant.rows == 5000 * 201
     assert get_recipe("antmaze-large-explore-2x4").learner["actor_p_randomgoal"] == 1.0
     assert get_recipe("antsoccer-medium-stitch-2x4d").learner["crl_alpha"] == 0.3
     r = run("recipes")
-    assert r.exit_code == 0 and len(r.output.strip().splitlines()) == 46
-    assert len(json.loads(run("recipes", "--json").output)) == 45
+    assert r.exit_code == 0 and len(r.output.strip().splitlines()) == 48
+    assert len(json.loads(run("recipes", "--json").output)) == 47
 
 
 def test_convert_by_recipe(antmaze_npz, tmp_path):

@@ -15,6 +15,10 @@ from mango_data.errors import MangoError
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import ImageEncoder
 
+# OGBench's value-goal mix for value-based agents (GCIVL, HIQL, GCIQL): 20 % current, 50 % future (geometric), 30 %
+# random states.
+VALUE_GOAL_MIX: dict[str, Any] = {"value_p_cur": 0.2, "value_p_traj": 0.5, "value_p_rand": 0.3, "value_geometric": True}
+
 Metrics = dict[str, torch.Tensor]  # scalar tensors, detached by the trainer only when it logs
 Update = tuple[str, torch.Tensor, Metrics]  # (optimizer group, loss, metrics): one optimizer step
 

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mango_learn.agents.base import (
+    VALUE_GOAL_MIX,
     Agent,
     Metrics,
     Update,
@@ -111,12 +112,7 @@ def cem_search(
 
 class GCOMAR(Agent):
     Config = GCOMARConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = {
-        "value_p_cur": 0.2,
-        "value_p_traj": 0.5,
-        "value_p_rand": 0.3,
-        "value_geometric": True,
-    }
+    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 256}  # OMAR's MaMuJoCo setting
 

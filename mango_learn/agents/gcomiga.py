@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mango_learn.agents.base import Agent, Metrics, Update, cat, make_target, soft_update, summed
+from mango_learn.agents.base import VALUE_GOAL_MIX, Agent, Metrics, Update, cat, make_target, soft_update, summed
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import StackedMLP, TanhGaussianActor
 
@@ -65,12 +65,7 @@ class Mixer(nn.Module):
 
 class GCOMIGA(Agent):
     Config = GCOMIGAConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = {
-        "value_p_cur": 0.2,
-        "value_p_traj": 0.5,
-        "value_p_rand": 0.3,
-        "value_geometric": True,
-    }
+    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 128}  # OMIGA's
     global_views = True

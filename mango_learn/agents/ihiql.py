@@ -18,7 +18,16 @@ from typing import Any, ClassVar
 
 import torch
 
-from mango_learn.agents.base import Agent, Metrics, awr_weight, cat, expectile_value_loss, make_target, soft_update
+from mango_learn.agents.base import (
+    VALUE_GOAL_MIX,
+    Agent,
+    Metrics,
+    awr_weight,
+    cat,
+    expectile_value_loss,
+    make_target,
+    soft_update,
+)
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, length_normalize, repeat_members
 
@@ -41,12 +50,7 @@ class IHIQLConfig:
 
 class IHIQL(Agent):
     Config = IHIQLConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = {
-        "value_p_cur": 0.2,
-        "value_p_traj": 0.5,
-        "value_p_rand": 0.3,
-        "value_geometric": True,
-    }
+    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     hierarchical = True
 
     def __init__(self, config: IHIQLConfig, dims: AgentDims) -> None:
