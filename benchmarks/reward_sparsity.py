@@ -131,11 +131,18 @@ def main(argv: list[str] | None = None) -> None:
                     final = mango_learn.evaluate(out, episodes=args.final_episodes, seed=100 + seed)
                     runs.append({"seed": seed, "train_s": round(train_s, 1), "final_success": final["overall_success"],
                                  "final_per_task": [t["success"] for t in final["tasks"]],
+                                 "final_distance": float(np.mean([t["final_distance"] for t in final["tasks"]])),
+                                 "min_distance": float(np.mean([t["min_distance"] for t in final["tasks"]])),
                                  "last_metrics": {k: round(v, 4) for k, v in last.items() if k != "step"}})  # fmt: skip
                     log(f"{env} {algo} {reward} seed {seed}: {final['overall_success']:.3f} ({train_s:.0f}s train)")
                 finals = [r["final_success"] for r in runs]
-                out_env["runs"][f"{algo}/{reward}"] = {"final_mean": float(np.mean(finals)),
-                                                       "final_std": float(np.std(finals)), "runs": runs}  # fmt: skip
+                out_env["runs"][f"{algo}/{reward}"] = {
+                    "final_mean": float(np.mean(finals)),
+                    "final_std": float(np.std(finals)),
+                    "final_distance_mean": float(np.mean([r["final_distance"] for r in runs])),
+                    "min_distance_mean": float(np.mean([r["min_distance"] for r in runs])),
+                    "runs": runs,
+                }
         result["envs"][env] = out_env
     print(json.dumps(result, indent=1))
 

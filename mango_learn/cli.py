@@ -107,7 +107,7 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video)
     for t in result["tasks"]:
         click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
-                   f"mean length {t['mean_length']:.1f}")  # fmt: skip
+                   f"mean length {t['mean_length']:.1f}, final distance to goal {t['final_distance']:.2f}")  # fmt: skip
     click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
                f"{result['step']}, {result['wall_s']:.1f}s)")  # fmt: skip
 

@@ -36,6 +36,21 @@ class TaskResult:
     episodes: int
     success: float  # fraction of episodes whose last step has info['success']
     mean_length: float  # mean episode length in steps
+    final_distance: float = float("nan")  # mean distance between the goal columns and the goal's at the last step
+    min_distance: float = float("nan")  # mean over episodes of the closest approach to the goal
+
+
+def goal_columns(width: int) -> tuple[int, ...]:
+    """The observation columns a goal is reached in (the reward's ``distance`` columns): the point mass's or the
+    ant torso's xy, antsoccer's ball xy; the first two columns for layouts Mango does not know."""
+    from mango_data.factorization import factorization_names, load_factorization
+
+    for name in factorization_names():
+        try:
+            return load_factorization(name).layout_for_width(width, "").goal_xy or (0, 1)
+        except MangoError:
+            continue
+    return (0, 1)
 
 
 def make_env(env_id: str):
@@ -70,6 +85,7 @@ def run_tasks(
     if bad:
         raise MangoError(f"{env_id}: no task {bad[0]}; tasks are 1..{n_tasks}")
     results, done_episodes = [], 0
+    cols = list(goal_columns(width))
     global_state = np.random.get_state()  # OGBench's mazes draw their start/goal noise from numpy's global generator
     try:
         for k in tasks:
@@ -83,6 +99,8 @@ def run_tasks(
             active = np.ones(episodes, dtype=bool)
             success = np.zeros(episodes, dtype=bool)
             length = np.zeros(episodes, dtype=np.int64)
+            distance = np.linalg.norm(state[:, cols] - goal[:, cols], axis=1)
+            closest = distance.copy()
             while active.any():
                 idx = np.flatnonzero(active)
                 actions = np.clip(policy.act_from_state(state[idx], goal[idx]), -1.0, 1.0)
@@ -90,13 +108,16 @@ def run_tasks(
                     ob, _, terminated, truncated, info = envs[e].step(actions[j])
                     state[e] = ob
                     length[e] += 1
+                    distance[e] = float(np.linalg.norm(ob[cols] - goal[e, cols]))
+                    closest[e] = min(closest[e], distance[e])
                     if terminated or truncated:
                         active[e] = False
                         success[e] = bool(info["success"])
                         done_episodes += 1
                         if progress is not None:
                             progress(done_episodes, episodes * len(tasks))
-            results.append(TaskResult(k, episodes, float(success.mean()), float(length.mean())))
+            results.append(TaskResult(k, episodes, float(success.mean()), float(length.mean()),
+                                      float(distance.mean()), float(closest.mean())))  # fmt: skip
     finally:
         np.random.set_state(global_state)
         for env in envs:

@@ -40,8 +40,10 @@ def test_an_oracle_reaches_every_goal_and_standing_still_none():
     assert [r.task_id for r in results] == [1, 3, 5] and all(r.episodes == 3 for r in results)
     assert all(r.success == 1.0 for r in results)
     assert all(10 < r.mean_length < 1000 for r in results)  # terminated at the goal, before the time limit
+    assert all(r.min_distance <= r.final_distance <= 1.0 for r in results)  # within OGBench's point tolerance
     still = run_tasks(Still(), "pointmaze-medium-v0", tasks=(2,), episodes=2)
     assert still[0].success == 0.0 and still[0].mean_length == 1000.0  # ran to the time limit
+    assert still[0].final_distance > 5.0 and abs(still[0].min_distance - still[0].final_distance) < 0.5
 
 
 def test_evaluation_is_seeded():
