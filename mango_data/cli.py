@@ -267,6 +267,114 @@ def demo(out: Path, force: bool) -> None:
     click.echo(format_summary(summarize(open_dataset(str(dataset)))))
 
 
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise MangoError(f"{option} {text!r}: expected comma-separated numbers, e.g. 0.9,0.1") from None
+
+
+def _wrote(manifest: dict, where: str) -> None:
+    parent = manifest["params"]["derived_from"]["parents"]
+    click.echo(f"wrote {where}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, content_sha256 "
+               f"{manifest['content_sha256'][:16]}… (from {', '.join(x['content_sha256'][:12] for x in parent)})")
+
+
+@cli.command()
+@click.argument("path")
+@click.option("--fractions", required=True, help="Parts' shares of the episodes, e.g. 0.9,0.1.")
+@click.option("--out", "-o", required=True, help="Directory for the parts (one dataset each).")
+@click.option("--names", help="The parts' names, e.g. train,val [default: part-0, part-1, …].")
+@click.option("--seed", default=0, show_default=True, help="Which episodes go where.")
+@click.option("--force", is_flag=True, help="Replace an existing directory of Mango datasets at --out.")
+def split(path: str, fractions: str, out: str, names: str | None, seed: int, force: bool) -> None:
+    """Split the dataset at PATH by episode into parts, each a valid dataset of its own."""
+    from mango_data.curate import split as run
+
+    parts = names.split(",") if names else None
+    for m, name in zip(run(path, _floats(fractions, "--fractions"), out, seed, parts, force),
+                       parts or [f"part-{i}" for i in range(len(fractions.split(",")))], strict=True):  # fmt: skip
+        _wrote(m, f"{out.rstrip('/')}/{name}")
+
+
+@cli.command()
+@click.argument("paths", nargs=-1, required=True)
+@click.option("--out", "-o", required=True, help="Dataset directory (or fsspec URL) to write.")
+@click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
+def merge(paths: tuple[str, ...], out: str, force: bool) -> None:
+    """Merge the episodes of PATHS (same factorization, layout and reward) into one dataset."""
+    from mango_data.curate import merge as run
+
+    _wrote(run(list(paths), out, force), out)
+
+
+@cli.command()
+@click.argument("path")
+@click.option("--out", "-o", required=True)
+@click.option("--episodes", type=int, help="Keep this many episodes.")
+@click.option("--fraction", type=float, help="Keep this share of the episodes.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--force", is_flag=True)
+def subsample(path: str, out: str, episodes: int | None, fraction: float | None, seed: int, force: bool) -> None:
+    """Keep a random subset of the episodes of PATH."""
+    from mango_data.curate import subsample as run
+
+    _wrote(run(path, out, episodes, fraction, seed, force), out)
+
+
+@cli.command(name="filter")
+@click.argument("path")
+@click.option("--out", "-o", required=True)
+@click.option("--success-only", is_flag=True, help="Keep episodes that reach success (manipulation datasets).")
+@click.option("--min-length", type=int, help="Keep episodes of at least this many rows.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the goals that must be redrawn.")
+@click.option("--force", is_flag=True)
+def filter_command(path: str, out: str, success_only: bool, min_length: int | None, seed: int, force: bool) -> None:
+    """Keep the episodes of PATH that succeed and/or are long enough."""
+    from mango_data.curate import filter_episodes
+
+    _wrote(filter_episodes(path, out, success_only, min_length, seed, force), out)
+
+
+@cli.command()
+@click.argument("path")
+@click.option("--out", "-o", required=True, help="PNG file to write.")
+@click.option("--kind", type=click.Choice(["auto", "coverage", "frames", "actions"]), default="auto",
+              show_default=True, help="coverage: xy over the maze; frames: cameras; actions: histograms.")  # fmt: skip
+@click.option("--episode", default=0, show_default=True, help="The episode --kind frames shows.")
+def plot(path: str, out: str, kind: str, episode: int) -> None:
+    """Draw a picture of the dataset at PATH."""
+    from mango_data.dataset import open_dataset
+    from mango_data.plots import plot as draw
+
+    drawn = draw(open_dataset(path), out, kind, episode)
+    click.echo(f"wrote {out} ({drawn})")
+
+
+@cli.command()
+@click.argument("path")
+def lock(path: str) -> None:
+    """Print a lock entry pinning the dataset at PATH (append it to mango.lock)."""
+    from mango_data.lock import lock_entry
+
+    click.echo(lock_entry(path), nl=False)
+
+
+@cli.command()
+@click.argument("path")
+@click.option("--lock", "lock_file", required=True, help="The lock file (mango.lock).")
+@click.option("--name", help="The pinned name to check against [default: the dataset's name].")
+def verify(path: str, lock_file: str, name: str | None) -> None:
+    """Check that the dataset at PATH is the version the lock file pins; exit 1 if not."""
+    from mango_data.lock import verify as run
+
+    verdict = run(path, lock_file, name)
+    if not verdict.ok:
+        click.echo(f"mismatch: {verdict.message}", err=True)
+        sys.exit(1)
+    click.echo(f"ok: {verdict.message}")
+
+
 def main() -> None:
     cli(prog_name="mango-data")
 

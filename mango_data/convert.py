@@ -151,7 +151,8 @@ def _convert(
         agents_json = [a.to_json() for a in agents]
         dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
         manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
-                                 shard_entries, stats.result(), len(src.episode_ends), dataset, recipe, src.files)
+                                 shard_entries, stats.result(), len(src.episode_ends), dataset,
+                                 recipe.name if recipe else None, [f.to_json() for f in src.files])
         finish(tmp, out, manifest, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -180,8 +181,8 @@ def make_manifest(
     stats: dict,
     episodes: int,
     dataset: dict,
-    recipe: Recipe | None,
-    files: tuple,
+    recipe: str | None,
+    sources: list[dict],
 ) -> dict:
     """The manifest of a dataset whose shards are written (``logical``: the arrays' {shape, dtype, sha256})."""
     return {
@@ -193,8 +194,8 @@ def make_manifest(
         "rows": sum(e["rows"] for e in shard_entries),
         "episodes": episodes,
         "dataset": dataset,
-        "recipe": recipe.name if recipe else None,
-        "source": [f.to_json() for f in files],
+        "recipe": recipe,
+        "source": sources,
         "tool": {"name": "mango-data", "version": __version__},
         "params": params,
         "agents": agents,

@@ -243,7 +243,8 @@ def _convert(
             stats_result = stats.result()
         dataset = {"name": src.name, "split": "train", "env": recipe.env if recipe else src.env_id}
         manifest = make_manifest("multi-entity", recipe.name if recipe else out.name, params, agents, logical,
-                                 shard_entries, stats_result, len(src.episode_ends), dataset, recipe, src.files)
+                                 shard_entries, stats_result, len(src.episode_ends), dataset,
+                                 recipe.name if recipe else None, [f.to_json() for f in src.files])
         finish(tmp, out, manifest, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

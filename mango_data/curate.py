@@ -1,0 +1,257 @@
+"""Curation: new datasets made of whole episodes of existing ones — split, subsample, filter, merge.
+
+Every result is a complete, valid Mango dataset with its own manifest; ``params.derived_from`` records the
+operation and each parent's name and ``content_sha256`` (so it is part of the result's own hash). Rows keep their
+values; what depends on row numbers is rebuilt:
+
+- ``data/goal_index``: a goal inside the kept episodes is moved to its new row. A goal in a dropped episode (a
+  relabeled *random* goal can lie anywhere in the parent) is replaced by a uniformly random row of the result, drawn
+  with ``numpy.random.default_rng(seed)`` — the same kind of goal OGBench's random-goal draw gives, so the goal mix
+  stays the parent's. ``data/goal``, the agents' goals and the rewards follow from the new goal rows.
+- ``data/stage_goal_index`` (manipulation) lies inside its own episode, so it only moves.
+- merged datasets keep every goal (each in its own parent's rows, shifted).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mango_data import format as fmt
+from mango_data.convert import (
+    ArraySpec,
+    derived_stats,
+    finish,
+    is_mango_dataset,
+    make_manifest,
+    plan_shards,
+    prepare_output,
+    publish,
+    refuse_to_replace,
+    write_shards,
+)
+from mango_data.dataset import Dataset, open_dataset
+from mango_data.errors import MangoError
+from mango_data.relabel import RewardSpec, goal_reward
+
+
+@dataclass(frozen=True)
+class _Rows:
+    lo: int
+    hi: int
+
+
+def episode_rows(episode_ends: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the rows of ``episodes`` in order, their new cumulative episode ends)."""
+    starts = np.concatenate([[0], episode_ends[:-1]])
+    lengths = (episode_ends - starts)[episodes]
+    rows = np.concatenate([np.arange(starts[e], episode_ends[e]) for e in episodes]) if len(episodes) else np.zeros(0)
+    return rows.astype(np.int64), np.cumsum(lengths).astype(np.int64)
+
+
+def _rewards(kind: str, state: np.ndarray, goal_index: np.ndarray, params: dict, agents: list[dict]) -> np.ndarray:
+    r = params["reward"]
+    spec = RewardSpec(r["kind"], r["hit"], r["miss"], r["threshold"], tuple(r["columns"]))
+    if kind == "multi-entity":
+        from mango_data.entities import entity_rewards
+
+        return entity_rewards(state, goal_index, spec, agents)
+    return goal_reward(np.arange(state.shape[0], dtype=np.int64), goal_index, spec, state)
+
+
+def _rebuild(arrays: dict[str, np.ndarray], kind: str, params: dict, agents: list[dict]) -> None:
+    """Recompute every array derived from ``data/state`` and ``data/goal_index`` (in place)."""
+    state, gi = arrays["data/state"], arrays["data/goal_index"]
+    arrays["data/goal"] = state[gi]
+    for k, agent in enumerate(agents):
+        arrays[f"data/agents/{k}/goal"] = arrays["data/goal"][:, agent["obs_columns"]]
+    arrays["data/reward"] = _rewards(kind, state, gi, params, agents)
+
+
+def _write(
+    out: Path | str,
+    arrays: dict[str, np.ndarray],
+    episode_ends: np.ndarray,
+    base: dict,
+    derived_from: dict,
+    name: str | None,
+    force: bool,
+    shard_rows: int = fmt.DEFAULT_SHARD_ROWS,
+) -> dict:
+    """Write a dataset whose arrays are all in memory, with the parent's kind, agents and params."""
+    if len(episode_ends) == 0:
+        raise MangoError(f"{out}: the selection holds no episode; nothing to write")
+    kind, agents = base["kind"], base["agents"]
+    params = {**base["params"], "derived_from": derived_from}
+    _rebuild(arrays, kind, params, agents)
+    names = fmt.expected_array_names(base)[1:]
+    specs = {n: ArraySpec(arrays[n].dtype, arrays[n].shape[1:], lambda b, n=n: arrays[n][b.lo : b.hi]) for n in names}
+    local, target = prepare_output(out, force)
+    local.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{local.name}.tmp-", dir=local.parent))
+    try:
+        images = any(n.endswith("/image") or n.startswith("data/images/") for n in names)
+        block_rows = fmt.IMAGE_BLOCK_ROWS if images else fmt.BLOCK_ROWS
+        shards = plan_shards(episode_ends, shard_rows, str(out))
+        entries, logical = write_shards(tmp, shards, episode_ends, specs, _Rows, block_rows,
+                                        min(8, os.cpu_count() or 1), None)  # fmt: skip
+        stats = derived_stats(arrays["data/state"], arrays["data/action"], arrays["data/goal_index"],
+                              arrays["data/reward"], [_Agent(a) for a in agents])  # fmt: skip
+        manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
+                                 len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
+        finish(tmp, local, manifest, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if target is not None:
+            shutil.rmtree(local.parent, ignore_errors=True)
+    return manifest
+
+
+@dataclass(frozen=True)
+class _Agent:
+    entry: dict
+
+    @property
+    def obs_columns(self) -> list[int]:
+        return self.entry["obs_columns"]
+
+    @property
+    def action_columns(self) -> list[int]:
+        return self.entry["action_columns"]
+
+
+def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The arrays of ``episodes`` (in order) of ``ds``, goal rows remapped (see the module docstring)."""
+    ends = ds.episode_ends
+    rows, new_ends = episode_rows(ends, episodes)
+    n = ds.num_rows
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[rows] = np.arange(len(rows), dtype=np.int64)
+    arrays = {name: ds.array(name)[rows] for name in ds.array_names if name != fmt.EPISODE_ENDS}
+    gi = remap[arrays["data/goal_index"]]
+    outside = gi < 0
+    gi[outside] = np.random.default_rng(seed).integers(0, len(rows), int(outside.sum()))
+    arrays["data/goal_index"] = gi
+    if "data/stage_goal_index" in arrays:
+        arrays["data/stage_goal_index"] = remap[arrays["data/stage_goal_index"]]
+    return arrays, new_ends
+
+
+def _lineage(operation: str, parents: list[Dataset], **args) -> dict:
+    return {"operation": operation, **args,
+            "parents": [{"name": p.manifest["name"], "content_sha256": p.content_sha256} for p in parents]}  # fmt: skip
+
+
+def subset(ds: Dataset, episodes: np.ndarray, out: Path | str, lineage: dict, seed: int, force: bool) -> dict:
+    arrays, ends = select(ds, np.sort(np.asarray(episodes, dtype=np.int64)), seed)
+    return _write(out, arrays, ends, ds.manifest, lineage, None, force)
+
+
+def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, names: list[str] | None = None,
+          force: bool = False) -> list[dict]:  # fmt: skip
+    """Split the episodes of ``path`` at random (``seed``) into parts of the given ``fractions``, written as
+    ``out/<name>`` (default ``part-0``, ``part-1``, …). Every part holds at least one episode."""
+    ds = open_dataset(path)
+    if len(fractions) < 2 or any(f <= 0 for f in fractions) or abs(sum(fractions) - 1.0) > 1e-6:
+        raise MangoError(f"--fractions {','.join(map(str, fractions))}: give two or more positive fractions "
+                         "summing to 1")  # fmt: skip
+    names = names or [f"part-{i}" for i in range(len(fractions))]
+    if len(names) != len(fractions) or len(set(names)) != len(names):
+        raise MangoError(f"--names {','.join(names)}: give one distinct name per fraction")
+    e = ds.num_episodes
+    if e < len(fractions):
+        raise MangoError(f"{path}: {e} episode(s) cannot make {len(fractions)} non-empty parts")
+    order = np.random.default_rng(seed).permutation(e)
+    cuts = np.rint(np.cumsum(fractions)[:-1] * e).astype(int)
+    cuts = np.clip(cuts, np.arange(1, len(fractions)), e - np.arange(len(fractions) - 1, 0, -1))
+    parts = np.split(order, cuts)
+    out_path = Path(out)
+    if "://" in str(out):
+        return [subset(ds, part, f"{str(out).rstrip('/')}/{name}",
+                       _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, force)
+                for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
+    if out_path.exists() and (out_path.is_file() or any(out_path.iterdir())):
+        refuse_to_replace(str(out_path), force, all(is_mango_dataset(p) for p in out_path.iterdir() if p.is_dir())
+                          and not any(p.is_file() for p in out_path.iterdir()))  # fmt: skip
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_path.name}.tmp-", dir=out_path.parent))
+    try:
+        manifests = [subset(ds, part, staging / name,
+                            _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
+                     for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
+        publish(staging, out_path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return manifests
+
+
+def subsample(path: str, out: str | Path, episodes: int | None = None, fraction: float | None = None,
+              seed: int = 0, force: bool = False) -> dict:  # fmt: skip
+    """``episodes`` (or a ``fraction`` of the) episodes of ``path``, chosen at random (``seed``), in their order."""
+    ds = open_dataset(path)
+    if (episodes is None) == (fraction is None):
+        raise MangoError("give exactly one of --episodes N and --fraction F")
+    e = ds.num_episodes
+    count = episodes if episodes is not None else round((fraction or 0.0) * e)
+    if fraction is not None and not 0 < fraction <= 1:
+        raise MangoError(f"--fraction {fraction}: must lie in (0, 1]")
+    if not 1 <= count <= e:
+        raise MangoError(f"{path}: cannot keep {count} of its {e} episodes")
+    chosen = np.random.default_rng(seed).choice(e, size=count, replace=False)
+    return subset(ds, chosen, out, _lineage("subsample", [ds], episodes=int(count), seed=seed), seed, force)
+
+
+def filter_episodes(path: str, out: str | Path, success_only: bool = False, min_length: int | None = None,
+                    seed: int = 0, force: bool = False) -> dict:  # fmt: skip
+    """The episodes of ``path`` that succeed at some row (``success_only``: needs ``data/success``) and/or have at
+    least ``min_length`` rows."""
+    ds = open_dataset(path)
+    if not success_only and min_length is None:
+        raise MangoError("give --success-only and/or --min-length L")
+    ends = ds.episode_ends
+    keep = np.ones(len(ends), dtype=bool)
+    if min_length is not None:
+        keep &= np.diff(ends, prepend=0) >= min_length
+    if success_only:
+        if "data/success" not in ds.array_names:
+            raise MangoError(f"{path}: has no data/success (only manipulation datasets record success)")
+        success = ds.array("data/success")
+        keep &= np.logical_or.reduceat(success, np.concatenate([[0], ends[:-1]]))
+    args = {"success_only": success_only, "min_length": min_length}
+    return subset(ds, np.flatnonzero(keep), out, _lineage("filter", [ds], **args), seed, force)
+
+
+def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
+    """The episodes of every dataset of ``paths``, in order. They must have the same kind, agents (the same
+    factorization and layout), reward and array layout."""
+    if len(paths) < 2:
+        raise MangoError("give two or more datasets to merge")
+    dss = [open_dataset(p) for p in paths]
+    first = dss[0].manifest
+    for ds in dss[1:]:
+        m = ds.manifest
+        for what, a, b in (("kind", first.get("kind"), m.get("kind")), ("agents", first["agents"], m["agents"]),
+                           ("factorization", first["params"]["factorization"], m["params"]["factorization"]),
+                           ("reward", first["params"]["reward"], m["params"]["reward"]),
+                           ("arrays", list(first["arrays"]), list(m["arrays"]))):  # fmt: skip
+            if a != b:
+                raise MangoError(f"{ds.root}: its {what} differ from {dss[0].root}'s; only datasets of the same "
+                                 "factorization, layout and reward merge")  # fmt: skip
+    arrays: dict[str, list[np.ndarray]] = {n: [] for n in dss[0].array_names if n != fmt.EPISODE_ENDS}
+    ends, offset = [], 0
+    for ds in dss:
+        for name in arrays:
+            a = ds.array(name)
+            arrays[name].append(a + offset if name in ("data/goal_index", "data/stage_goal_index") else a)
+        ends.append(ds.episode_ends + offset)
+        offset += ds.num_rows
+    merged = {name: np.concatenate(parts) for name, parts in arrays.items()}
+    return _write(out, merged, np.concatenate(ends), first, _lineage("merge", dss), None, force)
