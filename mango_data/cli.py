@@ -96,6 +96,8 @@ def cli() -> None:
 @click.option("--reward-threshold", default=0.5, show_default=True)
 @click.option("--image-size", type=int, help="Manipulation: camera frames become SxS [default: 64, or the recipe's].")
 @click.option("--goal-stages", help="Manipulation: sequential goals, e.g. 0.2,0.4,0.6,0.8,1 or success.")
+@click.option("--mapping", type=click.Path(dir_okay=False, path_type=Path),
+              help="MCAP robot logs: the TOML mapping of topics to agents (not needed for Mango's own exports).")
 def convert(
     sources,
     out,
@@ -119,6 +121,7 @@ def convert(
     reward_threshold,
     image_size,
     goal_stages,
+    mapping,
 ) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
     (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, or a --recipe's file."""
@@ -142,7 +145,23 @@ def convert(
                          discount if discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
     reward = RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold)
     bar = _Progress("converting")
-    if (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
+    if any(Path(s).suffix == ".mcap" for s in sources):
+        from mango_data.curate import write_arrays
+        from mango_data.entities import EntityOptions, convert_entities
+        from mango_data.sources.mcap import read_mango_mcap, read_mapped_mcap
+
+        paths = [Path(s) for s in sources]
+        if mapping is None:
+            if len(paths) != 1:
+                raise MangoError("import one Mango-exported .mcap at a time (or give --mapping for robot logs)")
+            base, arrays, ends = read_mango_mcap(paths[0])
+            manifest = write_arrays(out, arrays, ends, base, force=force)
+        else:
+            entity_options = EntityOptions(image_size=0, seed=seed, goals=goals, reward=reward, shard_rows=shard_rows,
+                                           workers=workers, force=force)  # fmt: skip
+            manifest = convert_entities(read_mapped_mcap(paths, mapping), out, entity_options, progress=bar)
+        bar.close()
+    elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
         from mango_data.entities import FACTORIZATION, EntityOptions, convert_entities
 
         if factorization not in (None, FACTORIZATION):
@@ -349,6 +368,29 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
 
     drawn = draw(open_dataset(path), out, kind, episode)
     click.echo(f"wrote {out} ({drawn})")
+
+
+@cli.command()
+@click.argument("path")
+@click.option("--format", "fmt_name", type=click.Choice(["mcap"]), default="mcap", show_default=True)
+@click.option("--out", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--episodes", help="Comma-separated episode indices [default: all].")
+@click.option("--rate", default=10.0, show_default=True, help="Control rate (Hz): row r is logged at r / rate s.")
+@click.option("--force", is_flag=True, help="Replace an existing --out file.")
+def export(path: str, fmt_name: str, out: Path, episodes: str | None, rate: float, force: bool) -> None:
+    """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows."""
+    from mango_data.dataset import open_dataset
+    from mango_data.sources.mcap import export_mcap
+
+    chosen = None
+    if episodes:
+        try:
+            chosen = [int(x) for x in episodes.split(",") if x.strip()]
+        except ValueError:
+            raise MangoError(f"--episodes {episodes!r}: expected comma-separated integers") from None
+    result = export_mcap(open_dataset(path), out, chosen, rate, force)
+    click.echo(f"wrote {out}: {result['rows']:,} rows of {result['episodes']} episode(s), "
+               f"{result['messages']:,} messages")  # fmt: skip
 
 
 @cli.command()

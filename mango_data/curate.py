@@ -65,12 +65,21 @@ def _rewards(kind: str, state: np.ndarray, goal_index: np.ndarray, params: dict,
 
 
 def _rebuild(arrays: dict[str, np.ndarray], kind: str, params: dict, agents: list[dict]) -> None:
-    """Recompute every array derived from ``data/state`` and ``data/goal_index`` (in place)."""
+    """Recompute every array derived from ``data/state``, ``data/action`` and ``data/goal_index`` (in place)."""
     state, gi = arrays["data/state"], arrays["data/goal_index"]
     arrays["data/goal"] = state[gi]
     for k, agent in enumerate(agents):
+        arrays[f"data/agents/{k}/obs"] = state[:, agent["obs_columns"]]
+        arrays[f"data/agents/{k}/action"] = arrays["data/action"][:, agent["action_columns"]]
         arrays[f"data/agents/{k}/goal"] = arrays["data/goal"][:, agent["obs_columns"]]
     arrays["data/reward"] = _rewards(kind, state, gi, params, agents)
+
+
+def write_arrays(out: Path | str, arrays: dict[str, np.ndarray], episode_ends: np.ndarray, base: dict,
+                 name: str | None = None, force: bool = False) -> dict:  # fmt: skip
+    """A dataset from in-memory arrays with ``base``'s kind, agents and params unchanged (an import of a dataset
+    exported by Mango: the same arrays and params give the same ``content_sha256``)."""
+    return _write(out, arrays, episode_ends, base, None, name, force)
 
 
 def _write(
@@ -78,16 +87,17 @@ def _write(
     arrays: dict[str, np.ndarray],
     episode_ends: np.ndarray,
     base: dict,
-    derived_from: dict,
+    derived_from: dict | None,
     name: str | None,
     force: bool,
     shard_rows: int = fmt.DEFAULT_SHARD_ROWS,
 ) -> dict:
-    """Write a dataset whose arrays are all in memory, with the parent's kind, agents and params."""
+    """Write a dataset whose arrays are all in memory, with the parent's kind, agents and params (plus
+    ``derived_from``, unless None: then the params are the parent's exactly)."""
     if len(episode_ends) == 0:
         raise MangoError(f"{out}: the selection holds no episode; nothing to write")
     kind, agents = base["kind"], base["agents"]
-    params = {**base["params"], "derived_from": derived_from}
+    params = {**base["params"], "derived_from": derived_from} if derived_from is not None else dict(base["params"])
     _rebuild(arrays, kind, params, agents)
     names = fmt.expected_array_names(base)[1:]
     specs = {n: ArraySpec(arrays[n].dtype, arrays[n].shape[1:], lambda b, n=n: arrays[n][b.lo : b.hi]) for n in names}

@@ -115,14 +115,15 @@ class _Frames:
 
 
 def convert_entities(
-    sources: list[str | Path],
+    sources: list[str | Path] | MultiEntitySource,
     out: str | Path,
     options: EntityOptions,
     recipe: Recipe | None = None,
     progress: Progress | None = None,
 ) -> dict:
-    """Convert manipulation ``sources`` (one ManiSkill .h5, or RoboFactory's per-agent .zarr files) into a
-    multi-entity Mango dataset at ``out``; returns its manifest. Written to a temporary directory and renamed."""
+    """Convert manipulation ``sources`` (one ManiSkill .h5, or RoboFactory's per-agent .zarr files, or an already
+    read source such as a mapped MCAP log) into a multi-entity Mango dataset at ``out``; returns its manifest.
+    Written to a temporary directory and renamed."""
     if options.shard_rows < 1:
         raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
     if options.workers is not None and options.workers < 1:
@@ -131,7 +132,7 @@ def convert_entities(
         raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
     options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
     out, target = prepare_output(out, options.force)
-    src = load_entity_source(list(sources))
+    src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
     try:
         return _convert(src, out, options, recipe, progress, target)
     finally:
