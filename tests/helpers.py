@@ -153,3 +153,75 @@ def robofactory_zarr(
         g.create_array("meta/episode_ends", data=ends, chunks=(100,), compressors=blosc)
         paths.append(path)
     return paths
+
+
+def robot_log_mcap(
+    path: Path,
+    episodes: int = 2,
+    seconds: float = 3.0,
+    markers: bool = True,
+    gap: float = 0.0,
+    seed: int = 0,
+    skip_topic: str | None = None,
+) -> Path:
+    """A robot log in MCAP as a JSON-encoding logger writes it (``mcap`` Writer, JSON schemas): two arms publishing
+    ``/left|right/joint_states`` ({position[3], velocity[3]}) at 50 and 30 Hz and ``/left|right/command``
+    ({data[2]}) at 20 Hz, and an ``/episode_start`` message at each episode's start (``markers``); episodes follow
+    each other after ``gap`` seconds of silence. Values are smooth functions of time, so resampling can be checked."""
+    import json
+
+    from mcap.writer import Writer
+
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0, 1, 4)
+    streams = [("/left/joint_states", 50.0), ("/right/joint_states", 30.0), ("/left/command", 20.0),
+               ("/right/command", 20.0)]  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    messages = []
+    t0 = 1.0
+    for e in range(episodes):
+        start = t0 + e * (seconds + gap)
+        if markers:
+            messages.append((start, "/episode_start", {"episode": e}))
+        for i, (topic, hz) in enumerate(streams):
+            if topic == skip_topic:
+                continue
+            for j in range(int(seconds * hz)):
+                t = start + j / hz + 0.001 * (i + 1)
+                if topic.endswith("joint_states"):
+                    payload = {"position": [float(np.sin(t + phase[i] + d)) for d in range(3)],
+                               "velocity": [float(np.cos(t + phase[i] + d)) for d in range(3)]}  # fmt: skip
+                else:
+                    payload = {"data": [float(np.tanh(t - phase[i])), float(e)]}
+                messages.append((t, topic, payload))
+    messages.sort(key=lambda m: m[0])
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("json", "jsonschema", json.dumps({"type": "object"}).encode())
+        channels = {}
+        for _, topic, _ in messages:
+            if topic not in channels:
+                channels[topic] = w.register_channel(topic, "json", sid)
+        for t, topic, payload in messages:
+            ns = round(t * 1e9)
+            w.add_message(channels[topic], log_time=ns, data=json.dumps(payload).encode(), publish_time=ns)
+        w.finish()
+    return path
+
+
+ROBOT_MAPPING = """rate = 10.0
+[episodes]
+by = "{by}"
+topic = "/episode_start"
+gap = 0.5
+[[agents]]
+name = "left"
+observation = [{{ topic = "/left/joint_states", field = "position" }},
+               {{ topic = "/left/joint_states", field = "velocity" }}]
+action = [{{ topic = "/left/command", field = "data" }}]
+[[agents]]
+name = "right"
+observation = [{{ topic = "/right/joint_states", field = "position" }}]
+action = [{{ topic = "/right/command", field = "data" }}]
+"""
