@@ -144,7 +144,7 @@ def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.n
     n = ds.num_rows
     remap = np.full(n, -1, dtype=np.int64)
     remap[rows] = np.arange(len(rows), dtype=np.int64)
-    arrays = {name: ds.array(name)[rows] for name in ds.array_names if name != fmt.EPISODE_ENDS}
+    arrays = {name: ds.episodes_array(name, episodes) for name in ds.array_names if name != fmt.EPISODE_ENDS}
     gi = remap[arrays["data/goal_index"]]
     outside = gi < 0
     gi[outside] = np.random.default_rng(seed).integers(0, len(rows), int(outside.sum()))
@@ -160,6 +160,8 @@ def _lineage(operation: str, parents: list[Dataset], **args) -> dict:
 
 
 def subset(ds: Dataset, episodes: np.ndarray, out: Path | str, lineage: dict, seed: int, force: bool) -> dict:
+    if len(episodes) == 0:
+        raise MangoError(f"{out}: the selection holds no episode; nothing to write")
     arrays, ends = select(ds, np.sort(np.asarray(episodes, dtype=np.int64)), seed)
     return _write(out, arrays, ends, ds.manifest, lineage, None, force)
 

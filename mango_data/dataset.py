@@ -167,6 +167,28 @@ class Dataset:
             parts.append(part + shard.row_offset if name == fmt.EPISODE_ENDS else part)
         return np.concatenate(parts)
 
+    def shard_episode_ends(self) -> list[np.ndarray]:
+        """Each shard's dataset-global episode ends (reads only ``meta/episode_ends``)."""
+        return [self.shard_array(s, fmt.EPISODE_ENDS) + s.row_offset for s in self.shards]
+
+    def episodes_array(self, name: str, episodes: np.ndarray) -> np.ndarray:
+        """The rows of ``episodes`` (in the order given) of the logical array ``name``, reading only the shards that
+        hold them and, in each, only the chunks their row ranges touch."""
+        if name not in self.manifest["arrays"]:
+            raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+        per_shard = self.shard_episode_ends()
+        counts = np.cumsum([0] + [len(e) for e in per_shard])
+        parts = []
+        for e in np.asarray(episodes, dtype=np.int64):
+            if not 0 <= e < counts[-1]:
+                raise MangoError(f"{self.root}: episode {e} out of range (0..{counts[-1] - 1})")
+            k = int(np.searchsorted(counts, e, side="right") - 1)
+            shard, local = self.shards[k], int(e - counts[k])
+            ends = per_shard[k] - shard.row_offset
+            lo, hi = (int(ends[local - 1]) if local else 0), int(ends[local])
+            parts.append(self.group(shard)[name][lo:hi])
+        return np.concatenate(parts)
+
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """Every per-row array of episode ``index``, as a dict of numpy arrays."""
         if not 0 <= index < self.num_episodes:

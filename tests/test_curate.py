@@ -174,3 +174,31 @@ def test_plots(uneven, tmp_path):
     convert_entities([str(src)], tmp_path / "manip", EntityOptions(image_size=8, workers=1))
     p = mango("plot", tmp_path / "manip", "--out", tmp_path / "frames.png")
     assert p.returncode == 0 and "(frames)" in p.stdout and (tmp_path / "frames.png").exists()
+
+
+def test_a_subset_reads_only_the_shards_it_needs(tmp_path, monkeypatch):
+    from mango_data.convert import ConvertOptions, convert
+    from mango_data.curate import select
+    from mango_data.dataset import Dataset
+
+    src = helpers.uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [30, 30, 30, 30, 30, 30])
+    convert(src, tmp_path / "ds", ConvertOptions("2x4", shard_rows=60))
+    ds = mango_data.open(str(tmp_path / "ds"))
+    assert len(ds.shards) == 3
+    expected = ds.array("data/state")[60:120]
+    read: list[tuple[str, str]] = []
+    original = Dataset.group
+
+    class Recording:
+        def __init__(self, group, path):
+            self.group, self.path = group, path
+
+        def __getitem__(self, name):
+            read.append((self.path, name))
+            return self.group[name]
+
+    monkeypatch.setattr(Dataset, "group", lambda self, shard: Recording(original(self, shard), shard.path))
+    arrays, _ = select(ds, np.array([2, 3]), seed=0)  # both episodes live in the middle shard
+    np.testing.assert_array_equal(arrays["data/state"], expected)
+    data = {path for path, name in read if name != "meta/episode_ends"}
+    assert data == {"shards/shard-00001.zarr"}  # the other shards: only their (tiny) episode ends
