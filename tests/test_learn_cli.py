@@ -72,10 +72,10 @@ def test_a_dataset_of_another_kind_is_refused(antmaze_2x4, tmp_path):
     other = tmp_path / "other"
     shutil.copytree(antmaze_2x4, other)
     manifest = json.loads((other / "manifest.json").read_text())
-    manifest["kind"] = "multi-entity"
+    manifest["kind"] = "point-cloud"  # a kind this mango-learn does not know
     (other / "manifest.json").write_text(json.dumps(manifest))
-    p = learn("fit", "gcmbc", other, "--out", tmp_path / "run")
-    assert p.returncode == 1 and "'multi-entity' dataset" in p.stderr and "Traceback" not in p.stderr
+    p = learn("fit", "gcmbc", other, "--out", tmp_path / "run", "--steps", "2")
+    assert p.returncode == 1 and "'point-cloud' dataset" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_ogbench_overrides_follow_the_dataset():
