@@ -309,3 +309,16 @@ def test_offline_marl_baselines_refuse_images_but_train_on_proprioception(manipu
     run = mango_learn.fit("gcomar", str(manipulation_ds), tmp_path / "b", steps=2, batch_size=16,
                           sets={**SMALL, "images": "false"})  # fmt: skip
     assert run.agent.encoder is None and run.step == 2
+
+
+def test_parallel_gzip_decoding_equals_hdf5s(tmp_path):
+    from mango_data.sources.maniskill import decode_gzip_chunks
+
+    frames = np.random.default_rng(0).integers(0, 256, (7, 24, 32, 3), dtype=np.uint8)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        f.create_dataset("gz", data=frames, compression="gzip", compression_opts=5, chunks=(3, 24, 16, 3))
+        f.create_dataset("shuffled", data=frames, compression="gzip", shuffle=True)
+        f.create_dataset("plain", data=frames)
+    with h5py.File(tmp_path / "f.h5") as f:
+        np.testing.assert_array_equal(decode_gzip_chunks(f["gz"]), frames)  # edge chunks included
+        assert decode_gzip_chunks(f["shuffled"]) is None and decode_gzip_chunks(f["plain"]) is None

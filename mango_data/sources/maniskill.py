@@ -11,8 +11,10 @@ camera ``head_camera_agent<i>`` belongs to agent i (the i-th uid in order), ever
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,6 +86,25 @@ def _camera_names(traj: h5py.Group) -> list[str]:
     return sorted((k for k in data if isinstance(data[k], h5py.Group) and "rgb" in data[k]), key=_natural)
 
 
+def decode_gzip_chunks(ds: h5py.Dataset) -> np.ndarray | None:
+    """The whole of a gzip-only chunked dataset, inflating its chunks with ``zlib`` outside HDF5: h5py runs every
+    HDF5 call under one lock, so HDF5's own decoding never overlaps between threads, while ``zlib.decompress``
+    releases the GIL and does. Only the raw chunk reads hold the lock. None when the dataset is not plain
+    gzip-chunked (other filters, a chunk stored unfiltered), for the caller to read it through HDF5."""
+    if ds.chunks is None or ds.compression != "gzip" or ds.shuffle or ds.fletcher32 or ds.scaleoffset is not None:
+        return None
+    out = np.empty(ds.shape, dtype=ds.dtype)
+    chunk = ds.chunks
+    for start in itertools.product(*(range(0, n, c) for n, c in zip(ds.shape, chunk, strict=True))):
+        mask, raw = ds.id.read_direct_chunk(start)
+        if mask:
+            return None
+        block = np.frombuffer(zlib.decompress(raw), dtype=ds.dtype).reshape(chunk)
+        region = tuple(slice(i, min(i + c, n)) for i, c, n in zip(start, chunk, ds.shape, strict=True))
+        out[region] = block[tuple(slice(0, r.stop - r.start) for r in region)]
+    return out
+
+
 @dataclass(frozen=True)
 class H5Frames(FrameReader):
     """Frames of ``obs/sensor_data/<camera>/rgb`` of trajectory group ``groups[episode]``."""
@@ -93,8 +114,14 @@ class H5Frames(FrameReader):
 
     def read(self, camera: str, episode: int) -> np.ndarray:
         where = f"{self.path} {self.groups[episode]}"
+        key = f"obs/sensor_data/{camera}/rgb"
         with h5py.File(self.path, "r") as f:
-            return _read(f[self.groups[episode]], f"obs/sensor_data/{camera}/rgb", where)
+            ds = _dataset(f[self.groups[episode]], key, where)
+            try:
+                frames = decode_gzip_chunks(ds)
+            except (OSError, RuntimeError, ValueError, KeyError, zlib.error) as exc:
+                raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+            return frames if frames is not None else _read(f[self.groups[episode]], key, where)
 
 
 def load_h5(path: Path) -> MultiEntitySource:
