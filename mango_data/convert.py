@@ -509,7 +509,8 @@ def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray,
     """Per-column mean/std/min/max of the float arrays, over fixed blocks (independent of sharding and workers).
 
     ``data/goal`` = ``state[goal_index]``, so its stats are the state's weighted by how often each row is a goal.
-    ``agents`` are anything with ``obs_columns`` and ``action_columns``; their arrays' stats are column picks."""
+    ``agents`` are manifest agent entries or anything with ``obs_columns`` and ``action_columns``; their arrays'
+    stats are column picks."""
     n = state.shape[0]
     goal_weight = np.bincount(goal_index, minlength=n)
     acc = {name: _ColumnStats() for name in ("data/state", "data/action", "data/goal", "data/reward")}
@@ -527,9 +528,11 @@ def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray,
 
     out = dict(base)
     for k, agent in enumerate(agents):
-        out[f"data/agents/{k}/obs"] = pick(base["data/state"], agent.obs_columns)
-        out[f"data/agents/{k}/action"] = pick(base["data/action"], agent.action_columns)
-        out[f"data/agents/{k}/goal"] = pick(base["data/goal"], agent.obs_columns)
+        obs, act = (agent["obs_columns"], agent["action_columns"]) if isinstance(agent, dict) else (
+            agent.obs_columns, agent.action_columns)  # fmt: skip
+        out[f"data/agents/{k}/obs"] = pick(base["data/state"], obs)
+        out[f"data/agents/{k}/action"] = pick(base["data/action"], act)
+        out[f"data/agents/{k}/goal"] = pick(base["data/goal"], obs)
     if reward.ndim == 1:
         out["data/reward"] = {k: float(v[0]) for k, v in out["data/reward"].items()}
     return {name: {k: np.asarray(v).tolist() for k, v in st.items()} for name, st in out.items()}

@@ -111,7 +111,7 @@ def _write(
         entries, logical = write_shards(tmp, shards, episode_ends, specs, _Rows, block_rows,
                                         min(8, os.cpu_count() or 1), None)  # fmt: skip
         stats = derived_stats(arrays["data/state"], arrays["data/action"], arrays["data/goal_index"],
-                              arrays["data/reward"], [_Agent(a) for a in agents])  # fmt: skip
+                              arrays["data/reward"], agents)  # fmt: skip
         manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
                                  len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
         finish(tmp, local, manifest, target)
@@ -124,17 +124,6 @@ def _write(
     return manifest
 
 
-@dataclass(frozen=True)
-class _Agent:
-    entry: dict
-
-    @property
-    def obs_columns(self) -> list[int]:
-        return self.entry["obs_columns"]
-
-    @property
-    def action_columns(self) -> list[int]:
-        return self.entry["action_columns"]
 
 
 def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -237,7 +237,7 @@ def _convert(
 
         with ThreadPoolExecutor(max_workers=1) as background:
             stats = background.submit(derived_stats, state, action, goal_index, reward,
-                                      [_Columns(x) for x in agents])  # fmt: skip
+                                      agents)  # fmt: skip
             block_rows = fmt.IMAGE_BLOCK_ROWS if image else fmt.BLOCK_ROWS
             shard_entries, logical = write_shards(tmp, shards, src.episode_ends, arrays, block, block_rows,
                                                   options.workers, progress)  # fmt: skip
@@ -256,17 +256,4 @@ def _convert(
     return manifest
 
 
-@dataclass(frozen=True)
-class _Columns:
-    """A manifest agent entry as ``derived_stats`` reads it."""
-
-    entry: dict
-
-    @property
-    def obs_columns(self) -> list[int]:
-        return self.entry["obs_columns"]
-
-    @property
-    def action_columns(self) -> list[int]:
-        return self.entry["action_columns"]
 
