@@ -124,8 +124,6 @@ def _write(
     return manifest
 
 
-
-
 def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The arrays of ``episodes`` (in order) of ``ds``, goal rows remapped (see the module docstring)."""
     ends = ds.episode_ends

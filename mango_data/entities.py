@@ -256,4 +256,3 @@ def _convert(
     return manifest
 
 
-
