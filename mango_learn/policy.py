@@ -54,7 +54,7 @@ class Policy:
         """Joint actions from global states and goals [B, D], each agent given only its projection."""
         s = torch.as_tensor(np.atleast_2d(state), dtype=torch.float32, device=self.device)
         g = torch.as_tensor(np.atleast_2d(goal_state), dtype=torch.float32, device=self.device)
-        joint = self.layout.joint_action(self.agent.act(self.layout.local(s), self.layout.local(g)))
+        joint = self.layout.joint_action(self.agent.act_on(self.layout.local(s), self.layout.local(g)))
         out = joint.cpu().numpy().astype(np.float32)
         return out[0] if np.ndim(state) == 1 else out
 

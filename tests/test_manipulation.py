@@ -322,3 +322,13 @@ def test_parallel_gzip_decoding_equals_hdf5s(tmp_path):
     with h5py.File(tmp_path / "f.h5") as f:
         np.testing.assert_array_equal(decode_gzip_chunks(f["gz"]), frames)  # edge chunks included
         assert decode_gzip_chunks(f["shuffled"]) is None and decode_gzip_chunks(f["plain"]) is None
+
+
+def test_an_image_policy_asks_for_images(manipulation_ds, tmp_path):
+    import mango_learn
+
+    mango_learn.fit("gcmbc", str(manipulation_ds), tmp_path / "run", steps=1, batch_size=8, sets=SMALL)
+    policy = mango_learn.load_policy(tmp_path / "run")
+    ds = mango_data.open(str(manipulation_ds))
+    with pytest.raises(MangoError, match="give obs_image and goal_image"):
+        policy.act_from_state(ds.array("data/state")[:2], ds.array("data/goal")[:2])
