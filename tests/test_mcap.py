@@ -157,3 +157,20 @@ def test_unaligned_streams(tmp_path):
     mapping.write_text(helpers.ROBOT_MAPPING.format(by="file"))
     with pytest.raises(MangoError, match="not aligned"):
         read_mapped_mcap([path], mapping)
+
+
+def test_non_json_messages_are_refused_by_name(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "cdr.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg", b"float64[] position")
+        ch = w.register_channel("/left/joint_states", "cdr", sid)
+        w.add_message(ch, log_time=1, data=b"\x00\x01\x00\x00", publish_time=1)
+        w.finish()
+    mapping = tmp_path / "map.toml"
+    mapping.write_text(helpers.ROBOT_MAPPING.format(by="file"))
+    with pytest.raises(MangoError, match=r"channel /left/joint_states is 'cdr'-encoded"):
+        read_mapped_mcap([path], mapping)
