@@ -147,10 +147,25 @@ class Dataset:
         return self._groups[shard.path]
 
     def shard_array(self, shard: ShardInfo, name: str) -> np.ndarray:
+        return self._read(shard, name, slice(None))
+
+    def _read(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
+        """Rows ``rows`` of ``name`` in ``shard``; a missing array or a chunk that fails to decode (bad checksum,
+        truncated file, broken metadata) is a MangoError naming the shard and the array."""
+        group = self.group(shard)
+        where = f"{_join(self.root, shard.path)}/{name}"
         try:
-            return self.group(shard)[name][...]
+            array = group[name]
         except KeyError:
             raise MangoError(f"{_join(self.root, shard.path)}: has no array {name!r}") from None
+        except Exception as exc:  # zarr raises assorted errors for broken array metadata
+            raise MangoError(f"{where}: cannot be opened ({type(exc).__name__}: {exc})") from None
+        try:
+            return array[rows]
+        except Exception as exc:  # a corrupt chunk surfaces as whatever the codec raises
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            raise MangoError(f"{where}: cannot be decoded (truncated or corrupt? {type(exc).__name__}: "
+                             f"{first})") from None  # fmt: skip
 
     @property
     def episode_ends(self) -> np.ndarray:
@@ -186,7 +201,7 @@ class Dataset:
             shard, local = self.shards[k], int(e - counts[k])
             ends = per_shard[k] - shard.row_offset
             lo, hi = (int(ends[local - 1]) if local else 0), int(ends[local])
-            parts.append(self.group(shard)[name][lo:hi])
+            parts.append(self._read(shard, name, slice(lo, hi)))
         return np.concatenate(parts)
 
     def episode(self, index: int) -> dict[str, np.ndarray]:
@@ -199,8 +214,8 @@ class Dataset:
                 ends = self.shard_array(shard, fmt.EPISODE_ENDS)
                 e = index - first
                 lo, hi = (int(ends[e - 1]) if e else 0), int(ends[e])
-                g = self.group(shard)
-                return {name: g[name][lo:hi] for name in self.array_names if name != fmt.EPISODE_ENDS}
+                return {name: self._read(shard, name, slice(lo, hi)) for name in self.array_names
+                        if name != fmt.EPISODE_ENDS}  # fmt: skip
             first += shard.episodes
         raise AssertionError("episode counts in the manifest do not add up")
 

@@ -115,13 +115,18 @@ class H5Frames(FrameReader):
     def read(self, camera: str, episode: int) -> np.ndarray:
         where = f"{self.path} {self.groups[episode]}"
         key = f"obs/sensor_data/{camera}/rgb"
-        with h5py.File(self.path, "r") as f:
-            ds = _dataset(f[self.groups[episode]], key, where)
-            try:
+        try:
+            with h5py.File(self.path, "r") as f:
+                ds = _dataset(f[self.groups[episode]], key, where)
                 frames = decode_gzip_chunks(ds)
-            except (OSError, RuntimeError, ValueError, KeyError, zlib.error) as exc:
-                raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
-            return frames if frames is not None else _read(f[self.groups[episode]], key, where)
+                return frames if frames is not None else _read(f[self.groups[episode]], key, where)
+        except MangoError:
+            raise
+        except (*H5_ERRORS, zlib.error) as exc:
+            raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+
+
+H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)  # what h5py raises for damaged structures
 
 
 def load_h5(path: Path) -> MultiEntitySource:
@@ -131,98 +136,108 @@ def load_h5(path: Path) -> MultiEntitySource:
         f = h5py.File(path, "r")
     except OSError as exc:
         raise MangoError(f"{where}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
-    with f:
-        numbered = [(TRAJECTORY.match(k), k) for k in f]
-        groups = [k for _, k in sorted((int(m.group(1)), k) for m, k in numbered if m)]
-        if not groups:
-            raise MangoError(f"{where}: holds no traj_<n> groups; not a ManiSkill trajectory file")
-        if meta is not None and isinstance(meta.get("episodes"), list) and len(meta["episodes"]) != len(groups):
-            raise MangoError(f"{path.with_suffix('.json')}: lists {len(meta['episodes'])} episodes but {where} holds "
-                             f"{len(groups)} trajectories")  # fmt: skip
-        uids, multi = _agents(f[groups[0]], f"{where} {groups[0]}")
-        camera_names = _camera_names(f[groups[0]])
-        owner = {}
+    try:
+        with f:
+            return _load(path, f, meta)
+    except MangoError:
+        raise
+    except H5_ERRORS as exc:  # a damaged group, link or object header anywhere in the file
+        raise MangoError(f"{where}: cannot be read (truncated or corrupt?): {type(exc).__name__}: {exc}") from None
+
+
+def _load(path: Path, f: h5py.File, meta: dict | None) -> MultiEntitySource:
+    where = str(path)
+    numbered = [(TRAJECTORY.match(k), k) for k in f]
+    groups = [k for _, k in sorted((int(m.group(1)), k) for m, k in numbered if m)]
+    if not groups:
+        raise MangoError(f"{where}: holds no traj_<n> groups; not a ManiSkill trajectory file")
+    if meta is not None and isinstance(meta.get("episodes"), list) and len(meta["episodes"]) != len(groups):
+        raise MangoError(f"{path.with_suffix('.json')}: lists {len(meta['episodes'])} episodes but {where} holds "
+                         f"{len(groups)} trajectories")  # fmt: skip
+    uids, multi = _agents(f[groups[0]], f"{where} {groups[0]}")
+    camera_names = _camera_names(f[groups[0]])
+    owner = {}
+    for cam in camera_names:
+        m = AGENT_CAMERA.match(cam)
+        if m:
+            i = int(m.group(1))
+            if i >= len(uids):
+                raise MangoError(f"{where} {groups[0]}: camera '{cam}' names agent {i}, but the file has "
+                                 f"{len(uids)} agent(s): {', '.join(uids)}")  # fmt: skip
+            owner[cam] = i
+    if owner and len(owner) != len(uids):
+        missing = [f"head_camera_agent{i}" for i in range(len(uids)) if f"head_camera_agent{i}" not in owner]
+        raise MangoError(f"{where} {groups[0]}: no camera for agent(s) {', '.join(missing)} "
+                         "(obs/sensor_data/<camera>/rgb)")  # fmt: skip
+    obs: list[list[np.ndarray]] = [[] for _ in uids]
+    actions: list[list[np.ndarray]] = [[] for _ in uids]
+    valid, success, lengths = [], [], []
+    widths: dict[int, tuple[int, int]] = {}
+    shapes: dict[str, tuple[int, int]] = {}
+    for g in groups:
+        traj, here = f[g], f"{where} {g}"
+        found, _ = _agents(traj, here)
+        if found != uids:
+            missing = [u for u in uids if u not in found]
+            if missing and multi:
+                raise MangoError(f"{here}: missing 'actions/{missing[0]}' (the first trajectory's agents are "
+                                 f"{', '.join(uids)})")  # fmt: skip
+            raise MangoError(f"{here}: agents {', '.join(found)} differ from the first trajectory's "
+                             f"({', '.join(uids)})")  # fmt: skip
+        t = None
+        for k, uid in enumerate(uids):
+            akey = f"actions/{uid}" if multi else "actions"
+            a = _read(traj, akey, here)
+            if a.ndim != 2:
+                raise MangoError(f"{here}: '{akey}' has shape {a.shape}; expected (T, action dims)")
+            t = a.shape[0] if t is None else t
+            if a.shape[0] != t:
+                raise MangoError(f"{here}: '{akey}' has {a.shape[0]} steps but 'actions/{uids[0]}' has {t}")
+            prefix = f"obs/agent/{uid}" if multi else "obs/agent"
+            parts = []
+            for name in ("qpos", "qvel"):
+                x = _read(traj, f"{prefix}/{name}", here)
+                if x.ndim != 2 or x.shape[0] != t + 1:
+                    raise MangoError(f"{here}: '{prefix}/{name}' has shape {x.shape}; expected ({t + 1}, D): one "
+                                     f"more observation than the {t} actions")  # fmt: skip
+                parts.append(x.astype(np.float32))
+            if widths.setdefault(k, (parts[0].shape[1], parts[1].shape[1])) != (parts[0].shape[1],
+                                                                               parts[1].shape[1]):
+                raise MangoError(f"{here}: '{prefix}/qpos|qvel' widths differ from the first trajectory's")
+            if k in widths and actions[k] and actions[k][0].shape[1] != a.shape[1]:
+                raise MangoError(f"{here}: '{akey}' has {a.shape[1]} action dims, the first trajectory "
+                                 f"{actions[k][0].shape[1]}")  # fmt: skip
+            o = np.concatenate(parts, axis=1)
+            check_finite(o, f"{prefix}/qpos|qvel", here)
+            a32 = a.astype(np.float32)
+            check_finite(a32, akey, here)
+            obs[k].append(o)
+            actions[k].append(np.concatenate([a32, np.zeros((1, a.shape[1]), np.float32)]))
+        assert t is not None
+        if t < 1:
+            raise MangoError(f"{here}: has no steps")
         for cam in camera_names:
-            m = AGENT_CAMERA.match(cam)
-            if m:
-                i = int(m.group(1))
-                if i >= len(uids):
-                    raise MangoError(f"{where} {groups[0]}: camera '{cam}' names agent {i}, but the file has "
-                                     f"{len(uids)} agent(s): {', '.join(uids)}")  # fmt: skip
-                owner[cam] = i
-        if owner and len(owner) != len(uids):
-            missing = [f"head_camera_agent{i}" for i in range(len(uids)) if f"head_camera_agent{i}" not in owner]
-            raise MangoError(f"{where} {groups[0]}: no camera for agent(s) {', '.join(missing)} "
-                             "(obs/sensor_data/<camera>/rgb)")  # fmt: skip
-        obs: list[list[np.ndarray]] = [[] for _ in uids]
-        actions: list[list[np.ndarray]] = [[] for _ in uids]
-        valid, success, lengths = [], [], []
-        widths: dict[int, tuple[int, int]] = {}
-        shapes: dict[str, tuple[int, int]] = {}
-        for g in groups:
-            traj, here = f[g], f"{where} {g}"
-            found, _ = _agents(traj, here)
-            if found != uids:
-                missing = [u for u in uids if u not in found]
-                if missing and multi:
-                    raise MangoError(f"{here}: missing 'actions/{missing[0]}' (the first trajectory's agents are "
-                                     f"{', '.join(uids)})")  # fmt: skip
-                raise MangoError(f"{here}: agents {', '.join(found)} differ from the first trajectory's "
-                                 f"({', '.join(uids)})")  # fmt: skip
-            t = None
-            for k, uid in enumerate(uids):
-                akey = f"actions/{uid}" if multi else "actions"
-                a = _read(traj, akey, here)
-                if a.ndim != 2:
-                    raise MangoError(f"{here}: '{akey}' has shape {a.shape}; expected (T, action dims)")
-                t = a.shape[0] if t is None else t
-                if a.shape[0] != t:
-                    raise MangoError(f"{here}: '{akey}' has {a.shape[0]} steps but 'actions/{uids[0]}' has {t}")
-                prefix = f"obs/agent/{uid}" if multi else "obs/agent"
-                parts = []
-                for name in ("qpos", "qvel"):
-                    x = _read(traj, f"{prefix}/{name}", here)
-                    if x.ndim != 2 or x.shape[0] != t + 1:
-                        raise MangoError(f"{here}: '{prefix}/{name}' has shape {x.shape}; expected ({t + 1}, D): one "
-                                         f"more observation than the {t} actions")  # fmt: skip
-                    parts.append(x.astype(np.float32))
-                if widths.setdefault(k, (parts[0].shape[1], parts[1].shape[1])) != (parts[0].shape[1],
-                                                                                   parts[1].shape[1]):
-                    raise MangoError(f"{here}: '{prefix}/qpos|qvel' widths differ from the first trajectory's")
-                if k in widths and actions[k] and actions[k][0].shape[1] != a.shape[1]:
-                    raise MangoError(f"{here}: '{akey}' has {a.shape[1]} action dims, the first trajectory "
-                                     f"{actions[k][0].shape[1]}")  # fmt: skip
-                o = np.concatenate(parts, axis=1)
-                check_finite(o, f"{prefix}/qpos|qvel", here)
-                a32 = a.astype(np.float32)
-                check_finite(a32, akey, here)
-                obs[k].append(o)
-                actions[k].append(np.concatenate([a32, np.zeros((1, a.shape[1]), np.float32)]))
-            assert t is not None
-            if t < 1:
-                raise MangoError(f"{here}: has no steps")
-            for cam in camera_names:
-                key = f"obs/sensor_data/{cam}/rgb"
-                rgb = _dataset(traj, key, here)
-                if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != t + 1 or rgb.shape[3] != 3:
-                    raise MangoError(f"{here}: '{key}' is {rgb.dtype} {rgb.shape}; expected uint8 ({t + 1}, H, W, 3)")
-                if shapes.setdefault(cam, rgb.shape[1:3]) != rgb.shape[1:3]:
-                    raise MangoError(f"{here}: '{key}' frames are {rgb.shape[1:3]}, earlier ones {shapes[cam]}")
-            row_success = np.zeros(t + 1, dtype=bool)
-            if "success" in traj:
-                s = _read(traj, "success", here)
-                if s.shape != (t,):
-                    raise MangoError(f"{here}: 'success' has shape {s.shape}; expected ({t},)")
-                row_success[1:] = s.astype(bool)
-            v = np.ones(t + 1, dtype=bool)
-            v[-1] = False
-            valid.append(v)
-            success.append(row_success)
-            lengths.append(t + 1)
-        for g in groups[1:]:
-            missing = [c for c in camera_names if f"obs/sensor_data/{c}/rgb" not in f[g]]
-            if missing:
-                raise MangoError(f"{where} {g}: missing 'obs/sensor_data/{missing[0]}/rgb'")
+            key = f"obs/sensor_data/{cam}/rgb"
+            rgb = _dataset(traj, key, here)
+            if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != t + 1 or rgb.shape[3] != 3:
+                raise MangoError(f"{here}: '{key}' is {rgb.dtype} {rgb.shape}; expected uint8 ({t + 1}, H, W, 3)")
+            if shapes.setdefault(cam, rgb.shape[1:3]) != rgb.shape[1:3]:
+                raise MangoError(f"{here}: '{key}' frames are {rgb.shape[1:3]}, earlier ones {shapes[cam]}")
+        row_success = np.zeros(t + 1, dtype=bool)
+        if "success" in traj:
+            s = _read(traj, "success", here)
+            if s.shape != (t,):
+                raise MangoError(f"{here}: 'success' has shape {s.shape}; expected ({t},)")
+            row_success[1:] = s.astype(bool)
+        v = np.ones(t + 1, dtype=bool)
+        v[-1] = False
+        valid.append(v)
+        success.append(row_success)
+        lengths.append(t + 1)
+    for g in groups[1:]:
+        missing = [c for c in camera_names if f"obs/sensor_data/{c}/rgb" not in f[g]]
+        if missing:
+            raise MangoError(f"{where} {g}: missing 'obs/sensor_data/{missing[0]}/rgb'")
     env_id = None
     if meta is not None and isinstance(meta.get("env_info"), dict):
         env_id = meta["env_info"].get("env_id")

@@ -1,0 +1,160 @@
+"""Fuzzing every reader: mutated valid files (truncation, bit flips, overwritten byte runs) must end in success or
+Mango's own one-line error, never another exception. CI runs a short budget (``MANGO_FUZZ_EXAMPLES``, default 12
+per reader); set it higher for long runs."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import mango_data
+from mango_data.errors import MangoError
+from tests import helpers
+
+EXAMPLES = int(os.environ.get("MANGO_FUZZ_EXAMPLES", "12"))
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])  # fmt: skip
+
+
+@st.composite
+def mutations(draw):
+    """A list of edits to apply to a file's bytes: ('cut', fraction) | ('flip', fraction, bit) | ('run', fraction,
+    length, byte)."""
+    kind = draw(st.sampled_from(["cut", "flip", "run", "flips"]))
+    if kind == "cut":
+        return [("cut", draw(st.floats(0.0, 0.999)))]
+    if kind == "flips":
+        return [("flip", draw(st.floats(0.0, 0.999)), draw(st.integers(0, 7))) for _ in range(draw(st.integers(2, 8)))]
+    if kind == "flip":
+        return [("flip", draw(st.floats(0.0, 0.999)), draw(st.integers(0, 7)))]
+    return [("run", draw(st.floats(0.0, 0.999)), draw(st.integers(1, 64)), draw(st.integers(0, 255)))]
+
+
+def mutate(data: bytes, edits) -> bytes:
+    b = bytearray(data)
+    for edit in edits:
+        at = int(edit[1] * len(b)) if b else 0
+        if edit[0] == "cut":
+            b = b[:at]
+        elif edit[0] == "flip" and b:
+            b[at] ^= 1 << edit[2]
+        elif edit[0] == "run" and b:
+            b[at : at + edit[2]] = bytes([edit[3]]) * len(b[at : at + edit[2]])
+    return bytes(b)
+
+
+def clean_or_mango_error(fn, *args):
+    try:
+        fn(*args)
+    except MangoError as exc:
+        assert "\n" not in str(exc)
+
+
+@pytest.fixture(scope="module")
+def originals(tmp_path_factory):
+    from mango_data.convert import ConvertOptions, convert
+
+    root = tmp_path_factory.mktemp("fuzz-originals")
+    npz = helpers.uneven_episodes(root / "antmaze-medium-navigate-v0.npz", [20, 30, 25])
+    h5 = helpers.maniskill_h5(root / "LiftBarrier-rf.h5", [4, 6])
+    zarrs = helpers.robofactory_zarr(root / "zarr", [4, 5])
+    ds = root / "ds"
+    convert(npz, ds, ConvertOptions("2x4"))
+    from mango_data.sources.mcap import export_mcap
+
+    mcap = root / "ds.mcap"
+    export_mcap(mango_data.open(str(ds)), mcap)
+    return {"npz": npz, "h5": h5, "zarr": zarrs, "ds": ds, "mcap": mcap}
+
+
+@FUZZ
+@given(edits=mutations())
+def test_ogbench_npz(originals, tmp_path, edits):
+    from mango_data.sources import load_source
+
+    path = tmp_path / "antmaze-medium-navigate-v0.npz"
+    path.write_bytes(mutate(originals["npz"].read_bytes(), edits))
+    clean_or_mango_error(load_source, path)
+
+
+@FUZZ
+@given(edits=mutations())
+def test_maniskill_h5(originals, tmp_path, edits):
+    from mango_data.entities import EntityOptions, convert_entities
+
+    path = tmp_path / "LiftBarrier-rf.h5"
+    path.write_bytes(mutate(originals["h5"].read_bytes(), edits))
+    shutil.copyfile(originals["h5"].with_suffix(".json"), path.with_suffix(".json"))
+    out = tmp_path / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    clean_or_mango_error(convert_entities, [str(path)], out, EntityOptions(image_size=8, workers=1))
+    assert out.exists() == (out / "manifest.json").exists()  # nothing half-written
+
+
+@FUZZ
+@given(edits=mutations(), which=st.sampled_from(["data/state/0.0", "data/head_camera/0.0.0.0",
+                                                 "meta/episode_ends/.zarray", "data/action/.zarray", ".zgroup"]))
+def test_robofactory_zarr(originals, tmp_path, edits, which):
+    from mango_data.entities import EntityOptions, convert_entities
+
+    copies = []
+    for p in originals["zarr"]:
+        dest = tmp_path / p.name
+        shutil.rmtree(dest, ignore_errors=True)
+        shutil.copytree(p, dest)
+        copies.append(dest)
+    target = copies[0] / which
+    if target.exists():
+        target.write_bytes(mutate(target.read_bytes(), edits))
+    out = tmp_path / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    clean_or_mango_error(convert_entities, [str(c) for c in copies], out, EntityOptions(image_size=8, workers=1))
+
+
+@FUZZ
+@given(edits=mutations())
+def test_mango_mcap(originals, tmp_path, edits):
+    from mango_data.sources.mcap import read_mango_mcap
+
+    path = tmp_path / "ds.mcap"
+    path.write_bytes(mutate(originals["mcap"].read_bytes(), edits))
+    clean_or_mango_error(read_mango_mcap, path)
+
+
+@FUZZ
+@given(edits=mutations(), part=st.sampled_from(["manifest", "chunk", "zarr.json"]))
+def test_mango_dataset(originals, tmp_path, edits, part):
+    ds = tmp_path / "ds"
+    shutil.rmtree(ds, ignore_errors=True)
+    shutil.copytree(originals["ds"], ds)
+    if part == "manifest":
+        target = ds / "manifest.json"
+    elif part == "zarr.json":
+        target = ds / "shards" / "shard-00000.zarr" / "data" / "state" / "zarr.json"
+    else:
+        target = next(p for p in sorted((ds / "shards" / "shard-00000.zarr" / "data" / "state" / "c").rglob("*"))
+                      if p.is_file())  # fmt: skip
+    target.write_bytes(mutate(target.read_bytes(), edits))
+
+    def read_everything(path: str) -> None:
+        d = mango_data.open(path)
+        for name in d.array_names:
+            d.array(name)
+        report = mango_data.validate(path)
+        assert all("\n" not in p for p in report.problems)
+
+    clean_or_mango_error(read_everything, str(ds))
+
+
+def test_mutations_do_change_files(originals):
+    data = originals["npz"].read_bytes()
+    assert mutate(data, [("cut", 0.5)]) == data[: len(data) // 2]
+    assert mutate(data, [("flip", 0.0, 0)])[0] == data[0] ^ 1
+    assert np.frombuffer(mutate(data, [("run", 0.0, 4, 7)])[:4], np.uint8).tolist() == [7] * 4
+    assert json.loads(originals["ds"].joinpath("manifest.json").read_text())["format"] == "mango-shards"
+    assert Path(originals["mcap"]).stat().st_size > 0
