@@ -87,7 +87,50 @@ def load_manifest(root: str) -> dict:
     ]
     if missing:
         raise MangoError(f"{where}: missing key(s) {', '.join(missing)}")
+    _check_structure(manifest, where)
     return manifest
+
+
+def _check_structure(m: dict, where: str) -> None:
+    """The manifest's shape, as readers rely on it: a MangoError naming the first entry that is off."""
+
+    def need(ok: bool, what: str) -> None:
+        if not ok:
+            raise MangoError(f"{where}: malformed manifest: {what}")
+
+    def array_entry(entry: object, what: str) -> None:
+        need(isinstance(entry, dict), f"{what} is not an object")
+        assert isinstance(entry, dict)
+        need(isinstance(entry.get("shape"), list) and all(isinstance(x, int) for x in entry["shape"]),
+             f"{what}.shape is not a list of integers")  # fmt: skip
+        need(isinstance(entry.get("dtype"), str), f"{what}.dtype is not a string")
+        need(isinstance(entry.get("sha256"), str), f"{what}.sha256 is not a string")
+
+    for key in ("rows", "episodes"):
+        need(isinstance(m[key], int) and not isinstance(m[key], bool) and m[key] >= 0, f"{key} is not a count")
+    need(isinstance(m["content_sha256"], str), "content_sha256 is not a string")
+    need(isinstance(m["params"], dict), "params is not an object")
+    need(isinstance(m["arrays"], dict), "arrays is not an object")
+    for name, entry in m["arrays"].items():
+        array_entry(entry, f"arrays[{name!r}]")
+    need(isinstance(m["agents"], list) and bool(m["agents"]), "agents is not a non-empty list")
+    for k, a in enumerate(m["agents"]):
+        need(isinstance(a, dict), f"agents[{k}] is not an object")
+        need(isinstance(a.get("name"), str), f"agents[{k}].name is not a string")
+        for key in ("joints", "obs_names"):
+            need(isinstance(a.get(key), list), f"agents[{k}].{key} is not a list")
+        for key in ("obs_columns", "action_columns"):
+            cols = a.get(key)
+            need(isinstance(cols, list) and all(isinstance(c, int) and c >= 0 for c in cols),
+                 f"agents[{k}].{key} is not a list of column indices")  # fmt: skip
+    need(isinstance(m["shards"], list) and bool(m["shards"]), "shards is not a non-empty list")
+    for i, shard in enumerate(m["shards"]):
+        need(isinstance(shard, dict), f"shards[{i}] is not an object")
+        for key in ("rows", "episodes", "row_offset"):
+            need(isinstance(shard.get(key), int) and shard[key] >= 0, f"shards[{i}].{key} is not a count")
+        need(isinstance(shard.get("arrays"), dict), f"shards[{i}].arrays is not an object")
+        for name, entry in shard["arrays"].items():
+            array_entry(entry, f"shards[{i}].arrays[{name!r}]")
 
 
 class Dataset:

@@ -39,8 +39,8 @@ def dir_identity(path: Path, fmt: str) -> SourceFile:
 def _open(path: Path) -> zarr.Group:
     try:
         return zarr.open_group(str(path), mode="r")
-    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
-        raise MangoError(f"{path}: not a readable zarr store: {exc}") from None
+    except Exception as exc:  # zarr raises assorted errors for a damaged store's metadata
+        raise MangoError(f"{path}: not a readable zarr store: {type(exc).__name__}: {exc}") from None
 
 
 def _array(group: zarr.Group, key: str, where: str) -> zarr.Array:
