@@ -153,7 +153,7 @@ def _convert(
         manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
                                  shard_entries, stats.result(), len(src.episode_ends), dataset,
                                  recipe.name if recipe else None, [f.to_json() for f in src.files])
-        finish(tmp, out, manifest, target)
+        finish(tmp, out, manifest, target, options.force)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -206,13 +206,13 @@ def make_manifest(
     }
 
 
-def finish(tmp: Path, out: Path, manifest: dict, target: RemoteTarget | None) -> None:
+def finish(tmp: Path, out: Path, manifest: dict, target: RemoteTarget | None, replace: bool) -> None:
     """Write the manifest last, then rename ``tmp`` into place (or upload it, manifest last)."""
     (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     if target is not None:
         target.upload(tmp)
     else:
-        publish(tmp, out)
+        publish(tmp, out, replace)
 
 
 def is_mango_dataset(path: Path) -> bool:
@@ -277,14 +277,27 @@ class RemoteTarget:
         self.fs.put_file(str(local / fmt.MANIFEST), f"{self.path}/{fmt.MANIFEST}")
 
 
-def publish(tmp: Path, out: Path) -> None:
-    if out.is_dir() and not any(out.iterdir()):
-        out.rmdir()
+def publish(tmp: Path, out: Path, replace: bool = False) -> None:
+    """Rename the finished ``tmp`` to ``out``. Without ``replace`` only an absent or empty ``out`` is taken: when a
+    concurrent writer finished first, this one fails and leaves that result alone. With ``replace`` only Mango
+    datasets are replaced (a dataset, or a directory of them), moved aside and then deleted, so a reader sees the
+    old dataset or the new one, never a mix."""
     old = None
-    if out.exists():
+    if out.exists() and not (out.is_dir() and not any(out.iterdir())):
+        if not replace:
+            raise MangoError(f"{out}: appeared while this ran (another writer finished first); it was left alone")
+        if not (is_mango_dataset(out) or (out.is_dir() and all(p.is_dir() and is_mango_dataset(p)
+                                                               for p in out.iterdir()))):  # fmt: skip
+            raise MangoError(f"{out}: is no longer a Mango dataset; refusing to replace it")
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
         os.replace(out, old / "dataset")
-    os.replace(tmp, out)
+    try:
+        os.replace(tmp, out)  # onto an absent or empty directory: atomic; onto one just filled by another: fails
+    except OSError as exc:
+        if old is not None:
+            os.replace(old / "dataset", out)
+            shutil.rmtree(old, ignore_errors=True)
+        raise MangoError(f"{out}: another writer finished first ({exc.strerror}); it was left alone") from None
     if old is not None:
         shutil.rmtree(old)
 

@@ -114,7 +114,7 @@ def _write(
                               arrays["data/reward"], agents)  # fmt: skip
         manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
                                  len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
-        finish(tmp, local, manifest, target)
+        finish(tmp, local, manifest, target, force)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -185,7 +185,7 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
         manifests = [subset(ds, part, staging / name,
                             _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
                      for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
-        publish(staging, out_path)
+        publish(staging, out_path, force)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -246,7 +246,7 @@ def _convert(
         manifest = make_manifest("multi-entity", recipe.name if recipe else out.name, params, agents, logical,
                                  shard_entries, stats_result, len(src.episode_ends), dataset,
                                  recipe.name if recipe else None, [f.to_json() for f in src.files])
-        finish(tmp, out, manifest, target)
+        finish(tmp, out, manifest, target, options.force)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -371,3 +371,42 @@ def test_validate_names_a_missing_shard_once(antmaze_npz, tmp_path):
     shutil.rmtree(tmp_path / "ds" / "shards" / "shard-00002.zarr")
     problems = mango_data.validate(str(tmp_path / "ds")).problems
     assert len(problems) == 1 and "shard-00002.zarr: shard is missing" in problems[0]
+
+
+def test_two_conversions_to_one_out_one_wins(tmp_path):
+    """Both start before either has written anything; exactly one publishes, the other fails in one line and
+    leaves the winner's dataset alone."""
+    import os
+    import subprocess
+    import sys
+
+    src = uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [400] * 30)
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "mango_data.cli", "convert", str(src), "-f", "2x4", "--out", str(out)]
+    env = {**os.environ, "MANGO_OFFLINE": "1"}
+    procs = [subprocess.Popen([*cmd, "--seed", str(seed)], stderr=subprocess.PIPE, text=True, env=env)
+             for seed in (1, 2)]  # fmt: skip
+    results = [(p.wait(), p.stderr.read()) for p in procs]
+    codes = sorted(rc for rc, _ in results)
+    assert codes == [0, 1], results
+    loser = next(err for rc, err in results if rc == 1)
+    assert "Traceback" not in loser and len(loser.strip().splitlines()) == 1
+    assert "another writer finished first" in loser or "already exists" in loser
+    assert mango_data.validate(str(out)).ok
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ds.")]  # no temporary directory left
+
+
+def test_publish_never_replaces_what_appeared_meanwhile(tmp_path):
+    from mango_data.convert import publish
+
+    other = tmp_path / "out"
+    other.mkdir()
+    (other / "theirs.txt").write_text("keep me")
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    (tmp / "manifest.json").write_text("{}")
+    with pytest.raises(MangoError, match="another writer finished first"):
+        publish(tmp, other)
+    with pytest.raises(MangoError, match="no longer a Mango dataset"):
+        publish(tmp, other, replace=True)
+    assert (other / "theirs.txt").read_text() == "keep me" and (tmp / "manifest.json").exists()
