@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
@@ -181,12 +182,14 @@ class Dataset:
     def group(self, shard: ShardInfo) -> zarr.Group:
         if shard.path not in self._groups:
             where = _join(self.root, shard.path)
+            if not _is_url(self.root):
+                _refuse_links_out(self.root, where)
             try:
                 self._groups[shard.path] = zarr.open_group(where, mode="r", zarr_format=3)
             except FileNotFoundError:
                 raise MangoError(f"{where}: shard is missing") from None
-            except (ValueError, KeyError, OSError) as exc:
-                raise MangoError(f"{where}: cannot open shard: {exc}") from None
+            except Exception as exc:  # zarr raises assorted errors for damaged group metadata
+                raise MangoError(f"{where}: cannot open shard: {type(exc).__name__}: {exc}") from None
         return self._groups[shard.path]
 
     def shard_array(self, shard: ShardInfo, name: str) -> np.ndarray:
@@ -203,6 +206,7 @@ class Dataset:
             raise MangoError(f"{_join(self.root, shard.path)}: has no array {name!r}") from None
         except Exception as exc:  # zarr raises assorted errors for broken array metadata
             raise MangoError(f"{where}: cannot be opened ({type(exc).__name__}: {exc})") from None
+        check_declared_size(array, shard, name, where)
         try:
             return array[rows]
         except Exception as exc:  # a corrupt chunk surfaces as whatever the codec raises
@@ -261,6 +265,35 @@ class Dataset:
                         if name != fmt.EPISODE_ENDS}  # fmt: skip
             first += shard.episodes
         raise AssertionError("episode counts in the manifest do not add up")
+
+
+def _memory_bytes() -> int:
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 1 << 40
+
+
+def check_declared_size(array: zarr.Array, shard: ShardInfo, name: str, where: str) -> None:
+    """Refuse, before allocating, an array whose stored shape is not the one the manifest records for it, or whose
+    size would not fit in this machine's memory (hostile or damaged metadata)."""
+    entry = shard.arrays.get(name)
+    if entry is not None and list(array.shape) != list(entry["shape"]):
+        raise MangoError(f"{where}: stored shape {list(array.shape)} differs from the manifest's {entry['shape']}")
+    size = int(np.prod(array.shape, dtype=np.float64) * array.dtype.itemsize)
+    if size > _memory_bytes():
+        raise MangoError(f"{where}: declares {size / 2**30:.1f} GiB, more than this machine's memory; refusing "
+                         "to read it")  # fmt: skip
+
+
+def _refuse_links_out(root: str, shard_dir: str) -> None:
+    """A shard (or any file in it) that is a symbolic link leading outside the dataset directory is refused."""
+    base = os.path.realpath(root)
+    for where in [shard_dir, *(os.path.join(d, f) for d, dirs, files in os.walk(shard_dir) for f in files + dirs)]:
+        if os.path.islink(where) or where == shard_dir:
+            real = os.path.realpath(where)
+            if real != base and not real.startswith(base + os.sep):
+                raise MangoError(f"{where}: leads outside the dataset ({real}); refusing to read it")
 
 
 def open_dataset(path: str) -> Dataset:
@@ -338,6 +371,7 @@ def validate(path: str) -> ValidationReport:
                 continue
             try:
                 z = ds.group(shard)[name]
+                check_declared_size(z, shard, name, where)
                 data = z[...]
             except KeyError:
                 problems.append(f"{where}: array missing")

@@ -202,3 +202,36 @@ def test_a_subset_reads_only_the_shards_it_needs(tmp_path, monkeypatch):
     np.testing.assert_array_equal(arrays["data/state"], expected)
     data = {path for path, name in read if name != "meta/episode_ends"}
     assert data == {"shards/shard-00001.zarr"}  # the other shards: only their (tiny) episode ends
+
+
+def test_hostile_datasets_are_refused_before_reading(uneven, tmp_path):
+    import json as _json
+    import shutil as _shutil
+
+    # a shard that is a symlink to a dataset elsewhere
+    ds = tmp_path / "linked"
+    _shutil.copytree(uneven, ds)
+    elsewhere = tmp_path / "elsewhere"
+    _shutil.move(str(ds / "shards" / "shard-00000.zarr"), elsewhere)
+    (ds / "shards" / "shard-00000.zarr").symlink_to(elsewhere, target_is_directory=True)
+    with pytest.raises(MangoError, match="leads outside the dataset"):
+        mango_data.open(str(ds)).array("data/state")
+    report = mango_data.validate(str(ds))
+    assert not report.ok and "leads outside the dataset" in report.problems[0]
+    # zarr metadata declaring an absurd size (manifest edited to agree): refused before allocating
+    big = tmp_path / "big"
+    _shutil.copytree(uneven, big)
+    group_meta = big / "shards" / "shard-00000.zarr" / "zarr.json"  # consolidated: the shapes readers see
+    meta = _json.loads(group_meta.read_text())
+    meta["consolidated_metadata"]["metadata"]["data/state"]["shape"][0] = 10**13
+    group_meta.write_text(_json.dumps(meta))
+    m = _json.loads((big / "manifest.json").read_text())
+    m["shards"][0]["arrays"]["data/state"]["shape"][0] = 10**13
+    (big / "manifest.json").write_text(_json.dumps(m))
+    with pytest.raises(MangoError, match="more than this machine's memory"):
+        mango_data.open(str(big)).array("data/state")
+    # stored shape and manifest disagree
+    m["shards"][0]["arrays"]["data/state"]["shape"][0] = 5
+    (big / "manifest.json").write_text(_json.dumps(m))
+    with pytest.raises(MangoError, match="differs from the manifest's"):
+        mango_data.open(str(big)).array("data/state")
