@@ -13,7 +13,7 @@ from torch.func import functional_call
 
 from mango_data.errors import MangoError
 from mango_learn.data import AgentDims, Batch
-from mango_learn.nets import ImageEncoder
+from mango_learn.nets import GaussianActor, ImageEncoder
 
 # OGBench's value-goal mix for value-based agents (GCIVL, HIQL, GCIQL): 20 % current, 50 % future (geometric), 30 %
 # random states.
@@ -159,6 +159,25 @@ def expectile_value_loss(
 
 def awr_weight(adv: torch.Tensor, alpha: float) -> torch.Tensor:
     return torch.clamp(torch.exp(alpha * adv), max=100.0)
+
+
+def awr_actor_loss(
+    mean: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, adv: torch.Tensor, alpha: float
+) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
+    """Advantage-weighted regression of a constant-std Gaussian actor: −E[min(exp(α A), 100) · log π(target)], with
+    ``mean`` the actor's output [N, B, D], ``adv`` the (gradient-free) advantage, averaged over agents and rows."""
+    log_prob = GaussianActor.log_prob(mean, target, mask)
+    loss = -(awr_weight(adv, alpha) * log_prob).mean()
+    return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+
+
+def combine(**parts: tuple[torch.Tensor, Metrics]) -> tuple[torch.Tensor, Metrics]:
+    """Several named losses as one: their sum, and each one's metrics under ``<name>/``."""
+    losses = [loss for loss, _ in parts.values()]
+    total = losses[0]
+    for loss in losses[1:]:
+        total = total + loss
+    return total, {f"{name}/{k}": v for name, (_, info) in parts.items() for k, v in info.items()}
 
 
 def cat(*xs: torch.Tensor) -> torch.Tensor:

@@ -28,8 +28,9 @@ from mango_learn.agents.base import (
     VALUE_GOAL_MIX,
     Agent,
     Metrics,
-    awr_weight,
+    awr_actor_loss,
     cat,
+    combine,
     expectile_value_loss,
     make_target,
     soft_update,
@@ -82,18 +83,12 @@ class GCIVLCTDE(Agent):
         with torch.no_grad():
             v = self.values(self.value, batch.state, batch.actor_goal_state).mean((0, 1))
             next_v = self.values(self.value, batch.next_state, batch.actor_goal_state).mean((0, 1))
-            adv = next_v - v  # [B], the team's
-            weight = awr_weight(adv, self.config.alpha)
+            adv = next_v - v  # [B], the team's, for every agent
         mean = self.actor(cat(batch.obs, batch.actor_goal))
-        log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)  # [N, B]
-        loss = -(weight * log_prob).mean()  # averaged over agents, as IGCIVL
-        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+        return awr_actor_loss(mean, batch.action, self.action_mask, adv, self.config.alpha)
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        value_loss, value_info = self.value_loss(batch)
-        actor_loss, actor_info = self.actor_loss(batch)
-        info = {f"value/{k}": v for k, v in value_info.items()} | {f"actor/{k}": v for k, v in actor_info.items()}
-        return value_loss + actor_loss, info
+        return combine(value=self.value_loss(batch), actor=self.actor_loss(batch))
 
     def after_step(self) -> None:
         soft_update(self.target_value, self.value, self.config.tau)

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from mango_learn.agents.base import Agent, Metrics, cat
+from mango_learn.agents.base import Agent, Metrics, cat, combine
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor
 
@@ -38,8 +38,7 @@ class GCMBC(Agent):
         return loss, {"actor_loss": loss, "bc_log_prob": log_prob.mean(), "mse": mse}
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        loss, info = self.actor_loss(batch)
-        return loss, {f"actor/{k}": v for k, v in info.items()}
+        return combine(actor=self.actor_loss(batch))
 
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.actor(cat(obs, goal)).clamp(-1.0, 1.0) * self.action_mask

@@ -35,8 +35,9 @@ from mango_learn.agents.base import (
     VALUE_GOAL_MIX,
     Agent,
     Metrics,
-    awr_weight,
+    awr_actor_loss,
     cat,
+    combine,
     expectile_value_loss,
     make_target,
     soft_update,
@@ -110,14 +111,11 @@ class HIQLCTDE(Agent):
         assert batch.low_goal is not None and batch.low_goal_state is not None
         assert batch.state is not None and batch.next_state is not None
         with torch.no_grad():
-            adv = self.mean_value(batch.next_state, batch.low_goal_state) - self.mean_value(batch.state,
-                                                                                            batch.low_goal_state)
-            weight = awr_weight(adv, self.config.low_alpha)  # [B], the team's
+            w = batch.low_goal_state
+            adv = self.mean_value(batch.next_state, w) - self.mean_value(batch.state, w)  # [B], the team's
         rep = self.local(batch.obs, batch.low_goal)  # trained by this loss only
         mean = self.low_actor(cat(batch.obs, rep))
-        log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)
-        loss = -(weight * log_prob).mean()
-        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+        return awr_actor_loss(mean, batch.action, self.action_mask, adv, self.config.low_alpha)
 
     def high_actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         assert batch.high_target is not None and batch.high_target_state is not None
@@ -125,23 +123,13 @@ class HIQLCTDE(Agent):
         with torch.no_grad():
             g = batch.actor_goal_state
             adv = self.mean_value(batch.high_target_state, g) - self.mean_value(batch.state, g)
-            weight = awr_weight(adv, self.config.high_alpha)
             target = self.local(batch.obs, batch.high_target)
         mean = self.high_actor(cat(batch.obs, batch.actor_goal))
-        log_prob = GaussianActor.log_prob(mean, target, self.rep_mask)
-        loss = -(weight * log_prob).mean()
-        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+        return awr_actor_loss(mean, target, self.rep_mask, adv, self.config.high_alpha)
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        value_loss, value_info = self.value_loss(batch)
-        low_loss, low_info = self.low_actor_loss(batch)
-        high_loss, high_info = self.high_actor_loss(batch)
-        info = (
-            {f"value/{k}": v for k, v in value_info.items()}
-            | {f"low_actor/{k}": v for k, v in low_info.items()}
-            | {f"high_actor/{k}": v for k, v in high_info.items()}
-        )
-        return value_loss + low_loss + high_loss, info
+        return combine(value=self.value_loss(batch), low_actor=self.low_actor_loss(batch),
+                       high_actor=self.high_actor_loss(batch))  # fmt: skip
 
     def after_step(self) -> None:
         soft_update(self.target_value, self.value, self.config.tau)

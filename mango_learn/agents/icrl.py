@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import torch
 import torch.nn.functional as F
 
-from mango_learn.agents.base import Agent, Metrics, cat, frozen
+from mango_learn.agents.base import Agent, Metrics, cat, combine, frozen
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, repeat_members
 
@@ -81,10 +81,7 @@ class ICRL(Agent):
         return loss, {"actor_loss": loss, "q_loss": q_loss, "bc_loss": bc_loss, "q_mean": q.mean()}
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        critic_loss, critic_info = self.critic_loss(batch)
-        actor_loss, actor_info = self.actor_loss(batch)
-        info = {f"critic/{k}": v for k, v in critic_info.items()} | {f"actor/{k}": v for k, v in actor_info.items()}
-        return critic_loss + actor_loss, info
+        return combine(critic=self.critic_loss(batch), actor=self.actor_loss(batch))
 
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.actor(cat(obs, goal)).clamp(-1.0, 1.0) * self.action_mask

@@ -22,8 +22,9 @@ from mango_learn.agents.base import (
     VALUE_GOAL_MIX,
     Agent,
     Metrics,
-    awr_weight,
+    awr_actor_loss,
     cat,
+    combine,
     expectile_value_loss,
     make_target,
     soft_update,
@@ -74,17 +75,11 @@ class IGCIVL(Agent):
         with torch.no_grad():
             v = self.values(self.value, batch.obs, batch.actor_goal).mean(1)
             next_v = self.values(self.value, batch.next_obs, batch.actor_goal).mean(1)
-            weight = awr_weight(next_v - v, self.config.alpha)
         mean = self.actor(cat(batch.obs, batch.actor_goal))
-        log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)
-        loss = -(weight * log_prob).mean()
-        return loss, {"actor_loss": loss, "adv": (next_v - v).mean(), "bc_log_prob": log_prob.mean()}
+        return awr_actor_loss(mean, batch.action, self.action_mask, next_v - v, self.config.alpha)
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        value_loss, value_info = self.value_loss(batch)
-        actor_loss, actor_info = self.actor_loss(batch)
-        info = {f"value/{k}": v for k, v in value_info.items()} | {f"actor/{k}": v for k, v in actor_info.items()}
-        return value_loss + actor_loss, info
+        return combine(value=self.value_loss(batch), actor=self.actor_loss(batch))
 
     def after_step(self) -> None:
         soft_update(self.target_value, self.value, self.config.tau)

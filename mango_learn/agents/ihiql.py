@@ -22,8 +22,9 @@ from mango_learn.agents.base import (
     VALUE_GOAL_MIX,
     Agent,
     Metrics,
-    awr_weight,
+    awr_actor_loss,
     cat,
+    combine,
     expectile_value_loss,
     make_target,
     soft_update,
@@ -91,35 +92,22 @@ class IHIQL(Agent):
             rep = self.rep(batch.obs, batch.low_goal)
             next_v = self.mean_value(batch.next_obs, batch.low_goal)
             adv = next_v - self.values(self.value, batch.obs, rep).mean(1)
-            weight = awr_weight(adv, self.config.low_alpha)
         if self.config.low_actor_rep_grad:
             rep = self.rep(batch.obs, batch.low_goal)
         mean = self.low_actor(cat(batch.obs, rep))
-        log_prob = GaussianActor.log_prob(mean, batch.action, self.action_mask)
-        loss = -(weight * log_prob).mean()
-        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+        return awr_actor_loss(mean, batch.action, self.action_mask, adv, self.config.low_alpha)
 
     def high_actor_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         assert batch.high_target is not None
         with torch.no_grad():
             adv = self.mean_value(batch.high_target, batch.actor_goal) - self.mean_value(batch.obs, batch.actor_goal)
-            weight = awr_weight(adv, self.config.high_alpha)
             target = self.rep(batch.obs, batch.high_target)
         mean = self.high_actor(cat(batch.obs, batch.actor_goal))
-        log_prob = GaussianActor.log_prob(mean, target, self.rep_mask)
-        loss = -(weight * log_prob).mean()
-        return loss, {"actor_loss": loss, "adv": adv.mean(), "bc_log_prob": log_prob.mean()}
+        return awr_actor_loss(mean, target, self.rep_mask, adv, self.config.high_alpha)
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
-        value_loss, value_info = self.value_loss(batch)
-        low_loss, low_info = self.low_actor_loss(batch)
-        high_loss, high_info = self.high_actor_loss(batch)
-        info = (
-            {f"value/{k}": v for k, v in value_info.items()}
-            | {f"low_actor/{k}": v for k, v in low_info.items()}
-            | {f"high_actor/{k}": v for k, v in high_info.items()}
-        )
-        return value_loss + low_loss + high_loss, info
+        return combine(value=self.value_loss(batch), low_actor=self.low_actor_loss(batch),
+                       high_actor=self.high_actor_loss(batch))  # fmt: skip
 
     def after_step(self) -> None:
         soft_update(self.target_value, self.value, self.config.tau)
