@@ -123,6 +123,32 @@ def report(runs: tuple[str, ...], out: str | None, plot_path: str | None) -> Non
     click.echo(run_report(list(runs), out, plot_path))
 
 
+@cli.group()
+def expert() -> None:
+    """The directional ant expert that collects OGBench-style ant data (SAC on online-ant-xy-v0)."""
+
+
+@expert.command("train")
+@click.option("--env", "env_id", default="online-ant-xy-v0", show_default=True, help="Online environment.")
+@click.option("--steps", type=int, help="Environment steps, one SAC update each [default: 400,000].")
+@click.option("--out", "-o", required=True, help="Run directory (expert.pt is written there).")
+@click.option("--seed", type=int, help="Seed [default: 0].")
+@click.option("--envs", type=int, help="Environments stepped together [default: 1].")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any expert or SAC config field.")
+@click.option("--resume", is_flag=True, help="Continue the run at --out from its checkpoint (to --steps).")
+@click.option("--force", is_flag=True, help="Replace an existing run at --out.")
+def expert_train(env_id, steps, out, seed, envs, sets, resume, force) -> None:  # fmt: skip
+    """Train the ant expert with SAC (OGBench's main_sac.py recipe) into --out."""
+    from mango_learn.config import parse_sets
+    from mango_learn.expert import ExpertConfig, parse_config, train_expert
+
+    given = {k: v for k, v in dict(env=env_id, steps=steps, seed=seed, envs=envs).items() if v is not None}
+    config, sac = parse_config(parse_sets(sets), ExpertConfig(**given))
+    run = train_expert(out, config if (steps is not None or not resume) else None, sac, resume=resume, force=force,
+                       progress=_TrainingBar())
+    click.echo(f"trained the expert to step {run.step} in {out} (expert weights: {out}/expert.pt)")
+
+
 class _EpisodeBar:
     """Episodes done, on stderr, only when stderr is a terminal."""
 

@@ -225,3 +225,17 @@ name = "right"
 observation = [{{ topic = "/right/joint_states", field = "position" }}]
 action = [{{ topic = "/right/command", field = "data" }}]
 """
+
+
+def untrained_expert(path: Path, seed: int = 0) -> Path:
+    """An expert file (``mango-learn expert train``'s ``expert.pt`` layout) holding a freshly initialized actor."""
+    import torch
+
+    from mango_learn.agents.sac import SAC, SACConfig
+    from mango_learn.expert import expert_state
+
+    torch.manual_seed(seed)
+    sac = SAC(SACConfig(hidden=(32, 32)), 29, 8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(expert_state(sac, "online-ant-xy-v0", 0, seed, float("nan")), path)
+    return path

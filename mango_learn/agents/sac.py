@@ -1,0 +1,163 @@
+"""SAC (soft actor-critic, Haarnoja et al. 2018) as OGBench configures it for its directional ant expert
+(``impls/agents/sac.py``, trained by ``data_gen_scripts/main_sac.py --env_name=online-ant-xy-v0``).
+
+This is the online, single-agent learner behind ``mango-learn expert train`` (``mango_learn.expert``), not one of the
+offline goal-conditioned baselines, so it is not in ``AGENTS``. With twin critics Q_1, Q_2 (targets Q'_k), a
+tanh-squashed Gaussian actor π with a state-dependent std, and a learned temperature α = exp(log α):
+
+    a' ~ π(·|s'),   y = r + γ m ( min_k Q'_k(s', a') − α log π(a'|s') )
+    L_Q = Σ_k E[ (Q_k(s, a) − y)² ]                      (m = 0 only when the ant fell over, not at a time limit)
+    L_π = E[ α log π(ã|s) − min_k Q_k(s, ã) ],  ã ~ π(·|s)  (reparameterized; the critics are held fixed)
+    L_α = α · ( H − H_target ),   H = −E[log π(ã|s)] (held fixed),   H_target = −0.5 · |A|
+
+All three are taken on the same parameters and summed into one Adam step (one learning rate for every net), then
+the target critics move by τ. Networks: 2×256 GELU MLPs with OGBench's variance-scaling initialization, the actor's
+mean and log-std heads initialized at scale 0.01 and the log std clipped to [−5, 2].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mango_learn.agents.base import Metrics, frozen, make_target, soft_update
+from mango_learn.nets import StackedLinear, StackedMLP
+
+
+@dataclass
+class SACConfig:
+    lr: float = 1e-4  # Adam learning rate of the actor, the critics and α
+    hidden: tuple[int, ...] = (256, 256)  # actor and critic MLP widths
+    discount: float = 0.99  # γ
+    tau: float = 0.005  # target critic update rate
+    target_entropy_multiplier: float = 0.5  # H_target = −multiplier · |A|
+    actor_init_scale: float = 0.01  # initialization scale of the actor's mean and log-std heads
+    critics: int = 2  # size of the critic ensemble; the target takes their minimum
+    precision: str = "bf16"  # hidden layers' matmuls in bf16 (AMX) or fp32; the output layers always run in fp32
+
+
+@dataclass
+class Transitions:
+    """A batch of replay rows, as float32 tensors [B, ·] (``reward`` and ``mask`` are [B])."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    mask: torch.Tensor  # 0 where the episode terminated (no bootstrap), 1 otherwise
+    next_obs: torch.Tensor
+
+
+def _trunk(mlp: StackedMLP, x: torch.Tensor, bf16: bool) -> torch.Tensor:
+    """The hidden layers, with their matmuls in bf16 when asked; the features come back as fp32."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 and x.device.type == "cpu"):
+        return mlp(x).float()
+
+
+class SquashedGaussianActor(nn.Module):
+    """MLP (activated last layer) → mean and log std heads; a = tanh(u), u ~ N(mean, std²)."""
+
+    LOG_STD = (-5.0, 2.0)
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], init_scale: float) -> None:
+        super().__init__()
+        self.trunk = StackedMLP(1, obs_dim, hidden, None)
+        self.mean = StackedLinear(1, hidden[-1], action_dim, init_scale)
+        self.log_std = StackedLinear(1, hidden[-1], action_dim, init_scale)
+        self.bf16 = False
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = _trunk(self.trunk, obs.unsqueeze(0), self.bf16)
+        return self.mean(h)[0], self.log_std(h)[0].clamp(*self.LOG_STD)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterized action [B, A] and its log-density [B] (with the tanh change of variables,
+        log(1 − tanh²u) = 2 (log 2 − u − softplus(−2u)))."""
+        mean, log_std = self(obs)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        u = mean + noise * log_std.exp()
+        gaussian = -0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)
+        jacobian = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+        return torch.tanh(u), (gaussian - jacobian).sum(-1)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """tanh(mean): the action at temperature 0 (how OGBench's generator drives the expert)."""
+        return torch.tanh(self(obs)[0])
+
+
+class Critics(nn.Module):
+    """``critics`` Q(s, a) MLPs stacked into one batched network: [B, S], [B, A] → [critics, B]."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], critics: int) -> None:
+        super().__init__()
+        self.critics = critics
+        self.trunk = StackedMLP(critics, obs_dim + action_dim, hidden, None)
+        self.out = StackedLinear(critics, hidden[-1], 1)
+        self.bf16 = False
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, action], dim=-1).expand(self.critics, -1, -1)
+        return self.out(_trunk(self.trunk, x, self.bf16)).squeeze(-1)
+
+
+class SAC(nn.Module):
+    Config = SACConfig
+
+    def __init__(self, config: SACConfig, obs_dim: int, action_dim: int) -> None:
+        super().__init__()
+        self.config, self.obs_dim, self.action_dim = config, obs_dim, action_dim
+        self.actor = SquashedGaussianActor(obs_dim, action_dim, config.hidden, config.actor_init_scale)
+        self.critic = Critics(obs_dim, action_dim, config.hidden, config.critics)
+        self.target_critic = make_target(self.critic)
+        if config.precision not in ("bf16", "fp32"):
+            raise ValueError(f"precision {config.precision!r}: expected bf16 or fp32")
+        for net in (self.actor, self.critic, self.target_critic):
+            net.bf16 = config.precision == "bf16"
+        self.log_alpha = nn.Parameter(torch.zeros(()))
+        self.target_entropy = -config.target_entropy_multiplier * action_dim
+
+    def critic_loss(self, batch: Transitions, generator: torch.Generator | None) -> tuple[torch.Tensor, Metrics]:
+        c = self.config
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample(batch.next_obs, generator)
+            next_q = self.target_critic(batch.next_obs, next_action).min(0).values
+            alpha = self.log_alpha.exp()
+            target = batch.reward + c.discount * batch.mask * (next_q - alpha * next_log_prob)
+        q = self.critic(batch.obs, batch.action)
+        loss = (q - target).pow(2).mean()
+        return loss, {"critic_loss": loss.detach(), "q_mean": q.detach().mean()}
+
+    def actor_loss(self, batch: Transitions, generator: torch.Generator | None) -> tuple[torch.Tensor, Metrics]:
+        action, log_prob = self.actor.sample(batch.obs, generator)
+        q = frozen(self.critic, batch.obs, action).min(0).values
+        alpha = self.log_alpha.exp()
+        loss = (alpha.detach() * log_prob - q).mean()
+        entropy = -log_prob.detach().mean()
+        return loss, {"actor_loss": loss.detach(), "entropy": entropy}
+
+    def alpha_loss(self, entropy: torch.Tensor) -> tuple[torch.Tensor, Metrics]:
+        alpha = self.log_alpha.exp()
+        loss = alpha * (entropy - self.target_entropy)
+        return loss, {"alpha_loss": loss.detach(), "alpha": alpha.detach()}
+
+    def total_loss(self, batch: Transitions, generator: torch.Generator | None) -> tuple[torch.Tensor, Metrics]:
+        critic, critic_info = self.critic_loss(batch, generator)
+        actor, actor_info = self.actor_loss(batch, generator)
+        alpha, alpha_info = self.alpha_loss(actor_info["entropy"])
+        return critic + actor + alpha, {**critic_info, **actor_info, **alpha_info}
+
+    def after_step(self) -> None:
+        soft_update(self.target_critic, self.critic, self.config.tau)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for name, p in self.named_parameters() if not name.startswith("target_")]
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False
+            ) -> torch.Tensor:  # fmt: skip
+        if deterministic:
+            return self.actor.deterministic(obs)
+        return self.actor.sample(obs, generator)[0]

@@ -1,0 +1,401 @@
+"""`mango-learn expert train`: the directional ant expert that drives OGBench's ant data collection, trained by SAC
+(``mango_learn.agents.sac``) on ``online-ant-xy-v0`` the way OGBench's ``data_gen_scripts/main_sac.py`` does.
+
+``online-ant-xy-v0`` is the ``ogbench`` package's ``online-ant-v0`` (its maze ant without the maze: 10 Hz, gear 30,
+restricted joint ranges; it terminates when the torso leaves z ∈ [0.2, 1]; 1000-step time limit) seen through
+OGBench's directional wrapper: the observation is the ant's state without xy (27) plus a unit direction z (2), the
+reward is the torso's displacement along z, and z is redrawn every 100 steps. Mango draws z from its own seeded
+generator instead of NumPy's global one (the wrapper's only difference), so a run is reproducible.
+
+Loop (OGBench's): ``seed_steps`` uniform random actions, then one SAC update per environment step on a uniform
+batch from the replay buffer (every transition is kept: 400k of them). ``envs`` copies of the environment step in
+lockstep with one batched policy call; each env step still gets one update.
+
+A run directory holds ``config.json``, ``metrics.jsonl`` (training metrics and evaluations), ``checkpoint.pt``
+(networks, optimizer, replay buffer, generator: ``torch.load(weights_only=True)``) and ``expert.pt``, the small file
+``mango-data collect`` loads (the actor's weights and the provenance). At every checkpoint the running episodes are
+cut (as a time limit: bootstrapped) and the environments are reseeded from (seed, env, checkpoint index), so a run
+resumed from a checkpoint is the same, bit for bit on CPU, as one that never stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mango_data.errors import MangoError
+from mango_learn import __version__
+from mango_learn.agents.sac import SAC, SACConfig, Transitions
+
+ENV = "online-ant-xy-v0"
+DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
+DT = 0.1  # seconds per environment step (frame_skip 5 × timestep 0.02)
+CONFIG, METRICS, CHECKPOINT, EXPERT = "config.json", "metrics.jsonl", "checkpoint.pt", "expert.pt"
+Progress = Callable[[int, int, dict[str, float]], None]
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    env: str = ENV  # the online environment (only online-ant-xy-v0 is known)
+    steps: int = 400_000  # environment steps, one SAC update each after the seed steps (OGBench's 400k)
+    seed_steps: int = 10_000  # uniform random actions before learning starts
+    batch_size: int = 256  # replay rows per update
+    envs: int = 1  # environments stepped in lockstep
+    seed: int = 0  # networks, replay sampling, environments
+    checkpoint_every: int = 50_000  # keep checkpoint.pt every this many steps (episodes are cut there)
+    eval_every: int = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
+    eval_episodes: int = 5  # 1000-step episodes per evaluation
+    log_every: int = 1000  # write training metrics every this many steps
+    threads: int = 1  # torch intra-op threads (the updates are small; one thread leaves a core to the simulator)
+
+
+class DirectionalAnt:
+    """``online-ant-v0`` with OGBench's directional task, seeded: obs = [ant state (27), z (2)], reward = Δxy · z."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        import gymnasium
+        import ogbench.online_locomotion  # noqa: F401  (registers online-ant-v0)
+
+        self.env = gymnasium.make("online-ant-v0")
+        self.rng = rng
+        self.z = np.zeros(2)
+        self.steps = 0
+
+    def reseed(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def _direction(self) -> np.ndarray:
+        z = self.rng.standard_normal(2)
+        return z / np.linalg.norm(z)
+
+    def reset(self) -> np.ndarray:
+        ob, _ = self.env.reset(seed=int(self.rng.integers(2**31)))
+        self.z, self.steps = self._direction(), 0
+        return np.concatenate([ob, self.z])
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        """(next obs, reward, terminated, truncated)."""
+        data = self.env.unwrapped.data
+        xy = data.qpos[:2].copy()
+        ob, _, terminated, truncated, _ = self.env.step(action)
+        reward = float((data.qpos[:2] - xy) @ self.z)
+        self.steps += 1
+        if self.steps % DIRECTION_INTERVAL == 0:  # as the wrapper: the next observation already shows the new z
+            self.z = self._direction()
+        return np.concatenate([ob, self.z]), reward, terminated, truncated
+
+
+def _env_rng(seed: int, env: int, segment: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, env, segment]))
+
+
+class Replay:
+    """Every transition, preallocated as torch tensors; uniform batches from a torch generator."""
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int) -> None:
+        self.obs = torch.zeros(capacity, obs_dim)
+        self.action = torch.zeros(capacity, action_dim)
+        self.reward = torch.zeros(capacity)
+        self.mask = torch.zeros(capacity)
+        self.next_obs = torch.zeros(capacity, obs_dim)
+        self.size = 0
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, mask: np.ndarray, next_obs: np.ndarray
+            ) -> None:  # fmt: skip
+        n = len(obs)
+        s = slice(self.size, self.size + n)
+        self.obs[s] = torch.from_numpy(obs)
+        self.action[s] = torch.from_numpy(action)
+        self.reward[s] = torch.from_numpy(reward)
+        self.mask[s] = torch.from_numpy(mask)
+        self.next_obs[s] = torch.from_numpy(next_obs)
+        self.size += n
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> Transitions:
+        idx = torch.randint(self.size, (batch_size,), generator=generator)
+        return Transitions(self.obs[idx], self.action[idx], self.reward[idx], self.mask[idx], self.next_obs[idx])
+
+    def state(self) -> dict[str, torch.Tensor]:
+        n = self.size
+        return {"obs": self.obs[:n], "action": self.action[:n], "reward": self.reward[:n], "mask": self.mask[:n],
+                "next_obs": self.next_obs[:n]}  # fmt: skip
+
+    def load(self, state: dict[str, torch.Tensor]) -> None:
+        n = len(state["obs"])
+        for key, value in state.items():
+            getattr(self, key)[:n] = value
+        self.size = n
+
+
+@dataclass
+class ExpertRun:
+    path: Path
+    config: ExpertConfig
+    sac: SAC
+    optimizer: torch.optim.Optimizer
+    replay: Replay
+    generator: torch.Generator
+    step: int
+
+
+def train_expert(
+    out: str | Path,
+    config: ExpertConfig | None = None,
+    sac_config: SACConfig | None = None,
+    resume: bool = False,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> ExpertRun:
+    """Train (or resume) the expert in ``out`` until ``config.steps``; writes ``expert.pt`` at every checkpoint."""
+    out = Path(out)
+    if resume:
+        run = _load(out, config)
+    else:
+        if out.exists() and any(out.iterdir()) and not force:
+            raise MangoError(f"{out}: already exists (use --resume to continue it or --force to replace it)")
+        config = config or ExpertConfig()
+        if config.env != ENV:
+            raise MangoError(f"--env {config.env!r}: only {ENV} is known")
+        if config.envs < 1 or config.checkpoint_every % config.envs or config.eval_every % config.envs:
+            raise MangoError(f"--envs {config.envs}: must be ≥ 1 and divide checkpoint_every and eval_every")
+        run = _new(out, config, sac_config or SACConfig())
+    _train(run, progress)
+    return run
+
+
+def _new(out: Path, config: ExpertConfig, sac_config: SACConfig) -> ExpertRun:
+    torch.manual_seed(config.seed)
+    sac = SAC(sac_config, obs_dim=29, action_dim=8)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / METRICS).write_text("")
+    _write_json(out / CONFIG, {"expert": asdict(config), "sac": asdict(sac_config), "mango_learn": __version__})
+    return _assemble(out, config, sac)
+
+
+def _assemble(out: Path, config: ExpertConfig, sac: SAC) -> ExpertRun:
+    optimizer = torch.optim.Adam(sac.trainable_parameters(), lr=sac.config.lr, foreach=True)
+    generator = torch.Generator().manual_seed(config.seed)
+    return ExpertRun(out, config, sac, optimizer, Replay(config.steps + config.envs, 29, 8), generator, 0)
+
+
+def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
+    try:
+        saved = json.loads((out / CONFIG).read_text())
+        state = torch.load(out / CHECKPOINT, weights_only=True)
+    except FileNotFoundError as e:
+        raise MangoError(f"{out}: no expert run to resume ({Path(e.filename).name} is missing)") from None
+    config = ExpertConfig(**saved["expert"])
+    if override is not None and override.steps != config.steps:
+        config = ExpertConfig(**{**asdict(config), "steps": override.steps})
+        _write_json(out / CONFIG, {**saved, "expert": asdict(config)})
+    sac = SAC(SACConfig(**{**saved["sac"], "hidden": tuple(saved["sac"]["hidden"])}), obs_dim=29, action_dim=8)
+    sac.load_state_dict(state["sac"])
+    run = _assemble(out, config, sac)
+    run.optimizer.load_state_dict(state["optimizer"])
+    run.generator.set_state(state["generator"])
+    run.replay.load(state["replay"])
+    run.step = state["step"]
+    _truncate_metrics(out / METRICS, run.step)
+    return run
+
+
+def _train(run: ExpertRun, progress: Progress | None) -> None:
+    c, sac = run.config, run.sac
+    torch.set_num_threads(c.threads)
+    segment = run.step // c.checkpoint_every
+    envs = [DirectionalAnt(_env_rng(c.seed, k, segment)) for k in range(c.envs)]
+    obs = np.stack([e.reset() for e in envs]).astype(np.float32)
+    action_rng = torch.Generator().manual_seed(c.seed * 1_000_003 + segment)
+    last: dict[str, float] = {}
+    returns: list[float] = []
+    episode_return = np.zeros(c.envs)
+    start = time.perf_counter()
+    with open(run.path / METRICS, "a") as log:
+        while run.step < c.steps:
+            n = min(c.envs, c.steps - run.step)
+            if run.step < c.seed_steps:
+                action = torch.rand(c.envs, 8, generator=action_rng) * 2 - 1
+            else:
+                sac.eval()
+                action = sac.act(torch.from_numpy(obs), action_rng).clamp(-1, 1)
+                sac.train()
+            action_np = action.numpy().astype(np.float64)
+            next_obs = np.empty_like(obs)
+            reward = np.zeros(c.envs, np.float32)
+            mask = np.ones(c.envs, np.float32)
+            reset_obs = obs.copy()
+            for k, env in enumerate(envs[:n]):
+                nxt, r, terminated, truncated = env.step(action_np[k])
+                next_obs[k], reward[k], mask[k] = nxt, r, 0.0 if terminated else 1.0
+                episode_return[k] += r
+                reset_obs[k] = nxt
+                if terminated or truncated:
+                    returns.append(float(episode_return[k]))
+                    episode_return[k] = 0.0
+                    reset_obs[k] = env.reset()
+            run.replay.add(obs[:n], action.numpy()[:n], reward[:n], mask[:n], next_obs[:n])
+            obs = reset_obs
+            for _ in range(n):
+                run.step += 1
+                if run.replay.size >= c.seed_steps:
+                    loss, metrics = sac.total_loss(run.replay.sample(c.batch_size, run.generator), run.generator)
+                    run.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    run.optimizer.step()
+                    sac.after_step()
+                    if run.step % c.log_every == 0:
+                        last = {k: float(v) for k, v in metrics.items()}
+                        if returns:
+                            last["episode_return"] = float(np.mean(returns[-10:]))
+                        last["steps_per_s"] = c.log_every / max(time.perf_counter() - start, 1e-9)
+                        start = time.perf_counter()
+                        log.write(json.dumps({"step": run.step, **last}) + "\n")
+                        log.flush()
+                if run.step % c.eval_every == 0 or run.step == c.steps:
+                    scores = evaluate_expert(sac, c.eval_episodes, seed=run.step)
+                    last.update(scores)
+                    log.write(json.dumps({"step": run.step, **scores}) + "\n")
+                    log.flush()
+                if progress is not None and (run.step % 100 == 0 or run.step == c.steps):
+                    progress(run.step, c.steps, last)
+            if run.step % c.checkpoint_every < c.envs or run.step == c.steps:
+                save(run, last)
+                segment = run.step // c.checkpoint_every
+                for k, env in enumerate(envs):  # cut the episodes so a resumed run is the same run
+                    env.reseed(_env_rng(c.seed, k, segment))
+                obs = np.stack([e.reset() for e in envs]).astype(np.float32)
+                episode_return[:] = 0.0
+                action_rng.manual_seed(c.seed * 1_000_003 + segment)
+
+
+@torch.no_grad()
+def evaluate_expert(sac: SAC, episodes: int, seed: int) -> dict[str, float]:
+    """The deterministic policy (tanh of the mean) on ``episodes`` full episodes: its mean speed along the commanded
+    direction (m/s), mean return, and the fraction of episodes in which the ant fell over."""
+    sac.eval()
+    env = DirectionalAnt(_env_rng(seed, 1_000_000, 0))
+    speeds, returns, falls = [], [], 0
+    for _ in range(episodes):
+        obs, total, steps, done, terminated = env.reset(), 0.0, 0, False, False
+        while not done:
+            action = sac.act(torch.from_numpy(obs.astype(np.float32))[None], deterministic=True)[0]
+            obs, reward, terminated, truncated = env.step(action.numpy().astype(np.float64))
+            total, steps, done = total + reward, steps + 1, terminated or truncated
+        speeds.append(total / (steps * DT))
+        returns.append(total)
+        falls += int(terminated)
+    sac.train()
+    return {"eval/speed": float(np.mean(speeds)), "eval/return": float(np.mean(returns)),
+            "eval/fell": falls / episodes}  # fmt: skip
+
+
+def save(run: ExpertRun, last: dict[str, float]) -> None:
+    state = {
+        "step": run.step,
+        "sac": run.sac.state_dict(),
+        "optimizer": run.optimizer.state_dict(),
+        "generator": run.generator.get_state(),
+        "replay": run.replay.state(),
+    }
+    _atomic_save(state, run.path / CHECKPOINT)
+    expert = expert_state(run.sac, run.config.env, run.step, run.config.seed,
+                          float(last.get("eval/speed", float("nan"))))  # fmt: skip
+    _atomic_save(expert, run.path / EXPERT)
+
+
+def expert_state(sac: SAC, env: str, step: int, seed: int, eval_speed: float) -> dict[str, Any]:
+    """What ``expert.pt`` holds: the actor's weights, its shape, and where it came from."""
+    return {
+        "actor": {k: v.clone() for k, v in sac.actor.state_dict().items()},
+        "hidden": list(sac.config.hidden),
+        "obs_dim": sac.obs_dim,
+        "action_dim": sac.action_dim,
+        "env": env,
+        "step": step,
+        "seed": seed,
+        "eval_speed": eval_speed,
+        "mango_learn": __version__,
+    }
+
+
+class Expert:
+    """The shipped (or a trained) expert's actor: ``act(obs)`` maps [B, 29] = [ant state without xy, unit direction]
+    to tanh(mean), OGBench's temperature-0 action."""
+
+    def __init__(self, path: str | Path) -> None:
+        path = Path(path)
+        try:
+            state = torch.load(path, weights_only=True, map_location="cpu")
+        except FileNotFoundError:
+            raise MangoError(f"{path}: no such expert file") from None
+        except Exception as e:  # a damaged or foreign file: torch raises many kinds
+            raise MangoError(f"{path}: not a Mango expert file ({type(e).__name__}: {str(e).splitlines()[0]})"
+                             ) from None  # fmt: skip
+        if not isinstance(state, dict) or "actor" not in state:
+            raise MangoError(f"{path}: not a Mango expert file (no actor weights)")
+        self.info = {k: v for k, v in state.items() if k != "actor"}
+        sac = SAC(SACConfig(hidden=tuple(state["hidden"]), precision="fp32"), state["obs_dim"], state["action_dim"])
+        try:
+            sac.actor.load_state_dict(state["actor"])
+        except RuntimeError as e:
+            raise MangoError(f"{path}: actor weights do not fit ({str(e).splitlines()[0]})") from None
+        self.actor = sac.actor.eval()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.actor.deterministic(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
+
+
+def shipped_expert_path() -> Path:
+    return Path(__file__).parent / "experts" / "ant-xy.pt"
+
+
+def parse_config(sets: dict[str, str], base: ExpertConfig) -> tuple[ExpertConfig, SACConfig]:
+    """``--set key=value`` for any ExpertConfig or SACConfig field."""
+    expert, sac = asdict(base), asdict(SACConfig())
+    for key, raw in sets.items():
+        target = expert if key in expert else sac if key in sac else None
+        if target is None:
+            raise MangoError(f"--set {key}: unknown field; known: {', '.join([*expert, *sac])}")
+        kind = {f.name: f.type for f in (*fields(ExpertConfig), *fields(SACConfig))}[key]
+        try:
+            target[key] = _parse(raw, str(kind))
+        except ValueError:
+            raise MangoError(f"--set {key}={raw}: expected {kind}") from None
+    return ExpertConfig(**expert), SACConfig(**sac)
+
+
+def _parse(raw: str, kind: str) -> Any:
+    if kind == "int":
+        return int(raw)
+    if kind == "float":
+        return float(raw)
+    if kind.startswith("tuple"):
+        return tuple(int(x) for x in raw.split(","))
+    return raw
+
+
+def _atomic_save(state: dict, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    if path.exists():
+        keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+        path.write_text("".join(line + "\n" for line in keep))
