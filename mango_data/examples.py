@@ -1,15 +1,19 @@
 """Small datasets in OGBench's exact file format, made by running the real OGBench simulator (no downloads).
 
-OGBench's ant datasets were collected by a SAC expert that is not released, so the ant examples use a scripted
-controller instead: a noisy trotting gait (diagonal legs in phase, random frequency and heading per episode, Gaussian
-noise as in OGBench's generator). PointMaze uses OGBench's own kind of oracle: the unit direction toward the next
-waypoint on the maze's shortest path to the goal (``get_oracle_subgoal``) plus N(0, 0.5²) noise, with a new random goal
-cell whenever the current one is reached (the navigate protocol), so its data is goal-directed.
+The antmaze examples are collected the way OGBench collected its ant datasets (``mango_data.collect``, navigate):
+a directional SAC expert — Mango's own, shipped with ``mango_learn``, since OGBench's is not released — steered by
+the maze's BFS oracle, with N(0, 0.2²) action noise. Antsoccer has no expert (OGBench's dribbling expert is a second,
+12M-step SAC run), so its example uses a scripted controller: a noisy trotting gait (diagonal legs in phase, random
+frequency and heading per episode, Gaussian noise as in OGBench's generator), not goal-directed. PointMaze uses
+OGBench's own kind of oracle: the unit direction toward the next waypoint on the maze's shortest path to the goal
+(``get_oracle_subgoal``) plus N(0, 0.5²) noise, with a new random goal cell whenever the current one is reached (the
+navigate protocol), so its data is goal-directed. (``mango-data collect pointmaze-…`` follows OGBench's generator to
+the letter instead; this example predates it and the learning checks in ``docs/`` were made with it.)
 
 The physics, observation layout, episode structure and file layout are OGBench's
 (``data_gen_scripts/generate_locomaze.py``): row t holds the observation before action t, ``terminals`` is true on each
 episode's last row, ``qpos``/``qvel`` are the simulator state of that row, everything float32 except ``terminals``
-(bool), written with ``np.savez_compressed``. The behaviour is not expert behaviour.
+(bool), written with ``np.savez_compressed``.
 """
 
 from __future__ import annotations
@@ -30,12 +34,12 @@ class Example:
     env: str  # OGBench simulator id
     episodes: int  # default number of episodes
     episode_rows: int  # default rows per episode (OGBench's navigate files use 1001)
-    controller: str = "gait"  # gait (ant) or oracle (point mass)
+    controller: str = "gait"  # expert (ant: mango_data.collect), gait (scripted ant) or oracle (point mass)
 
 
 EXAMPLES = {
-    "antmaze-medium-navigate-v0": Example("antmaze-medium-v0", episodes=8, episode_rows=201),
-    "antmaze-large-navigate-v0": Example("antmaze-large-v0", episodes=8, episode_rows=201),
+    "antmaze-medium-navigate-v0": Example("antmaze-medium-v0", episodes=8, episode_rows=201, controller="expert"),
+    "antmaze-large-navigate-v0": Example("antmaze-large-v0", episodes=8, episode_rows=201, controller="expert"),
     "antsoccer-arena-navigate-v0": Example("antsoccer-arena-v0", episodes=8, episode_rows=201),
     "pointmaze-medium-navigate-v0": Example("pointmaze-medium-v0", episodes=40, episode_rows=1001, controller="oracle"),
 }
@@ -93,6 +97,12 @@ def make_example(
         raise MangoError(f"{out}: the example file must end in .npz (OGBench's format)")
     if out.exists() and not force:
         raise MangoError(f"{out}: already exists; pass --force to overwrite it")
+    if spec.controller == "expert":
+        from mango_data.collect import collect, make_spec
+
+        task = make_spec(spec.env, "navigate", episodes, seed=seed, episode_steps=episode_rows, val_episodes=0)
+        rows = None if progress is None else (lambda done, total: progress(done * episode_rows, total * episode_rows))
+        return collect(task, out, force=force, progress=rows).out
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium
