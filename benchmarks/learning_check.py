@@ -1,10 +1,16 @@
-"""Learning check: does the pipeline learn? PointMaze 2x1, trained a few minutes on a CPU, scored in the simulator.
+"""Learning check: does the pipeline learn? Trained on a CPU budget, scored in the simulator on the five goals.
 
-A navigate-style dataset is simulated with OGBench's PointMaze and the shortest-path waypoint oracle plus noise
-(``mango-data example pointmaze-medium-navigate-v0``, in OGBench's file format), converted under the ``2x1``
-factorization (agent 0 pushes along x, agent 1 along y; both see the position), and each algorithm is trained with
-the same budget (steps, batch, networks) for several seeds, evaluated on PointMaze's five goals during training and
-at the end, against a uniformly random policy. One JSON object goes to stdout, progress to stderr.
+Two tasks (``--task``):
+
+- ``pointmaze``: a navigate-style dataset from OGBench's PointMaze and the shortest-path waypoint oracle plus noise
+  (``mango-data example pointmaze-medium-navigate-v0``), under the ``2x1`` factorization (agent 0 pushes along x,
+  agent 1 along y; both see the position);
+- ``antmaze``: the benchmark's own task, antmaze-medium-navigate, collected as OGBench did (``mango-data collect
+  antmaze-medium-v0 --kind navigate``, 1000 × 1001 steps, the shipped SAC expert steered by the BFS oracle, noise
+  0.2), under ``2x4`` (front legs / back legs).
+
+Each algorithm is trained with the same budget (steps, batch, networks) for several seeds, evaluated during
+training and at the end, against a uniformly random policy. One JSON object goes to stdout, progress to stderr.
 """
 
 from __future__ import annotations
@@ -20,34 +26,47 @@ import numpy as np
 
 DATASET = "pointmaze-medium-navigate-v0"
 ENV = "pointmaze-medium-v0"
+TASKS = {  # task → (simulator, factorization, action dimensions, default episodes)
+    "pointmaze": (ENV, "2x1", 2, 200),
+    "antmaze": ("antmaze-medium-v0", "2x4", 8, 1000),
+}
 
 
 def log(message: str) -> None:
     print(f"[learning check] {message}", file=sys.stderr, flush=True)
 
 
-def dataset(workdir: Path, episodes: int) -> Path:
+def dataset(workdir: Path, task: str, episodes: int, workers: int) -> Path:
+    from mango_data.collect import collect, make_spec
     from mango_data.convert import ConvertOptions, convert
     from mango_data.examples import make_example
 
-    src = workdir / f"{DATASET}-{episodes}" / f"{DATASET}.npz"
-    out = workdir / f"pointmaze-{episodes}-2x1"
+    env, factorization, _, _ = TASKS[task]
+    if task == "pointmaze":
+        src = workdir / f"{DATASET}-{episodes}" / f"{DATASET}.npz"
+        out = workdir / f"pointmaze-{episodes}-2x1"
+    else:
+        src = workdir / f"antmaze-medium-navigate-{episodes}" / "antmaze-medium-navigate-v0.npz"
+        out = workdir / f"antmaze-medium-navigate-{episodes}-2x4"
     if not out.exists():
         if not src.exists():
-            log(f"simulating {episodes} episodes of {DATASET}")
-            make_example(DATASET, src, episodes=episodes, episode_rows=1001, seed=0, force=True)
-        convert(src, out, ConvertOptions("2x1"))
+            log(f"simulating {episodes} episodes of {task}")
+            src.parent.mkdir(parents=True, exist_ok=True)
+            if task == "pointmaze":
+                make_example(DATASET, src, episodes=episodes, episode_rows=1001, seed=0, force=True)
+            else:
+                collect(make_spec(env, "navigate", episodes, val_episodes=0), src, workers=workers, force=True)
+        convert(src, out, ConvertOptions(factorization=factorization, workers=workers))
     return out
 
 
 class RandomPolicy:
-    state_dim = 2
-
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, state_dim: int, action_dim: int) -> None:
         self.rng = np.random.default_rng(seed)
+        self.state_dim, self.action_dim = state_dim, action_dim
 
     def act_from_state(self, state: np.ndarray, goal_state: np.ndarray) -> np.ndarray:
-        return self.rng.uniform(-1.0, 1.0, size=(len(state), 2)).astype(np.float32)
+        return self.rng.uniform(-1.0, 1.0, size=(len(state), self.action_dim)).astype(np.float32)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -55,8 +74,11 @@ def main(argv: list[str] | None = None) -> None:
     from mango_learn.evaluate import run_tasks
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", choices=list(TASKS), default="pointmaze")
     p.add_argument("--workdir", type=Path, default=Path("/tmp/mango-learning-check"))
-    p.add_argument("--episodes", type=int, default=200, help="dataset episodes of 1001 rows (default 200)")
+    p.add_argument("--episodes", type=int, help="dataset episodes of 1001 rows (pointmaze 200, antmaze 1000)")
+    p.add_argument("--workers", type=int, default=2, help="collection and conversion processes")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     p.add_argument("--algos", default="gcmbc,ihiql")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=int, default=4000)
@@ -67,30 +89,35 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--final-episodes", type=int, default=20, help="per task, at the end")
     args = p.parse_args(argv)
     args.workdir.mkdir(parents=True, exist_ok=True)
-    data = dataset(args.workdir, args.episodes)
+    env, factorization, action_dim, default_episodes = TASKS[args.task]
+    episodes = args.episodes or default_episodes
+    data = dataset(args.workdir, args.task, episodes, args.workers)
     seeds = [int(s) for s in args.seeds.split(",")]
     result: dict = {
         "benchmark": "learning_check",
-        "env": ENV,
-        "dataset": {"episodes": args.episodes, "rows": args.episodes * 1001, "factorization": "2x1"},
-        "budget": {"steps": args.steps, "batch_size": args.batch_size, "hidden": args.hidden},
+        "task": args.task,
+        "env": env,
+        "dataset": {"episodes": episodes, "rows": episodes * 1001, "factorization": factorization},
+        "budget": {"steps": args.steps, "batch_size": args.batch_size, "hidden": args.hidden,
+                   "precision": args.precision},
         "algos": {},
     }
     random_scores = []
     for s in seeds:
-        tasks = run_tasks(RandomPolicy(s), ENV, episodes=args.final_episodes, seed=100 + s)
+        policy = RandomPolicy(s, 2 if args.task == "pointmaze" else 29, action_dim)
+        tasks = run_tasks(policy, env, episodes=args.final_episodes, seed=100 + s)
         random_scores.append(float(np.mean([r.success for r in tasks])))
     result["random_policy"] = {"success_mean": float(np.mean(random_scores)), "per_seed": random_scores}
     log(f"random policy: {np.mean(random_scores):.3f}")
     for algo in args.algos.split(","):
         runs = []
         for seed in seeds:
-            out = args.workdir / "runs" / f"{algo}-s{seed}"
+            out = args.workdir / f"runs-{args.task}" / f"{algo}-s{seed}"
             shutil.rmtree(out, ignore_errors=True)
             start = time.perf_counter()
             mango_learn.fit(algo, str(data), out, steps=args.steps, batch_size=args.batch_size, seed=seed,
                             sets={"hidden": args.hidden}, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                            log_every=args.eval_every)  # fmt: skip
+                            log_every=args.eval_every, precision=args.precision)  # fmt: skip
             train_s = time.perf_counter() - start
             lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
             curve = [[x["step"], x["eval/overall_success"]] for x in lines if "eval/overall_success" in x]
