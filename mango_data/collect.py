@@ -208,6 +208,7 @@ class _Collector:
         self.all_cells = [tuple(int(x) for x in ij) for ij in np.argwhere(self.maze_map == 0)]
         self.vertex_cells = [c for c in self.all_cells if not self._corridor(c)]
         self.tolerance = 0.5 if spec.robot == "ant" else 1.0  # OGBench's success radius
+        self._subgoals: dict[tuple, np.ndarray] = {}
         self.expert = None
         if spec.robot == "ant":
             import torch
@@ -222,6 +223,16 @@ class _Collector:
 
     def __exit__(self, *exc: object) -> None:
         self.env.close()
+
+    def _oracle_subgoal(self, xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
+        """The maze's own ``get_oracle_subgoal``, remembered per (cell, goal cell): its answer depends on nothing
+        else, and its breadth-first search would otherwise run every step."""
+        maze = self.env.unwrapped
+        key = (maze.xy_to_ij(xy), maze.xy_to_ij(goal_xy))
+        subgoal = self._subgoals.get(key)
+        if subgoal is None:
+            subgoal = self._subgoals[key] = maze.get_oracle_subgoal(xy, goal_xy)[0]
+        return subgoal
 
     def _corridor(self, ij: tuple[int, int]) -> bool:
         """A straight hallway cell: open on two opposite sides, walled on the other two (OGBench excludes these
@@ -276,7 +287,7 @@ class _Collector:
                         direction = rng.standard_normal(2)
                         direction = direction / (np.linalg.norm(direction) + 1e-6)
                 else:
-                    subgoal, _ = maze.get_oracle_subgoal(xy, maze.cur_goal_xy)
+                    subgoal = self._oracle_subgoal(xy, maze.cur_goal_xy)
                     direction = (subgoal - xy) / (np.linalg.norm(subgoal - xy) + 1e-6)
                 if self.expert is None:
                     action = direction.copy()
