@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import ctypes
 import datetime as dt
+import errno
 import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -277,18 +280,49 @@ class RemoteTarget:
         self.fs.put_file(str(local / fmt.MANIFEST), f"{self.path}/{fmt.MANIFEST}")
 
 
+def _replaceable(path: Path) -> bool:
+    """What ``--force`` may replace: a Mango dataset, or a directory of them (``split``'s output)."""
+    return is_mango_dataset(path) or (path.is_dir() and all(p.is_dir() and is_mango_dataset(p)
+                                                            for p in path.iterdir()))  # fmt: skip
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap two directories atomically (Linux ``renameat2`` with ``RENAME_EXCHANGE``): at every moment each path
+    holds one of the two. False where the system or the filesystem cannot, having changed nothing."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):  # glibc before 2.28, or another C library
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 def publish(tmp: Path, out: Path, replace: bool = False) -> None:
     """Rename the finished ``tmp`` to ``out``. Without ``replace`` only an absent or empty ``out`` is taken: when a
     concurrent writer finished first, this one fails and leaves that result alone. With ``replace`` only Mango
-    datasets are replaced (a dataset, or a directory of them), moved aside and then deleted, so a reader sees the
-    old dataset or the new one, never a mix."""
+    datasets are replaced: swapped with ``tmp`` in one atomic step where the system can (so ``out`` is never
+    absent), else moved aside first, and then deleted. A reader opening ``out`` gets the old dataset or the new one,
+    never a mix; one that opened the old one and reads on gets a MangoError (``Dataset.check_unchanged``)."""
     old = None
     if out.exists() and not (out.is_dir() and not any(out.iterdir())):
         if not replace:
             raise MangoError(f"{out}: appeared while this ran (another writer finished first); it was left alone")
-        if not (is_mango_dataset(out) or (out.is_dir() and all(p.is_dir() and is_mango_dataset(p)
-                                                               for p in out.iterdir()))):  # fmt: skip
+        if not _replaceable(out):
             raise MangoError(f"{out}: is no longer a Mango dataset; refusing to replace it")
+        if exchange(tmp, out):
+            if not _replaceable(tmp):  # something else was put there in between: give it back
+                exchange(tmp, out)
+                raise MangoError(f"{out}: is no longer a Mango dataset; refusing to replace it")
+            shutil.rmtree(tmp)
+            return
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
         os.replace(out, old / "dataset")
     try:

@@ -134,12 +134,32 @@ def _check_structure(m: dict, where: str) -> None:
             array_entry(entry, f"shards[{i}].arrays[{name!r}]")
 
 
-class Dataset:
-    """A Mango dataset: episodes, agents and arrays, read lazily from its shards."""
+Identity = tuple[int, ...]
 
-    def __init__(self, root: str, manifest: dict) -> None:
+
+def _identity(root: str) -> Identity | None:
+    """What a local dataset directory is right now: its inode and its manifest's inode, size and mtime (None for
+    URLs, or when nothing is there). A ``--force`` replacement changes it, an in-place manifest edit too."""
+    if _is_url(root):
+        return None
+    try:
+        d, m = os.stat(root), os.stat(os.path.join(root, fmt.MANIFEST))
+    except OSError:
+        return ()
+    return (d.st_dev, d.st_ino, m.st_ino, m.st_size, m.st_mtime_ns)
+
+
+class Dataset:
+    """A Mango dataset: episodes, agents and arrays, read lazily from its shards.
+
+    A local dataset remembers what its directory was when the manifest was read; every read checks it afterwards,
+    so a dataset replaced meanwhile (``convert --force``) is a MangoError, never arrays of one version mixed with
+    another's, or with the zeros zarr would return for chunks already deleted."""
+
+    def __init__(self, root: str, manifest: dict, identity: Identity | None = None) -> None:
         self.root = root
         self.manifest = manifest
+        self.identity = identity
         self.agents = tuple(
             AgentInfo(
                 a["name"],
@@ -192,12 +212,27 @@ class Dataset:
                 raise MangoError(f"{where}: cannot open shard: {type(exc).__name__}: {exc}") from None
         return self._groups[shard.path]
 
+    def check_unchanged(self) -> None:
+        """A MangoError if the dataset directory is no longer the one this was opened from."""
+        if self.identity is not None and _identity(self.root) != self.identity:
+            raise MangoError(f"{self.root}: was replaced while being read (by a --force conversion?); open it again")
+
     def shard_array(self, shard: ShardInfo, name: str) -> np.ndarray:
         return self._read(shard, name, slice(None))
 
     def _read(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
         """Rows ``rows`` of ``name`` in ``shard``; a missing array or a chunk that fails to decode (bad checksum,
-        truncated file, broken metadata) is a MangoError naming the shard and the array."""
+        truncated file, broken metadata) is a MangoError naming the shard and the array; so is a dataset replaced
+        while this read it."""
+        try:
+            data = self._read_unchecked(shard, name, rows)
+        except MangoError:
+            self.check_unchanged()  # files gone because the dataset was replaced are not damage
+            raise
+        self.check_unchanged()
+        return data
+
+    def _read_unchecked(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
         group = self.group(shard)
         where = f"{_join(self.root, shard.path)}/{name}"
         try:
@@ -299,7 +334,12 @@ def _refuse_links_out(root: str, shard_dir: str) -> None:
 def open_dataset(path: str) -> Dataset:
     """Open the Mango dataset at ``path`` (a directory or an fsspec URL such as ``s3://bucket/ds``)."""
     root = str(path)
-    return Dataset(root, load_manifest(root))
+    for _ in range(10):
+        before = _identity(root)
+        manifest = load_manifest(root)
+        if _identity(root) == before:  # the manifest read is the one of the directory identified
+            return Dataset(root, manifest, before)
+    raise MangoError(f"{root}: is being replaced over and over while it is opened; try again later")
 
 
 @dataclass
@@ -315,10 +355,6 @@ class ValidationReport:
 
 def validate(path: str) -> ValidationReport:
     """Check structure, shapes and dtypes, episode bounds, goal indices, derived arrays and every checksum."""
-    from mango_data.convert import derived_stats
-    from mango_data.factorization import load_factorization
-    from mango_data.relabel import RewardSpec, goal_reward
-
     root = str(path)
     report = ValidationReport(root)
     try:
@@ -326,6 +362,20 @@ def validate(path: str) -> ValidationReport:
     except MangoError as exc:
         report.problems.append(str(exc))
         return report
+    _check(ds, report)
+    try:
+        ds.check_unchanged()
+    except MangoError as exc:  # what was read may come from two versions: that is the only finding
+        report.problems[:] = [str(exc)]
+    return report
+
+
+def _check(ds: Dataset, report: ValidationReport) -> None:
+    from mango_data.convert import derived_stats
+    from mango_data.factorization import load_factorization
+    from mango_data.relabel import RewardSpec, goal_reward
+
+    root = ds.root
     m = ds.manifest
     problems = report.problems
     n = ds.num_rows
@@ -334,10 +384,10 @@ def validate(path: str) -> ValidationReport:
         names = fmt.expected_array_names(m)
     except (KeyError, TypeError) as exc:
         problems.append(f"{root}: manifest agents or params are unusable: {exc}")
-        return report
+        return
     if list(m["arrays"]) != names:
         problems.append(f"{root}: manifest arrays {list(m['arrays'])} differ from the format's {names}")
-        return report
+        return
 
     offset = 0
     for shard in ds.shards:
@@ -355,7 +405,7 @@ def validate(path: str) -> ValidationReport:
             unreadable.append(str(exc))
     if unreadable:
         problems.extend(unreadable)
-        return report
+        return
 
     logical = {name: hashlib.sha256() for name in names}
     full: dict[str, np.ndarray] = {}
@@ -416,7 +466,7 @@ def validate(path: str) -> ValidationReport:
             _check_agent_array(root, name, np.concatenate(parts), ds, full, problems)
 
     if problems:
-        return report
+        return
     arrays_meta = {}
     for name in names:
         entry = m["arrays"][name]
@@ -424,7 +474,7 @@ def validate(path: str) -> ValidationReport:
             problems.append(f"{root}: logical array {name} does not match its manifest checksum")
         arrays_meta[name] = entry
     if problems:
-        return report
+        return
 
     ends = full[fmt.EPISODE_ENDS]
     valid = full["data/valid"]
@@ -435,7 +485,7 @@ def validate(path: str) -> ValidationReport:
     gi = full["data/goal_index"]
     if gi.min() < 0 or gi.max() >= n:
         problems.append(f"{root}: data/goal_index outside 0..{n - 1}")
-        return report
+        return
     if not np.array_equal(full["data/goal"], full["data/state"][gi]):
         problems.append(f"{root}: data/goal is not data/state[goal_index]")
     params = m["params"]
@@ -457,13 +507,12 @@ def validate(path: str) -> ValidationReport:
             problems.append(f"{root}: data/reward does not match the {spec.kind} reward of goal_index")
     except (KeyError, TypeError, ValueError, MangoError) as exc:
         problems.append(f"{root}: manifest params are unusable: {exc}")
-        return report
+        return
     if fmt.content_sha256(params, m["agents"], arrays_meta) != ds.content_sha256:
         problems.append(f"{root}: content_sha256 does not match the arrays and params")
     stats = derived_stats(full["data/state"], full["data/action"], gi, full["data/reward"], ds.agents)
     if not _stats_match(stats, m.get("stats")):
         problems.append(f"{root}: stats in the manifest do not match the arrays")
-    return report
 
 
 def _is_image(name: str) -> bool:
