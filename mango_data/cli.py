@@ -71,6 +71,8 @@ def cli() -> None:
 @click.option("--shard-rows", default=1_000_000, show_default=True, help="At most this many rows per shard.")
 @click.option("--workers", type=int, help="Threads writing [default: one per CPU]; output is identical.")
 @click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted conversion to --out: reuse the shards it finished, once verified.")
 @click.option("--neighbour-depth", default=0, show_default=True, help="Add joint angles this many edges away.")
 @click.option("--p-cur", default=0.2, show_default=True, help="Probability the goal is the current state.")
 @click.option("--p-traj", default=0.5, show_default=True, help="Probability of a future state of the episode.")
@@ -109,6 +111,7 @@ def convert(
     shard_rows,
     workers,
     force,
+    resume,
     neighbour_depth,
     p_cur,
     p_traj,
@@ -145,6 +148,10 @@ def convert(
                          discount if discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
     reward = RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold)
     bar = _Progress("converting")
+    shard_events: list[str] = []
+
+    def on_shard(index: int, event: str) -> None:
+        shard_events.append(event)
     if any(Path(s).suffix == ".mcap" for s in sources):
         from mango_data.curate import write_arrays
         from mango_data.entities import EntityOptions, convert_entities
@@ -154,12 +161,15 @@ def convert(
         if mapping is None:
             if len(paths) != 1:
                 raise MangoError("import one Mango-exported .mcap at a time (or give --mapping for robot logs)")
+            if resume:
+                raise MangoError(f"{paths[0]}: --resume applies to conversions, not to importing a Mango export")
             base, arrays, ends = read_mango_mcap(paths[0])
             manifest = write_arrays(out, arrays, ends, base, force=force)
         else:
             entity_options = EntityOptions(image_size=0, seed=seed, goals=goals, reward=reward, shard_rows=shard_rows,
-                                           workers=workers, force=force)  # fmt: skip
-            manifest = convert_entities(read_mapped_mcap(paths, mapping), out, entity_options, progress=bar)
+                                           workers=workers, force=force, resume=resume)  # fmt: skip
+            manifest = convert_entities(read_mapped_mcap(paths, mapping), out, entity_options, progress=bar,
+                                        on_shard=on_shard)  # fmt: skip
         bar.close()
     elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
         from mango_data.entities import FACTORIZATION, EntityOptions, convert_entities
@@ -170,10 +180,11 @@ def convert(
         entity_options = EntityOptions(
             image_size=image_size if image_size is not None else (rec.image_size if rec else 64),
             seed=seed, goals=goals, reward=reward, goal_stages=GoalStages.parse(stages) if stages else None,
-            shard_rows=shard_rows, workers=workers, force=force,
+            shard_rows=shard_rows, workers=workers, force=force, resume=resume,
         )  # fmt: skip
         try:
-            manifest = convert_entities(list(sources), out, entity_options, recipe=rec, progress=bar)
+            manifest = convert_entities(list(sources), out, entity_options, recipe=rec, progress=bar,
+                                        on_shard=on_shard)  # fmt: skip
         finally:
             bar.close()
     else:
@@ -185,15 +196,18 @@ def convert(
             raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
         options = ConvertOptions(factorization=factorization, neighbour_depth=neighbour_depth, seed=seed,
                                  goals=goals, reward=reward, shard_rows=shard_rows, workers=workers,
-                                 force=force)  # fmt: skip
+                                 force=force, resume=resume)  # fmt: skip
         try:
-            manifest = run(sources[0], out, options, recipe=rec, progress=bar)
+            manifest = run(sources[0], out, options, recipe=rec, progress=bar, on_shard=on_shard)
         finally:
             bar.close()
     click.echo(
         f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
         f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
     )
+    if resume:
+        click.echo(f"resumed: {shard_events.count('reused')} of {len(shard_events)} shard(s) reused (verified by "
+                   "their checksums), the rest written")  # fmt: skip
     click.echo(f"content_sha256 {manifest['content_sha256']}")
 
 

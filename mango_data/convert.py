@@ -12,8 +12,9 @@ import shutil
 import sys
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
 from mango_data.sources import load_source
 from mango_data.sources.ogbench import dataset_name_of, env_id_of
+from mango_data.staging import ShardEvent, Staging
 
 Progress = Callable[[int, int], None]  # (bytes done, bytes total)
 STATS_BLOCK_ROWS = 1 << 16
@@ -45,6 +47,7 @@ class ConvertOptions:
     shard_rows: int = fmt.DEFAULT_SHARD_ROWS  # at most this many rows per shard (whole episodes); not hashed
     workers: int | None = None  # threads handing blocks to zarr (None: one per CPU); not hashed
     force: bool = False  # replace an existing Mango dataset at the output
+    resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
 
 
 @dataclass(frozen=True)
@@ -73,11 +76,13 @@ def convert(
     options: ConvertOptions,
     recipe: Recipe | None = None,
     progress: Progress | None = None,
+    on_shard: ShardEvent | None = None,
 ) -> dict:
     """Convert ``source`` into a Mango dataset at ``out`` and return its manifest.
 
-    The output is written to a temporary directory beside ``out`` and renamed into place at the end, so a failure
-    leaves nothing at ``out``.
+    The output is built in a staging directory beside ``out`` (``mango_data.staging``) and renamed into place at
+    the end, so a failure leaves nothing at ``out``; with ``options.resume`` the shards an interrupted conversion
+    finished there are reused once verified. ``on_shard(index, "reused" | "written")`` reports each shard.
     """
     if options.shard_rows < 1:
         raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
@@ -85,10 +90,12 @@ def convert(
         raise MangoError(f"--workers must be >= 1, got {options.workers}")
     options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
     fact = load_factorization(options.factorization, options.neighbour_depth)
+    check_resume(out, options.resume)
     out, target = prepare_output(out, options.force)
     background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
     try:
-        return _convert(source, out, options, fact, recipe, progress, target, background)
+        with staged(out, target, options.resume, on_shard) as staging:
+            return _convert(source, out, options, fact, recipe, progress, target, background, staging)
     finally:
         background.shutdown(wait=True, cancel_futures=True)
         if target is not None:
@@ -104,6 +111,7 @@ def _convert(
     progress: Progress | None,
     target: RemoteTarget | None,
     background: ThreadPoolExecutor,
+    staging: Staging,
 ) -> dict:
     relabeling: list[Future] = []
 
@@ -139,28 +147,70 @@ def _convert(
         "reward": reward_spec.to_json(),
     }
     dataset_name, split = dataset_name_of(Path(source))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
-        obs, act = src.observations, src.actions
+    agents_json = [a.to_json() for a in agents]
+    sources = [f.to_json() for f in src.files]
+    staging.begin(conversion_record("joint-control", sources, params, agents_json, arrays, fmt.BLOCK_ROWS, shards))
+    stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
+    obs, act = src.observations, src.actions
 
-        def block(lo: int, hi: int) -> _RowBlock:
-            return _RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
+    def block(lo: int, hi: int) -> _RowBlock:
+        return _RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
 
-        shard_entries, logical = write_shards(
-            tmp, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress
-        )
-        agents_json = [a.to_json() for a in agents]
-        dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
-        manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
-                                 shard_entries, stats.result(), len(src.episode_ends), dataset,
-                                 recipe.name if recipe else None, [f.to_json() for f in src.files])
-        finish(tmp, out, manifest, target, options.force)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    shard_entries, logical = write_shards(
+        staging.dataset, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress, staging
+    )
+    dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
+    manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
+                             shard_entries, stats.result(), len(src.episode_ends), dataset,
+                             recipe.name if recipe else None, sources)  # fmt: skip
+    finish(staging.dataset, out, manifest, target, options.force)
     return manifest
+
+
+def check_resume(out: str | Path, resume: bool) -> None:
+    """``--resume`` needs a local output: a URL's dataset is built in a temporary directory no later run finds."""
+    if resume and "://" in str(out):
+        raise MangoError(f"{out}: --resume needs a local --out (output to a URL is built in a temporary directory)")
+
+
+@contextmanager
+def staged(out: Path, target: RemoteTarget | None, resume: bool, on_shard: ShardEvent | None) -> Iterator[Staging]:
+    """The staging directory of a conversion to ``out``, removed when the conversion is published or fails
+    (a failed ``resume`` keeps it, to be resumed again); an interrupted conversion leaves it for ``--resume``."""
+    staging = Staging.temporary(out.parent, out.name) if target is not None else Staging.for_output(out, resume)
+    staging.on_shard = on_shard
+    try:
+        yield staging
+    except Exception:
+        staging.release() if resume else staging.remove()
+        raise
+    except BaseException:  # KeyboardInterrupt, SystemExit: interrupted, not failed
+        staging.release() if staging.resumable else staging.remove()
+        raise
+    staging.remove()
+
+
+def conversion_record(
+    kind: str,
+    sources: list[dict],
+    params: dict,
+    agents: list[dict],
+    arrays: dict[str, ArraySpec],
+    block_rows: int,
+    shards: list[_Shard],
+) -> dict:
+    """What a conversion is, for ``--resume`` to check that it continues the same one: everything its shards'
+    bytes depend on."""
+    return {
+        "kind": kind,
+        "tool": {"name": "mango-data", "version": __version__},
+        "source": sources,
+        "params": params,
+        "agents": agents,
+        "arrays": {name: [spec.dtype.name, list(spec.tail)] for name, spec in arrays.items()},
+        "block_rows": block_rows,
+        "shards": [[s.row_offset, s.rows, len(s.episode_ends)] for s in shards],
+    }
 
 
 def prepare_output(out: str | Path, force: bool) -> tuple[Path, RemoteTarget | None]:
@@ -420,6 +470,7 @@ def write_shards(
     block_rows: int,
     workers: int,
     progress: Progress | None,
+    staging: Staging | None = None,
 ) -> tuple[list[dict], dict[str, dict]]:
     """Write every shard; return the manifest's shard entries and the logical arrays' {shape, dtype, sha256}.
 
@@ -427,7 +478,10 @@ def write_shards(
     builds what the arrays' ``rows`` read (e.g. the goal rows, gathered once per block). Two stages overlap: this
     thread builds and hashes block i+1 (in row order, so hashes do not depend on ``workers``) while ``workers``
     threads hand block i to zarr, which compresses its chunks in its own threads. At most two blocks are in
-    memory."""
+    memory.
+
+    With ``staging`` (``root`` is ``staging.dataset``), a shard an interrupted run finished is reused when it verifies
+    (``_reuse``), and each shard written gets its completion record."""
     n = int(episode_ends[-1])
     total = sum(a.row_bytes() for a in arrays.values()) * n
     done = 0
@@ -446,11 +500,21 @@ def write_shards(
         warnings.simplefilter("ignore", category=UserWarning)  # zarr: consolidated metadata is not in the v3 spec
         for shard in shards:
             path = fmt.shard_path(shard.index)
+            local_ends = (shard.episode_ends - shard.row_offset).astype(np.int64)
+            if staging is not None:
+                reused = _reuse(staging, shard, local_ends, arrays, block_rows, logical)
+                if reused is not None:
+                    entries.append(reused)
+                    staging.record_reused(shard.index)
+                    done += sum(a.row_bytes() for a in arrays.values()) * shard.rows
+                    if progress is not None:
+                        progress(done, total)
+                    continue
+                staging.forget(shard.index)
             group = zarr.open_group(str(root / path), mode="w-", zarr_format=3)
             group.attrs.update(
                 {"format": fmt.FORMAT, "format_version": fmt.FORMAT_VERSION, "row_offset": shard.row_offset}
             )
-            local_ends = (shard.episode_ends - shard.row_offset).astype(np.int64)
             group.create_array(fmt.EPISODE_ENDS, data=local_ends, compressors=fmt.compressors())
             zs = {name: _create(group, name, spec, shard.rows, block_rows) for name, spec in arrays.items()}
             hashes = {name: hashlib.sha256() for name in arrays}
@@ -496,10 +560,63 @@ def write_shards(
                     "arrays": shard_arrays,
                 }
             )
+            if staging is not None:
+                staging.done(shard.index, entries[-1])
     out = {fmt.EPISODE_ENDS: {"shape": [len(episode_ends)], "dtype": "int64", "sha256": ends_hash.hexdigest()}}
     for name, spec in arrays.items():
         out[name] = {"shape": [n, *spec.tail], "dtype": spec.dtype.name, "sha256": logical[name].hexdigest()}
     return entries, out
+
+
+def _reuse(
+    staging: Staging,
+    shard: _Shard,
+    local_ends: np.ndarray,
+    arrays: dict[str, ArraySpec],
+    block_rows: int,
+    logical: dict,  # name -> the running sha256 of the logical array
+) -> dict | None:
+    """The manifest entry of ``shard`` as an interrupted run finished it, if it is the shard this run would write
+    and every array decodes to the checksum its completion record holds; the logical hashes then advance over its
+    stored values. None (nothing advanced) otherwise."""
+    record = staging.finished(shard.index)
+    if record is None:
+        return None
+    entry = record["entry"]
+    expected = {fmt.EPISODE_ENDS: ([len(local_ends)], "int64")}
+    expected |= {name: ([shard.rows, *spec.tail], spec.dtype.name) for name, spec in arrays.items()}
+    try:
+        if (entry["rows"], entry["episodes"], entry["row_offset"]) != (shard.rows, len(local_ends), shard.row_offset):
+            return None
+        if list(entry["arrays"]) != list(expected) or any(
+            (a["shape"], a["dtype"]) != expected[name] for name, a in entry["arrays"].items()
+        ):
+            return None
+        if entry["arrays"][fmt.EPISODE_ENDS]["sha256"] != hashlib.sha256(local_ends.data).hexdigest():
+            return None
+        group = zarr.open_group(str(staging.dataset / entry["path"]), mode="r", zarr_format=3)
+        if group.attrs.get("row_offset") != shard.row_offset:
+            return None
+        advanced = {}
+        for name, (shape, dtype) in expected.items():
+            z = group[name]
+            if list(z.shape) != shape or z.dtype != np.dtype(dtype):
+                return None
+            digest = hashlib.sha256()
+            running = logical[name].copy() if name in logical else None
+            for lo in range(0, shape[0], block_rows):
+                data = np.ascontiguousarray(z[lo : lo + block_rows])
+                digest.update(data.data)
+                if running is not None:
+                    running.update(data.data)
+            if digest.hexdigest() != entry["arrays"][name]["sha256"]:
+                return None
+            if running is not None:
+                advanced[name] = running
+    except Exception:  # a damaged or partial shard fails to open or decode in assorted ways: write it again
+        return None
+    logical.update(advanced)
+    return entry
 
 
 def _create(group: zarr.Group, name: str, spec: ArraySpec, rows: int, block_rows: int) -> zarr.Array:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -24,11 +23,14 @@ from mango_data.convert import (
     ArraySpec,
     Progress,
     RemoteTarget,
+    check_resume,
+    conversion_record,
     derived_stats,
     finish,
     make_manifest,
     plan_shards,
     prepare_output,
+    staged,
     write_shards,
 )
 from mango_data.errors import MangoError
@@ -36,6 +38,7 @@ from mango_data.images import RESIZE, resize_frames
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, goal_reward, relabel_rows
 from mango_data.sources import FrameReader, MultiEntitySource, load_entity_source
+from mango_data.staging import ShardEvent, Staging
 
 FACTORIZATION = "per-robot"  # the agents are the source's robots; nothing to factorize
 
@@ -52,6 +55,7 @@ class EntityOptions:
     shard_rows: int = fmt.DEFAULT_SHARD_ROWS  # not hashed
     workers: int | None = None  # threads decoding and resizing frames, and writing (None: one per CPU); not hashed
     force: bool = False
+    resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,9 @@ class _Frames:
             frames = _episode_frames(self.src.frames, self.cameras, episode, self.size)
         else:
             window = episode + self.ahead
+            for e in [e for e in self.pending if e < episode]:  # episodes of a shard --resume reused
+                self.pending.pop(e).cancel()
+            self.next_to_submit = max(self.next_to_submit, episode)
             while self.next_to_submit < min(window, len(self.ends)):
                 e = self.next_to_submit
                 self.pending[e] = self.pool.submit(_episode_frames, self.src.frames, self.cameras, e, self.size)
@@ -120,10 +127,11 @@ def convert_entities(
     options: EntityOptions,
     recipe: Recipe | None = None,
     progress: Progress | None = None,
+    on_shard: ShardEvent | None = None,
 ) -> dict:
     """Convert manipulation ``sources`` (one ManiSkill .h5, or RoboFactory's per-agent .zarr files, or an already
     read source such as a mapped MCAP log) into a multi-entity Mango dataset at ``out``; returns its manifest.
-    Written to a temporary directory and renamed."""
+    Built in a staging directory and renamed; ``options.resume`` and ``on_shard`` as for ``convert``."""
     if options.shard_rows < 1:
         raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
     if options.workers is not None and options.workers < 1:
@@ -131,10 +139,12 @@ def convert_entities(
     if options.image_size < 0 or options.image_size > 1024:
         raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
     options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
+    check_resume(out, options.resume)
     out, target = prepare_output(out, options.force)
-    src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
     try:
-        return _convert(src, out, options, recipe, progress, target)
+        with staged(out, target, options.resume, on_shard) as staging:
+            src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
+            return _convert(src, out, options, recipe, progress, target, staging)
     finally:
         if target is not None:
             shutil.rmtree(out.parent, ignore_errors=True)
@@ -174,6 +184,7 @@ def _convert(
     recipe: Recipe | None,
     progress: Progress | None,
     target: RemoteTarget | None,
+    staging: Staging,
 ) -> dict:
     size = options.image_size
     image = size > 0 and bool(src.cameras)
@@ -223,8 +234,9 @@ def _convert(
         "global_cameras": global_cameras,
         "goal_stages": options.goal_stages.to_json() if options.goal_stages else None,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    sources = [f.to_json() for f in src.files]
+    block_rows = fmt.IMAGE_BLOCK_ROWS if image else fmt.BLOCK_ROWS
+    staging.begin(conversion_record("multi-entity", sources, params, agents, arrays, block_rows, shards))
     pool: ThreadPoolExecutor | None = None
     if image and options.workers > 1:
         pool = ThreadPoolExecutor(options.workers)
@@ -236,20 +248,15 @@ def _convert(
             return _EntityBlock(state[lo:hi], action[lo:hi], state[goal_index[lo:hi]], images, lo, hi)
 
         with ThreadPoolExecutor(max_workers=1) as background:
-            stats = background.submit(derived_stats, state, action, goal_index, reward,
-                                      agents)  # fmt: skip
-            block_rows = fmt.IMAGE_BLOCK_ROWS if image else fmt.BLOCK_ROWS
-            shard_entries, logical = write_shards(tmp, shards, src.episode_ends, arrays, block, block_rows,
-                                                  options.workers, progress)  # fmt: skip
+            stats = background.submit(derived_stats, state, action, goal_index, reward, agents)
+            shard_entries, logical = write_shards(staging.dataset, shards, src.episode_ends, arrays, block,
+                                                  block_rows, options.workers, progress, staging)  # fmt: skip
             stats_result = stats.result()
         dataset = {"name": src.name, "split": "train", "env": recipe.env if recipe else src.env_id}
         manifest = make_manifest("multi-entity", recipe.name if recipe else out.name, params, agents, logical,
                                  shard_entries, stats_result, len(src.episode_ends), dataset,
-                                 recipe.name if recipe else None, [f.to_json() for f in src.files])
-        finish(tmp, out, manifest, target, options.force)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                                 recipe.name if recipe else None, sources)  # fmt: skip
+        finish(staging.dataset, out, manifest, target, options.force)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

@@ -374,8 +374,9 @@ def test_validate_names_a_missing_shard_once(antmaze_npz, tmp_path):
 
 
 def test_two_conversions_to_one_out_one_wins(tmp_path):
-    """Both start before either has written anything; exactly one publishes, the other fails in one line and
-    leaves the winner's dataset alone."""
+    """Both start before either has written anything; exactly one publishes, the other fails in one line (at once,
+    finding the staging directory locked, or at the end, finding --out taken) and leaves the winner's dataset
+    alone."""
     import os
     import subprocess
     import sys
@@ -391,7 +392,8 @@ def test_two_conversions_to_one_out_one_wins(tmp_path):
     assert codes == [0, 1], results
     loser = next(err for rc, err in results if rc == 1)
     assert "Traceback" not in loser and len(loser.strip().splitlines()) == 1
-    assert "another writer finished first" in loser or "already exists" in loser
+    assert any(m in loser for m in ("another conversion to it is running", "another writer finished first",
+                                    "already exists")), loser  # fmt: skip
     assert mango_data.validate(str(out)).ok
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ds.")]  # no temporary directory left
 
