@@ -225,11 +225,13 @@ def inspect(path: str, as_json: bool) -> None:
 
 @cli.command()
 @click.argument("path")
-def validate(path: str) -> None:
+@click.option("--deep", is_flag=True,
+              help="Also find what was changed: recompute every derived array and name each bad array's first bad row.")
+def validate(path: str, deep: bool) -> None:
     """Check the dataset at PATH: structure, shapes, episodes, goals, rewards and every checksum."""
     from mango_data.dataset import validate as run
 
-    report = run(path)
+    report = run(path, deep=deep)
     for problem in report.problems:
         click.echo(f"invalid: {problem}", err=True)
     if not report.ok:

@@ -353,8 +353,11 @@ class ValidationReport:
         return not self.problems
 
 
-def validate(path: str) -> ValidationReport:
-    """Check structure, shapes and dtypes, episode bounds, goal indices, derived arrays and every checksum."""
+def validate(path: str, deep: bool = False) -> ValidationReport:
+    """Check structure, shapes and dtypes, episode bounds, goal indices, derived arrays and every checksum.
+
+    ``deep`` (``mango_data.deep``) also finds what was changed: each array is re-hashed and recomputed from the
+    arrays, goal draw and reward spec it derives from, and each problem names the array and its first bad row."""
     root = str(path)
     report = ValidationReport(root)
     try:
@@ -362,7 +365,12 @@ def validate(path: str) -> ValidationReport:
     except MangoError as exc:
         report.problems.append(str(exc))
         return report
-    _check(ds, report)
+    if deep:
+        from mango_data.deep import check_deep
+
+        check_deep(ds, report)
+    else:
+        _check(ds, report)
     try:
         ds.check_unchanged()
     except MangoError as exc:  # what was read may come from two versions: that is the only finding
