@@ -123,6 +123,37 @@ def report(runs: tuple[str, ...], out: str | None, plot_path: str | None) -> Non
     click.echo(run_report(list(runs), out, plot_path))
 
 
+@cli.command()
+@click.argument("spec")
+@click.option("--executor", type=click.Choice(["ray", "serial"]), default="ray", show_default=True,
+              help="Ray (local, or the spec's [ray] address) or one run after another in this process.")
+@click.option("--address", help="Ray cluster address (overrides the spec's [ray] address).")
+@click.option("--dry-run", is_flag=True, help="List the runs and whether each is new, partial or finished.")
+def sweep(spec: str, executor: str, address: str | None, dry_run: bool) -> None:
+    """Train and evaluate every task × algorithm × seed of the sweep SPEC (TOML), skipping finished runs, then
+    print the report (also written to <out>/report.md)."""
+    from dataclasses import replace
+
+    from mango_learn.sweep import load_spec, status
+    from mango_learn.sweep import sweep as run_sweep
+
+    plan = load_spec(spec)
+    if address:
+        plan = replace(plan, address=address)
+    if dry_run:
+        for run in plan.runs:
+            click.echo(f"{status(run):8} {run.task} {run.algo} seed {run.seed} -> {run.out}")
+        return
+    summaries, table = run_sweep(plan, executor)
+    click.echo(table)
+    failed = [s for s in summaries if s["status"] == "failed"]
+    counts = {k: sum(s["status"] == k for s in summaries) for k in ("done", "skipped", "failed")}
+    click.echo(f"{len(summaries)} runs: {counts['done']} trained, {counts['skipped']} already finished, "
+               f"{counts['failed']} failed; report in {plan.out / 'report.md'}")  # fmt: skip
+    if failed:
+        sys.exit(1)
+
+
 @cli.group()
 def expert() -> None:
     """The directional ant expert that collects OGBench-style ant data (SAC on online-ant-xy-v0)."""

@@ -1,0 +1,143 @@
+"""`mango-learn sweep`: a tiny grid end to end (serially, and on a local Ray with 2 CPUs), restart skipping finished
+runs and resuming partial ones, the report, and bad specs."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import pytest
+from click.testing import CliRunner
+
+from mango_data.errors import MangoError
+from mango_learn.cli import cli
+from mango_learn.sweep import load_spec, status, sweep
+
+
+@pytest.fixture(scope="module")
+def pointmaze_2x1(sim_root):
+    from mango_data.convert import ConvertOptions, convert
+    from tests.helpers import simulated_npz
+
+    src = simulated_npz(sim_root, "pointmaze-medium-navigate-v0", episodes=4, episode_rows=201)
+    out = sim_root / "pointmaze-2x1"
+    if not out.exists():
+        convert(src, out, ConvertOptions("2x1"))
+    return out
+
+
+def _spec(tmp_path, dataset, algos=("gcmbc", "igcivl"), seeds=(0, 1), steps=20, extra=""):
+    path = tmp_path / "grid.toml"
+    path.write_text(textwrap.dedent(f"""\
+        out = "runs"
+        datasets = ["{dataset}"]
+        algos = {json.dumps(list(algos))}
+        seeds = {json.dumps(list(seeds))}
+        steps = {steps}
+        eval_episodes = 1
+        eval_goals = [2]
+
+        [train]
+        batch_size = 32
+        log_every = 10
+        checkpoint_every = 10
+
+        [set]
+        hidden = "16,16"
+
+        [resources]
+        cpus = 1
+        """) + extra)
+    return path
+
+
+def test_serial_sweep_trains_evaluates_skips_and_resumes(tmp_path, pointmaze_2x1):
+    spec = load_spec(_spec(tmp_path, pointmaze_2x1))
+    assert [(r.algo, r.seed) for r in spec.runs] == [("gcmbc", 0), ("gcmbc", 1), ("igcivl", 0), ("igcivl", 1)]
+    assert spec.runs[0].out == str(tmp_path / "runs" / "pointmaze-2x1" / "gcmbc" / "seed-0")
+    summaries, table = sweep(spec, "serial", log=lambda _: None)
+    assert [s["status"] for s in summaries] == ["done"] * 4
+    assert "gcmbc" in table and "igcivl" in table and (tmp_path / "runs" / "report.md").read_text() == table + "\n"
+    for run in spec.runs:
+        result = json.loads((tmp_path / run.out / "RESULT.json").read_text())
+        assert result["step"] == 20 and result["seed"] == run.seed and [t["task_id"] for t in result["tasks"]] == [2]
+        assert status(run) == "finished"
+    # A restart skips what is finished; a longer sweep resumes each run from its checkpoint.
+    again, _ = sweep(spec, "serial", log=lambda _: None)
+    assert [s["status"] for s in again] == ["skipped"] * 4
+    longer = load_spec(_spec(tmp_path, pointmaze_2x1, algos=("gcmbc",), seeds=(0,), steps=30))
+    assert status(longer.runs[0]) == "partial"
+    (summary,), _ = sweep(longer, "serial", log=lambda _: None)
+    assert summary["status"] == "done" and summary["was"] == "partial"
+    lines = (tmp_path / longer.runs[0].out / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines if "loss" in json.loads(x)] == [10, 20, 30]
+
+
+def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, pointmaze_2x1):
+    extra = ""
+    path = _spec(tmp_path, pointmaze_2x1, algos=("gcmbc",), seeds=(0,), extra=extra)
+    text = path.read_text().replace(f'datasets = ["{pointmaze_2x1}"]', f'datasets = ["{pointmaze_2x1}", "missing"]')
+    path.write_text(text)
+    r = CliRunner().invoke(cli, ["sweep", str(path), "--executor", "serial"])
+    assert r.exit_code == 1
+    assert "2 runs: 1 trained, 0 already finished, 1 failed" in r.output
+    assert "missing" in r.output and "Traceback" not in r.output
+
+
+def test_sweep_on_local_ray_with_two_cpus(tmp_path, pointmaze_2x1, monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_DEDUP_LOGS", "0")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"MUJOCO_GL": "egl"}})  # fmt: skip
+    try:
+        spec = load_spec(_spec(tmp_path, pointmaze_2x1))
+        summaries, _ = sweep(spec, "ray", log=lambda _: None)
+        assert sorted((s["algo"], s["seed"], s["status"]) for s in summaries) == [
+            ("gcmbc", 0, "done"), ("gcmbc", 1, "done"), ("igcivl", 0, "done"), ("igcivl", 1, "done")]  # fmt: skip
+        serial_dir = tmp_path / "serial"
+        serial_dir.mkdir()
+        serial = load_spec(_spec(serial_dir, pointmaze_2x1, algos=("gcmbc",), seeds=(1,)))
+        sweep(serial, "serial", log=lambda _: None)
+        on_ray = json.loads((tmp_path / spec.runs[1].out / "RESULT.json").read_text())
+        alone = json.loads((serial_dir / serial.runs[0].out / "RESULT.json").read_text())
+        assert on_ray["checkpoint_sha256"] == alone["checkpoint_sha256"]  # same run, wherever it ran
+        again, _ = sweep(spec, "ray", log=lambda _: None)
+        assert {s["status"] for s in again} == {"skipped"}
+    finally:
+        ray.shutdown()
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("out = 'r'\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n", "give 'tasks'"),
+        ("out = 'r'\ndatasets = ['d']\nalgos = ['nope']\nseeds = [0]\nsteps = 5\n", "unknown algorithm 'nope'"),
+        ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = []\nsteps = 5\n", "'seeds' must be a non-empty"),
+        ("out = 'r'\ntasks = ['antmaze-*']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n", "needs 'data_dir'"),
+        ("out = 'r'\ndata_dir = 'd'\ntasks = ['zzz-*']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n",
+         "matches no recipe"),
+        ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\nbogus = 1\n", "unknown key(s) bogus"),
+        ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n[train]\nsteps = 9\n",
+         "top-level keys"),
+        ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 'many'\n", "'steps' must be a int"),
+        ("out = [\n", "not valid TOML"),
+    ],
+)
+def test_bad_specs_are_one_line_errors(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(MangoError, match=message.replace("(", r"\(").replace(")", r"\)")) as info:
+        load_spec(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_recipe_patterns_expand_to_tasks(tmp_path):
+    path = tmp_path / "grid.toml"
+    path.write_text("out = 'r'\ndata_dir = 'data'\ntasks = ['antmaze-medium-*-2x4']\nalgos = ['gcmbc', 'ihiql']\n"
+                    "seeds = [0, 1, 2]\nsteps = 1000000\n")  # fmt: skip
+    spec = load_spec(path)
+    tasks = sorted({r.task for r in spec.runs})
+    assert tasks == ["antmaze-medium-explore-2x4", "antmaze-medium-navigate-2x4", "antmaze-medium-stitch-2x4"]
+    assert len(spec.runs) == 3 * 2 * 3 and spec.runs[0].dataset == str(tmp_path / "data" / spec.runs[0].task)
+    r = CliRunner().invoke(cli, ["sweep", str(path), "--dry-run"])
+    assert r.exit_code == 0 and r.output.count("new ") == 18
