@@ -100,6 +100,9 @@ def cli() -> None:
 @click.option("--goal-stages", help="Manipulation: sequential goals, e.g. 0.2,0.4,0.6,0.8,1 or success.")
 @click.option("--mapping", type=click.Path(dir_okay=False, path_type=Path),
               help="MCAP robot logs: the TOML mapping of topics to agents (not needed for Mango's own exports).")
+@click.option("--executor", type=click.Choice(["serial", "ray"]),
+              help="With a --recipe pattern: convert the recipes one after another, or as Ray tasks.")
+@click.option("--address", help="With --executor ray: an existing Ray cluster [default: a local Ray].")
 def convert(
     sources,
     out,
@@ -125,6 +128,8 @@ def convert(
     image_size,
     goal_stages,
     mapping,
+    executor,
+    address,
 ) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
     (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, or a --recipe's file."""
@@ -134,6 +139,21 @@ def convert(
     from mango_data.relabel import GoalSampling, GoalStages, RewardSpec
     from mango_data.sources import is_manipulation_source
 
+    if recipe and (executor or any(c in recipe for c in "*?[")):
+        given = dict(sources=sources, factorization=factorization, neighbour_depth=neighbour_depth,
+                     p_cur=p_cur != 0.2, p_traj=p_traj != 0.5, p_rand=p_rand != 0.3, offsets=offsets != "geometric",
+                     discount=discount, reward=reward_kind != "index", reward_hit=reward_hit != 0.0,
+                     reward_miss=reward_miss != -1.0, image_size=image_size, goal_stages=goal_stages,
+                     mapping=mapping)  # fmt: skip
+        extra = [k for k, v in given.items() if v]
+        if extra:
+            raise MangoError(f"--recipe {recipe!r} converts each recipe with its own settings; drop "
+                             f"{', '.join('SOURCES' if k == 'sources' else '--' + k.replace('_', '-') for k in extra)}")
+        _convert_recipes(recipe, out, source_dir, split, seed, shard_rows, workers, force, resume,
+                         executor or "serial", address)  # fmt: skip
+        return
+    if executor or address:
+        raise MangoError("--executor and --address apply to a --recipe pattern, e.g. --recipe 'antmaze-*'")
     rec = None
     if recipe:
         rec = get_recipe(recipe)
@@ -209,6 +229,27 @@ def convert(
         click.echo(f"resumed: {shard_events.count('reused')} of {len(shard_events)} shard(s) reused (verified by "
                    "their checksums), the rest written")  # fmt: skip
     click.echo(f"content_sha256 {manifest['content_sha256']}")
+
+
+def _convert_recipes(pattern, out, source_dir, split, seed, shard_rows, workers, force, resume, executor, address):
+    from mango_data.batch import RecipeJob, convert_many, match_recipes
+
+    names = match_recipes(pattern)
+    jobs = [RecipeJob(name, str(Path(out) / name), source_dir, split, seed, shard_rows, workers, force, resume)
+            for name in names]  # fmt: skip
+
+    def log(outcome: dict) -> None:
+        what = {"done": lambda o: f"{o['rows']:,} rows, content_sha256 {o['content_sha256'][:12]}…",
+                "exists": lambda o: "already converted (--force to redo)",
+                "failed": lambda o: o["error"]}[outcome["status"]](outcome)  # fmt: skip
+        click.echo(f"{outcome['recipe']}: {outcome['status']}: {what}")
+
+    outcomes = convert_many(jobs, executor, address, log=log)
+    failed = sum(o["status"] == "failed" for o in outcomes)
+    click.echo(f"{len(outcomes)} recipes into {out}: {sum(o['status'] == 'done' for o in outcomes)} converted, "
+               f"{sum(o['status'] == 'exists' for o in outcomes)} already there, {failed} failed")  # fmt: skip
+    if failed:
+        sys.exit(1)
 
 
 @cli.command()
