@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import gc
 import importlib.util
 import json
@@ -305,6 +306,31 @@ def time_training(algo: str, dataset: Path, factorization: str, precision: str, 
 # --- the sampler ------------------------------------------------------------------------------------------------
 
 
+def batch_bytes(batch: Any) -> int:
+    """Bytes of every tensor a batch holds (its fields, nested dataclasses included)."""
+    if isinstance(batch, torch.Tensor):
+        return batch.numel() * batch.element_size()
+    if dataclasses.is_dataclass(batch):
+        return sum(batch_bytes(getattr(batch, f.name)) for f in dataclasses.fields(batch))
+    return 0
+
+
+def gather_limit(nbytes: int, rows: int, device: torch.device, calls: int = 200) -> float:
+    """Seconds of one ``index_select`` of ``nbytes`` (BATCH random rows of a float32 table as wide as needed) from a
+    table of ``rows`` rows: the memory-gather floor of drawing a batch of that size, with no relabeling."""
+    width = max(1, nbytes // (4 * BATCH))
+    table = torch.randn(rows, width, device=device)
+    idx = torch.randint(rows, (BATCH,), device=device)
+    for _ in range(10):
+        torch.index_select(table, 0, idx)
+    synchronize(device)
+    start = time.perf_counter()
+    for _ in range(calls):
+        torch.index_select(table, 0, idx)
+    synchronize(device)
+    return (time.perf_counter() - start) / calls
+
+
 def time_sampler(dataset: Path, factorization: str, device: torch.device) -> list[dict[str, Any]]:
     """Batches/s of ``Sampler.sample(BATCH, hierarchical)`` with IHIQL's sampler config, for both values."""
     import mango_data
@@ -325,6 +351,7 @@ def time_sampler(dataset: Path, factorization: str, device: torch.device) -> lis
             sampler.sample(BATCH, hierarchical)
         synchronize(device)
         seconds = time.perf_counter() - start
+        limit_s = gather_limit(batch_bytes(sampler.sample(BATCH, hierarchical)), sampler.n_rows, device)
         results.append({
             "factorization": factorization,
             "n_agents": sampler.dims.n_agents,
@@ -333,6 +360,7 @@ def time_sampler(dataset: Path, factorization: str, device: torch.device) -> lis
             "calls": SAMPLER_CALLS,
             "batches_per_s": round(SAMPLER_CALLS / seconds, 1),
             "ms_per_batch": round(1e3 * seconds / SAMPLER_CALLS, 4),
+            "gather_limit_ms": round(1e3 * limit_s, 4),
         })  # fmt: skip
         log(f"sampler {factorization} hierarchical={hierarchical}: {results[-1]['ms_per_batch']:.3f} ms/batch")
     return results

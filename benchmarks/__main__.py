@@ -1,0 +1,135 @@
+"""The benchmark suite: ``python -m benchmarks all --json out.json`` (or one section: convert, train, eval,
+manipulation, expert), each figure printed beside the limit it is measured against.
+
+- ``convert`` (P1): `mango-data convert` of an antmaze-sized OGBench file vs reading the source and writing its bytes
+  raw (I/O), for 1 and 2 workers (``benchmarks/convert.py``);
+- ``train`` (P2, P3): the sampler's batch time vs one plain gather of the same bytes, and gradient steps/s of every
+  algorithm vs the matmul-FLOP limit at this CPU's measured fp32/bf16 rate (``benchmarks/train_step.py``);
+- ``eval`` (P4): OGBench's evaluation protocol vs the simulator alone (``benchmarks/eval.py``);
+- ``manipulation`` (P5): RoboFactory-layout conversion vs h5py decoding of its frames
+  (``benchmarks/convert_manipulation.py``);
+- ``expert``: one SAC update vs its FLOP limit, env step and policy call (``benchmarks/expert_train.py``).
+
+``--quick`` shrinks every section to a smoke run (seconds to minutes: the figures are then not the reference
+ones); without it each section runs at its own defaults (antmaze-sized data: tens of minutes in all). The table goes
+to stderr, the JSON (every section's full output plus the table's rows) to ``--json`` or stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import io
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+SECTIONS = ("convert", "train", "eval", "manipulation", "expert")
+
+
+def _run(module: str, argv: list[str]) -> dict[str, Any]:
+    """A benchmark module's ``main(argv)``, its stdout JSON returned (its stderr progress passes through)."""
+    main = importlib.import_module(f"benchmarks.{module}").main
+    captured = io.StringIO()
+    with contextlib.redirect_stdout(captured):
+        main(argv)
+    return json.loads(captured.getvalue())
+
+
+def _figure(section: str, what: str, value: float, unit: str, limit: float, limit_what: str,
+            higher_is_better: bool = False) -> dict[str, Any]:  # fmt: skip
+    """One row: the measured value, the limit it is measured against, and value/limit (times: ≥ 1, slower than the
+    limit by that factor; rates: ≤ 1, the share of the limit reached)."""
+    return {"section": section, "what": what, "value": value, "unit": unit, "limit": limit,
+            "limit_what": limit_what, "ratio": round(value / limit, 3) if limit else None,
+            "higher_is_better": higher_is_better}  # fmt: skip
+
+
+def convert_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    size = ["--episodes", "40", "--repeat", "1"] if quick else ["--repeat", "3"]
+    argv = ["--workdir", str(work / "convert"), *size]
+    out = _run("convert", argv)
+    rows = [_figure("convert", f"convert {out['rows']:,} rows, {r['workers']} worker(s)", r["wall_s"], "s",
+                    out["limit_s"], "np.load of the source + raw write (I/O)") for r in out["runs"]]  # fmt: skip
+    return out, rows
+
+
+def train_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    argv = ["--workdir", str(work / "train"), "--factorizations", "2x4"]
+    argv += ["--episodes", "40", "--steps", "3", "--algos", "gcmbc,ihiql"] if quick else []
+    out = _run("train_step", argv)
+    rows = [_figure("sampler", f"sampler batch {out['batch_size']}, {s['factorization']}"
+                    f"{' hierarchical' if s['hierarchical'] else ''}", s["ms_per_batch"], "ms",
+                    s["gather_limit_ms"], "one index_select of the same bytes (memory)")
+            for s in out["sampler"]]
+    rows += [_figure("train", f"{r['algo']} {r['factorization']} {r['precision']} batch {out['batch_size']}",
+                     r["steps_per_s"], "steps/s", r["limit_steps_per_s"],
+                     f"matmul FLOPs at {out['matmul_rate'][r['precision']]['gflop_per_s']:.0f} GFLOP/s",
+                     higher_is_better=True) for r in out["runs"]]  # fmt: skip
+    return out, rows
+
+
+def eval_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    argv = ["--workdir", str(work / "eval")] + (["--episodes", "2", "--tasks", "1", "--sequential-episodes", "1"]
+                                                if quick else [])  # fmt: skip
+    out = _run("eval", argv)
+    rows = [_figure("eval", f"evaluate {len(out['tasks'])} goals × {out['episodes_per_task']} episodes "
+                    f"({out['env_steps']:,} steps)", out["eval_s"], "s", out["sim_s"],
+                    "the simulator alone, same steps (random actions)")]  # fmt: skip
+    return out, rows
+
+
+def manipulation_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    argv = ["--workdir", str(work / "manipulation")] + (["--episodes", "2", "--steps", "20", "--repeat", "1"]
+                                                        if quick else [])  # fmt: skip
+    out = _run("convert_manipulation", argv)
+    rows = [_figure("manipulation", f"convert {out['frames']:,} frames to {out['image_size']}², {c['workers']} "
+                    "worker(s)", c["convert_s"], "s", out["decode_s"], "h5py decoding of the frames")
+            for c in out["convert"]]
+    return out, rows
+
+
+def expert_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    out = _run("expert_train", ["--updates", "30" if quick else "300"])
+    rows = [_figure("expert", f"SAC update batch {out['batch_size']} {p}", r["update_ms"], "ms", r["flop_limit_ms"],
+                    f"matmul FLOPs at {r['matmul_gflops_per_s']:.0f} GFLOP/s") for p, r in out["precision"].items()]
+    return out, rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = [f"{'figure':58} {'value':>12} {'limit':>12}  {'ratio':>7}  limit is"]
+    for r in rows:
+        value, limit = f"{r['value']:.4g} {r['unit']}", f"{r['limit']:.4g} {r['unit']}"
+        ratio = f"{r['ratio']:.2f}×" if r["ratio"] is not None else "-"
+        lines.append(f"{r['what'][:58]:58} {value:>12} {limit:>12}  {ratio:>7}  {r['limit_what']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    p.add_argument("section", choices=["all", *SECTIONS])
+    p.add_argument("--json", type=Path, help="write the JSON here [default: stdout]")
+    p.add_argument("--workdir", type=Path, default=Path("/tmp/mango-benchmarks"), help="built data, cached")
+    p.add_argument("--quick", action="store_true", help="smoke-sized runs (not the reference figures)")
+    args = p.parse_args(argv)
+    sections = SECTIONS if args.section == "all" else (args.section,)
+    result: dict[str, Any] = {"benchmark": "suite", "quick": args.quick, "sections": {}, "figures": []}
+    for name in sections:
+        start = time.perf_counter()
+        print(f"[benchmarks] {name} …", file=sys.stderr, flush=True)
+        out, rows = globals()[f"{name}_section"](args.workdir, args.quick)
+        result["sections"][name] = {**out, "suite_wall_s": round(time.perf_counter() - start, 1)}
+        result["figures"] += rows
+    print(table(result["figures"]), file=sys.stderr)
+    text = json.dumps(result, indent=1)
+    if args.json:
+        args.json.write_text(text + "\n")
+    else:
+        print(text)
+
+
+if __name__ == "__main__":
+    main()
