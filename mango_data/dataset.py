@@ -92,6 +92,10 @@ def load_manifest(root: str) -> dict:
     return manifest
 
 
+def _is_column(c: object) -> bool:
+    return isinstance(c, int) and not isinstance(c, bool) and 0 <= c < 1 << 31
+
+
 def _check_structure(m: dict, where: str) -> None:
     """The manifest's shape, as readers rely on it: a MangoError naming the first entry that is off."""
 
@@ -122,7 +126,7 @@ def _check_structure(m: dict, where: str) -> None:
             need(isinstance(a.get(key), list), f"agents[{k}].{key} is not a list")
         for key in ("obs_columns", "action_columns"):
             cols = a.get(key)
-            need(isinstance(cols, list) and all(isinstance(c, int) and c >= 0 for c in cols),
+            need(isinstance(cols, list) and all(_is_column(c) for c in cols),
                  f"agents[{k}].{key} is not a list of column indices")  # fmt: skip
     need(isinstance(m["shards"], list) and bool(m["shards"]), "shards is not a non-empty list")
     for i, shard in enumerate(m["shards"]):
@@ -553,7 +557,11 @@ def _check_agent_array(root: str, name: str, data: np.ndarray, ds: Dataset, full
         "action": ("data/action", agent.action_columns),
         "goal": ("data/goal", agent.obs_columns),
     }[kind]
-    if source in full and not np.array_equal(data, full[source][:, list(cols)]):
+    if source not in full:
+        return
+    if max(cols, default=-1) >= full[source].shape[1]:
+        problems.append(f"{root}: agent {agent.name}'s columns go past {source}'s {full[source].shape[1]}")
+    elif not np.array_equal(data, full[source][:, list(cols)]):
         problems.append(f"{root}: {name} is not {source}[:, {agent.name}'s columns]")
 
 

@@ -230,6 +230,14 @@ def read_mango_mcap(path: Path) -> tuple[dict, dict[str, np.ndarray], np.ndarray
     meta = mango_metadata(path)
     if meta is None:
         raise MangoError(f"{path}: was not exported by Mango (no '{METADATA}' metadata); give --mapping MAP.toml")
+    try:
+        return _read_export(path, meta)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:  # a damaged manifest or message
+        raise MangoError(f"{path}: its Mango metadata or messages are malformed ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None  # fmt: skip
+
+
+def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
     manifest = meta["manifest"]
     n = int(meta["rows"])
     names = manifest["arrays"]
