@@ -55,83 +55,80 @@ def clean_or_mango_error(fn, *args):
         assert "\n" not in str(exc)
 
 
-@pytest.fixture(scope="module")
-def originals(tmp_path_factory):
+def make_originals(root: Path) -> dict:
+    """A valid file of every format read, in ``root``."""
     from mango_data.convert import ConvertOptions, convert
+    from mango_data.sources.mcap import export_mcap
 
-    root = tmp_path_factory.mktemp("fuzz-originals")
     npz = helpers.uneven_episodes(root / "antmaze-medium-navigate-v0.npz", [20, 30, 25])
     h5 = helpers.maniskill_h5(root / "LiftBarrier-rf.h5", [4, 6])
     zarrs = helpers.robofactory_zarr(root / "zarr", [4, 5])
     ds = root / "ds"
     convert(npz, ds, ConvertOptions("2x4"))
-    from mango_data.sources.mcap import export_mcap
-
     mcap = root / "ds.mcap"
     export_mcap(mango_data.open(str(ds)), mcap)
     return {"npz": npz, "h5": h5, "zarr": zarrs, "ds": ds, "mcap": mcap}
 
 
-@FUZZ
-@given(edits=mutations())
-def test_ogbench_npz(originals, tmp_path, edits):
+@pytest.fixture(scope="module")
+def originals(tmp_path_factory):
+    return make_originals(tmp_path_factory.mktemp("fuzz-originals"))
+
+
+# ---- the targets: a valid file mutated by ``edits`` (in ``work``), read; shared with atheris_readers.py ----
+
+
+def fuzz_npz(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
     from mango_data.sources import load_source
 
-    path = tmp_path / "antmaze-medium-navigate-v0.npz"
+    path = work / "antmaze-medium-navigate-v0.npz"
     path.write_bytes(mutate(originals["npz"].read_bytes(), edits))
     clean_or_mango_error(load_source, path)
 
 
-@FUZZ
-@given(edits=mutations())
-def test_maniskill_h5(originals, tmp_path, edits):
+def fuzz_h5(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
     from mango_data.entities import EntityOptions, convert_entities
 
-    path = tmp_path / "LiftBarrier-rf.h5"
+    path = work / "LiftBarrier-rf.h5"
     path.write_bytes(mutate(originals["h5"].read_bytes(), edits))
     shutil.copyfile(originals["h5"].with_suffix(".json"), path.with_suffix(".json"))
-    out = tmp_path / "out"
+    out = work / "out"
     shutil.rmtree(out, ignore_errors=True)
     clean_or_mango_error(convert_entities, [str(path)], out, EntityOptions(image_size=8, workers=1))
     assert out.exists() == (out / "manifest.json").exists()  # nothing half-written
 
 
-@FUZZ
-@given(edits=mutations(), which=st.sampled_from(["data/state/0.0", "data/head_camera/0.0.0.0",
-                                                 "meta/episode_ends/.zarray", "data/action/.zarray", ".zgroup"]))
-def test_robofactory_zarr(originals, tmp_path, edits, which):
+def fuzz_zarr(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
     from mango_data.entities import EntityOptions, convert_entities
 
     copies = []
     for p in originals["zarr"]:
-        dest = tmp_path / p.name
+        dest = work / p.name
         shutil.rmtree(dest, ignore_errors=True)
         shutil.copytree(p, dest)
         copies.append(dest)
-    target = copies[0] / which
+    target = copies[0] / (part or PARTS["zarr"][0])
     if target.exists():
         target.write_bytes(mutate(target.read_bytes(), edits))
-    out = tmp_path / "out"
+    out = work / "out"
     shutil.rmtree(out, ignore_errors=True)
     clean_or_mango_error(convert_entities, [str(c) for c in copies], out, EntityOptions(image_size=8, workers=1))
+    assert out.exists() == (out / "manifest.json").exists()
 
 
-@FUZZ
-@given(edits=mutations())
-def test_mango_mcap(originals, tmp_path, edits):
+def fuzz_mcap(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
     from mango_data.sources.mcap import read_mango_mcap
 
-    path = tmp_path / "ds.mcap"
+    path = work / "ds.mcap"
     path.write_bytes(mutate(originals["mcap"].read_bytes(), edits))
     clean_or_mango_error(read_mango_mcap, path)
 
 
-@FUZZ
-@given(edits=mutations(), part=st.sampled_from(["manifest", "chunk", "zarr.json"]))
-def test_mango_dataset(originals, tmp_path, edits, part):
-    ds = tmp_path / "ds"
+def fuzz_dataset(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
+    ds = work / "ds"
     shutil.rmtree(ds, ignore_errors=True)
     shutil.copytree(originals["ds"], ds)
+    part = part or PARTS["dataset"][0]
     if part == "manifest":
         target = ds / "manifest.json"
     elif part == "zarr.json":
@@ -145,10 +142,67 @@ def test_mango_dataset(originals, tmp_path, edits, part):
         d = mango_data.open(path)
         for name in d.array_names:
             d.array(name)
-        report = mango_data.validate(path)
-        assert all("\n" not in p for p in report.problems)
+        for deep in (False, True):
+            report = mango_data.validate(path, deep=deep)
+            assert all("\n" not in p for p in report.problems)
 
     clean_or_mango_error(read_everything, str(ds))
+
+
+TARGETS = {"npz": fuzz_npz, "h5": fuzz_h5, "zarr": fuzz_zarr, "mcap": fuzz_mcap, "dataset": fuzz_dataset}
+PARTS = {  # the file of a directory format that a case mutates
+    "zarr": ["data/state/0.0", "data/head_camera/0.0.0.0", "meta/episode_ends/.zarray", "data/action/.zarray",
+             ".zgroup"],
+    "dataset": ["manifest", "chunk", "zarr.json"],
+}  # fmt: skip
+
+
+@FUZZ
+@given(edits=mutations())
+def test_ogbench_npz(originals, tmp_path, edits):
+    fuzz_npz(originals, tmp_path, edits)
+
+
+@FUZZ
+@given(edits=mutations())
+def test_maniskill_h5(originals, tmp_path, edits):
+    fuzz_h5(originals, tmp_path, edits)
+
+
+@FUZZ
+@given(edits=mutations(), which=st.sampled_from(PARTS["zarr"]))
+def test_robofactory_zarr(originals, tmp_path, edits, which):
+    fuzz_zarr(originals, tmp_path, edits, which)
+
+
+@FUZZ
+@given(edits=mutations())
+def test_mango_mcap(originals, tmp_path, edits):
+    fuzz_mcap(originals, tmp_path, edits)
+
+
+@FUZZ
+@given(edits=mutations(), part=st.sampled_from(PARTS["dataset"]))
+def test_mango_dataset(originals, tmp_path, edits, part):
+    fuzz_dataset(originals, tmp_path, edits, part)
+
+
+def test_atheris_entry_point():
+    """``atheris_readers.py`` runs a target under atheris; without atheris (not a CI dependency) it says so in one
+    line and exits 2."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    script = Path(__file__).with_name("atheris_readers.py")
+    r = subprocess.run([sys.executable, str(script), "npz", "-runs=3"], capture_output=True, text=True, timeout=300)
+    if importlib.util.find_spec("atheris") is None:
+        assert r.returncode == 2 and r.stderr.splitlines() == [
+            "atheris is not installed (pip install atheris); it is only needed for long fuzz runs"]  # fmt: skip
+    else:
+        assert r.returncode == 0, r.stderr
+    r = subprocess.run([sys.executable, str(script), "jpeg"], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.startswith("usage: ") and len(r.stderr.splitlines()) == 1
 
 
 def test_mutations_do_change_files(originals):
