@@ -212,3 +212,31 @@ def test_mutations_do_change_files(originals):
     assert np.frombuffer(mutate(data, [("run", 0.0, 4, 7)])[:4], np.uint8).tolist() == [7] * 4
     assert json.loads(originals["ds"].joinpath("manifest.json").read_text())["format"] == "mango-shards"
     assert Path(originals["mcap"]).stat().st_size > 0
+
+
+# ---- cases the atheris runs found ----
+
+
+def test_column_indices_past_any_array(originals, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(originals["ds"], ds)
+    path = ds / "manifest.json"
+    m = json.loads(path.read_text())
+    m["agents"][0]["obs_columns"][-1] = 10**60
+    path.write_text(json.dumps(m))
+    with pytest.raises(MangoError, match=r"malformed manifest: agents\[0\]\.obs_columns is not a list of column"):
+        mango_data.open(str(ds))
+    m["agents"][0]["obs_columns"][-1] = 29
+    path.write_text(json.dumps(m))
+    for deep in (False, True):
+        problems = mango_data.validate(str(ds), deep=deep).problems
+        assert problems and all("\n" not in p for p in problems)
+    assert any("columns go past data/state's 29" in p for p in mango_data.validate(str(ds)).problems)
+
+
+def test_a_mango_export_with_a_damaged_manifest(originals, monkeypatch):
+    from mango_data.sources import mcap
+
+    monkeypatch.setattr(mcap, "mango_metadata", lambda path: {"manifest": {"agents": []}, "rows": "3"})
+    with pytest.raises(MangoError, match=r"its Mango metadata or messages are malformed \(KeyError: 'arrays'\)"):
+        mcap.read_mango_mcap(originals["mcap"])
