@@ -120,7 +120,7 @@ class Staging:
 
     def _clear(self) -> None:
         for p in self.root.iterdir():
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            _remove(p)
 
     @property
     def _done(self) -> Path:
@@ -156,7 +156,7 @@ class Staging:
         recorded = {p.name.removesuffix(".json") for p in self._done.glob("shard-*.json")}
         for p in (self.dataset / fmt.SHARD_DIR).iterdir():
             if p.name.removesuffix(".zarr") not in recorded:  # a shard being written when it was interrupted
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
+                _remove(p)
 
     def finished(self, index: int) -> dict | None:
         """The completion record of shard ``index``, if it has one and all its files are there with their sizes
@@ -202,6 +202,13 @@ class Staging:
         if self._lock_fd is not None:
             os.close(self._lock_fd)
             self._lock_fd = None
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
 
 
 def _differences(previous: object, current: dict) -> str:
