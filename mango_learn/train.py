@@ -65,6 +65,8 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
     torch.manual_seed(cfg.train.seed)
     sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1)
     agent = get_agent_class(algo)(cfg.agent, sampler.dims).to(device)
+    if cfg.train.compile:
+        compile_networks(agent, device)
     optimizers = {
         group: torch.optim.Adam(params, lr=cfg.agent.lr, foreach=True)
         for group, params in agent.optimizer_groups().items()
@@ -81,6 +83,17 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "image_size": sampler.dims.image_size,
     }
     return Run(out, cfg, agent, sampler, optimizers, 0, info)
+
+
+def compile_networks(agent: Agent, device: torch.device) -> None:
+    """``torch.compile`` each MLP of the agent in place (parameters and checkpoints are unchanged): GELU, LayerNorm
+    and the bias adds fuse around the matmuls; on CUDA, ``reduce-overhead`` also replays them as CUDA graphs."""
+    from mango_learn.nets import StackedMLP
+
+    mode = "reduce-overhead" if device.type == "cuda" else None
+    for module in agent.modules():
+        if isinstance(module, StackedMLP):
+            module.compile(mode=mode, dynamic=False)
 
 
 def start(

@@ -121,3 +121,20 @@ def test_resume_reads_the_dataset_by_absolute_path(antmaze_2x4, tmp_path, monkey
     mango_learn.fit("gcmbc", antmaze_2x4.name, tmp_path / "run", steps=2, sets=SMALL, **TRAIN)
     monkeypatch.chdir(tmp_path)
     assert resume(tmp_path / "run", 3).step == 2
+
+
+def test_compiled_networks_train_like_eager_ones(antmaze_2x4, tmp_path):
+    """``train.compile``: the same losses and parameters as eager mode (within float rounding) for a few steps,
+    and a checkpoint that loads into an uncompiled agent."""
+    runs = {}
+    for compiled in (False, True):
+        config = TrainConfig(steps=3, compile=compiled, **TRAIN)
+        run = start("igcivl", str(antmaze_2x4), tmp_path / str(compiled), config, SMALL)
+        train(run)
+        runs[compiled] = run
+    eager, compiled = runs[False].agent.state_dict(), runs[True].agent.state_dict()
+    assert eager.keys() == compiled.keys()
+    for key in eager:
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5)
+    policy = mango_learn.load_policy(tmp_path / "True")
+    assert policy.step == 3
