@@ -214,7 +214,7 @@ def test_omar_cql_penalty_pushes_down_unseen_actions(antmaze_2x4, tmp_path):
     def gap(cql_alpha):
         run = small_run("gcomar", antmaze_2x4, tmp_path / cql_alpha, cql_alpha=cql_alpha, omar_coe="1.0", lr="1e-3")
         agent, sampler = run.agent, run.sampler
-        for _ in range(80):
+        for _ in range(150):
             gradient_step(agent, run.optimizers, sampler.sample(64))
         batch = sampler.sample(256)
         agent.eval()
