@@ -79,6 +79,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, help="dataset episodes of 1001 rows (pointmaze 200, antmaze 1000)")
     p.add_argument("--workers", type=int, default=2, help="collection and conversion processes")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default; use 1 per process "
+                   "when several share the cores: oversubscribed threads make small steps many times slower)")
+    p.add_argument("--random-episodes", type=int, help="per goal for the random policy [default: --final-episodes; "
+                   "0: skip it]")
     p.add_argument("--algos", default="gcmbc,ihiql")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=int, default=4000)
@@ -88,6 +92,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--eval-episodes", type=int, default=10, help="per task, during training")
     p.add_argument("--final-episodes", type=int, default=20, help="per task, at the end")
     args = p.parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     args.workdir.mkdir(parents=True, exist_ok=True)
     env, factorization, action_dim, default_episodes = TASKS[args.task]
     episodes = args.episodes or default_episodes
@@ -103,12 +111,15 @@ def main(argv: list[str] | None = None) -> None:
         "algos": {},
     }
     random_scores = []
-    for s in seeds:
+    random_episodes = args.final_episodes if args.random_episodes is None else args.random_episodes
+    for s in seeds if random_episodes else []:
         policy = RandomPolicy(s, 2 if args.task == "pointmaze" else 29, action_dim)
-        tasks = run_tasks(policy, env, episodes=args.final_episodes, seed=100 + s)
+        tasks = run_tasks(policy, env, episodes=random_episodes, seed=100 + s)
         random_scores.append(float(np.mean([r.success for r in tasks])))
-    result["random_policy"] = {"success_mean": float(np.mean(random_scores)), "per_seed": random_scores}
-    log(f"random policy: {np.mean(random_scores):.3f}")
+    if random_scores:
+        result["random_policy"] = {"success_mean": float(np.mean(random_scores)), "per_seed": random_scores,
+                                   "episodes_per_goal": random_episodes}  # fmt: skip
+        log(f"random policy: {np.mean(random_scores):.3f}")
     for algo in args.algos.split(","):
         runs = []
         for seed in seeds:

@@ -50,3 +50,13 @@ def antmaze_2x4(sim_root, antmaze_npz):
 def antmaze_4x2(sim_root, antmaze_npz):
     """The simulated antmaze file converted under 4x2 (shared: do not modify)."""
     return _converted(sim_root, antmaze_npz, "4x2")
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray with 2 CPUs for the whole session (Ray does not reliably start twice in one process)."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"MUJOCO_GL": "egl", "MANGO_OFFLINE": "1"}})  # fmt: skip
+    yield ray
+    ray.shutdown()

@@ -59,16 +59,11 @@ def test_pattern_refuses_per_conversion_options(source_dir, tmp_path):
     assert r.exit_code == 1 and "apply to a --recipe pattern" in r.output
 
 
-def test_recipes_as_ray_tasks_on_a_local_ray(source_dir, tmp_path):
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"MUJOCO_GL": "egl", "MANGO_OFFLINE": "1"}})  # fmt: skip
-    try:
-        r = CliRunner().invoke(cli, ["convert", "--recipe", "antmaze-medium-navigate-*", "--source-dir",
-                                     str(source_dir), "--out", str(tmp_path / "ray"), "--executor", "ray"])  # fmt: skip
-    finally:
-        ray.shutdown()
+def test_recipes_as_ray_tasks_on_a_local_ray(source_dir, tmp_path, local_ray):
+    r = CliRunner().invoke(cli, ["convert", "--recipe", "antmaze-medium-navigate-*", "--source-dir", str(source_dir),
+                                 "--out", str(tmp_path / "ray"), "--executor", "ray"])  # fmt: skip
     assert r.exit_code == 0, r.output
+    assert local_ray.is_initialized()  # the conversion used the running Ray and left it running
     serial = tmp_path / "serial"
     assert CliRunner().invoke(cli, ["convert", "--recipe", "antmaze-medium-navigate-*", "--source-dir",
                                     str(source_dir), "--out", str(serial)]).exit_code == 0  # fmt: skip

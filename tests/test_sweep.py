@@ -84,27 +84,21 @@ def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, pointmaze_2x1
     assert "missing" in r.output and "Traceback" not in r.output
 
 
-def test_sweep_on_local_ray_with_two_cpus(tmp_path, pointmaze_2x1, monkeypatch):
-    ray = pytest.importorskip("ray")
-    monkeypatch.setenv("RAY_DEDUP_LOGS", "0")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"MUJOCO_GL": "egl"}})  # fmt: skip
-    try:
-        spec = load_spec(_spec(tmp_path, pointmaze_2x1))
-        summaries, _ = sweep(spec, "ray", log=lambda _: None)
-        assert sorted((s["algo"], s["seed"], s["status"]) for s in summaries) == [
-            ("gcmbc", 0, "done"), ("gcmbc", 1, "done"), ("igcivl", 0, "done"), ("igcivl", 1, "done")]  # fmt: skip
-        serial_dir = tmp_path / "serial"
-        serial_dir.mkdir()
-        serial = load_spec(_spec(serial_dir, pointmaze_2x1, algos=("gcmbc",), seeds=(1,)))
-        sweep(serial, "serial", log=lambda _: None)
-        on_ray = json.loads((tmp_path / spec.runs[1].out / "RESULT.json").read_text())
-        alone = json.loads((serial_dir / serial.runs[0].out / "RESULT.json").read_text())
-        assert on_ray["checkpoint_sha256"] == alone["checkpoint_sha256"]  # same run, wherever it ran
-        again, _ = sweep(spec, "ray", log=lambda _: None)
-        assert {s["status"] for s in again} == {"skipped"}
-    finally:
-        ray.shutdown()
+def test_sweep_on_local_ray_with_two_cpus(tmp_path, pointmaze_2x1, local_ray):
+    assert local_ray.cluster_resources()["CPU"] == 2
+    spec = load_spec(_spec(tmp_path, pointmaze_2x1))
+    summaries, _ = sweep(spec, "ray", log=lambda _: None)
+    assert sorted((s["algo"], s["seed"], s["status"]) for s in summaries) == [
+        ("gcmbc", 0, "done"), ("gcmbc", 1, "done"), ("igcivl", 0, "done"), ("igcivl", 1, "done")]  # fmt: skip
+    serial_dir = tmp_path / "serial"
+    serial_dir.mkdir()
+    serial = load_spec(_spec(serial_dir, pointmaze_2x1, algos=("gcmbc",), seeds=(1,)))
+    sweep(serial, "serial", log=lambda _: None)
+    on_ray = json.loads((tmp_path / spec.runs[1].out / "RESULT.json").read_text())
+    alone = json.loads((serial_dir / serial.runs[0].out / "RESULT.json").read_text())
+    assert on_ray["checkpoint_sha256"] == alone["checkpoint_sha256"]  # same run, wherever it ran
+    again, _ = sweep(spec, "ray", log=lambda _: None)
+    assert {s["status"] for s in again} == {"skipped"}
 
 
 @pytest.mark.parametrize(
