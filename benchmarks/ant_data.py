@@ -43,6 +43,7 @@ def collect_kind(workdir: Path, kind: str, episodes: int, workers: int) -> tuple
     info = {"kind": kind, "episodes": episodes, "episode_steps": spec.episode_steps, "noise": spec.noise,
             "rows": result.rows, "wall_s": round(result.wall_s, 1), "rows_per_s": round(result.rows / result.wall_s),
             "goals_reached": result.goals_reached, "episodes_at_goal": result.episodes_at_goal,
+            "episodes_in_goal_cell": result.episodes_in_goal_cell,
             "workers": workers}  # fmt: skip
     record.write_text(json.dumps(info))
     return out, info
@@ -73,6 +74,7 @@ def statistics(path: Path, info: dict) -> dict:
         out["goals_reached_per_1000_steps"] = round(1000 * info["goals_reached"] / info["rows"], 2)
     if info["kind"] == "stitch":
         out["episodes_ending_within_0.5m_of_goal"] = round(info["episodes_at_goal"] / info["episodes"], 3)
+        out["episodes_ending_in_the_goal_cell"] = round(info["episodes_in_goal_cell"] / info["episodes"], 3)
     return out
 
 

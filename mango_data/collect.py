@@ -68,6 +68,7 @@ class CollectResult:
     rows: int  # rows in --out
     goals_reached: int  # navigate: goals reached in the training episodes (each reached goal is replaced)
     episodes_at_goal: int  # episodes whose final state is within the success radius of their (last) goal
+    episodes_in_goal_cell: int  # episodes that end in their (last) goal's cell (where the oracle leads)
     wall_s: float
 
     def to_json(self) -> dict:
@@ -149,7 +150,8 @@ def collect(spec: CollectSpec, out: str | Path, workers: int = 1, force: bool = 
         for tmp, _ in tmp_paths:
             tmp.unlink(missing_ok=True)
     return CollectResult(out, val_out, spec, len(arrays["terminals"]), sum(e.goals_reached for e in train),
-                         sum(e.at_goal for e in train), time.perf_counter() - start)  # fmt: skip
+                         sum(e.at_goal for e in train), sum(e.in_goal_cell for e in train),
+                         time.perf_counter() - start)  # fmt: skip
 
 
 @dataclass
@@ -157,6 +159,7 @@ class Episode:
     arrays: dict[str, np.ndarray]
     goals_reached: int
     at_goal: bool
+    in_goal_cell: bool
 
 
 def _run_all(spec: CollectSpec, total: int, workers: int, progress: Progress | None) -> list[Episode]:
@@ -306,9 +309,10 @@ class _Collector:
                 qvel.append(info["prev_qvel"])
                 ob = next_ob
             at_goal = bool(np.linalg.norm(maze.get_xy() - np.asarray(maze.cur_goal_xy)) <= self.tolerance)
+            in_goal_cell = maze.xy_to_ij(maze.get_xy()) == maze.xy_to_ij(maze.cur_goal_xy)
         finally:
             np.random.set_state(saved)
         assert data["terminals"][-1] and data["terminals"].sum() == 1, "an episode ended before its time limit"
         data["qpos"] = np.asarray(qpos, np.float32)
         data["qvel"] = np.asarray(qvel, np.float32)
-        return Episode(data, reached, at_goal)
+        return Episode(data, reached, at_goal, in_goal_cell)

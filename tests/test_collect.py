@@ -51,7 +51,7 @@ def test_point_stitch_reaches_a_goal_four_cells_away(tmp_path):
         start, end = maze.xy_to_ij(episode[0]), maze.xy_to_ij(episode[-1])
         assert _grid_distance(collector.maze_map, start, end) == 4
         assert np.linalg.norm(episode[-1] - maze.ij_to_xy(end)) < 0.2
-    assert 0 < result.episodes_at_goal <= 6
+    assert 0 < result.episodes_at_goal <= result.episodes_in_goal_cell == 6
     rng = np.random.default_rng(0)
     free = collector.all_cells
     for start in free[:: max(1, len(free) // 8)]:
