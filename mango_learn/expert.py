@@ -21,7 +21,6 @@ resumed from a checkpoint is the same, bit for bit on CPU, as one that never sto
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
@@ -34,6 +33,7 @@ import torch
 from mango_data.errors import MangoError
 from mango_learn import __version__
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
+from mango_learn.files import atomic_save, truncate_metrics, write_json
 
 ENV = "online-ant-xy-v0"
 DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
@@ -176,7 +176,7 @@ def _new(out: Path, config: ExpertConfig, sac_config: SACConfig) -> ExpertRun:
     sac = SAC(sac_config, obs_dim=29, action_dim=8)
     out.mkdir(parents=True, exist_ok=True)
     (out / METRICS).write_text("")
-    _write_json(out / CONFIG, {"expert": asdict(config), "sac": asdict(sac_config), "mango_learn": __version__})
+    write_json(out / CONFIG, {"expert": asdict(config), "sac": asdict(sac_config), "mango_learn": __version__})
     return _assemble(out, config, sac)
 
 
@@ -195,7 +195,7 @@ def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
     config = ExpertConfig(**saved["expert"])
     if override is not None and override.steps != config.steps:
         config = ExpertConfig(**{**asdict(config), "steps": override.steps})
-        _write_json(out / CONFIG, {**saved, "expert": asdict(config)})
+        write_json(out / CONFIG, {**saved, "expert": asdict(config)})
     sac = SAC(SACConfig(**{**saved["sac"], "hidden": tuple(saved["sac"]["hidden"])}), obs_dim=29, action_dim=8)
     sac.load_state_dict(state["sac"])
     run = _assemble(out, config, sac)
@@ -203,7 +203,7 @@ def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
     run.generator.set_state(state["generator"])
     run.replay.load(state["replay"])
     run.step = state["step"]
-    _truncate_metrics(out / METRICS, run.step)
+    truncate_metrics(out / METRICS, run.step)
     return run
 
 
@@ -305,10 +305,10 @@ def save(run: ExpertRun, last: dict[str, float]) -> None:
         "generator": run.generator.get_state(),
         "replay": run.replay.state(),
     }
-    _atomic_save(state, run.path / CHECKPOINT)
+    atomic_save(state, run.path / CHECKPOINT)
     expert = expert_state(run.sac, run.config.env, run.step, run.config.seed,
                           float(last.get("eval/speed", float("nan"))))  # fmt: skip
-    _atomic_save(expert, run.path / EXPERT)
+    atomic_save(expert, run.path / EXPERT)
 
 
 def expert_state(sac: SAC, env: str, step: int, seed: int, eval_speed: float) -> dict[str, Any]:
@@ -381,21 +381,3 @@ def _parse(raw: str, kind: str) -> Any:
     if kind.startswith("tuple"):
         return tuple(int(x) for x in raw.split(","))
     return raw
-
-
-def _atomic_save(state: dict, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    if path.exists():
-        keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-        path.write_text("".join(line + "\n" for line in keep))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -26,6 +25,7 @@ from mango_learn.agents import AGENTS
 from mango_learn.agents.base import Agent
 from mango_learn.config import RunConfig, TrainConfig, agent_config, build_config
 from mango_learn.data import Sampler, SamplerConfig
+from mango_learn.files import atomic_save, truncate_metrics, write_json
 
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
@@ -124,7 +124,7 @@ def start(
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / CONFIG, {"mango_learn": __version__, "dataset": run.dataset, **cfg.to_json()})
+    write_json(out / CONFIG, {"mango_learn": __version__, "dataset": run.dataset, **cfg.to_json()})
     return run
 
 
@@ -160,9 +160,9 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
         run.sampler.generator.set_state(ckpt["sampler_rng"].cpu() if run.sampler.device.type == "cpu"
                                         else ckpt["sampler_rng"])  # fmt: skip
         run.step = int(ckpt["step"])
-    _truncate_metrics(out / METRICS, run.step)
+    truncate_metrics(out / METRICS, run.step)
     if steps is not None:
-        _write_json(out / CONFIG, {**saved, "train": asdict(train)})
+        write_json(out / CONFIG, {**saved, "train": asdict(train)})
     return run
 
 
@@ -257,10 +257,10 @@ def save_checkpoint(run: Run, periodic: bool = False) -> None:
         "optimizers": {group: opt.state_dict() for group, opt in run.optimizers.items()},
         "sampler_rng": run.sampler.generator.get_state(),
     }
-    _atomic_save(state, run.path / CHECKPOINT)
+    atomic_save(state, run.path / CHECKPOINT)
     if periodic:
         (run.path / "checkpoints").mkdir(exist_ok=True)
-        _atomic_save(state, run.path / "checkpoints" / f"step-{run.step:08d}.pt")
+        atomic_save(state, run.path / "checkpoints" / f"step-{run.step:08d}.pt")
 
 
 def fit(
@@ -307,23 +307,3 @@ def describe(run: Run) -> str:
         f"on {run.sampler.device}, {c.train.precision}, step {run.step} → {c.train.steps:,}, "
         f"batch {c.train.batch_size}\nOGBench overrides for this dataset: {overrides}"
     )
-
-
-def _atomic_save(state: dict, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop lines logged after ``step`` (by a run that stopped before its next checkpoint)."""
-    if not path.exists():
-        return
-    keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-    path.write_text("".join(line + "\n" for line in keep))

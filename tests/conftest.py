@@ -60,3 +60,15 @@ def local_ray():
              runtime_env={"env_vars": {"MUJOCO_GL": "egl", "MANGO_OFFLINE": "1"}})  # fmt: skip
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def pointmaze_2x1(sim_root):
+    """4 episodes x 201 rows of PointMaze (the example's oracle), converted under 2x1."""
+    from mango_data.convert import ConvertOptions, convert
+
+    src = helpers.simulated_npz(sim_root, "pointmaze-medium-navigate-v0", episodes=4, episode_rows=201)
+    out = sim_root / "pointmaze-2x1"
+    if not out.exists():
+        convert(src, out, ConvertOptions("2x1"))
+    return out

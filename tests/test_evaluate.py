@@ -61,18 +61,6 @@ def test_layout_and_task_errors():
         make_env("pointmaze-huge-v9")
 
 
-@pytest.fixture(scope="module")
-def pointmaze_2x1(sim_root):
-    from mango_data.convert import ConvertOptions, convert
-    from tests.helpers import simulated_npz
-
-    src = simulated_npz(sim_root, "pointmaze-medium-navigate-v0", episodes=4, episode_rows=201)
-    out = sim_root / "pointmaze-2x1"
-    if not out.exists():
-        convert(src, out, ConvertOptions("2x1"))
-    return out
-
-
 @pytest.mark.parametrize("algo", sorted(mango_learn.agents.AGENTS))
 def test_every_algorithm_evaluates(algo, pointmaze_2x1, tmp_path):
     mango_learn.fit(algo, str(pointmaze_2x1), tmp_path / "run", steps=2, batch_size=16, sets={"hidden": "16"})

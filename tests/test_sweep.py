@@ -14,18 +14,6 @@ from mango_learn.cli import cli
 from mango_learn.sweep import load_spec, status, sweep
 
 
-@pytest.fixture(scope="module")
-def pointmaze_2x1(sim_root):
-    from mango_data.convert import ConvertOptions, convert
-    from tests.helpers import simulated_npz
-
-    src = simulated_npz(sim_root, "pointmaze-medium-navigate-v0", episodes=4, episode_rows=201)
-    out = sim_root / "pointmaze-2x1"
-    if not out.exists():
-        convert(src, out, ConvertOptions("2x1"))
-    return out
-
-
 def _spec(tmp_path, dataset, algos=("gcmbc", "igcivl"), seeds=(0, 1), steps=20, extra=""):
     path = tmp_path / "grid.toml"
     path.write_text(textwrap.dedent(f"""\
