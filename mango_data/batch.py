@@ -11,7 +11,6 @@ already converted are left alone unless ``force`` (a finished dataset at the out
 from __future__ import annotations
 
 import fnmatch
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -74,10 +73,13 @@ def run_job(job: RecipeJob) -> dict[str, Any]:
     try:
         manifest = convert_recipe(job)
     except MangoError as e:
-        return {"recipe": job.recipe, "out": job.out, "status": "failed", "error": str(e),
-                "wall_s": round(time.perf_counter() - start, 1)}  # fmt: skip
+        return {**_failed(job, str(e)), "wall_s": round(time.perf_counter() - start, 1)}
     return {"recipe": job.recipe, "out": job.out, "status": "done", "rows": manifest["rows"],
             "content_sha256": manifest["content_sha256"], "wall_s": round(time.perf_counter() - start, 1)}  # fmt: skip
+
+
+def _failed(job: RecipeJob, message: str) -> dict[str, Any]:
+    return {"recipe": job.recipe, "out": job.out, "status": "failed", "error": message, "wall_s": 0.0}
 
 
 def convert_many(jobs: list[RecipeJob], executor: str = "serial", address: str | None = None, cpus: float = 1.0,
@@ -94,36 +96,9 @@ def convert_many(jobs: list[RecipeJob], executor: str = "serial", address: str |
         for job in jobs:
             done(run_job(job))
     elif executor == "ray":
-        _on_ray(jobs, address, cpus, done)
+        from mango_data.ray_tasks import run_on_ray
+
+        run_on_ray(run_job, jobs, done, _failed, cpus=cpus, address=address)
     else:
         raise MangoError(f"--executor {executor!r}: expected serial or ray")
     return [outcomes[job.recipe] for job in jobs]
-
-
-def _on_ray(jobs: list[RecipeJob], address: str | None, cpus: float, done: Callable[[dict], None]) -> None:
-    try:
-        import ray
-    except ImportError:
-        raise MangoError("--executor ray needs Ray: pip install -e '.[sweep]'") from None
-    started_here = not ray.is_initialized()
-    if started_here:
-        env = {k: os.environ[k] for k in ("MUJOCO_GL", "MANGO_OFFLINE") if k in os.environ}
-        try:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
-        except (ConnectionError, RuntimeError, ValueError) as e:
-            raise MangoError(f"Ray at {address or 'a local instance'}: {str(e).splitlines()[0]}") from None
-    remote = ray.remote(num_cpus=cpus, max_retries=0)(run_job)
-    try:
-        pending = {remote.remote(job): job for job in jobs}
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                job = pending.pop(ref)
-                try:
-                    done(ray.get(ref))
-                except ray.exceptions.RayError as e:
-                    done({"recipe": job.recipe, "out": job.out, "status": "failed",
-                          "error": str(e).splitlines()[0], "wall_s": 0.0})  # fmt: skip
-    finally:
-        if started_here:
-            ray.shutdown()

@@ -36,12 +36,11 @@ from __future__ import annotations
 
 import fnmatch
 import json
-import os
 import sys
 import time
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -119,11 +118,9 @@ def load_spec(path: str | Path) -> SweepSpec:
     tasks = _tasks(path, raw, base)
     out = base / need("out", str)
     train, sets = need("train", dict, {}), {k: str(v) for k, v in need("set", dict, {}).items()}
-    from dataclasses import fields as dataclass_fields
-
     from mango_learn.config import TrainConfig
 
-    allowed = {f.name for f in dataclass_fields(TrainConfig)} - {"steps", "seed"}
+    allowed = {f.name for f in fields(TrainConfig)} - {"steps", "seed"}
     for key in train:
         if key not in allowed:
             raise MangoError(f"{path}: [train] {key!r} is not a training setting; known: {', '.join(sorted(allowed))}"
@@ -231,44 +228,17 @@ def sweep(spec: SweepSpec, executor: str = "ray", report_to: str | Path | None =
         for run in todo:
             done(execute(run))
     elif executor == "ray":
-        _on_ray(spec, todo, done)
+        from mango_data.ray_tasks import run_on_ray
+
+        def failed(run: RunSpec, message: str) -> dict:
+            return {"task": run.task, "algo": run.algo, "seed": run.seed, "out": run.out, "status": "failed",
+                    "error": message, "wall_s": 0.0}  # fmt: skip
+
+        # each run's torch gets as many threads as it asked CPUs for: oversubscribed threads stall each other
+        run_on_ray(execute, todo, done, failed, cpus=spec.cpus, gpus=spec.gpus, address=spec.address,
+                   extra_args=(max(1, int(spec.cpus)),))  # fmt: skip
     else:
         raise MangoError(f"--executor {executor!r}: expected ray or serial")
     finished = [s["out"] for s in summaries if s["status"] in ("done", "skipped")]
     table = report(finished, out=report_to or spec.out / "report.md") if finished else ""
     return summaries, table
-
-
-def _on_ray(spec: SweepSpec, runs: list[RunSpec], done: Callable[[dict], None]) -> None:
-    try:
-        import ray
-    except ImportError:
-        raise MangoError("the sweep runs on Ray: pip install -e '.[sweep]' (or use --executor serial)") from None
-    env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    started_here = not ray.is_initialized()
-    if started_here:
-        kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False,
-                                  "log_to_driver": False}  # fmt: skip
-        if spec.address:
-            kwargs["address"] = spec.address
-        try:
-            ray.init(**kwargs)
-        except (ConnectionError, RuntimeError, ValueError) as e:
-            raise MangoError(f"Ray at {spec.address or 'a local instance'}: {str(e).splitlines()[0]}") from None
-    remote = ray.remote(num_cpus=spec.cpus, num_gpus=spec.gpus, max_retries=0)(execute)
-    threads = max(1, int(spec.cpus))
-    try:
-        pending = {remote.remote(run, threads): run for run in runs}
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                run = pending.pop(ref)
-                try:
-                    summary = ray.get(ref)
-                except ray.exceptions.RayError as e:  # the worker died (killed, out of memory): report, go on
-                    summary = {"task": run.task, "algo": run.algo, "seed": run.seed, "out": run.out,
-                               "status": "failed", "error": str(e).splitlines()[0], "wall_s": 0.0}  # fmt: skip
-                done(summary)
-    finally:
-        if started_here:
-            ray.shutdown()
