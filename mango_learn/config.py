@@ -126,12 +126,12 @@ def _assign(cfg: RunConfig, key: str, value: Any, parse: bool = False) -> RunCon
         raise MangoError(f"--set {key}: unknown setting for {cfg.algo}")
     obj = sections[section]
     if parse:
-        value = _parse(key, value, typing.get_type_hints(type(obj))[name])
+        value = parse_value(key, value, typing.get_type_hints(type(obj))[name])
     new = replace(obj, **{name: value})
     return RunConfig(cfg.algo, *(new if s == section else o for s, o in sections.items()), cfg.overrides)
 
 
-def _parse(key: str, text: str, hint: Any) -> Any:
+def parse_value(key: str, text: str, hint: Any) -> Any:
     """A command-line value for a field annotated ``hint`` (bool, int, float, str, a Literal, or a tuple of ints)."""
     origin = typing.get_origin(hint)
     try:

@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import json
 import time
+import typing
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ import torch
 from mango_data.errors import MangoError
 from mango_learn import __version__
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
+from mango_learn.config import parse_value
 from mango_learn.files import atomic_save, truncate_metrics, write_json
 
 ENV = "online-ant-xy-v0"
@@ -365,19 +367,6 @@ def parse_config(sets: dict[str, str], base: ExpertConfig) -> tuple[ExpertConfig
         target = expert if key in expert else sac if key in sac else None
         if target is None:
             raise MangoError(f"--set {key}: unknown field; known: {', '.join([*expert, *sac])}")
-        kind = {f.name: f.type for f in (*fields(ExpertConfig), *fields(SACConfig))}[key]
-        try:
-            target[key] = _parse(raw, str(kind))
-        except ValueError:
-            raise MangoError(f"--set {key}={raw}: expected {kind}") from None
+        hints = typing.get_type_hints(ExpertConfig if target is expert else SACConfig)
+        target[key] = parse_value(key, raw, hints[key])
     return ExpertConfig(**expert), SACConfig(**sac)
-
-
-def _parse(raw: str, kind: str) -> Any:
-    if kind == "int":
-        return int(raw)
-    if kind == "float":
-        return float(raw)
-    if kind.startswith("tuple"):
-        return tuple(int(x) for x in raw.split(","))
-    return raw
