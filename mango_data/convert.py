@@ -238,11 +238,11 @@ def make_manifest(
     sources: list[dict],
 ) -> dict:
     """The manifest of a dataset whose shards are written (``logical``: the arrays' {shape, dtype, sha256})."""
-    return {
+    manifest = {
         "format": fmt.FORMAT,
         "format_version": fmt.FORMAT_VERSION,
         "name": name,
-        "content_sha256": fmt.content_sha256(params, agents, logical),
+        "content_sha256": "",
         "kind": kind,
         "rows": sum(e["rows"] for e in shard_entries),
         "episodes": episodes,
@@ -257,6 +257,8 @@ def make_manifest(
         "stats": stats,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
+    manifest["content_sha256"] = fmt.manifest_content_sha256(manifest)
+    return manifest
 
 
 def finish(tmp: Path, out: Path, manifest: dict, target: RemoteTarget | None, replace: bool) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
@@ -258,15 +259,56 @@ class Dataset:
         """Dataset-global cumulative episode ends (int64 [E])."""
         return self.array(fmt.EPISODE_ENDS)
 
-    def array(self, name: str) -> np.ndarray:
-        """The whole logical array ``name`` (all shards; ``meta/episode_ends`` made dataset-global)."""
+    def check_identity(self) -> None:
+        """A MangoError unless ``content_sha256`` is the hash of what the manifest says: the arrays' checksums, the
+        params, the agents and (format v2) what the dataset is (kind, dataset, env, recipe, counts). Cheap: no array
+        is read. With ``array``'s checks, everything a reader uses is then pinned by ``content_sha256``."""
+        if fmt.manifest_content_sha256(self.manifest) != self.content_sha256:
+            raise MangoError(f"{_join(self.root, fmt.MANIFEST)}: content_sha256 does not match the manifest's "
+                             "arrays, params and description (edited?); refusing to use it")  # fmt: skip
+
+    def array(self, name: str, verify: bool = True) -> np.ndarray:
+        """The whole logical array ``name`` (all shards; ``meta/episode_ends`` made dataset-global).
+
+        ``verify``: hash the decoded bytes while reading (in a second thread, a block behind the decoder) and refuse
+        them unless each shard's part has the shard entry's sha256 and the whole the manifest's, which
+        ``content_sha256`` covers (``check_identity``). A MangoError names the shard and the array."""
         if name not in self.manifest["arrays"]:
             raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+        logical = hashlib.sha256()
         parts = []
-        for shard in self.shards:
-            part = self.shard_array(shard, name)
-            parts.append(part + shard.row_offset if name == fmt.EPISODE_ENDS else part)
-        return np.concatenate(parts)
+        with ThreadPoolExecutor(max_workers=1) as hasher:  # one thread: updates stay in row order
+            for shard in self.shards:
+                entry = shard.arrays.get(name)
+                if entry is None:
+                    raise MangoError(f"{_join(self.root, shard.path)}: the manifest's shard entry lacks {name!r}")
+                rows = int(entry["shape"][0]) if entry["shape"] else 0
+                step = fmt.IMAGE_BLOCK_ROWS if _is_image(name) else fmt.BLOCK_ROWS
+                digest = hashlib.sha256()
+                pending = []
+                blocks = []
+                for lo in range(0, max(rows, 1), step):
+                    block = self._read(shard, name, slice(lo, lo + step))
+                    blocks.append(block)
+                    if verify:
+                        data = np.ascontiguousarray(block)
+                        pending.append(hasher.submit(_update, (digest, logical), data))
+                part = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+                for f in pending:
+                    f.result()
+                if verify and digest.hexdigest() != entry["sha256"]:
+                    raise MangoError(f"{_join(self.root, shard.path)}/{name}: checksum mismatch (the stored values "
+                                     "are not the ones the manifest records); run mango-data validate --deep")
+                parts.append(part + shard.row_offset if name == fmt.EPISODE_ENDS else part)
+        if verify:
+            global_bytes = (np.concatenate(parts) if name == fmt.EPISODE_ENDS else None)
+            expected = self.manifest["arrays"][name]["sha256"]
+            got = (hashlib.sha256(np.ascontiguousarray(global_bytes).data) if global_bytes is not None
+                   else logical).hexdigest()  # fmt: skip
+            if got != expected:
+                raise MangoError(f"{self.root}: array {name} does not match the manifest's checksum of the whole "
+                                 "array; run mango-data validate --deep")  # fmt: skip
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def shard_episode_ends(self) -> list[np.ndarray]:
         """Each shard's dataset-global episode ends (reads only ``meta/episode_ends``)."""
@@ -304,6 +346,11 @@ class Dataset:
                         if name != fmt.EPISODE_ENDS}  # fmt: skip
             first += shard.episodes
         raise AssertionError("episode counts in the manifest do not add up")
+
+
+def _update(digests: tuple, data: np.ndarray) -> None:
+    for d in digests:
+        d.update(data.data)
 
 
 def _memory_bytes() -> int:
@@ -520,7 +567,7 @@ def _check(ds: Dataset, report: ValidationReport) -> None:
     except (KeyError, TypeError, ValueError, MangoError) as exc:
         problems.append(f"{root}: manifest params are unusable: {exc}")
         return
-    if fmt.content_sha256(params, m["agents"], arrays_meta) != ds.content_sha256:
+    if fmt.manifest_content_sha256(m) != ds.content_sha256:
         problems.append(f"{root}: content_sha256 does not match the arrays and params")
     stats = derived_stats(full["data/state"], full["data/action"], gi, full["data/reward"], ds.agents)
     if not _stats_match(stats, m.get("stats")):

@@ -446,8 +446,9 @@ def _check_manifest_hashes(d: _Deep) -> None:
     from mango_data.convert import derived_stats
 
     ds, m = d.ds, d.ds.manifest
-    if fmt.content_sha256(m["params"], m["agents"], m["arrays"]) != ds.content_sha256:
-        d.problems.append(f"{ds.root}: content_sha256 is not the hash of the manifest's arrays, agents and params")
+    if fmt.manifest_content_sha256(m) != ds.content_sha256:
+        d.problems.append(f"{ds.root}: content_sha256 is not the hash of the manifest's arrays, agents, params and "
+                          "description (kind, dataset, env, recipe, counts)")
     if not d.has("data/state", "data/action", "data/goal_index", "data/reward"):
         return
     full = d.full

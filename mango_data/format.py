@@ -17,7 +17,7 @@ import numpy as np
 from zarr.codecs import ZstdCodec
 
 FORMAT = "mango-shards"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: content_sha256 also covers what the dataset is (see ``description``)
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"
 DEFAULT_SHARD_ROWS = 1_000_000
@@ -91,16 +91,38 @@ def canonical_json(obj: object) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
 
 
-def content_sha256(params: dict, agents: list[dict], arrays: dict[str, dict]) -> str:
+def description(manifest: dict) -> dict:
+    """What a dataset *is*, beyond its arrays: the fields that change how it is used (``fit`` picks OGBench's
+    hyperparameters by the dataset's name, ``eval`` the simulator by its env). Format v2 hashes them into
+    ``content_sha256``, so editing any of them breaks the pin."""
+    return {
+        "kind": manifest.get("kind", "joint-control"),
+        "dataset": manifest.get("dataset"),
+        "recipe": manifest.get("recipe"),
+        "rows": manifest.get("rows"),
+        "episodes": manifest.get("episodes"),
+    }
+
+
+def content_sha256(params: dict, agents: list[dict], arrays: dict[str, dict], described: dict | None = None) -> str:
     """The dataset's identity: a hash over each logical array's decoded bytes (in the fixed order), their shapes and
-    dtypes, the agents' columns and the conversion parameters. Compression, chunking, shard size, worker count and
-    creation time do not enter it. ``arrays`` maps name -> {shape, dtype, sha256} of the logical (all-shard) array,
-    with ``meta/episode_ends`` taken dataset-global."""
+    dtypes, the agents' columns, the conversion parameters and (format v2, ``described``) what the dataset is.
+    Compression, chunking, shard size, worker count, the output's name and creation time do not enter it.
+    ``arrays`` maps name -> {shape, dtype, sha256} of the logical (all-shard) array, with ``meta/episode_ends``
+    taken dataset-global."""
     body = {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format_version": FORMAT_VERSION if described is not None else 1,
         "params": params,
         "agents": agents,
         "arrays": [[name, a["dtype"], a["shape"], a["sha256"]] for name, a in arrays.items()],
     }
+    if described is not None:
+        body["description"] = described
     return hashlib.sha256(canonical_json(body)).hexdigest()
+
+
+def manifest_content_sha256(manifest: dict) -> str:
+    """The ``content_sha256`` a manifest's own fields give (format v1 manifests did not hash their description)."""
+    described = description(manifest) if manifest.get("format_version", 1) >= 2 else None
+    return content_sha256(manifest["params"], manifest["agents"], manifest["arrays"], described)

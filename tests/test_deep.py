@@ -101,7 +101,7 @@ def test_goal_indices_are_the_recorded_draw(joint, tmp_path):
     path = ds / "manifest.json"
     m = json.loads(path.read_text())
     m["params"]["seed"] = 5
-    m["content_sha256"] = fmt.content_sha256(m["params"], m["agents"], m["arrays"])
+    m["content_sha256"] = fmt.manifest_content_sha256(m)
     path.write_text(json.dumps(m))
     assert mango_data.validate(str(ds)).ok
     assert re.match(rf"^{ds}/shards/shard-00000.zarr/data/goal_index: first bad row \d+: is \d+, the recorded draw "
@@ -138,9 +138,9 @@ def test_an_edit_with_the_manifest_made_to_match_is_still_located(joint, tmp_pat
     m = json.loads(path.read_text())
     shard = zarr.open_group(str(ds / SHARD), mode="r")
     m["shards"][1]["arrays"]["data/goal"]["sha256"] = hashlib.sha256(shard["data/goal"][:].data).hexdigest()
-    full = mango_data.open(str(ds)).array("data/goal")
+    full = mango_data.open(str(ds)).array("data/goal", verify=False)
     m["arrays"]["data/goal"]["sha256"] = hashlib.sha256(np.ascontiguousarray(full).data).hexdigest()
-    m["content_sha256"] = fmt.content_sha256(m["params"], m["agents"], m["arrays"])
+    m["content_sha256"] = fmt.manifest_content_sha256(m)
     path.write_text(json.dumps(m))
     assert _one_problem(ds).startswith(f"{ds}/{SHARD}/data/goal: first bad row 720 (row 20 of the shard): is not "
                                        "data/state[goal_index]")  # fmt: skip

@@ -1,0 +1,270 @@
+"""Every file Mango opens for reading, writes, replaces or deletes goes through here.
+
+The rules, built once:
+
+- **Inputs are regular files.** A FIFO, a device or a socket is refused without being opened for reading (it could
+  block forever or stream without end); a symbolic link is followed and the resolved path is what provenance records.
+- **Structured inputs are bounded.** JSON and TOML files are refused past a size and a nesting depth before they are
+  parsed.
+- **Names from users or files are single path components** (``split --names``, camera and topic names, …): no
+  separators, no ``..``, nothing absolute, so nothing read from a file can place a write elsewhere.
+- **URLs stay URLs.** ``memory://x``, ``s3://bucket/ds`` are never turned into local paths (a ``pathlib.Path`` would
+  collapse ``//`` into a local directory called ``memory:``).
+- **Writes are atomic and follow the umask.** A file is written to a temporary name beside its target, flushed and
+  renamed; temporary files and directories get the permissions an ordinary ``open``/``mkdir`` would give (``tempfile``
+  makes them 0600 / 0700), so a shared data directory can read what Mango writes.
+- **Deletion is of what Mango made.** ``remove_tree`` never follows a symbolic link; callers decide *what* is theirs
+  (``mango_data.publish`` for datasets, ``mango_learn.files`` for run directories).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat
+import tempfile
+import tomllib
+from pathlib import Path
+
+from mango_data.errors import MangoError
+
+MAX_JSON_BYTES = 256 << 20  # a manifest of 100,000 shards is about 300 MiB... far beyond any real one (~3 KiB/shard)
+MAX_TOML_BYTES = 1 << 20  # recipes, factorizations, mappings, sweeps, lock files
+MAX_DEPTH = 64  # nesting of objects and arrays in any JSON or TOML Mango reads
+
+
+def is_url(path: object) -> bool:
+    """An fsspec URL (``scheme://…``), not a local path."""
+    return "://" in str(path)
+
+
+def local_path(path: str | os.PathLike, what: str) -> Path:
+    """``path`` as a local path, refusing a URL where only local files make sense (``what`` names the option)."""
+    if is_url(path):
+        raise MangoError(f"{path}: {what} must be a local path, not a URL")
+    return Path(path)
+
+
+def _umask() -> int:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # not thread-safe, so only where /proc cannot tell
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The mode ``open(…, "w")`` gives a new file under the current umask."""
+    return 0o666 & ~_umask()
+
+
+def dir_mode() -> int:
+    """The mode ``mkdir`` gives a new directory under the current umask."""
+    return 0o777 & ~_umask()
+
+
+def component(name: object, what: str, where: str | None = None) -> str:
+    """``name`` if it is a single path component (a file or directory name), else a MangoError naming ``what``."""
+    prefix = f"{where}: " if where else ""
+    if not isinstance(name, str) or not name:
+        raise MangoError(f"{prefix}{what} {name!r} is not a name")
+    bad = (name in (".", "..") or "/" in name or "\\" in name or "\0" in name or name != name.strip()
+           or any(ord(c) < 32 for c in name))  # fmt: skip
+    if bad:
+        raise MangoError(f"{prefix}{what} {name!r} must be a single name: no '/', '\\', '..', control characters or "
+                         "surrounding spaces")  # fmt: skip
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise MangoError(f"{prefix}{what} {name!r} is not valid UTF-8") from None
+    return name
+
+
+def regular_file(path: str | os.PathLike, what: str = "input") -> Path:
+    """The resolved path of an existing regular file: a MangoError for a missing path, a directory, a FIFO, a device
+    or a socket (checked with ``stat``, so nothing is opened)."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise MangoError(f"{p}: no such file") from None
+    except OSError as exc:
+        raise MangoError(f"{p}: cannot be read ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise MangoError(f"{p}: is a directory; expected a file ({what})")
+    if not stat.S_ISREG(st.st_mode):
+        raise MangoError(f"{p}: is not a regular file (a {_kind(st.st_mode)}); refusing to read it as {what}")
+    return p.resolve()
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISFIFO(mode):
+        return "FIFO"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "device"
+    if stat.S_ISSOCK(mode):
+        return "socket"
+    return "special file"
+
+
+def read_bytes(path: str | os.PathLike, what: str, limit: int) -> bytes:
+    """The bytes of the regular file ``path`` (opened without blocking, checked again on the open descriptor, so a
+    FIFO swapped in meanwhile is refused too), refused past ``limit`` bytes without reading them."""
+    p = Path(path)
+    regular_file(p, what)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise MangoError(f"{p}: cannot be read ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise MangoError(f"{p}: is not a regular file (a {_kind(st.st_mode)}); refusing to read it as {what}")
+        if st.st_size > limit:
+            raise MangoError(f"{p}: {st.st_size:,} bytes, more than the {limit:,} a {what} may have")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise MangoError(f"{p}: more than the {limit:,} bytes a {what} may have")
+    return data
+
+
+def check_depth(obj: object, where: str, limit: int = MAX_DEPTH) -> None:
+    """A MangoError if ``obj`` nests objects or arrays more than ``limit`` deep."""
+    stack = [(obj, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, dict | list):
+            if depth > limit:
+                raise MangoError(f"{where}: nested more than {limit} levels deep")
+            stack.extend((v, depth + 1) for v in (value.values() if isinstance(value, dict) else value))
+
+
+def parse_json(text: str | bytes, where: str, limit: int = MAX_JSON_BYTES) -> object:
+    """JSON text, bounded in size and depth; a MangoError naming ``where`` otherwise."""
+    if len(text) > limit:
+        raise MangoError(f"{where}: more than the {limit:,} bytes Mango reads as JSON")
+    try:
+        obj = json.loads(text)
+    except RecursionError:
+        raise MangoError(f"{where}: nested more than {MAX_DEPTH} levels deep") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise MangoError(f"{where}: not valid JSON ({exc})") from None
+    check_depth(obj, where)
+    return obj
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file", limit: int = MAX_JSON_BYTES) -> object:
+    return parse_json(read_bytes(path, what, limit), str(path), limit)
+
+
+def parse_toml(text: str, where: str, limit: int = MAX_TOML_BYTES) -> dict:
+    if len(text) > limit:
+        raise MangoError(f"{where}: more than the {limit:,} bytes Mango reads as TOML")
+    try:
+        obj = tomllib.loads(text)
+    except RecursionError:
+        raise MangoError(f"{where}: nested more than {MAX_DEPTH} levels deep") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise MangoError(f"{where}: not valid TOML ({exc})") from None
+    check_depth(obj, where)
+    return obj
+
+
+def read_toml(path: str | os.PathLike, what: str = "TOML file", limit: int = MAX_TOML_BYTES) -> dict:
+    data = read_bytes(path, what, limit)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MangoError(f"{path}: not valid UTF-8 ({exc})") from None
+    return parse_toml(text, str(path), limit)
+
+
+def make_dirs(path: Path) -> None:
+    """``mkdir -p`` with the umask's permissions, as a MangoError naming the path if it cannot be made."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise MangoError(f"{path}: exists and is not a directory") from None
+    except OSError as exc:
+        raise MangoError(f"{exc.filename or path}: cannot create directory ({exc.strerror})") from None
+
+
+def temporary_dir(parent: Path, prefix: str) -> Path:
+    """A fresh, randomly named directory in ``parent`` with the permissions ``mkdir`` would give (``tempfile`` makes
+    them 0700). Its creator owns it and removes it with ``remove_tree``."""
+    make_dirs(parent)
+    try:
+        path = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    except OSError as exc:
+        raise MangoError(f"{parent}: cannot create a directory there ({exc.strerror})") from None
+    os.chmod(path, dir_mode())
+    return path
+
+
+def temporary_file(path: Path, suffix: str = ".tmp") -> tuple[int, Path]:
+    """An open, empty temporary file beside ``path`` (descriptor and path) with the permissions a new file would get
+    (``tempfile`` makes it 0600)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    except OSError as exc:
+        raise MangoError(f"{path.parent}: cannot write there ({exc.strerror})") from None
+    os.fchmod(fd, file_mode())
+    return fd, Path(tmp)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that ``path`` holds either its old content or the whole new one: a temporary file
+    beside it, flushed to disk, then renamed. On failure (a full disk, say) the temporary file is removed and the
+    error names ``path``."""
+    fd, tmp = temporary_file(path)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise MangoError(f"{path}: cannot be written ({exc.strerror}); nothing was changed") from None
+        raise
+
+
+def write_json_atomic(path: Path, obj: object) -> None:
+    write_atomic(path, (json.dumps(obj, indent=1) + "\n").encode())
+
+
+def is_real_dir(path: Path) -> bool:
+    """A directory that is not a symbolic link (``lstat``)."""
+    try:
+        return stat.S_ISDIR(os.lstat(path).st_mode)
+    except OSError:
+        return False
+
+
+def exists(path: Path) -> bool:
+    """Anything at ``path``, a dangling symbolic link included (``lstat``)."""
+    try:
+        os.lstat(path)
+    except OSError:
+        return False
+    return True
+
+
+def remove_tree(path: Path) -> None:
+    """Delete ``path``, a directory Mango made (or a file): a symbolic link is removed itself, never followed, and
+    ``shutil.rmtree`` does not follow links inside. Missing is fine."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if stat.S_ISDIR(st.st_mode):
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        Path(path).unlink(missing_ok=True)
