@@ -2,15 +2,9 @@
 
 from __future__ import annotations
 
-import ctypes
 import datetime as dt
-import errno
 import hashlib
-import json
 import os
-import shutil
-import sys
-import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -21,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from mango_data import __version__
+from mango_data import __version__, files
 from mango_data import format as fmt
 from mango_data.errors import MangoError
 from mango_data.factorization import AgentColumns, Factorization, load_factorization
+from mango_data.publish import RemoteTarget, finish, prepare_output
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
 from mango_data.sources import load_source
@@ -99,7 +94,7 @@ def convert(
     finally:
         background.shutdown(wait=True, cancel_futures=True)
         if target is not None:
-            shutil.rmtree(out.parent, ignore_errors=True)
+            files.remove_tree(out.parent)  # the upload build directory prepare_output made
 
 
 def _convert(
@@ -213,17 +208,6 @@ def conversion_record(
     }
 
 
-def prepare_output(out: str | Path, force: bool) -> tuple[Path, RemoteTarget | None]:
-    """Where to build the dataset: ``out`` itself (checked: nothing there, or ``force`` and a Mango dataset), or for
-    an fsspec URL a local staging directory and the remote target to upload it to."""
-    if "://" in str(out):
-        target = RemoteTarget(str(out))
-        target.check(force)
-        return Path(tempfile.mkdtemp(prefix="mango-upload-")) / target.name, target
-    check_output(Path(out), force)
-    return Path(out), None
-
-
 def make_manifest(
     kind: str,
     name: str,
@@ -259,133 +243,6 @@ def make_manifest(
     }
     manifest["content_sha256"] = fmt.manifest_content_sha256(manifest)
     return manifest
-
-
-def finish(tmp: Path, out: Path, manifest: dict, target: RemoteTarget | None, replace: bool) -> None:
-    """Write the manifest last, then rename ``tmp`` into place (or upload it, manifest last)."""
-    (tmp / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-    if target is not None:
-        target.upload(tmp)
-    else:
-        publish(tmp, out, replace)
-
-
-def is_mango_dataset(path: Path) -> bool:
-    try:
-        return json.loads((path / fmt.MANIFEST).read_text()).get("format") == fmt.FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def check_output(out: Path, force: bool) -> None:
-    """Refuse a non-empty ``out`` without ``force``, and anything but a Mango dataset with it."""
-    if out.is_file() or out.is_symlink():
-        raise MangoError(f"{out}: exists and is not a directory; choose another --out")
-    if out.is_dir() and any(out.iterdir()):
-        refuse_to_replace(str(out), force, is_mango_dataset(out))
-
-
-def refuse_to_replace(where: str, force: bool, is_mango: bool) -> None:
-    """The rule for a non-empty output: only ``force`` replaces it, and only a Mango dataset."""
-    if not force:
-        raise MangoError(f"{where}: already exists and is not empty; pass --force to replace it")
-    if not is_mango:
-        raise MangoError(
-            f"{where}: is not a Mango dataset (no manifest.json of format {fmt.FORMAT!r}); "
-            "refusing to replace it, even with --force"
-        )
-
-
-class RemoteTarget:
-    """An fsspec URL as output. Object stores have no atomic rename, so the shards are uploaded first and
-    ``manifest.json`` last: a reader sees a dataset only once it is complete. ``--force`` removes the old manifest
-    (hiding the old dataset) before replacing its files."""
-
-    def __init__(self, url: str) -> None:
-        import fsspec
-
-        self.url = url.rstrip("/")
-        self.fs, self.path = fsspec.core.url_to_fs(self.url)
-        self.name = self.path.rstrip("/").rsplit("/", 1)[-1] or "dataset"
-
-    def check(self, force: bool) -> None:
-        if not self.fs.exists(self.path):
-            return
-        if not self.fs.isdir(self.path):
-            raise MangoError(f"{self.url}: exists and is not a directory; choose another --out")
-        if not self.fs.ls(self.path):
-            return
-        try:
-            is_mango = json.loads(self.fs.cat_file(f"{self.path}/{fmt.MANIFEST}")).get("format") == fmt.FORMAT
-        except (OSError, ValueError, AttributeError):
-            is_mango = False
-        refuse_to_replace(self.url, force, is_mango)
-
-    def upload(self, local: Path) -> None:
-        if self.fs.exists(f"{self.path}/{fmt.MANIFEST}"):
-            self.fs.rm(f"{self.path}/{fmt.MANIFEST}")
-        if self.fs.exists(f"{self.path}/{fmt.SHARD_DIR}"):
-            self.fs.rm(f"{self.path}/{fmt.SHARD_DIR}", recursive=True)
-        for f in sorted(p for p in local.rglob("*") if p.is_file() and p.name != fmt.MANIFEST):
-            self.fs.makedirs(f"{self.path}/{f.parent.relative_to(local).as_posix()}", exist_ok=True)
-            self.fs.put_file(str(f), f"{self.path}/{f.relative_to(local).as_posix()}")
-        self.fs.put_file(str(local / fmt.MANIFEST), f"{self.path}/{fmt.MANIFEST}")
-
-
-def _replaceable(path: Path) -> bool:
-    """What ``--force`` may replace: a Mango dataset, or a directory of them (``split``'s output)."""
-    return is_mango_dataset(path) or (path.is_dir() and all(p.is_dir() and is_mango_dataset(p)
-                                                            for p in path.iterdir()))  # fmt: skip
-
-
-def exchange(a: Path, b: Path) -> bool:
-    """Swap two directories atomically (Linux ``renameat2`` with ``RENAME_EXCHANGE``): at every moment each path
-    holds one of the two. False where the system or the filesystem cannot, having changed nothing."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
-    except (AttributeError, OSError):  # glibc before 2.28, or another C library
-        return False
-    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
-    at_fdcwd, rename_exchange = -100, 2
-    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP):
-        return False
-    raise OSError(err, os.strerror(err), str(b))
-
-
-def publish(tmp: Path, out: Path, replace: bool = False) -> None:
-    """Rename the finished ``tmp`` to ``out``. Without ``replace`` only an absent or empty ``out`` is taken: when a
-    concurrent writer finished first, this one fails and leaves that result alone. With ``replace`` only Mango
-    datasets are replaced: swapped with ``tmp`` in one atomic step where the system can (so ``out`` is never
-    absent), else moved aside first, and then deleted. A reader opening ``out`` gets the old dataset or the new one,
-    never a mix; one that opened the old one and reads on gets a MangoError (``Dataset.check_unchanged``)."""
-    old = None
-    if out.exists() and not (out.is_dir() and not any(out.iterdir())):
-        if not replace:
-            raise MangoError(f"{out}: appeared while this ran (another writer finished first); it was left alone")
-        if not _replaceable(out):
-            raise MangoError(f"{out}: is no longer a Mango dataset; refusing to replace it")
-        if exchange(tmp, out):
-            if not _replaceable(tmp):  # something else was put there in between: give it back
-                exchange(tmp, out)
-                raise MangoError(f"{out}: is no longer a Mango dataset; refusing to replace it")
-            shutil.rmtree(tmp)
-            return
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / "dataset")
-    try:
-        os.replace(tmp, out)  # onto an absent or empty directory: atomic; onto one just filled by another: fails
-    except OSError as exc:
-        if old is not None:
-            os.replace(old / "dataset", out)
-            shutil.rmtree(old, ignore_errors=True)
-        raise MangoError(f"{out}: another writer finished first ({exc.strerror}); it was left alone") from None
-    if old is not None:
-        shutil.rmtree(old)
 
 
 def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_Shard]:

@@ -15,28 +15,17 @@ values; what depends on row numbers is rebuilt:
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mango_data import files, numbers
 from mango_data import format as fmt
-from mango_data.convert import (
-    ArraySpec,
-    derived_stats,
-    finish,
-    is_mango_dataset,
-    make_manifest,
-    plan_shards,
-    prepare_output,
-    publish,
-    refuse_to_replace,
-    write_shards,
-)
+from mango_data.convert import ArraySpec, derived_stats, make_manifest, plan_shards, write_shards
 from mango_data.dataset import Dataset, open_dataset
 from mango_data.errors import MangoError
+from mango_data.publish import check_output, finish, prepare_output, publish
 from mango_data.relabel import RewardSpec, goal_reward
 
 
@@ -102,8 +91,7 @@ def _write(
     names = fmt.expected_array_names(base)[1:]
     specs = {n: ArraySpec(arrays[n].dtype, arrays[n].shape[1:], lambda b, n=n: arrays[n][b.lo : b.hi]) for n in names}
     local, target = prepare_output(out, force)
-    local.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{local.name}.tmp-", dir=local.parent))
+    tmp = files.temporary_dir(local.parent, f".{local.name}.tmp-")
     try:
         images = any(n.endswith("/image") or n.startswith("data/images/") for n in names)
         block_rows = fmt.IMAGE_BLOCK_ROWS if images else fmt.BLOCK_ROWS
@@ -116,11 +104,11 @@ def _write(
                                  len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
         finish(tmp, local, manifest, target, force)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        files.remove_tree(tmp)
         raise
     finally:
         if target is not None:
-            shutil.rmtree(local.parent, ignore_errors=True)
+            files.remove_tree(local.parent)  # the upload build directory prepare_output made
     return manifest
 
 
@@ -158,12 +146,15 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
     """Split the episodes of ``path`` at random (``seed``) into parts of the given ``fractions``, written as
     ``out/<name>`` (default ``part-0``, ``part-1``, …). Every part holds at least one episode."""
     ds = open_dataset(path)
-    if len(fractions) < 2 or any(f <= 0 for f in fractions) or abs(sum(fractions) - 1.0) > 1e-6:
+    fractions = [numbers.real(f, "--fractions entry", 0.0, 1.0, lo_open=True) for f in fractions]
+    if len(fractions) < 2 or abs(sum(fractions) - 1.0) > 1e-6:
         raise MangoError(f"--fractions {','.join(map(str, fractions))}: give two or more positive fractions "
                          "summing to 1")  # fmt: skip
     names = names or [f"part-{i}" for i in range(len(fractions))]
     if len(names) != len(fractions) or len(set(names)) != len(names):
         raise MangoError(f"--names {','.join(names)}: give one distinct name per fraction")
+    for name in names:
+        files.component(name, "--names entry")
     e = ds.num_episodes
     if e < len(fractions):
         raise MangoError(f"{path}: {e} episode(s) cannot make {len(fractions)} non-empty parts")
@@ -176,18 +167,15 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
         return [subset(ds, part, f"{str(out).rstrip('/')}/{name}",
                        _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, force)
                 for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
-    if out_path.exists() and (out_path.is_file() or any(out_path.iterdir())):
-        refuse_to_replace(str(out_path), force, all(is_mango_dataset(p) for p in out_path.iterdir() if p.is_dir())
-                          and not any(p.is_file() for p in out_path.iterdir()))  # fmt: skip
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out_path.name}.tmp-", dir=out_path.parent))
+    check_output(out_path, force)
+    staging = files.temporary_dir(out_path.parent, f".{out_path.name}.tmp-")
     try:
         manifests = [subset(ds, part, staging / name,
                             _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
                      for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
         publish(staging, out_path, force)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        files.remove_tree(staging)
         raise
     return manifests
 
@@ -240,7 +228,10 @@ def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
         for what, a, b in (("kind", first.get("kind"), m.get("kind")), ("agents", first["agents"], m["agents"]),
                            ("factorization", first["params"]["factorization"], m["params"]["factorization"]),
                            ("reward", first["params"]["reward"], m["params"]["reward"]),
-                           ("arrays", list(first["arrays"]), list(m["arrays"]))):  # fmt: skip
+                           ("arrays", list(first["arrays"]), list(m["arrays"])),
+                           ("array shapes (image size, columns) or dtypes",
+                            [(a["shape"][1:], a["dtype"]) for a in first["arrays"].values()],
+                            [(a["shape"][1:], a["dtype"]) for a in m["arrays"].values()])):  # fmt: skip
             if a != b:
                 raise MangoError(f"{ds.root}: its {what} differ from {dss[0].root}'s; only datasets of the same "
                                  "factorization, layout and reward merge")  # fmt: skip

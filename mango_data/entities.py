@@ -11,30 +11,28 @@ observation columns). Image goals are given by ``goal_index``, not copied. See d
 from __future__ import annotations
 
 import os
-import shutil
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from mango_data import files
 from mango_data import format as fmt
 from mango_data.convert import (
     ArraySpec,
     Progress,
-    RemoteTarget,
     check_resume,
     conversion_record,
     derived_stats,
-    finish,
     make_manifest,
     plan_shards,
-    prepare_output,
     staged,
     write_shards,
 )
 from mango_data.errors import MangoError
 from mango_data.images import RESIZE, resize_frames
+from mango_data.publish import RemoteTarget, finish, prepare_output
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, goal_reward, relabel_rows
 from mango_data.sources import FrameReader, MultiEntitySource, load_entity_source
@@ -147,7 +145,7 @@ def convert_entities(
             return _convert(src, out, options, recipe, progress, target, staging)
     finally:
         if target is not None:
-            shutil.rmtree(out.parent, ignore_errors=True)
+            files.remove_tree(out.parent)  # the upload build directory prepare_output made
 
 
 def _agents_json(src: MultiEntitySource, image: bool) -> list[dict]:

@@ -3,26 +3,27 @@
 
 from __future__ import annotations
 
-import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
 from mango_data.errors import MangoError
 from mango_data.recipes import recipes
+from mango_learn import checks
+from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.data import SamplerConfig
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 1_000_000  # gradient steps
-    batch_size: int = 1024  # rows per batch (for every agent)
-    seed: int = 0  # network initialization and batch sampling
-    device: str = "auto"  # auto | cpu | cuda
+    steps: Count = 1_000_000  # gradient steps
+    batch_size: Count = 1024  # rows per batch (for every agent)
+    seed: Seed = 0  # network initialization and batch sampling
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # auto | cpu | cuda
     precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast the forward passes (AMX on this CPU)
-    log_every: int = 1000  # write metrics.jsonl every this many steps (and at the last step)
-    checkpoint_every: int = 100_000  # keep checkpoints/step-N.pt every this many steps
-    eval_every: int = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
-    eval_episodes: int = 10  # episodes per task in those evaluations
+    log_every: Count = 1000  # write metrics.jsonl every this many steps (and at the last step)
+    checkpoint_every: Count = 100_000  # keep checkpoints/step-N.pt every this many steps
+    eval_every: NonNegativeInt = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
+    eval_episodes: Count = 10  # episodes per task in those evaluations
     eval_env: str = ""  # simulator for them [default: the dataset's]
     compile: bool = False  # torch.compile every network: fuses its elementwise work (on CUDA with CUDA graphs)
 
@@ -120,35 +121,23 @@ def _qualify(cfg: RunConfig, key: str) -> str:
 
 
 def _assign(cfg: RunConfig, key: str, value: Any, parse: bool = False) -> RunConfig:
+    """``cfg`` with the field ``section.name`` set to ``value``, checked against the field's type and range
+    (``parse``: ``value`` is a ``--set`` value, parsed from its text when it is a string)."""
     section, _, name = key.partition(".")
     sections = _sections(cfg)
     if section not in sections or name not in {f.name for f in fields(sections[section])}:
         raise MangoError(f"--set {key}: unknown setting for {cfg.algo}")
     obj = sections[section]
-    if parse:
-        value = parse_value(key, value, typing.get_type_hints(type(obj))[name])
+    hint = checks.hints(type(obj))[name]
+    if parse and isinstance(value, str):
+        value = parse_value(key, value, hint)
+    else:
+        value = checks.check_value(f"--set {key}" if parse else key, value, hint)
     new = replace(obj, **{name: value})
     return RunConfig(cfg.algo, *(new if s == section else o for s, o in sections.items()), cfg.overrides)
 
 
 def parse_value(key: str, text: str, hint: Any) -> Any:
-    """A command-line value for a field annotated ``hint`` (bool, int, float, str, a Literal, or a tuple of ints)."""
-    origin = typing.get_origin(hint)
-    try:
-        if hint is bool:
-            return {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}[text.lower()]
-        if hint in (int, float, str):
-            return hint(text)
-        if origin is tuple:
-            return tuple(int(x) for x in text.split(",") if x.strip())
-        if origin is Literal and text in typing.get_args(hint):
-            return text
-    except (KeyError, ValueError):
-        pass
-    if origin is Literal:
-        expected = " or ".join(map(str, typing.get_args(hint)))
-    elif origin is tuple:
-        expected = "comma-separated integers, e.g. 512,512,512"
-    else:
-        expected = getattr(hint, "__name__", str(hint))
-    raise MangoError(f"--set {key}={text}: expected {expected}")
+    """A ``--set key=value`` text for a field annotated ``hint`` (bool, int, float, str, a Literal or a tuple of
+    ints, with the range its annotation gives): the value, or a one-line MangoError naming the key."""
+    return checks.check_value(f"--set {key}={text}", text, hint, text=True)

@@ -24,6 +24,7 @@ from mango_data.relabel import (
     goals_from_uniforms,
     shaped_goal_reward,
 )
+from mango_learn.checks import Count, Discount, Positive, Probability
 from mango_learn.nets import IMAGE_FEATURES
 
 
@@ -31,19 +32,19 @@ from mango_learn.nets import IMAGE_FEATURES
 class SamplerConfig:
     """How batches are drawn (OGBench's GCDataset / HGCDataset settings)."""
 
-    value_p_cur: float = 0.2  # value goals: probability of the current state
-    value_p_traj: float = 0.5  # value goals: probability of a future state of the same episode
-    value_p_rand: float = 0.3  # value goals: probability of a random dataset state
+    value_p_cur: Probability = 0.2  # value goals: probability of the current state
+    value_p_traj: Probability = 0.5  # value goals: probability of a future state of the same episode
+    value_p_rand: Probability = 0.3  # value goals: probability of a random dataset state
     value_geometric: bool = True  # value goals: geometric future offsets (else uniform)
-    actor_p_traj: float = 1.0  # actor goals: probability of a future state (the rest: random states)
-    actor_p_rand: float = 0.0  # actor goals: probability of a random dataset state
+    actor_p_traj: Probability = 1.0  # actor goals: probability of a future state (the rest: random states)
+    actor_p_rand: Probability = 0.0  # actor goals: probability of a random dataset state
     actor_geometric: bool = False  # actor goals: geometric future offsets (else uniform, OGBench's default)
-    discount: float = 0.99  # sets the mean geometric offset, 1 / (1 - discount); the agents' discount too
-    subgoal_steps: int = 25  # HIQL: the low-level subgoal lies this many rows ahead
+    discount: Discount = 0.99  # sets the mean geometric offset, 1 / (1 - discount); the agents' discount too
+    subgoal_steps: Count = 25  # HIQL: the low-level subgoal lies this many rows ahead
     goals: Literal["relabel", "stored"] = "relabel"  # stored: train on the goals materialized in the shards
     images: bool = True  # multi-entity datasets: give the agents their camera images (when the dataset has them)
     reward: Literal["sparse", "shaped"] = "sparse"  # shaped: mango_data.relabel.shaped_goal_reward (experiments)
-    shaped_radius: float = 10.0  # shaped reward: the xy distance at which it reaches the miss value
+    shaped_radius: Positive = 10.0  # shaped reward: the xy distance at which it reaches the miss value
 
     def value_sampling(self) -> GoalSampling:
         return GoalSampling(self.value_p_cur, self.value_p_traj, self.value_p_rand, self.value_geometric, self.discount)

@@ -34,6 +34,7 @@ import torch
 from mango_data.errors import MangoError
 from mango_learn import __version__
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
+from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.config import parse_value
 from mango_learn.files import atomic_save, truncate_metrics, write_json
 
@@ -47,16 +48,16 @@ Progress = Callable[[int, int, dict[str, float]], None]
 @dataclass(frozen=True)
 class ExpertConfig:
     env: str = ENV  # the online environment (only online-ant-xy-v0 is known)
-    steps: int = 400_000  # environment steps, one SAC update each after the seed steps (OGBench's 400k)
-    seed_steps: int = 10_000  # uniform random actions before learning starts
-    batch_size: int = 256  # replay rows per update
-    envs: int = 1  # environments stepped in lockstep
-    seed: int = 0  # networks, replay sampling, environments
-    checkpoint_every: int = 50_000  # keep checkpoint.pt every this many steps (episodes are cut there)
-    eval_every: int = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
-    eval_episodes: int = 5  # 1000-step episodes per evaluation
-    log_every: int = 1000  # write training metrics every this many steps
-    threads: int = 1  # torch intra-op threads (the updates are small; one thread leaves a core to the simulator)
+    steps: Count = 400_000  # environment steps, one SAC update each after the seed steps (OGBench's 400k)
+    seed_steps: NonNegativeInt = 10_000  # uniform random actions before learning starts
+    batch_size: Count = 256  # replay rows per update
+    envs: Count = 1  # environments stepped in lockstep
+    seed: Seed = 0  # networks, replay sampling, environments
+    checkpoint_every: Count = 50_000  # keep checkpoint.pt every this many steps (episodes are cut there)
+    eval_every: Count = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
+    eval_episodes: Count = 5  # 1000-step episodes per evaluation
+    log_every: Count = 1000  # write training metrics every this many steps
+    threads: Count = 1  # torch intra-op threads (the updates are small; one thread leaves a core to the simulator)
 
 
 class DirectionalAnt:

@@ -96,6 +96,14 @@ def compile_networks(agent: Agent, device: torch.device) -> None:
             module.compile(mode=mode, dynamic=False)
 
 
+def open_dataset(path: str) -> mango_data.Dataset:
+    """The dataset at ``path``, its manifest checked against its own ``content_sha256`` (an edited name, env or
+    recipe is refused before it can change the overrides or the simulator); its arrays are verified as they load."""
+    ds = mango_data.open(path)
+    ds.check_identity()
+    return ds
+
+
 def start(
     algo: str,
     dataset: str,
@@ -104,65 +112,104 @@ def start(
     sets: dict[str, str] | None = None,
     force: bool = False,
 ) -> Run:
-    """A new run at ``out``. An existing run there is refused, or with ``force`` replaced; anything else that is not
-    an empty directory is refused."""
+    """A new run at ``out``, locked until the run is released (``fit`` does). An existing run there is refused, or
+    with ``force`` replaced (``mango_learn.files.run_entries``: only a marked run holding only run files); anything
+    else that is not an empty directory is refused, and nothing in it is touched."""
     agent_cls = get_agent_class(algo)
-    out = Path(out)
-    if out.exists() and not out.is_dir():
+    out = run_dir(out)
+    if files.exists(out) and not os.path.isdir(out):
         raise MangoError(f"{out}: exists and is not a directory; choose another --out")
-    is_run = (out / CONFIG).exists()
-    if is_run and not force:
-        raise MangoError(f"{out}: already holds a run; pass --resume to continue it, --force to replace it, "
-                         "or choose another --out")  # fmt: skip
-    if out.is_dir() and any(out.iterdir()) and not is_run:
-        raise MangoError(f"{out}: is not empty and holds no mango-learn run; choose another --out")
-    ds = mango_data.open(dataset)
-    cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
-    run = _build(algo, ds, cfg, out)
-    if is_run:  # --force on a run: remove exactly the files a run writes
-        for name in (CONFIG, METRICS, CHECKPOINT):
-            (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / "checkpoints", ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / CONFIG, {"mango_learn": __version__, "dataset": run.dataset, **cfg.to_json()})
+    created = not files.exists(out)
+    files.make_dirs(out)
+    lock = RunLock(out)
+    try:
+        old = run_files.entries(out)
+        replace_paths: list[Path] = []
+        if old:
+            if not force:
+                if run_files.marked_run(out):
+                    raise MangoError(f"{out}: already holds a run; pass --resume to continue it, --force to replace "
+                                     "it, or choose another --out")  # fmt: skip
+                raise MangoError(f"{out}: is not empty and holds no mango-learn run; choose another --out")
+            replace_paths = run_files.run_entries(out)  # refuses anything that is not a run's own file
+        ds = open_dataset(dataset)
+        cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
+        run = _build(algo, ds, cfg, out)
+        run_files.clear_run(replace_paths)
+        write_json(out / CONFIG, {**run_files.marker("fit"), "mango_learn": __version__, "dataset": run.dataset,
+                                  **cfg.to_json()})  # fmt: skip
+    except BaseException:
+        lock.release()
+        if created:
+            with contextlib.suppress(OSError):
+                os.rmdir(out)  # only ever the empty directory made above
+        raise
+    run.lock = lock
     return run
+
+
+def _saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
+    """A run's ``config.json``, every section checked (a one-line MangoError naming the file and the key)."""
+    where = str(out / CONFIG)
+    algo = saved.get("algo")
+    if not isinstance(algo, str):
+        raise MangoError(f"{where}: not a mango-learn run config (no algo)")
+    agent_cls = get_agent_class(algo)
+    dataset = saved.get("dataset")
+    if not (isinstance(dataset, dict) and isinstance(dataset.get("path"), str)
+            and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
+        raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
+    cfg = RunConfig(algo, checks.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
+                    checks.build(SamplerConfig, saved.get("sampler"), f"{where}: sampler"),
+                    checks.build(TrainConfig, saved.get("train"), f"{where}: train"),
+                    saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
+    return algo, cfg, dataset
 
 
 def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -> Run:
     """Reopen the run at ``out`` from its latest checkpoint, optionally with a new total of ``steps``."""
-    out = Path(out)
+    out = run_dir(out)
+    if not files.exists(out / CONFIG) and os.path.isdir(out):
+        raise MangoError(f"{out}: no run to resume (no {CONFIG})")
+    if not os.path.isdir(out):
+        raise MangoError(f"{out}: no run to resume (no such directory)")
+    if steps is not None:
+        steps = numbers.count(steps, "--steps")
+    lock = RunLock(out)
     try:
-        saved = json.loads((out / CONFIG).read_text())
-    except FileNotFoundError:
-        raise MangoError(f"{out}: no run to resume (no {CONFIG})") from None
-    if algo is not None and algo != saved["algo"]:
-        raise MangoError(f"{out}: holds a {saved['algo']} run, not {algo}")
-    if steps is not None and steps < 1:
-        raise MangoError(f"--steps must be >= 1, got {steps}")
-    algo = saved["algo"]
-    agent_cls = get_agent_class(algo)
-    ds = mango_data.open(saved["dataset"]["path"])
-    if ds.content_sha256 != saved["dataset"]["content_sha256"]:
-        raise MangoError(f"{ds.root}: content_sha256 {ds.content_sha256[:12]}… differs from the one {out} was "
-                         f"trained on ({saved['dataset']['content_sha256'][:12]}…)")  # fmt: skip
-    train = TrainConfig(**saved["train"])
-    if steps is not None:
-        train = replace(train, steps=steps)
-    cfg = RunConfig(algo, agent_config(agent_cls, saved["agent"]), SamplerConfig(**saved["sampler"]), train,
-                    saved.get("overrides", {}))  # fmt: skip
-    run = _build(algo, ds, cfg, out)
-    ckpt_path = out / CHECKPOINT
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=run.sampler.device, weights_only=True)
-        run.agent.load_state_dict(ckpt["agent"])
-        for group, optimizer in run.optimizers.items():
-            optimizer.load_state_dict(ckpt["optimizers"][group])
-        run.sampler.generator.set_state(ckpt["sampler_rng"].cpu() if run.sampler.device.type == "cpu"
-                                        else ckpt["sampler_rng"])  # fmt: skip
-        run.step = int(ckpt["step"])
-    truncate_metrics(out / METRICS, run.step)
-    if steps is not None:
-        write_json(out / CONFIG, {**saved, "train": asdict(train)})
+        saved = run_files.read_config(out)
+        saved_algo, cfg, record = _saved_config(out, saved)
+        if algo is not None and algo != saved_algo:
+            raise MangoError(f"{out}: holds a {saved_algo} run, not {algo}")
+        algo = saved_algo
+        ds = open_dataset(record["path"])
+        if ds.content_sha256 != record["content_sha256"]:
+            raise MangoError(f"{ds.root}: content_sha256 {ds.content_sha256[:12]}… differs from the one {out} was "
+                             f"trained on ({record['content_sha256'][:12]}…)")  # fmt: skip
+        if steps is not None:
+            cfg.train = replace(cfg.train, steps=steps)
+        run = _build(algo, ds, cfg, out)
+        ckpt_path = out / CHECKPOINT
+        if files.exists(ckpt_path):
+            ckpt = run_files.load_checkpoint(ckpt_path, run.sampler.device,
+                                             ("step", "agent", "optimizers", "sampler_rng"))  # fmt: skip
+            try:
+                run.agent.load_state_dict(ckpt["agent"])
+                for group, optimizer in run.optimizers.items():
+                    optimizer.load_state_dict(ckpt["optimizers"][group])
+                run.sampler.generator.set_state(ckpt["sampler_rng"].cpu() if run.sampler.device.type == "cpu"
+                                                else ckpt["sampler_rng"])  # fmt: skip
+                run.step = numbers.integer(ckpt["step"], f"{ckpt_path}: step", 0)
+            except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as exc:
+                raise MangoError(f"{ckpt_path}: does not fit the run's {algo} networks ({type(exc).__name__}: "
+                                 f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None  # fmt: skip
+        run_files.truncate_metrics(out / METRICS, run.step)
+        if steps is not None:
+            write_json(out / CONFIG, {**saved, **run_files.marker("fit"), "train": asdict(cfg.train)})
+    except BaseException:
+        lock.release()
+        raise
+    run.lock = lock
     return run
 
 
@@ -178,7 +225,7 @@ def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
     kind = type(agent)
     last: dict[str, float] = {}
     agent.train()
-    with open(run.path / METRICS, "a") as log:
+    with MetricsLog(run.path / METRICS) as log:
         while run.step < tc.steps:
             batch = sampler.sample(tc.batch_size, kind.hierarchical, kind.global_views)
             loss, metrics = gradient_step(agent, optimizers, batch, autocast)
@@ -186,13 +233,11 @@ def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
             final = run.step == tc.steps
             if run.step % tc.log_every == 0 or final:
                 last = {k: float(v.detach()) for k, v in metrics.items()}
-                log.write(json.dumps({"step": run.step, "loss": float(loss.detach()), **last}) + "\n")
-                log.flush()
+                log.write({"step": run.step, "loss": float(loss.detach()), **last})
             if tc.eval_every and (run.step % tc.eval_every == 0 or final):
                 scores = evaluate_now(run)
                 last = {**last, **scores}
-                log.write(json.dumps({"step": run.step, **scores}) + "\n")
-                log.flush()
+                log.write({"step": run.step, **scores})
             if progress is not None and (run.step % 10 == 0 or final):
                 progress(run.step, tc.steps, last)
             if run.step % tc.checkpoint_every == 0 or final:
@@ -259,8 +304,8 @@ def save_checkpoint(run: Run, periodic: bool = False) -> None:
     }
     atomic_save(state, run.path / CHECKPOINT)
     if periodic:
-        (run.path / "checkpoints").mkdir(exist_ok=True)
-        atomic_save(state, run.path / "checkpoints" / f"step-{run.step:08d}.pt")
+        files.make_dirs(run.path / CHECKPOINTS)
+        atomic_save(state, run.path / CHECKPOINTS / f"step-{run.step:08d}.pt")
 
 
 def fit(

@@ -319,7 +319,7 @@ def test_existing_output_is_refused_and_force_replaces_only_mango_datasets(antma
     precious = tmp_path / "precious"
     precious.mkdir()
     (precious / "thesis.tex").write_text("years of work")
-    with pytest.raises(MangoError, match=r"is not a Mango dataset.*refusing to replace it, even with --force"):
+    with pytest.raises(MangoError, match=r"not a Mango dataset.*refusing to replace it, even with --force"):
         _convert(antmaze_npz, precious, force=True)
     assert (precious / "thesis.tex").read_text() == "years of work"
     (tmp_path / "file").write_text("x")
@@ -359,7 +359,7 @@ def test_write_to_an_fsspec_url(antmaze_npz, tmp_path):
         assert mango_data.open(url).content_sha256 == b["content_sha256"] and len(mango_data.open(url).shards) == 1
         assert not fsspec.filesystem("memory").exists("/mango-test/ds/shards/shard-00002.zarr")
         fsspec.filesystem("memory").pipe("/mango-test/other/notes.txt", b"keep me")
-        with pytest.raises(MangoError, match="is not a Mango dataset"):
+        with pytest.raises(MangoError, match="not a Mango dataset"):
             _convert(antmaze_npz, "memory://mango-test/other", force=True)
         assert fsspec.filesystem("memory").cat("/mango-test/other/notes.txt") == b"keep me"
     finally:
@@ -399,7 +399,7 @@ def test_two_conversions_to_one_out_one_wins(tmp_path):
 
 
 def test_publish_never_replaces_what_appeared_meanwhile(tmp_path):
-    from mango_data.convert import publish
+    from mango_data.publish import publish
 
     other = tmp_path / "out"
     other.mkdir()
@@ -409,6 +409,6 @@ def test_publish_never_replaces_what_appeared_meanwhile(tmp_path):
     (tmp / "manifest.json").write_text("{}")
     with pytest.raises(MangoError, match="another writer finished first"):
         publish(tmp, other)
-    with pytest.raises(MangoError, match="no longer a Mango dataset"):
+    with pytest.raises(MangoError, match=r"out: not a Mango dataset \(no manifest.json\); refusing to replace it"):
         publish(tmp, other, replace=True)
     assert (other / "theirs.txt").read_text() == "keep me" and (tmp / "manifest.json").exists()

@@ -105,7 +105,9 @@ def test_filter_manipulation_episodes(tmp_path):
 
 
 def test_curation_errors_and_existing_outputs(uneven, tmp_path):
-    for fractions, message in (([0.5], "two or more"), ([0.7, 0.7], "summing to 1"), ([1.0, 0.0], "positive")):
+    for fractions, message in (([0.5], "two or more"), ([0.7, 0.7], "summing to 1"),
+                               ([1.0, 0.0], r"--fractions entry: must be in \(0, 1\], got 0.0"),
+                               ([float("nan"), 1.0], "--fractions entry: must be a finite number")):
         with pytest.raises(MangoError, match=message):
             split(str(uneven), fractions, tmp_path / "p")
     with pytest.raises(MangoError, match="exactly one of --episodes N and --fraction F"):

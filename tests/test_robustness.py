@@ -32,7 +32,7 @@ def _read_whole(path: str) -> str:
         digest = hashlib.sha256(np.ascontiguousarray(data).data).hexdigest()
         assert digest == entry["sha256"], f"{name} is not the one of the manifest read"
         arrays[name] = {**entry, "sha256": digest}
-    assert fmt.content_sha256(ds.manifest["params"], ds.manifest["agents"], arrays) == ds.content_sha256
+    assert fmt.manifest_content_sha256({**ds.manifest, "arrays": arrays}) == ds.content_sha256
     return ds.content_sha256
 
 

@@ -3,26 +3,33 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import stat
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mango_data import files
 from mango_data.errors import MangoError
+from mango_data.numbers import FLOAT32_MAX
 
 
 @dataclass(frozen=True)
 class SourceFile:
-    """Identity of one input file, recorded in the manifest."""
+    """Identity of one input file, recorded in the manifest: its name as given, the resolved path that was read (a
+    symbolic link followed), its bytes' sha256 and size."""
 
     name: str
     sha256: str
     bytes: int
     format: str
+    path: str = ""  # the resolved (absolute, links followed) path of what was read
 
     def to_json(self) -> dict:
-        return {"name": self.name, "sha256": self.sha256, "bytes": self.bytes, "format": self.format}
+        return {"name": self.name, "path": self.path, "sha256": self.sha256, "bytes": self.bytes,
+                "format": self.format}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -80,14 +87,31 @@ class MultiEntitySource:
     where: str  # the file(s), for error messages
 
 
+def open_regular(path: str | os.PathLike, what: str):
+    """``path`` opened for binary reading if it is a regular file: ``files.regular_file`` refuses a FIFO, a device or
+    a socket without opening it, the open itself does not block (``O_NONBLOCK``) and the open descriptor is checked
+    again, so a FIFO swapped in meanwhile is refused too. The caller closes the file."""
+    resolved = files.regular_file(path, what)
+    try:
+        fd = os.open(resolved, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise MangoError(f"{path}: cannot be read ({exc.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise MangoError(f"{path}: is not a regular file; refusing to read it as {what}")
+    return os.fdopen(fd, "rb")
+
+
 def file_identity(path: Path, fmt: str) -> SourceFile:
+    """The identity of the regular file ``path`` (a FIFO or device is refused unread), with its resolved path."""
+    resolved = files.regular_file(path, fmt)
     digest = hashlib.sha256()
     size = 0
-    with open(path, "rb") as f:
+    with open_regular(resolved, fmt) as f:
         while block := f.read(8 << 20):
             digest.update(block)
             size += len(block)
-    return SourceFile(name=path.name, sha256=digest.hexdigest(), bytes=size, format=fmt)
+    return SourceFile(name=Path(path).name, sha256=digest.hexdigest(), bytes=size, format=fmt, path=str(resolved))
 
 
 MANIPULATION_SUFFIXES = (".h5", ".zarr")
@@ -105,6 +129,8 @@ def load_entity_source(paths: list[str | Path]) -> MultiEntitySource:
     for p in paths:
         if not p.exists():
             raise MangoError(f"{p}: no such file")
+        if p.suffix == ".h5":
+            files.regular_file(p, "a ManiSkill trajectory .h5")
     suffixes = {p.suffix for p in paths}
     if suffixes == {".h5"}:
         if len(paths) != 1:
@@ -125,22 +151,43 @@ def load_source(path: str | Path, on_episodes: Callable[[np.ndarray], None] | No
     """Read a source file, picking its format from the name. ``on_episodes(episode_ends)`` is called as soon as the
     episode structure is known (before the large arrays are read)."""
     path = Path(path)
+    if path.suffix == ".npz":
+        files.regular_file(path, "an OGBench .npz file")
+        from mango_data.sources.ogbench import load_npz
+
+        return load_npz(path, on_episodes)
     if not path.exists():
         raise MangoError(f"{path}: no such file")
     if path.is_dir():
         raise MangoError(f"{path}: is a directory; expected an OGBench .npz file")
-    if path.suffix == ".npz":
-        from mango_data.sources.ogbench import load_npz
-
-        return load_npz(path, on_episodes)
     raise MangoError(f"{path}: unknown source format {path.suffix!r}; expected an OGBench .npz file")
 
 
-def check_finite(array: np.ndarray, key: str, where: str) -> None:
-    """A MangoError naming the first row holding NaN or inf."""
-    if np.isfinite(np.sum(array, dtype=np.float64)):  # exact: float32 values cannot overflow a float64 sum
+def check_finite(array: np.ndarray, key: str, where: str, offset: int = 0) -> None:
+    """A MangoError naming the first row holding NaN or inf, or (for wider floats) a value beyond float32's range,
+    which the conversion to float32 would turn into inf. Call it on the source's own values, before any cast.
+    ``offset``: the row number of ``array``'s first row (for a block of a larger array)."""
+    if array.dtype.kind not in "fc" or array.size == 0:
+        return  # integers and bools are finite, and every int64 fits in float32's range
+    wide = array.dtype.itemsize > 4 and array.dtype.kind == "f"
+    if wide:
+        with np.errstate(over="ignore", invalid="ignore"):
+            total = float(np.sum(np.abs(array), dtype=array.dtype))
+        if total <= FLOAT32_MAX:  # NaN compares false, inf exceeds it: both fall through
+            return
+    elif np.isfinite(np.sum(array, dtype=np.float64)):  # exact: float32 values cannot overflow a float64 sum
         return
     bad = ~np.isfinite(array)
-    if bad.any():
-        row = int(np.argmax(bad.reshape(bad.shape[0], -1).any(axis=1)))
-        raise MangoError(f"{where}: '{key}' holds NaN or inf (first at row {row})")
+    flat = bad.reshape(bad.shape[0], -1).any(axis=1) if array.ndim else bad.reshape(1)
+    if flat.any():
+        raise MangoError(f"{where}: '{key}' holds NaN or inf (first at row {offset + int(np.argmax(flat))})")
+    if wide:
+        with np.errstate(invalid="ignore"):
+            big = np.abs(array) > FLOAT32_MAX
+        rows = big.reshape(big.shape[0], -1).any(axis=1) if array.ndim else big.reshape(1)
+        if rows.any():
+            row = int(np.argmax(rows))
+            value = float(np.asarray(array).reshape(array.shape[0] if array.ndim else 1, -1)[row][
+                big.reshape(rows.shape[0], -1)[row]][0])
+            raise MangoError(f"{where}: '{key}' holds {value:.6g} at row {offset + row}, beyond float32's range "
+                             f"(|x| <= {FLOAT32_MAX:.4g}); it would be stored as inf")  # fmt: skip

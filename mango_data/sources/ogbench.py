@@ -12,40 +12,170 @@ import zipfile
 import zlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.lib import format as npy
 
 from mango_data.errors import MangoError
-from mango_data.sources import JointControlSource, SourceFile, check_finite, file_identity
+from mango_data.sources import JointControlSource, SourceFile, check_finite, file_identity, open_regular
 
 REQUIRED_KEYS = ("observations", "actions", "terminals")
+ROW_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")  # every array with one entry per row
 FORMAT = "ogbench-npz"
+DEFLATE_RATIO = 1032  # deflate's ceiling: a 258-byte match per ~2 bits of code, so at most ~1032 bytes out per byte in
+MEMBER_SLACK = 1024  # bytes a tiny member may exceed the ratio by (headers, the last block)
+BLOCK_BYTES = 16 << 20  # how much of a member is decompressed at a time
+NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, NotImplementedError)
+
+
+@dataclass(frozen=True)
+class Member:
+    """One ``.npy`` member of the archive as its headers declare it, checked before any of its data is read."""
+
+    key: str
+    info: zipfile.ZipInfo
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    fortran: bool
+
+    @property
+    def rows(self) -> int:
+        return self.shape[0] if self.shape else 1
+
+
+def _member(zf: zipfile.ZipFile, key: str, archive_bytes: int, where: str) -> Member:
+    """The header of member ``key``.npy, checked against the zip's sizes and the archive's before anything is
+    allocated: the declared shape times the item size must be exactly the member's uncompressed size, and that size
+    must be one deflate (or storing) can give from the member's compressed bytes, which lie within the archive."""
+    info = zf.getinfo(f"{key}.npy")
+    here = f"{where}: '{key}'"
+    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+        raise MangoError(f"{here} is compressed with zip method {info.compress_type}; np.savez writes stored or "
+                         "deflated members")  # fmt: skip
+    if info.compress_size > archive_bytes:
+        raise MangoError(f"{here} declares {info.compress_size:,} compressed bytes, more than the file's "
+                         f"{archive_bytes:,}")  # fmt: skip
+    most = info.compress_size if info.compress_type == zipfile.ZIP_STORED else (
+        info.compress_size * DEFLATE_RATIO + MEMBER_SLACK)  # fmt: skip
+    if info.file_size > most:
+        raise MangoError(f"{here} declares {info.file_size:,} bytes uncompressed, more than its "
+                         f"{info.compress_size:,} compressed bytes can hold (a zip bomb or a damaged "
+                         "archive)")  # fmt: skip
+    with zf.open(info) as fp:
+        version = npy.read_magic(fp)
+        if version == (1, 0):
+            shape, fortran, dtype = npy.read_array_header_1_0(fp)
+        elif version == (2, 0):
+            shape, fortran, dtype = npy.read_array_header_2_0(fp)
+        else:
+            raise MangoError(f"{here} is an .npy of version {version}, expected 1.0 or 2.0")
+        header = fp.tell()
+    if dtype.hasobject:
+        raise MangoError(f"{here} holds Python objects (dtype {dtype}); refusing to unpickle them")
+    declared = dtype.itemsize
+    for d in shape:
+        declared *= int(d)  # Python ints: no overflow
+    if header + declared != info.file_size:
+        raise MangoError(f"{here} declares shape {tuple(shape)} {dtype} ({declared:,} bytes), but the member holds "
+                         f"{info.file_size - header:,} bytes of data")  # fmt: skip
+    return Member(key, info, tuple(int(d) for d in shape), dtype, bool(fortran))
+
+
+def _declared(zf: zipfile.ZipFile, archive_bytes: int, where: str) -> dict[str, Member]:
+    """Every row array's header, cross-checked: the right dimensions and the same number of rows."""
+    names = {n.removesuffix(".npy") for n in zf.namelist()}
+    missing = [k for k in REQUIRED_KEYS if k not in names]
+    if missing:
+        raise MangoError(
+            f"{where}: missing key(s) {', '.join(missing)}; an OGBench file has "
+            f"{', '.join(REQUIRED_KEYS)} (found {', '.join(sorted(names)) or 'nothing'})"
+        )
+    members = {k: _member(zf, k, archive_bytes, where) for k in ROW_KEYS if k in names}
+    if sum(m.info.compress_size for m in members.values()) > archive_bytes:
+        raise MangoError(f"{where}: its members declare more compressed bytes than the file's {archive_bytes:,}")
+    dims = {"terminals": 1, "observations": 2, "actions": 2, "qpos": 2, "qvel": 2}
+    for key, m in members.items():
+        if len(m.shape) != dims[key]:
+            raise MangoError(f"{where}: '{key}' has shape {m.shape}; expected {dims[key]} dimension(s)")
+    if members["observations"].dtype == np.uint8:
+        raise MangoError(
+            f"{where}: 'observations' are uint8 images (a visual dataset); only state datasets are supported"
+        )
+    for key in ("observations", "actions"):
+        if members[key].dtype.kind not in "fiu":
+            raise MangoError(f"{where}: '{key}' has dtype {members[key].dtype}; expected numbers")
+    if members["terminals"].dtype.kind not in "fbiu":
+        raise MangoError(f"{where}: 'terminals' must be 0/1 or bool, got dtype {members['terminals'].dtype}")
+    n = members["observations"].rows
+    for key, m in members.items():
+        if m.rows != n:
+            raise MangoError(f"{where}: length mismatch: 'observations' has {n} rows but '{key}' has {m.rows}")
+    if n == 0:
+        raise MangoError(f"{where}: holds no rows")
+    return members
+
+
+def _load(zf: zipfile.ZipFile, m: Member, where: str, as_float32: bool) -> np.ndarray:
+    """Member ``m``'s array, decompressed a block of rows at a time into its final array (float32 for
+    observations and actions, cast block by block), each block checked for NaN, inf and (wider floats) values
+    beyond float32 before it is kept: memory is the result, never the source's width or a second copy."""
+    out = np.empty(m.shape, dtype=np.float32 if as_float32 else m.dtype)
+    row_bytes = m.dtype.itemsize
+    for d in m.shape[1:]:
+        row_bytes *= d
+    with zf.open(m.info) as fp:
+        npy.read_magic(fp)
+        fp.seek(m.info.file_size - row_bytes * m.rows)  # the data start (headers were checked to end there)
+        if m.fortran and len(m.shape) > 1:
+            data = np.frombuffer(_exactly(fp, row_bytes * m.rows, m.key, where), m.dtype).reshape(m.shape[::-1]).T
+            check_finite(data, m.key, where)
+            out[...] = data
+        else:
+            step = max(1, BLOCK_BYTES // max(1, row_bytes))
+            for lo in range(0, m.rows, step):
+                hi = min(m.rows, lo + step)
+                block = np.frombuffer(_exactly(fp, row_bytes * (hi - lo), m.key, where), m.dtype)
+                block = block.reshape((hi - lo, *m.shape[1:]))
+                if as_float32:
+                    check_finite(block, m.key, where, offset=lo)
+                out[lo:hi] = block
+        if fp.read(1):
+            raise MangoError(f"{where}: '{m.key}' holds more bytes than its header declares")
+    return out
+
+
+def _exactly(fp, size: int, key: str, where: str) -> bytes:
+    data = fp.read(size)
+    if len(data) != size:
+        raise MangoError(f"{where}: '{key}' ends early (truncated?)")
+    return data
 
 
 def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None) -> JointControlSource:
-    """Read and check an OGBench file. ``on_episodes(episode_ends)`` is called as soon as the (small) ``terminals``
-    array is read and checked, before the large arrays are decompressed, so callers can start work that needs only
-    the episode structure."""
+    """Read and check an OGBench file. Every member's header is read and cross-checked (dimensions, row counts,
+    declared bytes against the zip's sizes and the file's) before any array is allocated. ``on_episodes
+    (episode_ends)`` is called as soon as the (small) ``terminals`` array is read and checked, before the large
+    arrays are decompressed, so callers can start work that needs only the episode structure."""
     where = str(path)
     with ThreadPoolExecutor(max_workers=1) as pool:
-        identity = pool.submit(file_identity, path, FORMAT)  # hashes the file while numpy decompresses it
+        identity = pool.submit(file_identity, path, FORMAT)  # hashes the file while the arrays are decompressed
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                missing = [k for k in REQUIRED_KEYS if k not in npz.files]
-                if missing:
-                    raise MangoError(
-                        f"{where}: missing key(s) {', '.join(missing)}; an OGBench file has "
-                        f"{', '.join(REQUIRED_KEYS)} (found {', '.join(npz.files) or 'nothing'})"
-                    )
-                episode_ends = _episode_ends(npz["terminals"], where)
-                if on_episodes is not None:
-                    on_episodes(episode_ends)
-                observations = npz["observations"]
-                actions = npz["actions"]
+            with open_regular(path, "an OGBench .npz file") as raw:
+                archive_bytes = raw.seek(0, 2)
+                raw.seek(0)
+                with zipfile.ZipFile(raw) as zf:
+                    members = _declared(zf, archive_bytes, where)
+                    episode_ends = _episode_ends(_load(zf, members["terminals"], where, False), where)
+                    if on_episodes is not None:
+                        on_episodes(episode_ends)
+                    observations = _load(zf, members["observations"], where, True)
+                    actions = _load(zf, members["actions"], where, True)
         except MangoError:
+            identity.cancel()
             raise
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
+        except NPZ_ERRORS as exc:
             raise MangoError(f"{where}: not a readable .npz file (truncated or corrupt?): {exc}") from None
         files = (identity.result(),)
     return _checked(observations, actions, episode_ends, files, where)
@@ -71,21 +201,12 @@ def _episode_ends(terminals: np.ndarray, where: str) -> np.ndarray:
 def _checked(
     observations: np.ndarray, actions: np.ndarray, episode_ends: np.ndarray, files: tuple[SourceFile, ...], where: str
 ) -> JointControlSource:
-    if observations.dtype == np.uint8:
-        raise MangoError(
-            f"{where}: 'observations' are uint8 images (a visual dataset); only state datasets are supported"
-        )
-    for key, arr in (("observations", observations), ("actions", actions)):
-        if arr.ndim != 2:
-            raise MangoError(f"{where}: '{key}' has shape {arr.shape}; expected 2 dimension(s)")
-        if arr.dtype.kind not in "fiu":
-            raise MangoError(f"{where}: '{key}' has dtype {arr.dtype}; expected numbers")
+    """The source, once the arrays (float32, already checked block by block for NaN, inf and float32 overflow) agree
+    with the episode structure."""
     n = observations.shape[0]
     for key, rows in (("actions", actions.shape[0]), ("terminals", int(episode_ends[-1]))):
         if rows != n:
             raise MangoError(f"{where}: length mismatch: 'observations' has {n} rows but '{key}' has {rows}")
-    check_finite(observations, "observations", where)
-    check_finite(actions, "actions", where)
     return JointControlSource(
         files=files,
         observations=np.ascontiguousarray(observations, dtype=np.float32),

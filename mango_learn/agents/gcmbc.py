@@ -12,14 +12,15 @@ from typing import Any, ClassVar
 import torch
 
 from mango_learn.agents.base import Agent, Metrics, cat, combine
+from mango_learn.checks import Positive, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor
 
 
 @dataclass
 class GCMBCConfig:
-    lr: float = 3e-4  # Adam learning rate
-    hidden: tuple[int, ...] = (512, 512, 512)  # actor MLP widths
+    lr: Positive = 3e-4  # Adam learning rate
+    hidden: Widths = (512, 512, 512)  # actor MLP widths
 
 
 class GCMBC(Agent):

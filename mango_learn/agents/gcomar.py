@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mango_data.errors import MangoError
 from mango_learn.agents.base import (
     VALUE_GOAL_MIX,
     Agent,
@@ -50,6 +51,7 @@ from mango_learn.agents.base import (
     soft_update,
     summed,
 )
+from mango_learn.checks import Count, Discount, Finite, NonNegative, Positive, Probability, Rate, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import StackedMLP, repeat_members
 
@@ -58,22 +60,22 @@ TWIN = 2
 
 @dataclass
 class GCOMARConfig:
-    lr: float = 3e-4  # Adam learning rate of the critics and the actors (OMAR's MaMuJoCo setting)
-    hidden: tuple[int, ...] = (256, 256)  # actor and critic MLP widths (ReLU)
+    lr: Positive = 3e-4  # Adam learning rate of the critics and the actors (OMAR's MaMuJoCo setting)
+    hidden: Widths = (256, 256)  # actor and critic MLP widths (ReLU)
     batch_norm: bool = True  # BatchNorm on every MLP's input, as OMAR's networks
-    discount: float = 0.99  # γ
-    tau: float = 0.005  # target update rate (critics and actors)
-    cql_alpha: float = 1.0  # weight of the CQL penalty
-    cql_samples: int = 10  # CQL: actions of each kind (uniform, μ(o) + ε, μ(o') + ε) per row
-    cql_noise: float = 0.2  # CQL: std of ε
-    lse_temp: float = 1.0  # CQL: temperature T of the log-sum-exp
-    omar_coe: float = 0.7  # weight of the rectification (imitation of ã) against Q maximization
-    cem_iters: int = 2  # CEM rounds
-    cem_samples: int = 20  # CEM samples per round
-    cem_elites: int = 5  # CEM elites kept per round
-    cem_mu: float = 0.0  # CEM initial mean of every action dimension
-    cem_sigma: float = 2.0  # CEM initial std of every action dimension
-    grad_clip: float = 0.5  # max gradient norm of each agent's critic and actor
+    discount: Discount = 0.99  # γ
+    tau: Rate = 0.005  # target update rate (critics and actors)
+    cql_alpha: NonNegative = 1.0  # weight of the CQL penalty
+    cql_samples: Count = 10  # CQL: actions of each kind (uniform, μ(o) + ε, μ(o') + ε) per row
+    cql_noise: NonNegative = 0.2  # CQL: std of ε
+    lse_temp: Positive = 1.0  # CQL: temperature T of the log-sum-exp
+    omar_coe: Probability = 0.7  # weight of the rectification (imitation of ã) against Q maximization
+    cem_iters: Count = 2  # CEM rounds
+    cem_samples: Count = 20  # CEM samples per round
+    cem_elites: Count = 5  # CEM elites kept per round
+    cem_mu: Finite = 0.0  # CEM initial mean of every action dimension
+    cem_sigma: Positive = 2.0  # CEM initial std of every action dimension
+    grad_clip: Positive = 0.5  # max gradient norm of each agent's critic and actor
 
 
 def cem_search(
@@ -117,6 +119,8 @@ class GCOMAR(Agent):
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 256}  # OMAR's MaMuJoCo setting
 
     def __init__(self, config: GCOMARConfig, dims: AgentDims) -> None:
+        if config.cem_elites > config.cem_samples:
+            raise MangoError(f"cem_elites ({config.cem_elites}) must be <= cem_samples ({config.cem_samples})")
         super().__init__(config, dims)
         n, do, da, h, bn = dims.n_agents, dims.input_dim, dims.action_dim, config.hidden, config.batch_norm
         self.actor = StackedMLP(n, 2 * do, h, da, activation="relu", input_batch_norm=bn, final_init_scale=1e-3)

@@ -33,19 +33,20 @@ import torch.nn.functional as F
 from torch import nn
 
 from mango_learn.agents.base import VALUE_GOAL_MIX, Agent, Metrics, Update, cat, make_target, soft_update, summed
+from mango_learn.checks import Discount, Positive, Rate, Width, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import StackedMLP, TanhGaussianActor
 
 
 @dataclass
 class GCOMIGAConfig:
-    lr: float = 5e-4  # Adam learning rate of all three optimizers (OMIGA's)
-    hidden: tuple[int, ...] = (256, 256)  # Q, V and actor MLP widths (ReLU)
-    mixer_hidden: int = 64  # width of the mixer's hidden layer
-    discount: float = 0.99  # γ
-    tau: float = 0.005  # target update rate (Q, V, mixer)
-    alpha: float = 10.0  # α, the strength of the value regularization (OMIGA hard-codes 10)
-    grad_clip: float = 1.0  # max gradient norm of each optimizer's parameters
+    lr: Positive = 5e-4  # Adam learning rate of all three optimizers (OMIGA's)
+    hidden: Widths = (256, 256)  # Q, V and actor MLP widths (ReLU)
+    mixer_hidden: Width = 64  # width of the mixer's hidden layer
+    discount: Discount = 0.99  # γ
+    tau: Rate = 0.005  # target update rate (Q, V, mixer)
+    alpha: Positive = 10.0  # α, the strength of the value regularization (OMIGA hard-codes 10)
+    grad_clip: Positive = 1.0  # max gradient norm of each optimizer's parameters
 
 
 class Mixer(nn.Module):

@@ -42,6 +42,7 @@ from mango_learn.agents.base import (
     make_target,
     soft_update,
 )
+from mango_learn.checks import Discount, Expectile, NonNegative, Positive, Rate, Width, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, length_normalize
 
@@ -50,15 +51,15 @@ ENSEMBLE = 2
 
 @dataclass
 class HIQLCTDEConfig:
-    lr: float = 3e-4  # Adam learning rate
-    hidden: tuple[int, ...] = (512, 512, 512)  # widths of every MLP
+    lr: Positive = 3e-4  # Adam learning rate
+    hidden: Widths = (512, 512, 512)  # widths of every MLP
     layer_norm: bool = True  # LayerNorm in the value and representation MLPs
-    discount: float = 0.99  # γ
-    tau: float = 0.005  # target update rate
-    expectile: float = 0.7  # expectile of the value loss
-    low_alpha: float = 3.0  # AWR inverse temperature of the low actors
-    high_alpha: float = 3.0  # AWR inverse temperature of the high actors
-    rep_dim: int = 10  # width of both goal representations
+    discount: Discount = 0.99  # γ
+    tau: Rate = 0.005  # target update rate
+    expectile: Expectile = 0.7  # expectile of the value loss
+    low_alpha: NonNegative = 3.0  # AWR inverse temperature of the low actors
+    high_alpha: NonNegative = 3.0  # AWR inverse temperature of the high actors
+    rep_dim: Width = 10  # width of both goal representations
 
 
 class HIQLCTDE(Agent):

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from mango_learn.agents.base import Agent, Metrics, cat, combine, frozen
+from mango_learn.checks import Discount, NonNegative, Positive, Width, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, repeat_members
 
@@ -27,12 +28,12 @@ ENSEMBLE = 2
 
 @dataclass
 class ICRLConfig:
-    lr: float = 3e-4  # Adam learning rate
-    hidden: tuple[int, ...] = (512, 512, 512)  # widths of every MLP
+    lr: Positive = 3e-4  # Adam learning rate
+    hidden: Widths = (512, 512, 512)  # widths of every MLP
     layer_norm: bool = True  # LayerNorm in the critic's φ and ψ
-    latent_dim: int = 512  # width of φ(o, a) and ψ(g)
-    alpha: float = 0.1  # weight of the BC term in the actor loss
-    discount: float = 0.99  # (sets the geometric goal offsets; the critic has no TD target)
+    latent_dim: Width = 512  # width of φ(o, a) and ψ(g)
+    alpha: NonNegative = 0.1  # weight of the BC term in the actor loss
+    discount: Discount = 0.99  # (sets the geometric goal offsets; the critic has no TD target)
 
 
 class ICRL(Agent):

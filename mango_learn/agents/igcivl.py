@@ -29,6 +29,7 @@ from mango_learn.agents.base import (
     make_target,
     soft_update,
 )
+from mango_learn.checks import Discount, Expectile, NonNegative, Positive, Rate, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, repeat_members
 
@@ -37,13 +38,13 @@ ENSEMBLE = 2
 
 @dataclass
 class IGCIVLConfig:
-    lr: float = 3e-4  # Adam learning rate
-    hidden: tuple[int, ...] = (512, 512, 512)  # value and actor MLP widths
+    lr: Positive = 3e-4  # Adam learning rate
+    hidden: Widths = (512, 512, 512)  # value and actor MLP widths
     layer_norm: bool = True  # LayerNorm in the value MLPs
-    discount: float = 0.99  # γ
-    tau: float = 0.005  # target update rate
-    expectile: float = 0.9  # expectile of the value loss
-    alpha: float = 10.0  # AWR inverse temperature
+    discount: Discount = 0.99  # γ
+    tau: Rate = 0.005  # target update rate
+    expectile: Expectile = 0.9  # expectile of the value loss
+    alpha: NonNegative = 10.0  # AWR inverse temperature
 
 
 class IGCIVL(Agent):

@@ -19,25 +19,27 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from mango_learn.agents.base import Metrics, frozen, make_target, soft_update
+from mango_learn.checks import Count, Discount, Finite, Positive, Rate, Widths
 from mango_learn.nets import StackedLinear, StackedMLP
 
 
 @dataclass
 class SACConfig:
-    lr: float = 1e-4  # Adam learning rate of the actor, the critics and α
-    hidden: tuple[int, ...] = (256, 256)  # actor and critic MLP widths
-    discount: float = 0.99  # γ
-    tau: float = 0.005  # target critic update rate
-    target_entropy_multiplier: float = 0.5  # H_target = −multiplier · |A|
-    actor_init_scale: float = 0.01  # initialization scale of the actor's mean and log-std heads
-    critics: int = 2  # size of the critic ensemble; the target takes their minimum
-    precision: str = "bf16"  # hidden layers' matmuls in bf16 (AMX) or fp32; the output layers always run in fp32
+    lr: Positive = 1e-4  # Adam learning rate of the actor, the critics and α
+    hidden: Widths = (256, 256)  # actor and critic MLP widths
+    discount: Discount = 0.99  # γ
+    tau: Rate = 0.005  # target critic update rate
+    target_entropy_multiplier: Finite = 0.5  # H_target = −multiplier · |A|
+    actor_init_scale: Positive = 0.01  # initialization scale of the actor's mean and log-std heads
+    critics: Count = 2  # size of the critic ensemble; the target takes their minimum
+    precision: Literal["bf16", "fp32"] = "bf16"  # hidden matmuls in bf16 (AMX) or fp32; output layers always fp32
 
 
 @dataclass
