@@ -127,3 +127,6 @@ def register() -> None:
     register_codec("zstd", BoundedZstdCodec)
     zarr.config.set({"codecs.zstd": f"{BoundedZstdCodec.__module__}.{BoundedZstdCodec.__qualname__}"})
     _registered = True
+
+
+register()  # importing mango_data (its __init__ imports this module) is enough for every reader

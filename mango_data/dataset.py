@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -12,6 +11,7 @@ from pathlib import PurePosixPath
 import numpy as np
 import zarr
 
+from mango_data import files
 from mango_data import format as fmt
 from mango_data.errors import MangoError
 
@@ -43,14 +43,22 @@ def _is_url(path: str) -> bool:
     return "://" in path
 
 
-def _read_text(path: str) -> str:
-    if _is_url(path):
+def _read_manifest_bytes(root: str, where: str) -> bytes:
+    """The manifest's bytes: a regular file (never a FIFO or device), at most ``files.MAX_JSON_BYTES``."""
+    if _is_url(root):
         import fsspec
 
-        with fsspec.open(path, "rt") as f:
-            return f.read()
-    with open(path) as f:
-        return f.read()
+        try:
+            with fsspec.open(where, "rb") as f:
+                data = f.read(files.MAX_JSON_BYTES + 1)
+        except FileNotFoundError:
+            raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})") from None
+        if len(data) > files.MAX_JSON_BYTES:
+            raise MangoError(f"{where}: more than the {files.MAX_JSON_BYTES:,} bytes a manifest may have")
+        return data
+    if not os.path.lexists(where):
+        raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})")
+    return files.read_bytes(where, "manifest", files.MAX_JSON_BYTES)
 
 
 def safe_relative(root: str, rel: object) -> str:
@@ -67,19 +75,16 @@ def safe_relative(root: str, rel: object) -> str:
 def load_manifest(root: str) -> dict:
     where = _join(root, fmt.MANIFEST)
     try:
-        text = _read_text(where)
-    except FileNotFoundError:
-        raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})") from None
-    except (OSError, UnicodeDecodeError) as exc:
+        data = _read_manifest_bytes(root, where)
+    except OSError as exc:
         raise MangoError(f"{where}: cannot be read: {exc}") from None
-    try:
-        manifest = json.loads(text)
-    except ValueError as exc:
-        raise MangoError(f"{where}: not valid JSON ({exc})") from None
+    manifest = files.parse_json(data, where)
     if not isinstance(manifest, dict) or manifest.get("format") != fmt.FORMAT:
         raise MangoError(f"{where}: not a Mango manifest (format is not {fmt.FORMAT!r})")
     version = manifest.get("format_version")
-    if not isinstance(version, int) or version > fmt.FORMAT_VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise MangoError(f"{where}: format_version {version!r} is not a format version")
+    if version > fmt.FORMAT_VERSION:
         raise MangoError(
             f"{where}: format_version {version!r} is newer than this mango-data reads "
             f"({fmt.FORMAT_VERSION}); upgrade mango-data"
@@ -372,10 +377,56 @@ def check_declared_size(array: zarr.Array, shard: ShardInfo, name: str, where: s
                          "to read it")  # fmt: skip
 
 
+def _read_metadata(root: str, rel: str) -> object:
+    where = _join(root, rel)
+    if _is_url(root):
+        import fsspec
+
+        with fsspec.open(where, "rb") as f:
+            return files.parse_json(f.read(files.MAX_JSON_BYTES + 1), where)
+    return files.read_json(where, "zarr metadata")
+
+
+def metadata_problems(ds: Dataset, shard: ShardInfo) -> list[str]:
+    """Where a shard's per-array ``zarr.json`` disagrees with its consolidated metadata (Mango reads the latter,
+    plain zarr readers the former, so both must say the same), or cannot be read."""
+    base = _join(ds.root, shard.path)
+    try:
+        root = _read_metadata(ds.root, f"{shard.path}/zarr.json")
+        consolidated = root["consolidated_metadata"]["metadata"]
+        if not isinstance(consolidated, dict):
+            raise TypeError("not an object")
+    except MangoError as exc:
+        return [str(exc)]
+    except (OSError, KeyError, TypeError) as exc:
+        return [f"{base}/zarr.json: has no usable consolidated metadata ({type(exc).__name__}: {exc})"]
+    problems = []
+    for name, entry in consolidated.items():
+        if not isinstance(entry, dict):
+            problems.append(f"{base}/zarr.json: consolidated metadata of {name!r} is not an object")
+            continue
+        try:
+            files.component(name.replace("/", "_"), "consolidated metadata name", base)
+            own = _read_metadata(ds.root, f"{shard.path}/{name}/zarr.json")
+        except MangoError as exc:
+            problems.append(str(exc))
+            continue
+        except OSError as exc:
+            problems.append(f"{base}/{name}/zarr.json: cannot be read ({exc})")
+            continue
+        expected = {k: v for k, v in entry.items() if k != "consolidated_metadata"}
+        if isinstance(own, dict):
+            own = {k: v for k, v in own.items() if k != "consolidated_metadata"}
+        if own != expected:
+            problems.append(f"{base}/{name}/zarr.json: differs from the shard's consolidated metadata (which Mango "
+                            "reads); plain zarr readers would see other shapes or codecs")  # fmt: skip
+    return problems
+
+
 def _refuse_links_out(root: str, shard_dir: str) -> None:
     """A shard (or any file in it) that is a symbolic link leading outside the dataset directory is refused."""
     base = os.path.realpath(root)
-    for where in [shard_dir, *(os.path.join(d, f) for d, dirs, files in os.walk(shard_dir) for f in files + dirs)]:
+    for where in [shard_dir, *(os.path.join(d, f) for d, dirs, names in os.walk(shard_dir) for f in names + dirs)]:
         if os.path.islink(where) or where == shard_dir:
             real = os.path.realpath(where)
             if real != base and not real.startswith(base + os.sep):
@@ -465,6 +516,8 @@ def _check(ds: Dataset, report: ValidationReport) -> None:
     if unreadable:
         problems.extend(unreadable)
         return
+    for shard in ds.shards:
+        problems.extend(metadata_problems(ds, shard))
 
     logical = {name: hashlib.sha256() for name in names}
     full: dict[str, np.ndarray] = {}

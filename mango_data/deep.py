@@ -36,6 +36,7 @@ from mango_data.dataset import (
     _join,
     _stats_match,
     check_declared_size,
+    metadata_problems,
 )
 from mango_data.errors import MangoError
 
@@ -122,6 +123,10 @@ def _check_shards(d: _Deep, names: list[str]) -> bool:
             d.problems.append(str(exc))
             ok = False
             continue
+        metadata = metadata_problems(ds, shard)
+        if metadata:
+            d.problems.extend(metadata)
+            ok = False
         if attrs.get("format") != fmt.FORMAT or attrs.get("row_offset") != shard.row_offset:
             d.problems.append(f"{_join(ds.root, shard.path)}: group attributes say format {attrs.get('format')!r}, "
                               f"row_offset {attrs.get('row_offset')!r}; the manifest {shard.row_offset}")  # fmt: skip

@@ -22,6 +22,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mango_data import numbers
 from mango_data.errors import MangoError
 
 
@@ -36,6 +37,11 @@ class GoalSampling:
     discount: float = 0.99  # the discount that sets the geometric offsets' mean, 1 / (1 - discount)
 
     def __post_init__(self) -> None:
+        for key in ("p_cur", "p_traj", "p_rand"):
+            numbers.probability(getattr(self, key), f"goal probability {key}")
+        numbers.real(self.discount, "discount", 0.0, 1.0, lo_open=True, hi_open=True)
+        if not isinstance(self.geometric, bool):
+            raise MangoError(f"geometric: expected true or false, got {self.geometric!r}")
         probs = (self.p_cur, self.p_traj, self.p_rand)
         if any(not 0.0 <= p <= 1.0 for p in probs) or abs(sum(probs) - 1.0) > 1e-6:
             raise MangoError(
@@ -62,6 +68,11 @@ class RewardSpec:
     def __post_init__(self) -> None:
         if self.kind not in ("index", "distance"):
             raise MangoError(f"unknown reward kind {self.kind!r}; expected 'index' or 'distance'")
+        numbers.real(self.hit, "reward hit", float32=True)  # written into data/reward as float32
+        numbers.real(self.miss, "reward miss", float32=True)
+        numbers.real(self.threshold, "reward threshold", 0.0)
+        for c in self.columns:
+            numbers.integer(c, "reward column", 0, 2**31 - 1)
         if self.kind == "distance" and self.threshold <= 0:
             raise MangoError(f"distance reward threshold must be > 0, got {self.threshold}")
 

@@ -25,11 +25,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+from mango_data import files
 from mango_data import format as fmt
 from mango_data.errors import MangoError
 
@@ -49,24 +48,19 @@ def staging_dir(out: Path) -> Path:
     return out.parent / f".{out.name}.partial"
 
 
-def write_json_atomic(path: Path, obj: object) -> None:
-    """Write ``obj`` as JSON to ``path`` so that ``path`` holds either its old content or the whole new one."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+STAGING_ENTRIES = {CONVERSION, "dataset", "done"}  # all a staging directory ever holds (and temporary files)
 
 
-def _shard_files(shard_dir: Path) -> dict[str, int]:
-    """Every file of a shard directory, by path relative to it, with its size."""
-    return {p.relative_to(shard_dir).as_posix(): p.stat().st_size for p in sorted(shard_dir.rglob("*")) if p.is_file()}
+def _shard_files(shard_dir: Path) -> dict[str, int] | None:
+    """Every file of a shard directory, by path relative to it, with its size (None if it holds a symbolic link:
+    not something Mango wrote, so never reused)."""
+    out = {}
+    for p in sorted(shard_dir.rglob("*")):
+        if p.is_symlink():
+            return None
+        if p.is_file():
+            out[p.relative_to(shard_dir).as_posix()] = p.stat().st_size
+    return out
 
 
 class Staging:
@@ -85,20 +79,23 @@ class Staging:
     @classmethod
     def temporary(cls, parent: Path, name: str) -> Staging:
         """A fresh, randomly named directory in ``parent`` (output to a URL, curation): nothing to resume."""
-        parent.mkdir(parents=True, exist_ok=True)
-        return cls(Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)), resumable=False)
+        return cls(files.temporary_dir(parent, f".{name}.tmp-"), resumable=False)
 
     @classmethod
     def for_output(cls, out: Path, resume: bool) -> Staging:
         """Lock the staging directory of ``out`` (creating it); without ``resume``, empty it."""
         root = staging_dir(out)
-        root.parent.mkdir(parents=True, exist_ok=True)
+        files.make_dirs(root.parent)
         for _ in range(10):
+            _check_staging_path(root)
             root.mkdir(exist_ok=True)
-            try:
-                fd = os.open(root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+            try:  # O_NOFOLLOW: a symbolic link put there since the check is refused, not followed
+                fd = os.open(root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_NOFOLLOW", 0))
             except FileNotFoundError:  # removed by a conversion finishing just now
                 continue
+            except OSError:
+                _check_staging_path(root)
+                raise
             if fcntl is not None:
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -119,8 +116,16 @@ class Staging:
         raise MangoError(f"{root}: keeps being replaced by other conversions to {out}; try again later")
 
     def _clear(self) -> None:
-        for p in self.root.iterdir():
-            _remove(p)
+        """Remove what an interrupted conversion left, which is only ever staging's own entries: anything else
+        there was not made by Mango, so it is refused, not deleted."""
+        entries = sorted(self.root.iterdir())
+        for p in entries:
+            if p.name not in STAGING_ENTRIES and not (p.name.startswith(f".{CONVERSION}.") and p.name.endswith(".tmp")):
+                self.release()
+                raise MangoError(f"{p}: is not something a conversion's staging directory holds; refusing to clear "
+                                 f"{self.root} (move it away, or choose another --out)")  # fmt: skip
+        for p in entries:
+            files.remove_tree(p)
 
     @property
     def _done(self) -> Path:
@@ -148,15 +153,15 @@ class Staging:
                                  "--resume to start over")  # fmt: skip
         else:
             for p in (self.dataset / fmt.SHARD_DIR, self._done):  # anything here predates the record: not ours
-                shutil.rmtree(p, ignore_errors=True)
+                files.remove_tree(p)
             (self.dataset / fmt.SHARD_DIR).mkdir(parents=True)
-            write_json_atomic(path, conversion)
+            files.write_json_atomic(path, conversion)
         self._done.mkdir(exist_ok=True)
         (self.dataset / fmt.MANIFEST).unlink(missing_ok=True)
         recorded = {p.name.removesuffix(".json") for p in self._done.glob("shard-*.json")}
         for p in (self.dataset / fmt.SHARD_DIR).iterdir():
             if p.name.removesuffix(".zarr") not in recorded:  # a shard being written when it was interrupted
-                _remove(p)
+                files.remove_tree(p)
 
     def finished(self, index: int) -> dict | None:
         """The completion record of shard ``index``, if it has one and all its files are there with their sizes
@@ -176,13 +181,13 @@ class Staging:
         """Drop shard ``index`` (record first, then its files), before it is written again."""
         if self.resumable:
             self._record_path(index).unlink(missing_ok=True)
-        shutil.rmtree(self.dataset / fmt.shard_path(index), ignore_errors=True)
+        files.remove_tree(self.dataset / fmt.shard_path(index))
 
     def done(self, index: int, entry: dict) -> None:
         """Shard ``index`` is complete, as ``entry`` (its manifest entry) describes."""
         if self.resumable:
-            files = _shard_files(self.dataset / entry["path"])
-            write_json_atomic(self._record_path(index), {"entry": entry, "files": files})
+            shard_files = _shard_files(self.dataset / entry["path"])
+            files.write_json_atomic(self._record_path(index), {"entry": entry, "files": shard_files})
         self.written.append(index)
         if self.on_shard is not None:
             self.on_shard(index, "written")
@@ -195,7 +200,7 @@ class Staging:
 
     def remove(self) -> None:
         """Delete the directory (after publishing, or after a failure) and release it."""
-        shutil.rmtree(self.root, ignore_errors=True)
+        files.remove_tree(self.root)
         self.release()
 
     def release(self) -> None:
@@ -204,11 +209,12 @@ class Staging:
             self._lock_fd = None
 
 
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink()
+def _check_staging_path(root: Path) -> None:
+    """The staging path must be absent or a real directory: a symbolic link or a plain file there is refused
+    (following a link would clear its target)."""
+    if files.exists(root) and not files.is_real_dir(root):
+        raise MangoError(f"{root}: is a symbolic link or a file, not a staging directory Mango made; refusing to use "
+                         "it (remove it yourself, or choose another --out)")  # fmt: skip
 
 
 def _differences(previous: object, current: dict) -> str:

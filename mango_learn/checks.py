@@ -118,7 +118,7 @@ def check_value(what: str, value: Any, hint: Any, text: bool = False) -> Any:
     if origin is tuple:
         if text:
             parts = [p.strip() for p in str(value).split(",")]
-            if not all(parts):
+            if not all(parts) or not all(p.lstrip("+-").replace("_", "").isdigit() for p in parts):
                 raise MangoError(f"{what}: expected {expected(hint)}, got {value!r}")
             items = [numbers.parse_int(p, what, b.get("lo"), b.get("hi")) for p in parts]
         elif isinstance(value, list | tuple) and value:

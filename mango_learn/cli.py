@@ -7,8 +7,10 @@ import time
 
 import click
 
+from mango_data import numbers
 from mango_data.cli import MangoGroup
 from mango_data.errors import MangoError
+from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
 from mango_learn import __version__
 
 
@@ -47,18 +49,18 @@ def cli() -> None:
 @click.argument("algo")
 @click.argument("dataset", required=False)
 @click.option("--out", "-o", required=True, help="Run directory.")
-@click.option("--steps", type=int, help="Gradient steps in all [default: 1,000,000].")
-@click.option("--batch-size", type=int, help="Rows per batch [default: 1024].")
+@click.option("--steps", type=COUNT, help="Gradient steps in all [default: 1,000,000].")
+@click.option("--batch-size", type=COUNT, help="Rows per batch [default: 1024].")
 @click.option("--hidden", help="MLP widths, e.g. 512,512,512.")
-@click.option("--lr", type=float, help="Adam learning rate [default: 3e-4].")
-@click.option("--seed", type=int, help="Seed [default: 0].")
+@click.option("--lr", type=POSITIVE, help="Adam learning rate [default: 3e-4].")
+@click.option("--seed", type=SEED, help="Seed [default: 0].")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="[default: auto]")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="bf16 autocast [default: fp32].")
 @click.option("--goals", type=click.Choice(["relabel", "stored"]), help="Relabel each batch, or the shards' goals.")
-@click.option("--log-every", type=int, help="Log metrics every N steps [default: 1000].")
-@click.option("--checkpoint-every", type=int, help="Keep a checkpoint every N steps [default: 100,000].")
-@click.option("--eval-every", type=int, help="Evaluate in the simulator every N steps [default: never].")
-@click.option("--eval-episodes", type=int, help="Episodes per task in those evaluations [default: 10].")
+@click.option("--log-every", type=COUNT, help="Log metrics every N steps [default: 1000].")
+@click.option("--checkpoint-every", type=COUNT, help="Keep a checkpoint every N steps [default: 100,000].")
+@click.option("--eval-every", type=NON_NEGATIVE, help="Evaluate in the simulator every N steps [default: never].")
+@click.option("--eval-episodes", type=COUNT, help="Episodes per task in those evaluations [default: 10].")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any agent/sampler/train field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out to --steps.")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
@@ -90,8 +92,8 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 @click.argument("run")
 @click.option("--env", "env_id", help="Simulator id [default: the run's dataset's, e.g. antmaze-large-v0].")
 @click.option("--tasks", default="1,2,3,4,5", show_default=True, help="Task ids to evaluate.")
-@click.option("--episodes", default=50, show_default=True, help="Episodes per task.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--episodes", type=COUNT, default=50, show_default=True, help="Episodes per task.")
+@click.option("--seed", type=SEED, default=0, show_default=True)
 @click.option("--out", help="Write the result here as JSON.")
 @click.option("--video", help="Also render one unscored episode per task into this directory (task-<k>.gif).")
 def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
@@ -99,10 +101,9 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     """Evaluate RUN on each task's goal in the simulator (OGBench's protocol) and print the success rates."""
     from mango_learn.evaluate import evaluate as run_eval
 
-    try:
-        task_ids = tuple(int(t) for t in tasks.split(",") if t.strip())
-    except ValueError:
-        raise MangoError(f"--tasks {tasks!r}: expected comma-separated task ids, e.g. 1,2,3,4,5") from None
+    task_ids = tuple(numbers.parse_int(t, f"--tasks {tasks!r}", 1, 1 << 20) for t in tasks.split(",") if t.strip())
+    if not task_ids or len(set(task_ids)) != len(task_ids):
+        raise MangoError(f"--tasks {tasks!r}: expected distinct comma-separated task ids, e.g. 1,2,3,4,5")
     bar = _EpisodeBar()
     result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video)
     for t in result["tasks"]:
@@ -161,10 +162,10 @@ def expert() -> None:
 
 @expert.command("train")
 @click.option("--env", "env_id", default="online-ant-xy-v0", show_default=True, help="Online environment.")
-@click.option("--steps", type=int, help="Environment steps, one SAC update each [default: 400,000].")
+@click.option("--steps", type=COUNT, help="Environment steps, one SAC update each [default: 400,000].")
 @click.option("--out", "-o", required=True, help="Run directory (expert.pt is written there).")
-@click.option("--seed", type=int, help="Seed [default: 0].")
-@click.option("--envs", type=int, help="Environments stepped together [default: 1].")
+@click.option("--seed", type=SEED, help="Seed [default: 0].")
+@click.option("--envs", type=COUNT, help="Environments stepped together [default: 1].")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any expert or SAC config field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out from its checkpoint (to --steps).")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")

@@ -87,11 +87,6 @@ def build_config(algo: str, agent_cls: type, manifest: dict, sets: dict[str, str
     return cfg
 
 
-def agent_config(agent_cls: type, saved: dict[str, Any]) -> Any:
-    """The algorithm's config from its JSON form in ``config.json`` (lists back to tuples)."""
-    return agent_cls.Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
-
-
 def parse_sets(items: tuple[str, ...]) -> dict[str, str]:
     out = {}
     for item in items:

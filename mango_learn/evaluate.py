@@ -9,7 +9,7 @@ last step. All episodes of a task step together: one batched policy call per ste
 from __future__ import annotations
 
 import hashlib
-import json
+import io
 import os
 import time
 from collections.abc import Callable
@@ -19,7 +19,9 @@ from typing import Protocol
 
 import numpy as np
 
+from mango_data import files, numbers
 from mango_data.errors import MangoError
+from mango_learn.files import CHECKPOINT, EVAL_PREFIX, run_dir
 
 Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
 
@@ -73,8 +75,11 @@ def run_tasks(
     progress: Progress | None = None,
 ) -> list[TaskResult]:
     """Evaluate ``policy`` on ``tasks`` of ``env_id``, ``episodes`` episodes each."""
-    if episodes < 1:
-        raise MangoError(f"--episodes must be >= 1, got {episodes}")
+    episodes = numbers.count(episodes, "--episodes")
+    seed = numbers.seed(seed, "--seed")
+    tasks = tuple(numbers.integer(k, "--tasks", 1) for k in tasks)
+    if not tasks:
+        raise MangoError("--tasks: give at least one task id")
     envs = [make_env(env_id) for _ in range(episodes)]
     width = envs[0].observation_space.shape[0]
     if width != policy.state_dim:
@@ -134,7 +139,7 @@ def record_videos(policy: ActsFromState, env_id: str, tasks: tuple[int, ...], di
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     env = gymnasium.make(env_id, render_mode="rgb_array", width=size, height=size)
-    directory.mkdir(parents=True, exist_ok=True)
+    files.make_dirs(directory)
     paths = []
     global_state = np.random.get_state()
     try:
@@ -151,7 +156,10 @@ def record_videos(policy: ActsFromState, env_id: str, tasks: tuple[int, ...], di
                 done, t = terminated or truncated, t + 1
             frames.append(Image.fromarray(env.render()))
             path = directory / f"task-{k}.gif"
-            frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 * 0.1 * every), loop=0)
+            gif = io.BytesIO()
+            frames[0].save(gif, format="GIF", save_all=True, append_images=frames[1:],
+                           duration=int(1000 * 0.1 * every), loop=0)  # fmt: skip
+            files.write_atomic(path, gif.getvalue())
             paths.append(path)
     except Exception as exc:  # no OpenGL (EGL/OSMesa) on this machine: say so on one line
         if isinstance(exc, MangoError):
@@ -174,19 +182,23 @@ def evaluate(
     progress: Progress | None = None,
     video: str | Path | None = None,
 ) -> dict:
-    """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result."""
-    from mango_learn.policy import load_policy
-    from mango_learn.train import CHECKPOINT
+    """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result.
 
-    run = Path(run)
+    The run's dataset, when it is still there, must be the one the run was trained on, with an intact manifest (its
+    env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``."""
+    from mango_learn.policy import load_policy
+
+    run = run_dir(run, "RUN")
+    out = files.local_path(out, "--out") if out is not None else None
+    video_dir = files.local_path(video, "--video") if video is not None else None
     policy = load_policy(run)
+    checked = check_dataset(run, policy.config["dataset"])
     env_id = env_id or policy.config["dataset"].get("env")
-    if not env_id:
+    if not env_id or not isinstance(env_id, str):
         raise MangoError(f"{run}: its dataset names no simulator; pass --env (e.g. antmaze-medium-v0)")
     start = time.perf_counter()
     results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
-    videos = [str(p) for p in record_videos(policy, env_id, tasks, Path(video), seed)] if video else []
-    ckpt = run / CHECKPOINT
+    videos = [str(p) for p in record_videos(policy, env_id, tasks, video_dir, seed)] if video_dir else []
     result = {
         "tasks": [asdict(r) for r in results],
         "overall_success": float(np.mean([r.success for r in results])),
@@ -196,21 +208,37 @@ def evaluate(
         "algo": policy.config["algo"],
         "step": policy.step,
         "run": str(run),
-        "checkpoint_sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(),
-        "dataset": {k: policy.config["dataset"][k] for k in ("name", "content_sha256", "factorization")},
+        "checkpoint_sha256": _sha256(run / CHECKPOINT),
+        "dataset": {k: policy.config["dataset"].get(k) for k in ("name", "content_sha256", "factorization")},
+        "dataset_checked": checked,
         "wall_s": round(time.perf_counter() - start, 3),
         "videos": videos,
     }
-    from mango_learn.report import EVAL_PREFIX
-
-    _write(run / f"{EVAL_PREFIX}{policy.step}.json", result)  # what `mango-learn report` aggregates
+    files.write_json_atomic(run / f"{EVAL_PREFIX}{policy.step}.json", result)  # what `mango-learn report` aggregates
     if out is not None:
-        _write(Path(out), result)
+        files.make_dirs(out.parent)
+        files.write_json_atomic(out, result)
     return result
 
 
-def _write(out: Path, result: dict) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, out)
+def check_dataset(run: Path, record: dict) -> bool:
+    """Whether the run's dataset was there to check; a MangoError if it is there but its manifest was edited
+    (``check_identity``) or it is not the dataset the run was trained on."""
+    from mango_learn.train import open_dataset
+
+    path = record["path"]
+    if not files.is_url(path) and not files.exists(Path(path)):
+        return False
+    ds = open_dataset(path)
+    if ds.content_sha256 != record["content_sha256"]:
+        raise MangoError(f"{ds.root}: content_sha256 {ds.content_sha256[:12]}… differs from the one {run} was "
+                         f"trained on ({record['content_sha256'][:12]}…); it is not the run's dataset")  # fmt: skip
+    return True
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(files.regular_file(path, "checkpoint"), "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -20,9 +20,9 @@ resumed from a checkpoint is the same, bit for bit on CPU, as one that never sto
 
 from __future__ import annotations
 
-import json
+import contextlib
+import os
 import time
-import typing
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -31,17 +31,19 @@ from typing import Any
 import numpy as np
 import torch
 
+from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import __version__
+from mango_learn import __version__, checks
+from mango_learn import files as run_files
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
 from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.config import parse_value
-from mango_learn.files import atomic_save, truncate_metrics, write_json
+from mango_learn.files import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
 
 ENV = "online-ant-xy-v0"
 DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
 DT = 0.1  # seconds per environment step (frame_skip 5 × timestep 0.02)
-CONFIG, METRICS, CHECKPOINT, EXPERT = "config.json", "metrics.jsonl", "checkpoint.pt", "expert.pt"
+
 Progress = Callable[[int, int, dict[str, float]], None]
 
 
@@ -157,29 +159,58 @@ def train_expert(
     force: bool = False,
     progress: Progress | None = None,
 ) -> ExpertRun:
-    """Train (or resume) the expert in ``out`` until ``config.steps``; writes ``expert.pt`` at every checkpoint."""
-    out = Path(out)
+    """Train (or resume) the expert in ``out`` until ``config.steps``; writes ``expert.pt`` at every checkpoint. The
+    run directory is locked while it trains; ``force`` replaces only an expert or fit run (``mango_learn.files``)."""
+    out = run_files.run_dir(out)
+    if config is not None:
+        checks.check_config(config, "expert")
+    if sac_config is not None:
+        checks.check_config(sac_config, "sac")
     if resume:
-        run = _load(out, config)
+        if not os.path.isdir(out):
+            raise MangoError(f"{out}: no expert run to resume (no such directory)")
+        lock = run_files.RunLock(out)
+        try:
+            run = _load(out, config)
+        except BaseException:
+            lock.release()
+            raise
     else:
-        if out.exists() and any(out.iterdir()) and not force:
-            raise MangoError(f"{out}: already exists (use --resume to continue it or --force to replace it)")
         config = config or ExpertConfig()
         if config.env != ENV:
             raise MangoError(f"--env {config.env!r}: only {ENV} is known")
-        if config.envs < 1 or config.checkpoint_every % config.envs or config.eval_every % config.envs:
-            raise MangoError(f"--envs {config.envs}: must be ≥ 1 and divide checkpoint_every and eval_every")
-        run = _new(out, config, sac_config or SACConfig())
-    _train(run, progress)
+        if config.checkpoint_every % config.envs or config.eval_every % config.envs:
+            raise MangoError(f"--envs {config.envs}: must divide checkpoint_every and eval_every")
+        if files.exists(out) and not os.path.isdir(out):
+            raise MangoError(f"{out}: exists and is not a directory; choose another --out")
+        created = not files.exists(out)
+        files.make_dirs(out)
+        lock = run_files.RunLock(out)
+        try:
+            if run_files.entries(out):
+                if not force:
+                    raise MangoError(f"{out}: already exists (use --resume to continue it or --force to replace it)")
+                run_files.clear_run(run_files.run_entries(out))
+            run = _new(out, config, sac_config or SACConfig())
+        except BaseException:
+            lock.release()
+            if created:
+                with contextlib.suppress(OSError):
+                    os.rmdir(out)
+            raise
+    try:
+        _train(run, progress)
+    finally:
+        lock.release()
     return run
 
 
 def _new(out: Path, config: ExpertConfig, sac_config: SACConfig) -> ExpertRun:
     torch.manual_seed(config.seed)
     sac = SAC(sac_config, obs_dim=29, action_dim=8)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / METRICS).write_text("")
-    write_json(out / CONFIG, {"expert": asdict(config), "sac": asdict(sac_config), "mango_learn": __version__})
+    write_json(out / CONFIG, {**run_files.marker("expert"), "expert": asdict(config), "sac": asdict(sac_config),
+                              "mango_learn": __version__})  # fmt: skip
+    files.write_atomic(out / METRICS, b"")
     return _assemble(out, config, sac)
 
 
@@ -190,22 +221,28 @@ def _assemble(out: Path, config: ExpertConfig, sac: SAC) -> ExpertRun:
 
 
 def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
-    try:
-        saved = json.loads((out / CONFIG).read_text())
-        state = torch.load(out / CHECKPOINT, weights_only=True)
-    except FileNotFoundError as e:
-        raise MangoError(f"{out}: no expert run to resume ({Path(e.filename).name} is missing)") from None
-    config = ExpertConfig(**saved["expert"])
+    if not files.exists(out / CONFIG) or not files.exists(out / CHECKPOINT):
+        missing = CONFIG if not files.exists(out / CONFIG) else CHECKPOINT
+        raise MangoError(f"{out}: no expert run to resume ({missing} is missing)")
+    saved = run_files.read_config(out)
+    where = str(out / CONFIG)
+    config = checks.build(ExpertConfig, saved.get("expert"), f"{where}: expert")
+    sac_config = checks.build(SACConfig, saved.get("sac"), f"{where}: sac")
+    state = run_files.load_checkpoint(out / CHECKPOINT, "cpu", ("step", "sac", "optimizer", "generator", "replay"))
     if override is not None and override.steps != config.steps:
         config = ExpertConfig(**{**asdict(config), "steps": override.steps})
-        write_json(out / CONFIG, {**saved, "expert": asdict(config)})
-    sac = SAC(SACConfig(**{**saved["sac"], "hidden": tuple(saved["sac"]["hidden"])}), obs_dim=29, action_dim=8)
-    sac.load_state_dict(state["sac"])
+        write_json(out / CONFIG, {**saved, **run_files.marker("expert"), "expert": asdict(config)})
+    sac = SAC(sac_config, obs_dim=29, action_dim=8)
     run = _assemble(out, config, sac)
-    run.optimizer.load_state_dict(state["optimizer"])
-    run.generator.set_state(state["generator"])
-    run.replay.load(state["replay"])
-    run.step = state["step"]
+    try:
+        sac.load_state_dict(state["sac"])
+        run.optimizer.load_state_dict(state["optimizer"])
+        run.generator.set_state(state["generator"])
+        run.replay.load(state["replay"])
+        run.step = numbers.integer(state["step"], f"{out / CHECKPOINT}: step", 0)
+    except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as exc:
+        raise MangoError(f"{out / CHECKPOINT}: does not fit the expert's networks ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None  # fmt: skip
     truncate_metrics(out / METRICS, run.step)
     return run
 
@@ -221,7 +258,7 @@ def _train(run: ExpertRun, progress: Progress | None) -> None:
     returns: list[float] = []
     episode_return = np.zeros(c.envs)
     start = time.perf_counter()
-    with open(run.path / METRICS, "a") as log:
+    with run_files.MetricsLog(run.path / METRICS) as log:
         while run.step < c.steps:
             n = min(c.envs, c.steps - run.step)
             if run.step < c.seed_steps:
@@ -260,13 +297,11 @@ def _train(run: ExpertRun, progress: Progress | None) -> None:
                             last["episode_return"] = float(np.mean(returns[-10:]))
                         last["steps_per_s"] = c.log_every / max(time.perf_counter() - start, 1e-9)
                         start = time.perf_counter()
-                        log.write(json.dumps({"step": run.step, **last}) + "\n")
-                        log.flush()
+                        log.write({"step": run.step, **last})
                 if run.step % c.eval_every == 0 or run.step == c.steps:
                     scores = evaluate_expert(sac, c.eval_episodes, seed=run.step)
                     last.update(scores)
-                    log.write(json.dumps({"step": run.step, **scores}) + "\n")
-                    log.flush()
+                    log.write({"step": run.step, **scores})
                 if progress is not None and (run.step % 100 == 0 or run.step == c.steps):
                     progress(run.step, c.steps, last)
             if run.step % c.checkpoint_every < c.envs or run.step == c.steps:
@@ -345,10 +380,13 @@ class Expert:
         if not isinstance(state, dict) or "actor" not in state:
             raise MangoError(f"{path}: not a Mango expert file (no actor weights)")
         self.info = {k: v for k, v in state.items() if k != "actor"}
-        sac = SAC(SACConfig(hidden=tuple(state["hidden"]), precision="fp32"), state["obs_dim"], state["action_dim"])
+        hidden = checks.check_value(f"{path}: hidden", state.get("hidden"), checks.Widths)
+        obs_dim = numbers.integer(state.get("obs_dim"), f"{path}: obs_dim", 1, 1 << 16)
+        action_dim = numbers.integer(state.get("action_dim"), f"{path}: action_dim", 1, 1 << 16)
+        sac = SAC(SACConfig(hidden=hidden, precision="fp32"), obs_dim, action_dim)
         try:
             sac.actor.load_state_dict(state["actor"])
-        except RuntimeError as e:
+        except (RuntimeError, TypeError, AttributeError) as e:
             raise MangoError(f"{path}: actor weights do not fit ({str(e).splitlines()[0]})") from None
         self.actor = sac.actor.eval()
 
@@ -368,6 +406,5 @@ def parse_config(sets: dict[str, str], base: ExpertConfig) -> tuple[ExpertConfig
         target = expert if key in expert else sac if key in sac else None
         if target is None:
             raise MangoError(f"--set {key}: unknown field; known: {', '.join([*expert, *sac])}")
-        hints = typing.get_type_hints(ExpertConfig if target is expert else SACConfig)
-        target[key] = parse_value(key, raw, hints[key])
+        target[key] = parse_value(key, raw, checks.hints(ExpertConfig if target is expert else SACConfig)[key])
     return ExpertConfig(**expert), SACConfig(**sac)

@@ -18,6 +18,7 @@ A run directory (``mango-learn fit`` and ``mango-learn expert train``) holds exa
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import io
@@ -244,10 +245,8 @@ class MetricsLog:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        try:
+        with contextlib.suppress(OSError):
             self.file.close()
-        except OSError:
-            pass
 
 
 def truncate_metrics(path: Path, step: int) -> None:

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from mango_data import numbers
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent
-from mango_learn.config import agent_config
 from mango_learn.data import AgentLayout
+from mango_learn.files import CHECKPOINT, CONFIG, load_checkpoint, read_config, run_dir
 
 
 class Policy:
@@ -86,22 +86,45 @@ class Policy:
 
 
 def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | None = None) -> Policy:
-    """The policy of the run directory ``run`` (its latest checkpoint unless ``checkpoint`` is given)."""
-    from mango_learn.train import CHECKPOINT, CONFIG, get_agent_class
+    """The policy of the run directory ``run`` (its latest checkpoint unless ``checkpoint`` is given); a damaged
+    ``config.json`` or checkpoint is a one-line MangoError naming the file."""
+    from mango_learn.train import _saved_config, get_agent_class
 
-    run = Path(run)
-    try:
-        config = json.loads((run / CONFIG).read_text())
-    except FileNotFoundError:
-        raise MangoError(f"{run}: not a mango-learn run (no {CONFIG})") from None
+    run = run_dir(run, "RUN")
+    config = read_config(run)
+    algo, cfg, record = _saved_config(run, config)
     path = Path(checkpoint) if checkpoint else run / CHECKPOINT
-    if not path.exists():
-        raise MangoError(f"{path}: no checkpoint")
     dev = torch.device(device)
-    ds = config["dataset"]
-    layout = AgentLayout.of(ds["agents"], ds["state_dim"], ds["joint_action_dim"], dev, ds.get("image_size", 0))
-    agent_cls = get_agent_class(config["algo"])
-    agent = agent_cls(agent_config(agent_cls, config["agent"]), layout.dims).to(dev)
-    state = torch.load(path, map_location=dev, weights_only=True)
-    agent.load_state_dict(state["agent"])
-    return Policy(agent, layout, config, step=int(state["step"]))
+    layout = AgentLayout.of(*_layout_record(record, str(run / CONFIG)), dev, _image_size(record, run))
+    agent_cls = get_agent_class(algo)
+    agent = agent_cls(cfg.agent, layout.dims).to(dev)
+    state = load_checkpoint(path, dev, ("step", "agent"))
+    try:
+        agent.load_state_dict(state["agent"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise MangoError(f"{path}: does not fit the run's {algo} networks ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None  # fmt: skip
+    return Policy(agent, layout, config, step=numbers.integer(state["step"], f"{path}: step", 0))
+
+
+def _layout_record(record: dict, where: str) -> tuple[list[dict], int, int]:
+    """The agents, state width and joint action width a run's ``config.json`` records, checked."""
+    state_dim = record.get("state_dim")
+    joint = record.get("joint_action_dim")
+    agents = record.get("agents")
+    numbers.count(state_dim, f"{where}: dataset.state_dim")
+    numbers.count(joint, f"{where}: dataset.joint_action_dim")
+    if not (isinstance(agents, list) and agents):
+        raise MangoError(f"{where}: dataset.agents is not a non-empty list")
+    for k, a in enumerate(agents):
+        for key, width in (("obs_columns", state_dim), ("action_columns", joint)):
+            cols = a.get(key) if isinstance(a, dict) else None
+            if not (isinstance(cols, list) and cols):
+                raise MangoError(f"{where}: dataset.agents[{k}].{key} is not a non-empty list")
+            for c in cols:
+                numbers.integer(c, f"{where}: dataset.agents[{k}].{key}", 0, width - 1)
+    return agents, state_dim, joint
+
+
+def _image_size(record: dict, run: Path) -> int:
+    return numbers.integer(record.get("image_size", 0) or 0, f"{run / CONFIG}: dataset.image_size", 0, 1 << 12)

@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import csv
 import io
-import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mango_data import files, numbers
 from mango_data.errors import MangoError
-
-EVAL_PREFIX = "eval-step-"
+from mango_learn.files import EVAL_PREFIX
 
 
 @dataclass(frozen=True)
@@ -27,22 +27,30 @@ class Cell:
 
 
 def latest_result(path: Path) -> dict:
-    """A run directory's latest evaluation (``eval-step-N.json``), or an evaluation JSON file itself."""
+    """A run directory's latest evaluation (``eval-step-N.json``), or an evaluation JSON file itself; every field
+    the report uses is checked (a one-line MangoError naming the file)."""
     if path.is_file():
-        files = [path]
+        chosen = path
     elif path.is_dir():
-        files = sorted(path.glob(f"{EVAL_PREFIX}*.json"), key=lambda p: int(p.stem.removeprefix(EVAL_PREFIX)))
-        if not files:
+        steps = sorted((int(m.group(1)), p) for p in path.iterdir()
+                       if (m := re.fullmatch(rf"{EVAL_PREFIX}([0-9]+)\.json", p.name)))  # fmt: skip
+        if not steps:
             raise MangoError(f"{path}: no evaluation yet; run `mango-learn eval {path}` first")
+        chosen = steps[-1][1]
     else:
         raise MangoError(f"{path}: no such run directory or result file")
-    try:
-        result = json.loads(files[-1].read_text())
-    except ValueError as exc:
-        raise MangoError(f"{files[-1]}: not valid JSON ({exc})") from None
-    if not (isinstance(result, dict) and isinstance(result.get("tasks"), list) and "algo" in result
-            and "name" in (result.get("dataset") or {}) and "overall_success" in result):  # fmt: skip
-        raise MangoError(f"{files[-1]}: not a mango-learn evaluation result (needs tasks, algo, dataset, overall)")
+    result = files.read_json(chosen, "evaluation result", limit=64 << 20)
+    where = str(chosen)
+    if not (isinstance(result, dict) and isinstance(result.get("tasks"), list) and isinstance(result.get("algo"), str)
+            and isinstance(result.get("dataset"), dict) and isinstance(result["dataset"].get("name"), str)
+            and "overall_success" in result):  # fmt: skip
+        raise MangoError(f"{where}: not a mango-learn evaluation result (needs tasks, algo, dataset, overall)")
+    numbers.probability(result["overall_success"], f"{where}: overall_success")
+    for k, t in enumerate(result["tasks"]):
+        if not isinstance(t, dict):
+            raise MangoError(f"{where}: tasks[{k}] is not an object")
+        numbers.integer(t.get("task_id"), f"{where}: tasks[{k}].task_id", 0)
+        numbers.probability(t.get("success"), f"{where}: tasks[{k}].success")
     return result
 
 
@@ -133,26 +141,29 @@ def plot(table: dict[tuple[str, str], dict[str, Cell]], path: Path) -> None:
                     base - min(cell.mean + cell.std, 100) / 100 * height,
                 )
                 draw.line([x + bar_w / 2, lo, x + bar_w / 2, hi], fill="black")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img.save(path)
+    png = io.BytesIO()
+    img.save(png, format="PNG")
+    files.make_dirs(path.parent)
+    files.write_atomic(path, png.getvalue())
 
 
 def report(paths: list[str | Path], out: str | Path | None = None, plot_path: str | Path | None = None) -> str:
     """Aggregate the runs (or result files) ``paths``; write ``out`` (.md or .csv) and ``plot_path`` (.png)."""
     if not paths:
         raise MangoError("give at least one run directory or evaluation result")
-    table = aggregate([latest_result(Path(p)) for p in paths])
+    out = files.local_path(out, "--out") if out is not None else None
+    png = files.local_path(plot_path, "--plot") if plot_path is not None else None
+    if out is not None and out.suffix not in (".md", ".csv"):
+        raise MangoError(f"{out}: --out must end in .md or .csv")
+    if png is not None and png.suffix != ".png":
+        raise MangoError(f"{png}: --plot must end in .png")
+    table = aggregate([latest_result(files.local_path(p, "RUNS")) for p in paths])
     text = markdown(table)
     if out is not None:
-        out = Path(out)
-        if out.suffix not in (".md", ".csv"):
-            raise MangoError(f"{out}: --out must end in .md or .csv")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(csv_text(table) if out.suffix == ".csv" else text + "\n")
-    if plot_path is not None:
-        if Path(plot_path).suffix != ".png":
-            raise MangoError(f"{plot_path}: --plot must end in .png")
-        plot(table, Path(plot_path))
+        files.make_dirs(out.parent)
+        files.write_atomic(out, (csv_text(table) if out.suffix == ".csv" else text + "\n").encode())
+    if png is not None:
+        plot(table, png)
     return text
 
 

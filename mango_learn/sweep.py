@@ -35,18 +35,18 @@ others: its one-line error is reported and the sweep exits non-zero at the end.
 from __future__ import annotations
 
 import fnmatch
-import json
 import sys
 import time
-import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mango_data import files, numbers
 from mango_data.errors import MangoError
+from mango_learn import checks
+from mango_learn.files import CHECKPOINT, CONFIG, RESULT
 
-RESULT = "RESULT.json"
 KEYS = {"out", "data_dir", "tasks", "datasets", "algos", "seeds", "steps", "eval_episodes", "eval_goals", "train",
         "set", "resources", "ray"}  # fmt: skip
 
@@ -75,57 +75,61 @@ class SweepSpec:
 
 
 def load_spec(path: str | Path) -> SweepSpec:
-    """Parse and check a sweep spec; relative paths in it are relative to the spec file."""
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise MangoError(f"{path}: no such sweep spec") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise MangoError(f"{path}: not valid TOML ({e})") from None
+    """Parse and check a sweep spec; relative paths in it are relative to the spec file. Every key is type- and
+    range-checked (a one-line MangoError naming the file and the key): a string where a list belongs, a duplicate
+    seed or algorithm (two runs in one directory), a [train] or [set] value a run would refuse."""
+    path = files.local_path(path, "SPEC")
+    if not files.exists(path):
+        raise MangoError(f"{path}: no such sweep spec")
+    raw = files.read_toml(path, "sweep spec")
+    where = str(path)
     unknown = sorted(set(raw) - KEYS)
     if unknown:
-        raise MangoError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(KEYS))}")
+        raise MangoError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(KEYS))}")
     base = path.parent
 
-    def need(key: str, kind: type, default: Any = None) -> Any:
-        value = raw.get(key, default)
-        if value is None:
-            raise MangoError(f"{path}: missing {key!r}")
-        if kind is list and not (isinstance(value, list) and value):
-            raise MangoError(f"{path}: {key!r} must be a non-empty list")
-        if kind in (int, str) and (not isinstance(value, kind) or isinstance(value, bool)):
-            raise MangoError(f"{path}: {key!r} must be a {kind.__name__}, got {value!r}")
-        if kind is dict and not isinstance(value, dict):
-            raise MangoError(f"{path}: [{key}] must be a table")
-        return value
-
     from mango_learn.agents import AGENTS
-
-    algos = need("algos", list)
-    for algo in algos:
-        if algo not in AGENTS:
-            raise MangoError(f"{path}: unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
-    seeds = need("seeds", list)
-    if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
-        raise MangoError(f"{path}: 'seeds' must be integers")
-    steps, episodes = need("steps", int), need("eval_episodes", int, 50)
-    if steps < 1 or episodes < 1:
-        raise MangoError(f"{path}: 'steps' and 'eval_episodes' must be ≥ 1")
-    goals = need("eval_goals", list, [1, 2, 3, 4, 5])
-    if not all(isinstance(g, int) and not isinstance(g, bool) and g >= 1 for g in goals):
-        raise MangoError(f"{path}: 'eval_goals' must be goal numbers (1-5)")
-    tasks = _tasks(path, raw, base)
-    out = base / need("out", str)
-    train, sets = need("train", dict, {}), {k: str(v) for k, v in need("set", dict, {}).items()}
     from mango_learn.config import TrainConfig
 
-    allowed = {f.name for f in fields(TrainConfig)} - {"steps", "seed"}
-    for key in train:
+    algos = _names(where, raw, "algos", "an algorithm")
+    for algo in algos:
+        if algo not in AGENTS:
+            raise MangoError(f"{where}: unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
+    seeds = [numbers.seed(x, f"{where}: seeds") for x in _list(where, raw, "seeds")]
+    _distinct(where, "seeds", seeds, "seed")
+    if "steps" not in raw:
+        raise MangoError(f"{where}: missing 'steps'")
+    steps = numbers.count(raw["steps"], f"{where}: 'steps'")
+    episodes = numbers.count(raw.get("eval_episodes", 50), f"{where}: 'eval_episodes'")
+    goals = [numbers.integer(g, f"{where}: 'eval_goals' (goal numbers)", 1, 1 << 20)
+             for g in _list(where, raw, "eval_goals", [1, 2, 3, 4, 5])]  # fmt: skip
+    _distinct(where, "eval_goals", goals, "goal")
+    tasks = _tasks(path, raw, base)
+    if "out" not in raw:
+        raise MangoError(f"{where}: missing 'out'")
+    out = base / files.local_path(_text(where, raw["out"], "'out'"), f"{where}: 'out'")
+
+    train_types = checks.hints(TrainConfig)
+    allowed = set(train_types) - {"steps", "seed"}
+    train = {}
+    for key, value in _table(where, raw, "train").items():
         if key not in allowed:
-            raise MangoError(f"{path}: [train] {key!r} is not a training setting; known: {', '.join(sorted(allowed))}"
+            raise MangoError(f"{where}: [train] {key!r} is not a training setting; known: {', '.join(sorted(allowed))}"
                              + (" (steps and seeds are top-level keys)" if key in ("steps", "seed") else ""))
-    resources, ray = need("resources", dict, {}), need("ray", dict, {})
+        train[key] = checks.check_value(f"{where}: [train] {key}", value, train_types[key])
+    sets = {k: _set_text(where, k, v) for k, v in _table(where, raw, "set").items()}
+    _check_sets(where, algos, sets)
+    resources = _table(where, raw, "resources")
+    extra = sorted(set(resources) - {"cpus", "gpus"})
+    if extra:
+        raise MangoError(f"{where}: [resources] {extra[0]!r} is not a resource; known: cpus, gpus")
+    cpus = numbers.real(resources.get("cpus", 1), f"{where}: [resources] cpus", 0.0, lo_open=True)
+    gpus = numbers.real(resources.get("gpus", 0), f"{where}: [resources] gpus", 0.0)
+    ray = _table(where, raw, "ray")
+    extra = sorted(set(ray) - {"address"})
+    if extra:
+        raise MangoError(f"{where}: [ray] {extra[0]!r} is not a Ray setting; known: address")
+    address = _text(where, ray["address"], "[ray] address") if "address" in ray else None
     runs = tuple(
         RunSpec(task, dataset, algo, seed, str(out / task / algo / f"seed-{seed}"), steps, episodes, tuple(goals),
                 train, sets)
@@ -133,49 +137,123 @@ def load_spec(path: str | Path) -> SweepSpec:
         for algo in algos
         for seed in seeds
     )
-    try:
-        cpus, gpus = float(resources.get("cpus", 1)), float(resources.get("gpus", 0))
-    except (TypeError, ValueError):
-        raise MangoError(f"{path}: [resources] cpus and gpus must be numbers") from None
-    return SweepSpec(out, runs, cpus, gpus, ray.get("address"))
+    return SweepSpec(out, runs, cpus, gpus, address)
+
+
+def _text(where: str, value: object, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise MangoError(f"{where}: {what} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _list(where: str, raw: dict, key: str, default: list | None = None) -> list:
+    value = raw.get(key, default)
+    if value is None:
+        raise MangoError(f"{where}: missing {key!r}")
+    if not isinstance(value, list) or not value:
+        kind = "a string" if isinstance(value, str) else repr(value)
+        raise MangoError(f"{where}: {key!r} must be a non-empty list, got {kind} (write {key} = [...])")
+    return value
+
+
+def _names(where: str, raw: dict, key: str, what: str) -> list[str]:
+    values = _list(where, raw, key)
+    for v in values:
+        _text(where, v, f"{key!r}: {what}")
+    _distinct(where, key, values, what.split()[-1])
+    return values
+
+
+def _distinct(where: str, key: str, values: list, what: str) -> None:
+    seen = set()
+    for v in values:
+        if v in seen:
+            raise MangoError(f"{where}: {key!r} lists {what} {v!r} twice (its runs would share a directory)")
+        seen.add(v)
+
+
+def _table(where: str, raw: dict, key: str) -> dict:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise MangoError(f"{where}: [{key}] must be a table, got {value!r}")
+    return value
+
+
+def _set_text(where: str, key: str, value: object) -> str:
+    """A [set] value as the text ``--set key=value`` would give (TOML lists of integers as ``512,512``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list) and value and all(isinstance(x, int) and not isinstance(x, bool) for x in value):
+        return ",".join(map(str, value))
+    raise MangoError(f"{where}: [set] {key}: expected a string, a number, true/false or a list of integers, "
+                     f"got {value!r}")  # fmt: skip
+
+
+def _check_sets(where: str, algos: list[str], sets: dict[str, str]) -> None:
+    """Every [set] value as each algorithm's run would parse it (before any run starts)."""
+    from mango_learn.config import TrainConfig, build_config
+    from mango_learn.train import get_agent_class
+
+    for algo in algos:
+        try:
+            build_config(algo, get_agent_class(algo), {}, sets, TrainConfig())
+        except MangoError as exc:
+            raise MangoError(f"{where}: [set] for {algo}: {exc}") from None
 
 
 def _tasks(path: Path, raw: dict, base: Path) -> list[tuple[str, str]]:
-    """(task name, dataset location) from ``tasks`` (recipe patterns under ``data_dir``) and/or ``datasets``."""
+    """(task name, dataset location) from ``tasks`` (recipe patterns under ``data_dir``) and/or ``datasets``; each
+    task name is one directory of the sweep, so it must be a single path component."""
     from mango_data.recipes import recipes
 
+    where = str(path)
     found: list[tuple[str, str]] = []
     if "tasks" in raw:
         if "data_dir" not in raw:
-            raise MangoError(f"{path}: 'tasks' needs 'data_dir', where the converted datasets are")
+            raise MangoError(f"{where}: 'tasks' needs 'data_dir', where the converted datasets are")
+        data_dir = _text(where, raw["data_dir"], "'data_dir'")
         names = list(recipes())
-        for pattern in raw["tasks"]:
-            matched = [n for n in names if fnmatch.fnmatchcase(n, str(pattern))]
+        for pattern in _names(where, raw, "tasks", "a task pattern"):
+            matched = [n for n in names if fnmatch.fnmatchcase(n, pattern)]
             if not matched:
-                raise MangoError(f"{path}: task {pattern!r} matches no recipe (see `mango-data recipes`)")
-            found += [(n, str(base / raw["data_dir"] / n)) for n in matched]
-    for location in raw.get("datasets", []):
-        location = str(location)
-        full = location if "://" in location else str(base / location)
-        found.append((Path(location.rstrip("/")).name, full))
+                raise MangoError(f"{where}: task {pattern!r} matches no recipe (see `mango-data recipes`)")
+            for n in matched:
+                location = f"{data_dir.rstrip('/')}/{n}" if files.is_url(data_dir) else str(base / data_dir / n)
+                found.append((files.component(n, "task", where), location))
+    if "datasets" in raw:
+        for location in _names(where, raw, "datasets", "a dataset"):
+            full = location if files.is_url(location) else str(base / location)
+            name = location.rstrip("/").rsplit("/", 1)[-1]
+            found.append((files.component(name, "dataset name (the task's directory)", where), full))
     if not found:
-        raise MangoError(f"{path}: give 'tasks' (with 'data_dir') or 'datasets'")
+        raise MangoError(f"{where}: give 'tasks' (with 'data_dir') or 'datasets'")
     names = [n for n, _ in found]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
-        raise MangoError(f"{path}: task {duplicates[0]!r} is listed twice")
+        raise MangoError(f"{where}: task {duplicates[0]!r} is listed twice")
     return found
 
 
 def status(run: RunSpec) -> str:
     """finished | partial (has a checkpoint) | new."""
     out = Path(run.out)
+    result = _result(out)
+    if result is not None and result.get("step") == run.steps:
+        return "finished"
+    return "partial" if files.exists(out / CHECKPOINT) else "new"
+
+
+def _result(out: Path) -> dict | None:
+    """The run's RESULT.json, or None when it is missing or unreadable (the run is then trained again)."""
     try:
-        if json.loads((out / RESULT).read_text()).get("step") == run.steps:
-            return "finished"
-    except (FileNotFoundError, ValueError):
-        pass
-    return "partial" if (out / "checkpoint.pt").exists() else "new"
+        result = files.read_json(out / RESULT, "sweep result", limit=64 << 20)
+    except MangoError:
+        return None
+    return result if isinstance(result, dict) else None
 
 
 def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
@@ -190,14 +268,15 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
     state = status(run)
     summary: dict[str, Any] = {"task": run.task, "algo": run.algo, "seed": run.seed, "out": run.out, "was": state}
     if state == "finished":
-        result = json.loads((Path(run.out) / RESULT).read_text())
-        return {**summary, "status": "skipped", "overall_success": result["overall_success"], "wall_s": 0.0}
+        result = _result(Path(run.out)) or {}
+        return {**summary, "status": "skipped", "overall_success": result.get("overall_success", float("nan")),
+                "wall_s": 0.0}  # fmt: skip
     try:
         if state == "partial":
             mango_learn.fit(run.algo, run.dataset, run.out, steps=run.steps, resume_run=True)
         else:
             out = Path(run.out)
-            force = out.exists() and (out / "config.json").exists()  # only ever a run directory of this sweep
+            force = files.exists(out / CONFIG)  # a run of this sweep (`fit` refuses anything that is not a run)
             mango_learn.fit(run.algo, run.dataset, run.out, steps=run.steps, seed=run.seed, sets=dict(run.sets),
                             force=force, **run.train)  # fmt: skip
         result = mango_learn.evaluate(run.out, tasks=run.eval_goals, episodes=run.eval_episodes, seed=run.seed,

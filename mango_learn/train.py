@@ -9,8 +9,8 @@ resumed run equals an uninterrupted one bit for bit: the batch generator's state
 from __future__ import annotations
 
 import contextlib
-import json
-import shutil
+import dataclasses
+import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -19,17 +19,26 @@ from typing import Any
 import torch
 
 import mango_data
+from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import __version__
+from mango_learn import __version__, checks
+from mango_learn import files as run_files
 from mango_learn.agents import AGENTS
 from mango_learn.agents.base import Agent
-from mango_learn.config import RunConfig, TrainConfig, agent_config, build_config
+from mango_learn.config import RunConfig, TrainConfig, build_config
 from mango_learn.data import Sampler, SamplerConfig
-from mango_learn.files import atomic_save, truncate_metrics, write_json
+from mango_learn.files import (
+    CHECKPOINT,
+    CHECKPOINTS,
+    CONFIG,
+    METRICS,
+    MetricsLog,
+    RunLock,
+    atomic_save,
+    run_dir,
+    write_json,
+)
 
-CONFIG = "config.json"
-METRICS = "metrics.jsonl"
-CHECKPOINT = "checkpoint.pt"
 Progress = Callable[[int, int, dict[str, float]], None]  # (step, total steps, latest metrics)
 
 
@@ -42,6 +51,13 @@ class Run:
     optimizers: dict[str, torch.optim.Optimizer]  # one Adam per optimizer group of the agent
     step: int
     dataset: dict  # {path, name, content_sha256}
+    lock: RunLock | None = None  # the run directory's lock, held from start/resume until release()
+
+    def release(self) -> None:
+        """Let another process write this run directory."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
 
 
 def resolve_device(name: str) -> torch.device:
@@ -135,7 +151,8 @@ def start(
         ds = open_dataset(dataset)
         cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
         run = _build(algo, ds, cfg, out)
-        run_files.clear_run(replace_paths)
+        if replace_paths:
+            run_files.clear_run(run_files.run_entries(out))  # listed again: what is there now, checked again
         write_json(out / CONFIG, {**run_files.marker("fit"), "mango_learn": __version__, "dataset": run.dataset,
                                   **cfg.to_json()})  # fmt: skip
     except BaseException:
@@ -323,23 +340,33 @@ def fit(
     """Train ``algo`` on ``dataset`` into the run directory ``out`` (``resume_run``: continue it to ``steps``).
 
     ``train_settings`` are TrainConfig fields (batch_size, seed, device, precision, log_every, checkpoint_every);
-    ``sets`` are ``--set`` style overrides of any agent or sampler field."""
+    ``sets`` are ``--set`` style overrides of any agent or sampler field. Every value is checked (type and range) and
+    the run directory is locked while it trains."""
+    if steps is not None:
+        steps = numbers.count(steps, "--steps")
+    if sets is not None and not (isinstance(sets, dict) and all(isinstance(k, str) for k in sets)):
+        raise MangoError(f"sets: expected a dict of setting names to values, got {type(sets).__name__}")
+    if not isinstance(algo, str) or not isinstance(dataset, str | os.PathLike):
+        raise MangoError(f"fit: algo and dataset must be strings, got {algo!r} and {dataset!r}")
     if resume_run:
         if sets or train_settings:
             raise MangoError("--resume continues a run with its own config; only --steps may change")
         run = resume(out, steps, algo=algo or None)
     else:
+        known = {f.name for f in dataclasses.fields(TrainConfig)} - {"steps"}
+        unknown = sorted(set(train_settings) - known)
+        if unknown:
+            raise MangoError(f"fit: unknown training setting {unknown[0]!r}; known: {', '.join(sorted(known))}")
         defaults = get_agent_class(algo).train_defaults
         tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **{**defaults, **train_settings})
-        if tc.eval_every < 0 or tc.eval_episodes < 1:
-            raise MangoError("--eval-every must be >= 0 and --eval-episodes >= 1")
-        for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
-            if getattr(tc, name) < 1:
-                raise MangoError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(tc, name)}")
-        run = start(algo, dataset, out, tc, sets, force=force)
-    if announce is not None:
-        announce(describe(run))
-    train(run, progress)
+        checks.check_config(tc, "train")
+        run = start(algo, str(dataset), out, tc, sets, force=force)
+    try:
+        if announce is not None:
+            announce(describe(run))
+        train(run, progress)
+    finally:
+        run.release()
     return run
 
 

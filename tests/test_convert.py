@@ -75,8 +75,8 @@ def test_episode_layout_in_the_shards(antmaze_npz, tmp_path):
     state = g["data/state"]
     assert state.shape == (122, 29) and state.chunks[1] == 29 and state.shards is not None
     assert g.attrs["row_offset"] == 122
-    codecs = [type(c).__name__ for c in state.metadata.codecs[0].codecs]
-    assert "ZstdCodec" in codecs
+    codecs = [c.to_dict()["name"] for c in state.metadata.codecs[0].codecs]
+    assert "zstd" in codecs
     assert mango_data.validate(str(tmp_path / "ds")).ok
 
 

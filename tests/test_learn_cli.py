@@ -9,6 +9,7 @@ import sys
 import torch
 from click.testing import CliRunner
 
+from mango_data.format import manifest_content_sha256
 from mango_learn.agents import AGENTS
 from mango_learn.agents.ihiql import IHIQL
 from mango_learn.cli import cli
@@ -53,9 +54,9 @@ def test_errors_are_one_line(antmaze_2x4, tmp_path):
         (["fit", "gcmbc", tmp_path / "nowhere", "--out", tmp_path / "b"], "not a Mango dataset"),
         (["fit", "gcmbc", str(antmaze_2x4), "--out", tmp_path / "c", "--set", "nonsense=1"], "unknown setting"),
         (["fit", "gcmbc", str(antmaze_2x4), "--out", tmp_path / "d", "--set", "hidden=wide"], "comma-separated"),
-        (["fit", "ihiql", str(antmaze_2x4), "--out", tmp_path / "e", "--set", "discount=2"], "discount must lie"),
+        (["fit", "ihiql", str(antmaze_2x4), "--out", tmp_path / "e", "--set", "discount=2"],
+         "--set agent.discount=2: must be in (0, 1)"),
         (["fit", "gcmbc", "--out", tmp_path / "f", "--resume"], "no run to resume"),
-        (["fit", "gcmbc", str(antmaze_2x4), "--out", tmp_path / "g", "--steps", "0"], "--steps must be >= 1"),
     ]
     for args, message in cases:
         p = learn(*args)
@@ -72,7 +73,8 @@ def test_a_dataset_of_another_kind_is_refused(antmaze_2x4, tmp_path):
     other = tmp_path / "other"
     shutil.copytree(antmaze_2x4, other)
     manifest = json.loads((other / "manifest.json").read_text())
-    manifest["kind"] = "point-cloud"  # a kind this mango-learn does not know
+    manifest["kind"] = "point-cloud"  # a kind this mango-learn does not know (re-pinned, so only the kind is off)
+    manifest["content_sha256"] = manifest_content_sha256(manifest)
     (other / "manifest.json").write_text(json.dumps(manifest))
     p = learn("fit", "gcmbc", other, "--out", tmp_path / "run", "--steps", "2")
     assert p.returncode == 1 and "'point-cloud' dataset" in p.stderr and "Traceback" not in p.stderr

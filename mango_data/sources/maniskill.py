@@ -12,7 +12,6 @@ camera ``head_camera_agent<i>`` belongs to agent i (the i-th uid in order), ever
 from __future__ import annotations
 
 import itertools
-import json
 import re
 import zlib
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.sources import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
 
@@ -28,6 +28,9 @@ FORMAT = "maniskill-h5"
 TRAJECTORY = re.compile(r"^traj_(\d+)$")
 AGENT_CAMERA = re.compile(r"^head_camera_agent(\d+)$")
 SINGLE_AGENT = "agent"  # the name of the one agent of a single-agent (flat ``actions``) file
+COMPRESSION_RATIO = 1032  # deflate's ceiling (bytes out per byte in); every filtered dataset is held to it
+SIZE_SLACK = 1 << 20  # bytes any dataset may declare beyond its stored bytes (fill values of a tiny dataset)
+MAX_OBJECTS = 1_000_000  # links a file may hold before the tree check gives up
 
 
 def _natural(name: str) -> tuple:
@@ -35,12 +38,9 @@ def _natural(name: str) -> tuple:
 
 
 def _read_json(path: Path) -> dict | None:
-    if not path.exists():
+    if not files.exists(path):  # lstat: a dangling link is not "absent", read_json names it
         return None
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise MangoError(f"{path}: not a readable ManiSkill episode .json ({exc})") from None
+    meta = files.read_json(path, "ManiSkill episode .json")
     if not isinstance(meta, dict):
         raise MangoError(f"{path}: not a ManiSkill episode .json (expected an object)")
     return meta
@@ -56,6 +56,59 @@ def _dataset(group: h5py.Group, key: str, where: str) -> h5py.Dataset:
     if not isinstance(item, h5py.Dataset):
         raise MangoError(f"{where}: '{key}' is a group, expected an array")
     return item
+
+
+def check_tree(f: h5py.File, where: str) -> None:
+    """Refuse, before any data is read, a file that would make HDF5 read other files: an external link anywhere in
+    the tree, a dataset with external storage or a virtual dataset. Every link is visited once (hard-link cycles
+    and soft links are not followed; a soft link's target is reached by its hard link)."""
+    seen: set = set()
+    stack: list[tuple[str, h5py.Group]] = [("", f)]
+    count = 0
+    while stack:
+        prefix, group = stack.pop()
+        for name in group:
+            count += 1
+            if count > MAX_OBJECTS:
+                raise MangoError(f"{where}: holds more than {MAX_OBJECTS:,} links; not a ManiSkill trajectory file")
+            here = f"{prefix}/{name}"
+            link = group.get(name, getlink=True)
+            if isinstance(link, h5py.ExternalLink):
+                raise MangoError(f"{where}: '{here}' is an external link to {link.filename}:{link.path}; refusing "
+                                 "to read other files")  # fmt: skip
+            if not isinstance(link, h5py.HardLink):
+                continue  # a soft link: its target lies in this file and is checked through its hard link
+            obj = group.get(name)
+            if obj is None or obj.id in seen:
+                continue
+            seen.add(obj.id)
+            if isinstance(obj, h5py.Group):
+                stack.append((here, obj))
+            elif isinstance(obj, h5py.Dataset):
+                if obj.is_virtual:
+                    raise MangoError(f"{where}: '{here}' is a virtual dataset (it maps other files); refusing to "
+                                     "read other files")  # fmt: skip
+                if obj.external:
+                    raise MangoError(f"{where}: '{here}' keeps its data in external file {obj.external[0][0]!r}; "
+                                     "refusing to read other files")  # fmt: skip
+
+
+def check_declared(ds: h5py.Dataset, key: str, where: str, file_bytes: int) -> None:
+    """Refuse a dataset whose declared shape is more than its stored bytes can hold, before it is read: unfiltered
+    data must be stored (an unallocated dataset reads as fill values, so a tiny file could declare terabytes), and a
+    compressed one cannot exceed deflate's ratio. Stored bytes cannot exceed the file."""
+    declared = ds.dtype.itemsize
+    for d in ds.shape or ():
+        declared *= int(d)
+    stored = ds.id.get_storage_size()
+    filtered = ds.chunks is not None and ds.id.get_create_plist().get_nfilters() > 0
+    if stored > file_bytes:
+        raise MangoError(f"{where}: '{key}' claims {stored:,} stored bytes, more than the file's {file_bytes:,}")
+    most = stored * (COMPRESSION_RATIO if filtered else 1) + SIZE_SLACK
+    if declared > most:
+        raise MangoError(f"{where}: '{key}' declares shape {ds.shape} {ds.dtype} ({declared:,} bytes) but stores "
+                         f"{stored:,} bytes{' compressed' if filtered else ''}; refusing to allocate it (a size bomb "
+                         "or a damaged file)")  # fmt: skip
 
 
 def _read(group: h5py.Group, key: str, where: str) -> np.ndarray:
@@ -95,11 +148,16 @@ def decode_gzip_chunks(ds: h5py.Dataset) -> np.ndarray | None:
         return None
     out = np.empty(ds.shape, dtype=ds.dtype)
     chunk = ds.chunks
+    chunk_bytes = ds.dtype.itemsize * int(np.prod(chunk))
     for start in itertools.product(*(range(0, n, c) for n, c in zip(ds.shape, chunk, strict=True))):
         mask, raw = ds.id.read_direct_chunk(start)
         if mask:
             return None
-        block = np.frombuffer(zlib.decompress(raw), dtype=ds.dtype).reshape(chunk)
+        inflate = zlib.decompressobj()
+        data = inflate.decompress(raw, chunk_bytes + 1)  # at most a byte past one chunk, whatever the stream holds
+        if len(data) != chunk_bytes or inflate.unconsumed_tail or not inflate.eof:
+            raise zlib.error(f"chunk at {start} does not inflate to exactly {chunk_bytes:,} bytes")
+        block = np.frombuffer(data, dtype=ds.dtype).reshape(chunk)
         region = tuple(slice(i, min(i + c, n)) for i, c, n in zip(start, chunk, ds.shape, strict=True))
         out[region] = block[tuple(slice(0, r.stop - r.start) for r in region)]
     return out
@@ -131,21 +189,85 @@ H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)  # what h5p
 
 def load_h5(path: Path) -> MultiEntitySource:
     where = str(path)
+    resolved = files.regular_file(path, "a ManiSkill trajectory .h5")
     meta = _read_json(path.with_suffix(".json"))
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(resolved, "r")
     except OSError as exc:
         raise MangoError(f"{where}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
     try:
         with f:
-            return _load(path, f, meta)
+            check_tree(f, where)
+            return _load(path, resolved, f, meta)
     except MangoError:
         raise
     except H5_ERRORS as exc:  # a damaged group, link or object header anywhere in the file
         raise MangoError(f"{where}: cannot be read (truncated or corrupt?): {type(exc).__name__}: {exc}") from None
 
 
-def _load(path: Path, f: h5py.File, meta: dict | None) -> MultiEntitySource:
+def _plan(f: h5py.File, groups: list[str], uids: tuple[str, ...], multi: bool, camera_names: list[str], where: str,
+          file_bytes: int) -> list[int]:  # fmt: skip
+    """Every trajectory's step count, from the datasets' declared shapes alone: each one checked against the others
+    (T actions per agent, T + 1 observations and frames, T success flags) and against its stored bytes before any
+    is read."""
+    steps = []
+    widths: dict[str, tuple[int, ...]] = {}
+    for g in groups:
+        traj, here = f[g], f"{where} {g}"
+        found, _ = _agents(traj, here)
+        if found != uids:
+            missing = [u for u in uids if u not in found]
+            if missing and multi:
+                raise MangoError(f"{here}: missing 'actions/{missing[0]}' (the first trajectory's agents are "
+                                 f"{', '.join(uids)})")  # fmt: skip
+            raise MangoError(f"{here}: agents {', '.join(found)} differ from the first trajectory's "
+                             f"({', '.join(uids)})")  # fmt: skip
+        t = None
+        for uid in uids:
+            akey = f"actions/{uid}" if multi else "actions"
+            a = _dataset(traj, akey, here)
+            if a.ndim != 2:
+                raise MangoError(f"{here}: '{akey}' has shape {a.shape}; expected (T, action dims)")
+            t = a.shape[0] if t is None else t
+            if a.shape[0] != t:
+                raise MangoError(f"{here}: '{akey}' has {a.shape[0]} steps but 'actions/{uids[0]}' has {t}")
+            if widths.setdefault(akey, a.shape[1:]) != a.shape[1:]:
+                raise MangoError(f"{here}: '{akey}' has {a.shape[1]} action dims, the first trajectory "
+                                 f"{widths[akey][0]}")  # fmt: skip
+            check_declared(a, akey, here, file_bytes)
+            prefix = f"obs/agent/{uid}" if multi else "obs/agent"
+            for name in ("qpos", "qvel"):
+                key = f"{prefix}/{name}"
+                x = _dataset(traj, key, here)
+                if x.ndim != 2 or x.shape[0] != t + 1:
+                    raise MangoError(f"{here}: '{key}' has shape {x.shape}; expected ({t + 1}, D): one "
+                                     f"more observation than the {t} actions")  # fmt: skip
+                if widths.setdefault(key, x.shape[1:]) != x.shape[1:]:
+                    raise MangoError(f"{here}: '{prefix}/qpos|qvel' widths differ from the first trajectory's")
+                check_declared(x, key, here, file_bytes)
+        assert t is not None
+        if t < 1:
+            raise MangoError(f"{here}: has no steps")
+        for cam in camera_names:
+            key = f"obs/sensor_data/{cam}/rgb"
+            if key not in traj:
+                raise MangoError(f"{here}: missing '{key}'")
+            rgb = _dataset(traj, key, here)
+            if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != t + 1 or rgb.shape[3] != 3:
+                raise MangoError(f"{here}: '{key}' is {rgb.dtype} {rgb.shape}; expected uint8 ({t + 1}, H, W, 3)")
+            if widths.setdefault(key, rgb.shape[1:3]) != rgb.shape[1:3]:
+                raise MangoError(f"{here}: '{key}' frames are {rgb.shape[1:3]}, earlier ones {widths[key]}")
+            check_declared(rgb, key, here, file_bytes)
+        if "success" in traj:
+            s = _dataset(traj, "success", here)
+            if s.shape != (t,):
+                raise MangoError(f"{here}: 'success' has shape {s.shape}; expected ({t},)")
+            check_declared(s, "success", here, file_bytes)
+        steps.append(t)
+    return steps
+
+
+def _load(path: Path, resolved: Path, f: h5py.File, meta: dict | None) -> MultiEntitySource:
     where = str(path)
     numbered = [(TRAJECTORY.match(k), k) for k in f]
     groups = [k for _, k in sorted((int(m.group(1)), k) for m, k in numbered if m)]
@@ -155,7 +277,11 @@ def _load(path: Path, f: h5py.File, meta: dict | None) -> MultiEntitySource:
         raise MangoError(f"{path.with_suffix('.json')}: lists {len(meta['episodes'])} episodes but {where} holds "
                          f"{len(groups)} trajectories")  # fmt: skip
     uids, multi = _agents(f[groups[0]], f"{where} {groups[0]}")
+    for uid in uids:
+        files.component(uid, "agent uid", f"{where} {groups[0]}")
     camera_names = _camera_names(f[groups[0]])
+    for cam in camera_names:  # they name arrays (data/images/<camera>), so directories
+        files.component(cam, "camera name", f"{where} {groups[0]} obs/sensor_data")
     owner = {}
     for cam in camera_names:
         m = AGENT_CAMERA.match(cam)
@@ -169,88 +295,52 @@ def _load(path: Path, f: h5py.File, meta: dict | None) -> MultiEntitySource:
         missing = [f"head_camera_agent{i}" for i in range(len(uids)) if f"head_camera_agent{i}" not in owner]
         raise MangoError(f"{where} {groups[0]}: no camera for agent(s) {', '.join(missing)} "
                          "(obs/sensor_data/<camera>/rgb)")  # fmt: skip
+    steps = _plan(f, groups, uids, multi, camera_names, where, resolved.stat().st_size)
     obs: list[list[np.ndarray]] = [[] for _ in uids]
     actions: list[list[np.ndarray]] = [[] for _ in uids]
     valid, success, lengths = [], [], []
     widths: dict[int, tuple[int, int]] = {}
     shapes: dict[str, tuple[int, int]] = {}
-    for g in groups:
+    for g, t in zip(groups, steps, strict=True):
         traj, here = f[g], f"{where} {g}"
-        found, _ = _agents(traj, here)
-        if found != uids:
-            missing = [u for u in uids if u not in found]
-            if missing and multi:
-                raise MangoError(f"{here}: missing 'actions/{missing[0]}' (the first trajectory's agents are "
-                                 f"{', '.join(uids)})")  # fmt: skip
-            raise MangoError(f"{here}: agents {', '.join(found)} differ from the first trajectory's "
-                             f"({', '.join(uids)})")  # fmt: skip
-        t = None
         for k, uid in enumerate(uids):
             akey = f"actions/{uid}" if multi else "actions"
             a = _read(traj, akey, here)
-            if a.ndim != 2:
-                raise MangoError(f"{here}: '{akey}' has shape {a.shape}; expected (T, action dims)")
-            t = a.shape[0] if t is None else t
-            if a.shape[0] != t:
-                raise MangoError(f"{here}: '{akey}' has {a.shape[0]} steps but 'actions/{uids[0]}' has {t}")
+            check_finite(a, akey, here)  # before the cast: float64 beyond float32's range is refused, not inf
             prefix = f"obs/agent/{uid}" if multi else "obs/agent"
             parts = []
             for name in ("qpos", "qvel"):
                 x = _read(traj, f"{prefix}/{name}", here)
-                if x.ndim != 2 or x.shape[0] != t + 1:
-                    raise MangoError(f"{here}: '{prefix}/{name}' has shape {x.shape}; expected ({t + 1}, D): one "
-                                     f"more observation than the {t} actions")  # fmt: skip
+                check_finite(x, f"{prefix}/{name}", here)
                 parts.append(x.astype(np.float32))
-            if widths.setdefault(k, (parts[0].shape[1], parts[1].shape[1])) != (parts[0].shape[1],
-                                                                               parts[1].shape[1]):
-                raise MangoError(f"{here}: '{prefix}/qpos|qvel' widths differ from the first trajectory's")
-            if k in widths and actions[k] and actions[k][0].shape[1] != a.shape[1]:
-                raise MangoError(f"{here}: '{akey}' has {a.shape[1]} action dims, the first trajectory "
-                                 f"{actions[k][0].shape[1]}")  # fmt: skip
-            o = np.concatenate(parts, axis=1)
-            check_finite(o, f"{prefix}/qpos|qvel", here)
-            a32 = a.astype(np.float32)
-            check_finite(a32, akey, here)
-            obs[k].append(o)
-            actions[k].append(np.concatenate([a32, np.zeros((1, a.shape[1]), np.float32)]))
-        assert t is not None
-        if t < 1:
-            raise MangoError(f"{here}: has no steps")
+            widths.setdefault(k, (parts[0].shape[1], parts[1].shape[1]))
+            obs[k].append(np.concatenate(parts, axis=1))
+            actions[k].append(np.concatenate([a.astype(np.float32), np.zeros((1, a.shape[1]), np.float32)]))
         for cam in camera_names:
-            key = f"obs/sensor_data/{cam}/rgb"
-            rgb = _dataset(traj, key, here)
-            if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != t + 1 or rgb.shape[3] != 3:
-                raise MangoError(f"{here}: '{key}' is {rgb.dtype} {rgb.shape}; expected uint8 ({t + 1}, H, W, 3)")
-            if shapes.setdefault(cam, rgb.shape[1:3]) != rgb.shape[1:3]:
-                raise MangoError(f"{here}: '{key}' frames are {rgb.shape[1:3]}, earlier ones {shapes[cam]}")
+            shapes.setdefault(cam, _dataset(traj, f"obs/sensor_data/{cam}/rgb", here).shape[1:3])
         row_success = np.zeros(t + 1, dtype=bool)
         if "success" in traj:
-            s = _read(traj, "success", here)
-            if s.shape != (t,):
-                raise MangoError(f"{here}: 'success' has shape {s.shape}; expected ({t},)")
-            row_success[1:] = s.astype(bool)
+            row_success[1:] = _read(traj, "success", here).astype(bool)
         v = np.ones(t + 1, dtype=bool)
         v[-1] = False
         valid.append(v)
         success.append(row_success)
         lengths.append(t + 1)
-    for g in groups[1:]:
-        missing = [c for c in camera_names if f"obs/sensor_data/{c}/rgb" not in f[g]]
-        if missing:
-            raise MangoError(f"{where} {g}: missing 'obs/sensor_data/{missing[0]}/rgb'")
     env_id = None
     if meta is not None and isinstance(meta.get("env_info"), dict):
         env_id = meta["env_info"].get("env_id")
+        if env_id is not None and not isinstance(env_id, str):
+            raise MangoError(f"{path.with_suffix('.json')}: env_info.env_id is {env_id!r}, not a name")
     obs_names = tuple(
         tuple(f"{uid}/qpos_{i}" for i in range(widths[k][0])) + tuple(f"{uid}/qvel_{i}" for i in range(widths[k][1]))
         for k, uid in enumerate(uids)
     )
-    files = (file_identity(path, FORMAT),)
+    identities = (file_identity(path, FORMAT),)
     json_path = path.with_suffix(".json")
-    if json_path.exists():
-        files += (file_identity(json_path, "maniskill-json"),)
+    if meta is not None:
+        identities += (file_identity(json_path, "maniskill-json"),)
     return MultiEntitySource(
-        files=files,
+        files=identities,
         agent_names=uids,
         obs=tuple(np.concatenate(o) for o in obs),
         obs_names=obs_names,
@@ -259,7 +349,7 @@ def _load(path: Path, f: h5py.File, meta: dict | None) -> MultiEntitySource:
         success=np.concatenate(success),
         episode_ends=np.cumsum(lengths).astype(np.int64),
         cameras=tuple(Camera(c, owner.get(c), *shapes[c]) for c in camera_names),
-        frames=H5Frames(str(path), tuple(groups)),
+        frames=H5Frames(str(resolved), tuple(groups)),
         env_id=env_id,
         name=path.stem,
         format=FORMAT,

@@ -11,29 +11,159 @@ cut the same rows into the same episodes.
 from __future__ import annotations
 
 import hashlib
+import math
+import os
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zarr
 
+from mango_data import files
+from mango_data.codecs import ChunkTooLarge, check_zstd
 from mango_data.errors import MangoError
-from mango_data.sources import Camera, FrameReader, MultiEntitySource, SourceFile, check_finite
+from mango_data.sources import Camera, FrameReader, MultiEntitySource, SourceFile, check_finite, open_regular
 
 FORMAT = "robofactory-dp-zarr"
 AGENT_FILE = re.compile(r"^(?P<task>.+)_Agent(?P<agent>\d+)_(?P<num>\d+)\.zarr$")
+MAX_ENTRIES = 1_000_000  # files and directories a store may hold
+METADATA_BYTES = 16 << 20  # .zarray, .zgroup, .zattrs, .zmetadata
+DEFLATE_RATIO = 1032  # deflate's ceiling: bytes out per byte in
+FILL_SLACK = 64 << 20  # bytes of fill value an array may declare beyond what its chunk files can hold
+ARRAYS = ("meta/episode_ends", "data/state", "data/action", "data/head_camera")  # what a conversion reads
+
+
+def check_store(path: Path) -> Path:
+    """The resolved directory of a DP zarr store whose every entry is a regular file or a directory inside it: a
+    FIFO, a device or a socket is refused without being opened (zarr would block on a FIFO), and so is a symbolic
+    link that leads out of the store or to anything but a regular file. Metadata files are bounded in size."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        raise MangoError(f"{path}: no such zarr directory store") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise MangoError(f"{path}: not a zarr directory store")
+    root = path.resolve()
+    count = 0
+    for here, dirs, names in os.walk(root):
+        for name in dirs + names:
+            count += 1
+            if count > MAX_ENTRIES:
+                raise MangoError(f"{path}: holds more than {MAX_ENTRIES:,} entries; not a DP zarr store")
+            entry = Path(here) / name
+            rel = entry.relative_to(root)
+            st = os.lstat(entry)
+            if stat.S_ISLNK(st.st_mode):
+                target = entry.resolve()
+                if not target.is_relative_to(root):
+                    raise MangoError(f"{path}: '{rel}' is a symbolic link out of the store (to {target}); refusing "
+                                     "to read other files")  # fmt: skip
+                files.regular_file(entry, f"part of zarr store {path}")
+            elif stat.S_ISDIR(st.st_mode):
+                continue
+            elif not stat.S_ISREG(st.st_mode):
+                files.regular_file(entry, f"part of zarr store {path}")  # names the kind and refuses
+            elif name.startswith(".z") and st.st_size > METADATA_BYTES:
+                raise MangoError(f"{path}: '{rel}' is {st.st_size:,} bytes, more than the {METADATA_BYTES:,} zarr "
+                                 "metadata may have")  # fmt: skip
+    return root
 
 
 def dir_identity(path: Path, fmt: str) -> SourceFile:
-    """sha256 over a directory store: every file's relative path and bytes, in sorted order."""
+    """sha256 over a directory store (checked by ``check_store``): every file's relative path and bytes, in sorted
+    order, read a block at a time; the resolved path is recorded."""
+    root = check_store(path)
     digest, size = hashlib.sha256(), 0
-    for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        data = f.read_bytes()
-        digest.update(f.relative_to(path).as_posix().encode() + b"\0" + len(data).to_bytes(8, "little"))
-        digest.update(data)
-        size += len(data)
-    return SourceFile(name=path.name, sha256=digest.hexdigest(), bytes=size, format=fmt)
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        with open_regular(f, f"part of zarr store {path}") as fh:
+            length = os.fstat(fh.fileno()).st_size
+            digest.update(f.relative_to(root).as_posix().encode() + b"\0" + length.to_bytes(8, "little"))
+            read = 0
+            while block := fh.read(8 << 20):
+                digest.update(block)
+                read += len(block)
+        if read != length:
+            raise MangoError(f"{f}: changed while it was read")
+        size += length
+    return SourceFile(name=path.name, sha256=digest.hexdigest(), bytes=size, format=fmt, path=str(root))
+
+
+def _chunk_files(array_dir: Path, grid: tuple[int, ...], separator: str) -> dict[tuple[int, ...], Path]:
+    """The chunk files present in an array's directory, by their grid index (names outside the grid are ignored,
+    as zarr ignores them)."""
+    found = {}
+    ndim = len(grid)
+    for here, _, names in os.walk(array_dir):
+        for name in names:
+            if name.startswith("."):
+                continue
+            rel = (Path(here) / name).relative_to(array_dir).as_posix()
+            parts = rel.split(separator) if separator == "." else rel.split("/")
+            if len(parts) != ndim or not all(x.isdigit() for x in parts):
+                continue
+            index = tuple(int(x) for x in parts)
+            if all(i < n for i, n in zip(index, grid, strict=True)):
+                found[index] = Path(here) / name
+    return found
+
+
+def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
+    """Refuse, before any chunk is decoded, an array that declares more than its files can hold: each chunk file's
+    own header (Blosc's ``nbytes``, zstd's frame content size, lz4's length) must say exactly one chunk's bytes,
+    an uncompressed chunk must be one chunk long, and the fill value that missing chunks read as is bounded by
+    the bytes present (a tiny store could otherwise declare terabytes). Filters are refused."""
+    meta = z.metadata
+    if getattr(meta, "zarr_format", 2) != 2:
+        raise MangoError(f"{where}: '{key}' is a zarr format {meta.zarr_format} array; RoboFactory writes format 2")
+    shape, chunks = tuple(int(x) for x in meta.shape), tuple(int(x) for x in meta.chunks)
+    itemsize = np.dtype(meta.dtype.to_native_dtype()).itemsize
+    if len(chunks) != len(shape) or any(c <= 0 for c in chunks) or itemsize == 0:
+        raise MangoError(f"{where}: '{key}' has chunks {chunks} for shape {shape}")
+    if getattr(meta, "filters", None):
+        raise MangoError(f"{where}: '{key}' has filters {[f.codec_id for f in meta.filters]}; RoboFactory's zarr "
+                         "files have none")  # fmt: skip
+    chunk_bytes = itemsize * math.prod(chunks)
+    grid = tuple(-(-n // c) for n, c in zip(shape, chunks, strict=True))
+    present = _chunk_files(root / key, grid, getattr(meta, "dimension_separator", None) or ".")
+    compressor = getattr(meta, "compressor", None)
+    codec = getattr(compressor, "codec_id", None) if compressor is not None else None
+    if codec not in (None, "blosc", "zstd", "zlib", "gzip", "lz4"):
+        raise MangoError(f"{where}: '{key}' is compressed with {codec!r}, which Mango cannot bound before decoding "
+                         "(RoboFactory uses blosc)")  # fmt: skip
+    stored = 0
+    for index, chunk in sorted(present.items()):
+        size = chunk.stat().st_size
+        stored += size
+        label = f"{where}: '{key}' chunk {'.'.join(map(str, index))}"
+        if codec is None:
+            ok = size == chunk_bytes
+        elif codec in ("zlib", "gzip"):
+            ok = size * DEFLATE_RATIO + 1024 >= chunk_bytes
+        else:
+            with open_regular(chunk, f"part of zarr store {root}") as fh:
+                head = fh.read(16 if codec == "blosc" else 4) if codec != "zstd" else fh.read()
+            if codec == "blosc":
+                ok = len(head) == 16 and int.from_bytes(head[4:8], "little") == chunk_bytes and int.from_bytes(
+                    head[12:16], "little") == size  # fmt: skip
+            elif codec == "lz4":
+                ok = len(head) == 4 and int.from_bytes(head, "little") == chunk_bytes
+            else:
+                try:
+                    check_zstd(head, chunk_bytes, label)
+                    ok = True
+                except ChunkTooLarge as exc:
+                    raise MangoError(str(exc)) from None
+        if not ok:
+            raise MangoError(f"{label}: its {size:,} bytes do not declare one chunk of {chunk_bytes:,} bytes "
+                             f"({codec or 'uncompressed'}); a size bomb or a damaged chunk")  # fmt: skip
+    declared = itemsize * math.prod(shape)
+    missing = math.prod(grid) - len(present)
+    if missing and declared > stored * DEFLATE_RATIO + FILL_SLACK:
+        raise MangoError(f"{where}: '{key}' declares shape {shape} ({declared:,} bytes) but only {len(present):,} "
+                         f"of its {math.prod(grid):,} chunks exist ({stored:,} bytes); refusing to fill the "
+                         "rest")  # fmt: skip
 
 
 def _open(path: Path) -> zarr.Group:
@@ -99,20 +229,32 @@ def load_dp_zarr(paths: list[Path]) -> MultiEntitySource:
     task = named[0][1]
     obs, actions, cameras, files = [], [], [], []
     ends = None
+    roots = []
     for i, _, _, p in named:
-        if not p.is_dir():
-            raise MangoError(f"{p}: not a zarr directory store")
-        g = _open(p)
+        root = check_store(p)
+        roots.append(root)
+        g = _open(root)
+        declared = {key: _array(g, key, str(p)) for key in ARRAYS}
+        for key, z in declared.items():
+            check_array(root, z, key, str(p))
+        e_meta = declared["meta/episode_ends"]
+        if e_meta.ndim != 1 or e_meta.dtype.kind not in "iu":
+            raise MangoError(f"{p}: 'meta/episode_ends' is {e_meta.dtype} {e_meta.shape}; expected integers (M,)")
+        n_declared = declared["data/state"].shape[0] if declared["data/state"].ndim else 0
+        for key, z in declared.items():  # the declared shapes agree before anything is read
+            if key != "meta/episode_ends" and (z.ndim < 1 or z.shape[0] != n_declared):
+                raise MangoError(f"{p}: '{key}' has shape {z.shape}; 'data/state' has {n_declared} rows")
+        if e_meta.shape[0] > n_declared:
+            raise MangoError(f"{p}: 'meta/episode_ends' lists {e_meta.shape[0]} episodes in {n_declared} rows")
         e = _read(g, "meta/episode_ends", str(p)).astype(np.int64)
-        state = _read(g, "data/state", str(p))
-        action = _read(g, "data/action", str(p))
-        camera = _array(g, "data/head_camera", str(p))
         if e.ndim != 1 or len(e) == 0 or np.any(np.diff(e) <= 0) or e[0] <= 0:
             raise MangoError(f"{p}: 'meta/episode_ends' {e[:4]}… is not increasing cumulative episode ends")
         n = int(e[-1])
-        for key, x in (("data/state", state), ("data/action", action)):
-            if x.ndim != 2 or x.shape[0] != n:
-                raise MangoError(f"{p}: '{key}' has shape {x.shape}; expected ({n}, D) (episode_ends end at {n})")
+        for key in ("data/state", "data/action"):
+            z = declared[key]
+            if z.ndim != 2 or z.shape[0] != n:
+                raise MangoError(f"{p}: '{key}' has shape {z.shape}; expected ({n}, D) (episode_ends end at {n})")
+        camera = declared["data/head_camera"]
         if camera.dtype != np.uint8 or camera.ndim != 4 or camera.shape[0] != n or camera.shape[1] != 3:
             raise MangoError(f"{p}: 'data/head_camera' is {camera.dtype} {camera.shape}; expected uint8 ({n}, 3, H, W)")
         if ends is None:
@@ -120,9 +262,11 @@ def load_dp_zarr(paths: list[Path]) -> MultiEntitySource:
         elif not np.array_equal(ends, e):
             raise MangoError(f"{p}: 'meta/episode_ends' differ from {named[0][3].name}'s; the agents' files must "
                              "hold the same episodes")  # fmt: skip
+        state = _read(g, "data/state", str(p))
+        action = _read(g, "data/action", str(p))
+        check_finite(state, "data/state", str(p))  # before the cast: float64 beyond float32's range is refused
+        check_finite(action, "data/action", str(p))
         s32, a32 = state.astype(np.float32), action.astype(np.float32)
-        check_finite(s32, "data/state", str(p))
-        check_finite(a32, "data/action", str(p))
         obs.append(s32)
         actions.append(a32)
         cameras.append(Camera(f"head_camera_agent{i}", i, int(camera.shape[2]), int(camera.shape[3])))
@@ -141,7 +285,7 @@ def load_dp_zarr(paths: list[Path]) -> MultiEntitySource:
         success=np.zeros(int(ends[-1]), dtype=bool),
         episode_ends=ends,
         cameras=tuple(cameras),
-        frames=DPZarrFrames(tuple(str(p) for *_, p in named), tuple(int(x) for x in ends)),
+        frames=DPZarrFrames(tuple(str(r) for r in roots), tuple(int(x) for x in ends)),
         env_id=task if task.endswith("-rf") else None,
         name=task,
         format=FORMAT,
