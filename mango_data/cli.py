@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from mango_data import __version__
+from mango_data import __version__, files, numbers
 from mango_data.errors import MangoError
 
 
@@ -20,6 +20,9 @@ class MangoGroup(click.Group):
             return super().invoke(ctx)
         except MangoError as exc:
             raise click.ClickException(str(exc)) from None
+        except OSError as exc:  # the environment refused a read or a write (a full disk, a read-only directory)
+            where = f"{exc.filename}: " if exc.filename else ""
+            raise click.ClickException(f"{where}{exc.strerror or exc}") from None
 
 
 class _Progress:
@@ -52,7 +55,7 @@ def cli() -> None:
 
 @cli.command()
 @click.argument("sources", nargs=-1, type=click.Path(path_type=Path))
-@click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Dataset directory to write.")
+@click.option("--out", "-o", required=True, help="Dataset directory (or fsspec URL) to write.")
 @click.option("--factorization", "-f", help="How agents split the robot: 2x4, 2x4d or 4x2 (OGBench sources).")
 @click.option("--recipe", help="A MangoBench recipe (see `mango-data recipes`); sets source, factorization, discount.")
 @click.option(
@@ -67,16 +70,22 @@ def cli() -> None:
     show_default=True,
     help="With --recipe: the training file or the -val file.",
 )
-@click.option("--seed", default=0, show_default=True, help="Seed of the goal relabeling.")
-@click.option("--shard-rows", default=1_000_000, show_default=True, help="At most this many rows per shard.")
-@click.option("--workers", type=int, help="Threads writing [default: one per CPU]; output is identical.")
+@click.option("--seed", default=0, show_default=True, type=numbers.SEED, help="Seed of the goal relabeling.")
+@click.option("--shard-rows", default=1_000_000, show_default=True, type=numbers.COUNT,
+              help="At most this many rows per shard.")
+@click.option("--workers", type=numbers.Integer(1, 256),
+              help="Threads writing [default: one per CPU]; output is identical.")
 @click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted conversion to --out: reuse the shards it finished, once verified.")
-@click.option("--neighbour-depth", default=0, show_default=True, help="Add joint angles this many edges away.")
-@click.option("--p-cur", default=0.2, show_default=True, help="Probability the goal is the current state.")
-@click.option("--p-traj", default=0.5, show_default=True, help="Probability of a future state of the episode.")
-@click.option("--p-rand", default=0.3, show_default=True, help="Probability of a random dataset state.")
+@click.option("--neighbour-depth", default=0, show_default=True, type=numbers.Integer(0, 16),
+              help="Add joint angles this many edges away.")
+@click.option("--p-cur", default=0.2, show_default=True, type=numbers.PROBABILITY,
+              help="Probability the goal is the current state.")
+@click.option("--p-traj", default=0.5, show_default=True, type=numbers.PROBABILITY,
+              help="Probability of a future state of the episode.")
+@click.option("--p-rand", default=0.3, show_default=True, type=numbers.PROBABILITY,
+              help="Probability of a random dataset state.")
 @click.option(
     "--offsets",
     type=click.Choice(["geometric", "uniform"]),
@@ -84,7 +93,8 @@ def cli() -> None:
     show_default=True,
     help="How far ahead future goals lie.",
 )
-@click.option("--discount", type=float, help="Discount of geometric offsets [default: 0.99, or the recipe's].")
+@click.option("--discount", type=numbers.DISCOUNT,
+              help="Discount of geometric offsets [default: 0.99, or the recipe's].")
 @click.option(
     "--reward",
     "reward_kind",
@@ -93,10 +103,11 @@ def cli() -> None:
     show_default=True,
     help="index: hit when the goal is the current row; distance: goal xy within --reward-threshold.",
 )
-@click.option("--reward-hit", default=0.0, show_default=True)
-@click.option("--reward-miss", default=-1.0, show_default=True)
-@click.option("--reward-threshold", default=0.5, show_default=True)
-@click.option("--image-size", type=int, help="Manipulation: camera frames become SxS [default: 64, or the recipe's].")
+@click.option("--reward-hit", default=0.0, show_default=True, type=numbers.REWARD)
+@click.option("--reward-miss", default=-1.0, show_default=True, type=numbers.REWARD)
+@click.option("--reward-threshold", default=0.5, show_default=True, type=numbers.Real(0.0, lo_open=True))
+@click.option("--image-size", type=numbers.Integer(1, 4096),
+              help="Manipulation: camera frames become SxS [default: 64, or the recipe's].")
 @click.option("--goal-stages", help="Manipulation: sequential goals, e.g. 0.2,0.4,0.6,0.8,1 or success.")
 @click.option("--mapping", type=click.Path(dir_okay=False, path_type=Path),
               help="MCAP robot logs: the TOML mapping of topics to agents (not needed for Mango's own exports).")
@@ -235,8 +246,8 @@ def _convert_recipes(pattern, out, source_dir, split, seed, shard_rows, workers,
     from mango_data.batch import RecipeJob, convert_many, match_recipes
 
     names = match_recipes(pattern)
-    jobs = [RecipeJob(name, str(Path(out) / name), source_dir, split, seed, shard_rows, workers, force, resume)
-            for name in names]  # fmt: skip
+    jobs = [RecipeJob(name, f"{str(out).rstrip('/')}/{name}", source_dir, split, seed, shard_rows, workers, force,
+                      resume) for name in names]  # fmt: skip
 
     def log(outcome: dict) -> None:
         what = {"done": lambda o: f"{o['rows']:,} rows, content_sha256 {o['content_sha256'][:12]}…",
@@ -300,12 +311,12 @@ def recipes(as_json: bool) -> None:
 
 @cli.command()
 @click.argument("name")
-@click.option("--out", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--episodes", type=int, help="Number of episodes [default: the example's].")
-@click.option("--episode-rows", type=int, help="Rows per episode [default: the example's].")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--out", "-o", required=True, help="FILE.npz to write.")
+@click.option("--episodes", type=numbers.COUNT, help="Number of episodes [default: the example's].")
+@click.option("--episode-rows", type=numbers.Integer(2), help="Rows per episode [default: the example's].")
+@click.option("--seed", default=0, show_default=True, type=numbers.SEED)
 @click.option("--force", is_flag=True, help="Overwrite --out.")
-def example(name: str, out: Path, episodes: int | None, episode_rows: int | None, seed: int, force: bool) -> None:
+def example(name: str, out: str, episodes: int | None, episode_rows: int | None, seed: int, force: bool) -> None:
     """Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator (or, for
     maniskill-two-robot, a ManiSkill3 multi-agent .h5 + .json; needs the maniskill extra and Vulkan)."""
     from mango_data.examples import EXAMPLES, MANISKILL_EXAMPLE, make_example
@@ -315,16 +326,16 @@ def example(name: str, out: Path, episodes: int | None, episode_rows: int | None
         return
     bar = _Progress(f"simulating {name}")
     try:
-        path = make_example(name, out, episodes, episode_rows, seed, force, progress=bar)
+        path = make_example(name, files.local_path(out, "--out"), episodes, episode_rows, seed, force, progress=bar)
     finally:
         bar.close()
     click.echo(f"wrote {path}")
 
 
 @cli.command()
-@click.option("--out", "-o", default="mango-demo", show_default=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "-o", default="mango-demo", show_default=True, help="Directory for the demo's files.")
 @click.option("--force", is_flag=True, help="Replace the demo's own files from an earlier run.")
-def demo(out: Path, force: bool) -> None:
+def demo(out: str, force: bool) -> None:
     """The embedded default: simulate a small antmaze-medium dataset, convert it (2x4), validate, inspect."""
     from mango_data.dataset import open_dataset
     from mango_data.dataset import validate as check
@@ -333,7 +344,7 @@ def demo(out: Path, force: bool) -> None:
 
     bar = _Progress("demo")
     try:
-        source, dataset = run_demo(out, force=force, progress=bar)
+        source, dataset = run_demo(files.local_path(out, "--out"), force=force, progress=bar)
     finally:
         bar.close()
     report = check(str(dataset))
@@ -361,7 +372,7 @@ def _wrote(manifest: dict, where: str) -> None:
 @click.option("--fractions", required=True, help="Parts' shares of the episodes, e.g. 0.9,0.1.")
 @click.option("--out", "-o", required=True, help="Directory for the parts (one dataset each).")
 @click.option("--names", help="The parts' names, e.g. train,val [default: part-0, part-1, …].")
-@click.option("--seed", default=0, show_default=True, help="Which episodes go where.")
+@click.option("--seed", default=0, show_default=True, type=numbers.SEED, help="Which episodes go where.")
 @click.option("--force", is_flag=True, help="Replace an existing directory of Mango datasets at --out.")
 def split(path: str, fractions: str, out: str, names: str | None, seed: int, force: bool) -> None:
     """Split the dataset at PATH by episode into parts, each a valid dataset of its own."""
@@ -387,9 +398,9 @@ def merge(paths: tuple[str, ...], out: str, force: bool) -> None:
 @cli.command()
 @click.argument("path")
 @click.option("--out", "-o", required=True)
-@click.option("--episodes", type=int, help="Keep this many episodes.")
-@click.option("--fraction", type=float, help="Keep this share of the episodes.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--episodes", type=numbers.COUNT, help="Keep this many episodes.")
+@click.option("--fraction", type=numbers.FRACTION, help="Keep this share of the episodes.")
+@click.option("--seed", default=0, show_default=True, type=numbers.SEED)
 @click.option("--force", is_flag=True)
 def subsample(path: str, out: str, episodes: int | None, fraction: float | None, seed: int, force: bool) -> None:
     """Keep a random subset of the episodes of PATH."""
@@ -402,8 +413,8 @@ def subsample(path: str, out: str, episodes: int | None, fraction: float | None,
 @click.argument("path")
 @click.option("--out", "-o", required=True)
 @click.option("--success-only", is_flag=True, help="Keep episodes that reach success (manipulation datasets).")
-@click.option("--min-length", type=int, help="Keep episodes of at least this many rows.")
-@click.option("--seed", default=0, show_default=True, help="Seed of the goals that must be redrawn.")
+@click.option("--min-length", type=numbers.COUNT, help="Keep episodes of at least this many rows.")
+@click.option("--seed", default=0, show_default=True, type=numbers.SEED, help="Seed of the goals that must be redrawn.")
 @click.option("--force", is_flag=True)
 def filter_command(path: str, out: str, success_only: bool, min_length: int | None, seed: int, force: bool) -> None:
     """Keep the episodes of PATH that succeed and/or are long enough."""
@@ -417,7 +428,8 @@ def filter_command(path: str, out: str, success_only: bool, min_length: int | No
 @click.option("--out", "-o", required=True, help="PNG file to write.")
 @click.option("--kind", type=click.Choice(["auto", "coverage", "frames", "actions"]), default="auto",
               show_default=True, help="coverage: xy over the maze; frames: cameras; actions: histograms.")  # fmt: skip
-@click.option("--episode", default=0, show_default=True, help="The episode --kind frames shows.")
+@click.option("--episode", default=0, show_default=True, type=numbers.NON_NEGATIVE,
+              help="The episode --kind frames shows.")
 def plot(path: str, out: str, kind: str, episode: int) -> None:
     """Draw a picture of the dataset at PATH."""
     from mango_data.dataset import open_dataset
@@ -430,11 +442,12 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
 @cli.command()
 @click.argument("path")
 @click.option("--format", "fmt_name", type=click.Choice(["mcap"]), default="mcap", show_default=True)
-@click.option("--out", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", "-o", required=True, help="FILE.mcap to write.")
 @click.option("--episodes", help="Comma-separated episode indices [default: all].")
-@click.option("--rate", default=10.0, show_default=True, help="Control rate (Hz): row r is logged at r / rate s.")
+@click.option("--rate", default=10.0, show_default=True, type=numbers.Real(0.0, 1e6, lo_open=True),
+              help="Control rate (Hz): row r is logged at r / rate s.")
 @click.option("--force", is_flag=True, help="Replace an existing --out file.")
-def export(path: str, fmt_name: str, out: Path, episodes: str | None, rate: float, force: bool) -> None:
+def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float, force: bool) -> None:
     """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows."""
     from mango_data.dataset import open_dataset
     from mango_data.sources.mcap import export_mcap
@@ -442,10 +455,10 @@ def export(path: str, fmt_name: str, out: Path, episodes: str | None, rate: floa
     chosen = None
     if episodes:
         try:
-            chosen = [int(x) for x in episodes.split(",") if x.strip()]
-        except ValueError:
-            raise MangoError(f"--episodes {episodes!r}: expected comma-separated integers") from None
-    result = export_mcap(open_dataset(path), out, chosen, rate, force)
+            chosen = [numbers.parse_int(x, "--episodes entry", 0) for x in episodes.split(",") if x.strip()]
+        except MangoError as exc:
+            raise MangoError(f"--episodes {episodes!r}: expected comma-separated episode indices ({exc})") from None
+    result = export_mcap(open_dataset(path), files.local_path(out, "--out"), chosen, rate, force)
     click.echo(f"wrote {out}: {result['rows']:,} rows of {result['episodes']} episode(s), "
                f"{result['messages']:,} messages")  # fmt: skip
 
@@ -478,17 +491,21 @@ def verify(path: str, lock_file: str, name: str | None) -> None:
 @click.argument("env")
 @click.option("--kind", required=True, type=click.Choice(["navigate", "stitch", "explore"]),
               help="OGBench's collection procedure.")
-@click.option("--episodes", required=True, type=int, help="Training episodes (OGBench: 1000 navigate, 5000 stitch).")
-@click.option("--out", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path), help="FILE.npz")
-@click.option("--noise", type=float, help="Action noise std [default: OGBench's: ant 0.2, explore 1.0, point 0.5].")
+@click.option("--episodes", required=True, type=numbers.COUNT,
+              help="Training episodes (OGBench: 1000 navigate, 5000 stitch).")
+@click.option("--out", "-o", required=True, help="FILE.npz")
+@click.option("--noise", type=numbers.Real(0.0, 100.0),
+              help="Action noise std [default: OGBench's: ant 0.2, explore 1.0, point 0.5].")
 @click.option("--expert", help="Ant expert weights [default: the one Mango ships].")
-@click.option("--seed", default=0, show_default=True)
-@click.option("--workers", default=1, show_default=True, help="Processes (the file does not depend on it).")
-@click.option("--episode-steps", type=int, help="Rows per episode [default: navigate 1001 (giant 2001), stitch 201, "
-              "explore 501].")
-@click.option("--val-episodes", type=int, help="Episodes in FILE-val.npz [default: a tenth; 0: no file].")
+@click.option("--seed", default=0, show_default=True, type=numbers.SEED)
+@click.option("--workers", default=1, show_default=True, type=numbers.Integer(1, 256),
+              help="Processes (the file does not depend on it).")
+@click.option("--episode-steps", type=numbers.Integer(2),
+              help="Rows per episode [default: navigate 1001 (giant 2001), stitch 201, explore 501].")
+@click.option("--val-episodes", type=numbers.NON_NEGATIVE,
+              help="Episodes in FILE-val.npz [default: a tenth; 0: no file].")
 @click.option("--force", is_flag=True, help="Overwrite FILE.npz and FILE-val.npz.")
-def collect(env: str, kind: str, episodes: int, out: Path, noise: float | None, expert: str | None, seed: int,
+def collect(env: str, kind: str, episodes: int, out: str, noise: float | None, expert: str | None, seed: int,
             workers: int, episode_steps: int | None, val_episodes: int | None, force: bool) -> None:  # fmt: skip
     """Collect a new maze dataset in ENV (e.g. antmaze-medium-v0) by OGBench's procedure, in OGBench's file format."""
     from mango_data.collect import collect as run_collect
@@ -497,7 +514,7 @@ def collect(env: str, kind: str, episodes: int, out: Path, noise: float | None, 
     spec = make_spec(env, kind, episodes, noise, expert, seed, episode_steps, val_episodes)
     bar = _Progress(f"collecting {env} {kind}")
     try:
-        result = run_collect(spec, out, workers, force, progress=bar)
+        result = run_collect(spec, files.local_path(out, "--out"), workers, force, progress=bar)
     finally:
         bar.close()
     val = f" and {result.val_out} ({spec.val_episodes} episodes)" if result.val_out else ""

@@ -33,9 +33,10 @@ class Frame:
     end: int  # offset just past the frame (its last block and checksum)
 
 
-def zstd_frame(data: bytes | memoryview, what: str = "zstd frame") -> Frame:
-    """Parse the zstd frame at the start of ``data`` without decompressing it: the header's declared content size
-    and where the frame ends (walking the block headers). A ChunkTooLarge for what is not one zstd frame."""
+def zstd_header(data: bytes | memoryview, what: str = "zstd frame") -> tuple[int | None, int, bool]:
+    """(declared content size or None, offset of the first block, content checksum present?) of the zstd frame at
+    the start of ``data``; only the frame header (at most 18 bytes) is needed. A ChunkTooLarge for what is not a
+    zstd frame."""
     view = memoryview(data).cast("B")
     n = len(view)
     if n < 6:
@@ -56,7 +57,15 @@ def zstd_frame(data: bytes | memoryview, what: str = "zstd frame") -> Frame:
     size = None
     if fcs_bytes:
         size = int.from_bytes(view[pos : pos + fcs_bytes], "little") + (256 if fcs_bytes == 2 else 0)
-    pos += fcs_bytes
+    return size, pos + fcs_bytes, bool(checksum)
+
+
+def zstd_frame(data: bytes | memoryview, what: str = "zstd frame") -> Frame:
+    """Parse the zstd frame at the start of ``data`` without decompressing it: the header's declared content size
+    and where the frame ends (walking the block headers). A ChunkTooLarge for what is not one zstd frame."""
+    view = memoryview(data).cast("B")
+    n = len(view)
+    size, pos, checksum = zstd_header(view, what)
     while True:
         if pos + 3 > n:
             raise ChunkTooLarge(f"{what}: ends inside a block header (truncated?)")

@@ -101,7 +101,8 @@ def test_sweep_on_local_ray_with_two_cpus(tmp_path, pointmaze_2x1, local_ray):
         ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\nbogus = 1\n", "unknown key(s) bogus"),
         ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n[train]\nsteps = 9\n",
          "top-level keys"),
-        ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 'many'\n", "'steps' must be a int"),
+        ("out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 'many'\n",
+         "'steps': expected an integer, got 'many'"),
         ("out = [\n", "not valid TOML"),
     ],
 )
@@ -111,6 +112,56 @@ def test_bad_specs_are_one_line_errors(tmp_path, text, message):
     with pytest.raises(MangoError, match=message.replace("(", r"\(").replace(")", r"\)")) as info:
         load_spec(path)
     assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+GOOD = "out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n"
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (("datasets = ['d']", "datasets = 'ds'"), "'datasets' must be a non-empty list, got a string"),
+        (("algos = ['gcmbc']", "algos = 'gcmbc'"), "'algos' must be a non-empty list, got a string"),
+        (("seeds = [0]", "seeds = [0, 1, 0]"), "'seeds' lists seed 0 twice (its runs would share a directory)"),
+        (("algos = ['gcmbc']", "algos = ['gcmbc', 'gcmbc']"), "'algos' lists algorithm 'gcmbc' twice"),
+        (("seeds = [0]", "seeds = [-1]"), "seeds: must be in [0, "),
+        (("seeds = [0]", "seeds = [1.5]"), "seeds: expected an integer, got 1.5"),
+        (("seeds = [0]", "seeds = [true]"), "seeds: expected an integer, got True"),
+        (("steps = 5", "steps = nan"), "'steps': expected an integer, got nan"),
+        (("steps = 5", "steps = 0"), "'steps': must be in [1, "),
+        (("steps = 5", "steps = 5\neval_episodes = 0"), "'eval_episodes': must be in [1, "),
+        (("steps = 5", "steps = 5\neval_goals = [1, 1]"), "'eval_goals' lists goal 1 twice"),
+        (("steps = 5", "steps = 5\n[train]\nprecision = 'fp64'"), "[train] precision: expected fp32 or bf16, got 'fp64'"),
+        (("steps = 5", "steps = 5\n[train]\nbatch_size = 0"), "[train] batch_size: must be in [1, "),
+        (("steps = 5", "steps = 5\n[train]\nbatch_size = '64'"), "[train] batch_size: expected an integer, got '64'"),
+        (("steps = 5", "steps = 5\n[set]\nlr = nan"), "[set] for gcmbc: --set agent.lr=nan: must be a finite number"),
+        (("steps = 5", "steps = 5\n[set]\nexpectile = 0.5"), "[set] for gcmbc: --set expectile: unknown setting"),
+        (("steps = 5", "steps = 5\n[set]\nhidden = [0, 4]"), "--set agent.hidden=0,4: must be in [1, "),
+        (("steps = 5", "steps = 5\n[resources]\ncpus = inf"), "[resources] cpus: must be a finite number"),
+        (("steps = 5", "steps = 5\n[resources]\nmemory = 4"), "[resources] 'memory' is not a resource"),
+        (("steps = 5", "steps = 5\n[ray]\nadress = 'auto'"), "[ray] 'adress' is not a Ray setting"),
+        (("datasets = ['d']", "datasets = ['..']"), "dataset name (the task's directory) '..' must be a single name"),
+        (("out = 'r'", "out = 'memory://runs'"), "'out' must be a local path, not a URL"),
+        (("out = 'r'", "out = 3"), "'out' must be a non-empty string, got 3"),
+    ],
+)
+def test_mistyped_sweep_fields_name_the_key(tmp_path, change, message):
+    path = tmp_path / "bad.toml"
+    old, new = change
+    assert old in GOOD
+    path.write_text(GOOD.replace(old, new))
+    with pytest.raises(MangoError) as info:
+        load_spec(path)
+    assert message in str(info.value) and "\n" not in str(info.value)
+    assert str(path) in str(info.value)
+
+
+def test_sweep_spec_errors_through_the_cli(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(GOOD.replace("seeds = [0]", "seeds = [3, 3]"))
+    r = CliRunner().invoke(cli, ["sweep", str(path), "--dry-run"])
+    assert r.exit_code == 1 and "lists seed 3 twice" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "r").exists()
 
 
 def test_recipe_patterns_expand_to_tasks(tmp_path):

@@ -31,23 +31,34 @@ action = [{ topic = "/left/command", field = "data" }]
 from __future__ import annotations
 
 import base64
+import binascii
 import itertools
 import json
 import os
+import struct
 import tempfile
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mango_data import files, numbers
 from mango_data import format as fmt
+from mango_data.codecs import ChunkTooLarge, zstd_header
 from mango_data.errors import MangoError
-from mango_data.sources import FrameReader, MultiEntitySource, check_finite, file_identity
+from mango_data.sources import FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
 
 FORMAT = "mcap"
 METADATA = "mango"
 NS = 1_000_000_000
+MAGIC = b"\x89MCAP0\r\n"
+CHUNK, FOOTER = 0x06, 0x02
+CHUNK_RATIO = 1032  # a chunk may declare at most this many bytes per compressed byte (deflate's ceiling; zstd and
+CHUNK_SLACK = 1 << 20  # lz4 on real logs stay far below it), plus this much for tiny chunks
+MIN_MESSAGE_BYTES = 31  # a message record's fixed part: opcode, length, channel, sequence, two times
+MAX_RATE = 1e6  # Hz: a common clock faster than a microsecond tick is never meant
+MAX_UPSAMPLE = 1000  # rows a mapped import may make per message read (a fast clock over slow streams)
+MAX_MAPPING_NAME = 256
 
 
 def _vector_schema(title: str) -> dict:
@@ -177,13 +188,65 @@ def export_mcap(ds, out: str | Path, episodes: list[int] | None = None, rate: fl
     return {"path": str(out), "rows": n, "episodes": len(ends), "messages": seq}
 
 
+def scan_records(f, path: Path) -> None:
+    """Walk the file's top-level records without decompressing anything (constant memory): every record must fit
+    in the file, and every chunk must declare an uncompressed size its compressed bytes can give (a zstd frame
+    may not declare more than the chunk says), so that no read or decompression is larger than the input allows."""
+    size = f.seek(0, os.SEEK_END)
+    f.seek(0)
+    if f.read(8) != MAGIC:
+        raise MangoError(f"{path}: not an MCAP file (bad magic)")
+    pos = 8
+    while pos + 9 <= size:
+        f.seek(pos)
+        opcode, length = struct.unpack("<BQ", f.read(9))
+        if pos + 9 + length > size:
+            raise MangoError(f"{path}: a record at byte {pos:,} declares {length:,} bytes, past the end of the "
+                             f"{size:,}-byte file (truncated or corrupt?)")  # fmt: skip
+        if opcode == CHUNK:
+            head = f.read(min(length, 32))  # start and end times, uncompressed size, its CRC, compression's length
+            if len(head) < 32:
+                raise MangoError(f"{path}: the chunk at byte {pos:,} is cut short")
+            (uncompressed,), (name_len,) = struct.unpack_from("<Q", head, 16), struct.unpack_from("<I", head, 28)
+            if 32 + name_len + 8 > length:
+                raise MangoError(f"{path}: the chunk at byte {pos:,} is malformed")
+            compression = f.read(name_len).decode("utf-8", "replace")
+            (compressed,) = struct.unpack("<Q", f.read(8))
+            if compressed > length - 40 - name_len:
+                raise MangoError(f"{path}: the chunk at byte {pos:,} declares {compressed:,} bytes, more than it "
+                                 "holds")  # fmt: skip
+            if compression == "":
+                ok = uncompressed == compressed
+            else:
+                ok = uncompressed <= compressed * CHUNK_RATIO + CHUNK_SLACK
+            if ok and compression == "zstd":
+                try:
+                    declared, _, _ = zstd_header(f.read(min(compressed, 18)), f"{path} chunk at byte {pos:,}")
+                except ChunkTooLarge as exc:
+                    raise MangoError(str(exc)) from None
+                ok = declared is None or declared == uncompressed
+            if not ok:
+                raise MangoError(f"{path}: the chunk at byte {pos:,} declares {uncompressed:,} bytes uncompressed "
+                                 f"from {compressed:,} {compression or 'stored'} bytes; refusing to inflate it (a "
+                                 "size bomb or a damaged file)")  # fmt: skip
+        pos += 9 + length
+        if opcode == FOOTER:
+            break
+
+
 def _reader(path: Path):
     from mcap.reader import make_reader
 
+    f = open_regular(path, "an MCAP file")  # closed by the caller, with the reader
     try:
-        f = open(path, "rb")  # noqa: SIM115  (closed by the caller, with the reader)
-    except OSError as exc:
-        raise MangoError(f"{path}: cannot be opened: {exc}") from None
+        scan_records(f, path)
+        f.seek(0)
+    except MangoError:
+        f.close()
+        raise
+    except (OSError, struct.error) as exc:
+        f.close()
+        raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
     try:
         return f, make_reader(f, validate_crcs=True)
     except Exception as exc:
@@ -200,11 +263,8 @@ def _messages(path: Path, topics: list[str] | None = None):
                 if channel.message_encoding != "json":
                     raise MangoError(f"{path}: channel {channel.topic} is {channel.message_encoding!r}-encoded; "
                                      "only JSON-encoded MCAP messages are read")  # fmt: skip
-                try:
-                    yield channel.topic, message.log_time, json.loads(message.data)
-                except ValueError:
-                    raise MangoError(f"{path}: a message on {channel.topic} at {message.log_time} ns is not "
-                                     "valid JSON") from None  # fmt: skip
+                yield channel.topic, message.log_time, files.parse_json(
+                    message.data, f"{path}: the message on {channel.topic} at {message.log_time} ns")
         except MangoError:
             raise
         except Exception as exc:  # mcap's own errors: truncated records, bad CRCs, bad magic
@@ -219,55 +279,202 @@ def mango_metadata(path: Path) -> dict | None:
         try:
             for record in reader.iter_metadata():
                 if record.name == METADATA:
-                    return {**record.metadata, "manifest": json.loads(record.metadata["manifest"])}
+                    text = record.metadata.get("manifest")
+                    if not isinstance(text, str):
+                        raise MangoError(f"{path}: its '{METADATA}' metadata holds no manifest")
+                    return {**record.metadata,
+                            "manifest": files.parse_json(text, f"{path}: the embedded Mango manifest")}  # fmt: skip
+        except MangoError:
+            raise
         except Exception as exc:
             raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
     return None
 
 
 def read_mango_mcap(path: Path) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
-    """(base manifest, arrays, episode ends) of an MCAP that Mango exported."""
+    """(base manifest, arrays, episode ends) of an MCAP that Mango exported, checked as ``validate`` would check the
+    dataset they make (structure, columns, episode flags, goal rows, finite float32 values, reward spec), so that a
+    tampered export is refused before anything is written."""
     meta = mango_metadata(path)
     if meta is None:
         raise MangoError(f"{path}: was not exported by Mango (no '{METADATA}' metadata); give --mapping MAP.toml")
     try:
-        return _read_export(path, meta)
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:  # a damaged manifest or message
+        manifest, arrays, ends = _read_export(path, meta)
+        _check_export(path, manifest, arrays, ends)
+        return manifest, arrays, ends
+    except MangoError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, binascii.Error) as exc:  # damaged input
         raise MangoError(f"{path}: its Mango metadata or messages are malformed ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None  # fmt: skip
 
 
+def _message_counts(path: Path) -> dict[str, int] | None:
+    """Messages per topic from the summary's statistics, without reading a message (None without a summary)."""
+    f, reader = _reader(path)
+    with f:
+        try:
+            summary = reader.get_summary()
+        except Exception:  # a damaged summary: the messages are read (and checked) anyway
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        counts: dict[str, int] = {}
+        for cid, count in summary.statistics.channel_message_counts.items():
+            channel = summary.channels.get(cid)
+            if channel is not None:
+                counts[channel.topic] = counts.get(channel.topic, 0) + count
+        return counts
+
+
 def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
     manifest = meta["manifest"]
-    n = int(meta["rows"])
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("agents"), list) or not isinstance(
+            manifest.get("params"), dict) or not isinstance(manifest.get("arrays"), list):  # fmt: skip
+        raise MangoError(f"{path}: the embedded Mango manifest lacks agents, params or arrays")
+    rows_text = meta.get("rows")
+    if not isinstance(rows_text, str) or not rows_text.isdigit() or len(rows_text) > 15:
+        raise MangoError(f"{path}: the export's 'rows' is {rows_text!r}, not a count")
+    n = numbers.count(int(rows_text), f"{path}: the export's 'rows'")
+    size = os.stat(path).st_size
+    if n * MIN_MESSAGE_BYTES * 3 > size * CHUNK_RATIO:
+        raise MangoError(f"{path}: declares {n:,} rows, more than its {size:,} bytes can hold")
     names = manifest["arrays"]
+    cameras = manifest["params"].get("global_cameras", [])
+    if not isinstance(cameras, list):
+        raise MangoError(f"{path}: the embedded manifest's params.global_cameras is not a list")
+    for c in cameras:  # they name arrays, so directories
+        files.component(c, "camera name", f"{path}: the embedded manifest's params.global_cameras")
     image_topics = {f"/agent_{k}/image": f"data/agents/{k}/image" for k, a in enumerate(manifest["agents"])
-                    if a.get("camera")}  # fmt: skip
-    image_topics.update({f"/images/{c}": f"data/images/{c}" for c in manifest["params"].get("global_cameras", [])})
+                    if isinstance(a, dict) and a.get("camera")}  # fmt: skip
+    image_topics.update({f"/images/{c}": f"data/images/{c}" for c in cameras})
     rows: dict[str, list] = {t: [] for t in ("/state", "/action", "/episode", *image_topics)}
+    counts = _message_counts(path)
+    if counts is not None:  # the summary's counts, checked before a message is read
+        short = next((t for t in rows if counts.get(t, 0) != n), None)
+        if short is not None:
+            raise MangoError(f"{path}: {short} has {counts.get(short, 0)} messages, the export has {n} rows "
+                             "(truncated?)")  # fmt: skip
     for topic, _, payload in _messages(path, list(rows)):
+        if len(rows[topic]) >= n:
+            raise MangoError(f"{path}: {topic} has more messages than the export's {n} rows")
         rows[topic].append(payload)
     if any(len(v) != n for v in rows.values()):
         short = next(t for t, v in rows.items() if len(v) != n)
         raise MangoError(f"{path}: {short} has {len(rows[short])} messages, the export has {n} rows (truncated?)")
     markers = rows["/episode"]
+    state = np.asarray([m["data"] for m in rows["/state"]], dtype=np.float64)
+    action = np.asarray([m["data"] for m in rows["/action"]], dtype=np.float64)
+    for key, x in (("/state", state), ("/action", action)):
+        if x.ndim != 2:
+            raise MangoError(f"{path}: {key} messages do not all hold a list of numbers of one length")
+        check_finite(x, key, str(path))  # float64 first: beyond float32's range is refused, not written as inf
     arrays: dict[str, np.ndarray] = {
-        "data/state": np.asarray([m["data"] for m in rows["/state"]], dtype=np.float32),
-        "data/action": np.asarray([m["data"] for m in rows["/action"]], dtype=np.float32),
-        "data/valid": np.asarray([m["valid"] for m in markers], dtype=bool),
-        "data/goal_index": np.asarray([m["goal_index"] for m in markers], dtype=np.int64),
+        "data/state": state.astype(np.float32),
+        "data/action": action.astype(np.float32),
+        "data/valid": _flags([m["valid"] for m in markers], "valid", path),
+        "data/goal_index": _integers([m["goal_index"] for m in markers], "goal_index", path),
     }
     if "data/success" in names:
-        arrays["data/success"] = np.asarray([m["success"] for m in markers], dtype=bool)
+        arrays["data/success"] = _flags([m["success"] for m in markers], "success", path)
     if "data/stage_goal_index" in names:
-        arrays["data/stage_goal_index"] = np.asarray([m["stage_goal_index"] for m in markers], dtype=np.int64)
+        arrays["data/stage_goal_index"] = _integers([m["stage_goal_index"] for m in markers], "stage_goal_index",
+                                                    path)  # fmt: skip
     for topic, name in image_topics.items():
-        frames = [np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"], 3)
+        frames = [np.frombuffer(base64.b64decode(m["data"], validate=True), np.uint8).reshape(m["height"],
+                                                                                             m["width"], 3)
                   for m in rows[topic]]  # fmt: skip
+        if len({f.shape for f in frames}) != 1:
+            raise MangoError(f"{path}: {topic} frames change size")
         arrays[name] = np.stack(frames)
-    episode = np.asarray([m["episode"] for m in markers])
+    episode = _integers([m["episode"] for m in markers], "episode", path)
+    if episode.ndim != 1 or np.any(np.diff(episode) < 0):
+        raise MangoError(f"{path}: /episode numbers go backwards")
     ends = [*(np.flatnonzero(np.diff(episode)) + 1).tolist(), n]
     return manifest, arrays, np.asarray(ends, dtype=np.int64)
+
+
+def _flags(values: list, key: str, path: Path) -> np.ndarray:
+    if not all(isinstance(v, bool) for v in values):
+        raise MangoError(f"{path}: /episode '{key}' is not true/false in every message")
+    return np.asarray(values, dtype=bool)
+
+
+def _integers(values: list, key: str, path: Path) -> np.ndarray:
+    flat = [v for x in values for v in (x if isinstance(x, list) else [x])]
+    if not all(isinstance(v, int) and not isinstance(v, bool) and -(2**62) < v < 2**62 for v in flat):
+        raise MangoError(f"{path}: /episode '{key}' is not an integer in every message")
+    return np.asarray(values, dtype=np.int64)
+
+
+def _check_export(path: Path, manifest: dict, arrays: dict[str, np.ndarray], ends: np.ndarray) -> None:
+    """What ``validate`` would refuse in the dataset these arrays make, refused now, before anything is written."""
+    from mango_data.curate import _rebuild
+    from mango_data.relabel import RewardSpec
+
+    where = f"{path}: the embedded Mango manifest"
+    kind, agents, params = manifest.get("kind"), manifest["agents"], manifest["params"]
+    if kind not in ("joint-control", "multi-entity"):
+        raise MangoError(f"{where}: kind {kind!r} is not 'joint-control' or 'multi-entity'")
+    n, d, a = len(arrays["data/state"]), arrays["data/state"].shape[1], arrays["data/action"].shape[1]
+    if not agents:
+        raise MangoError(f"{where}: has no agents")
+    for k, agent in enumerate(agents):
+        if not isinstance(agent, dict) or not isinstance(agent.get("name"), str):
+            raise MangoError(f"{where}: agents[{k}] is not an agent with a name")
+        for key, width in (("obs_columns", d), ("action_columns", a)):
+            cols = agent.get(key)
+            if not isinstance(cols, list) or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c < width
+                                                     for c in cols):  # fmt: skip
+                raise MangoError(f"{where}: agents[{k}].{key} are not columns of the {width}-wide data")
+        for key in ("joints", "obs_names"):
+            if not isinstance(agent.get(key), list):
+                raise MangoError(f"{where}: agents[{k}].{key} is not a list")
+    expected = fmt.expected_array_names(manifest)
+    if list(manifest["arrays"]) != expected:
+        raise MangoError(f"{where}: arrays {list(manifest['arrays'])} differ from the format's {expected}")
+    for key in ("dataset", "recipe", "name"):
+        value = manifest.get(key)
+        if key == "dataset" and value is not None and not (isinstance(value, dict) and all(
+                isinstance(v, str | None) for v in value.values())):  # fmt: skip
+            raise MangoError(f"{where}: dataset is not an object of names")
+        if key != "dataset" and value is not None and not isinstance(value, str):
+            raise MangoError(f"{where}: {key} is not a name")
+    if not isinstance(manifest.get("source", []), list):
+        raise MangoError(f"{where}: source is not a list")
+    valid = np.ones(n, dtype=bool)
+    valid[ends - 1] = False
+    if not np.array_equal(arrays["data/valid"], valid):
+        raise MangoError(f"{path}: /episode 'valid' is not false exactly on each episode's last row")
+    gi = arrays["data/goal_index"]
+    if gi.shape != (n,) or gi.min() < 0 or gi.max() >= n:
+        raise MangoError(f"{path}: /episode 'goal_index' leaves rows 0..{n - 1}")
+    stages = arrays.get("data/stage_goal_index")
+    if stages is not None:
+        starts = np.repeat(np.concatenate([[0], ends[:-1]]), np.diff(ends, prepend=0))
+        last = np.repeat(ends - 1, np.diff(ends, prepend=0))
+        if (stages.ndim != 2 or len(stages) != n or not ((stages >= starts[:, None]) & (stages <= last[:, None])).all()
+                or np.any(np.diff(stages, axis=1) < 0)):  # fmt: skip
+            raise MangoError(f"{path}: /episode 'stage_goal_index' leaves its episode or goes backwards")
+    reward = params.get("reward")
+    if not isinstance(reward, dict) or not isinstance(reward.get("columns", []), list):
+        raise MangoError(f"{where}: params.reward is not a reward spec")
+    spec = RewardSpec(**{**reward, "columns": tuple(reward.get("columns", []))})
+    if any(c >= d for c in spec.columns):
+        raise MangoError(f"{where}: params.reward.columns go past data/state's {d}")
+    if kind == "multi-entity":
+        obs = [c for agent in agents for c in agent["obs_columns"]]
+        act = [c for agent in agents for c in agent["action_columns"]]
+        if obs != list(range(d)) or act != list(range(a)):
+            raise MangoError(f"{where}: the agents' columns do not tile data/state ({d}) and data/action ({a})")
+    else:
+        from mango_data.factorization import load_factorization
+
+        fact = load_factorization(params.get("factorization"), params.get("neighbour_depth", 0))
+        layout = fact.layout_for_width(d, where)
+        if [x.to_json() for x in fact.agent_columns(layout)] != agents:
+            raise MangoError(f"{where}: agents differ from factorization {fact.name!r}")
+    _rebuild(dict(arrays), kind, params, agents)  # what the import will compute must compute
 
 
 @dataclass(frozen=True)
@@ -283,33 +490,43 @@ class Stream:
 
 
 def load_mapping(path: str | Path) -> dict:
+    """The mapping TOML (a regular file, bounded in size and depth), every field checked: topics and fields are
+    strings, agent names single names, ``rate`` and ``gap`` finite and in range."""
     path = Path(path)
-    try:
-        mapping = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise MangoError(f"{path}: no such mapping file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise MangoError(f"{path}: not a valid TOML mapping ({exc})") from None
+    if not files.exists(path):
+        raise MangoError(f"{path}: no such mapping file")
+    mapping = files.read_toml(path, "MCAP mapping")
     agents = mapping.get("agents")
     if not isinstance(agents, list) or not agents:
         raise MangoError(f"{path}: the mapping needs [[agents]] with observation and action streams")
     for i, a in enumerate(agents):
+        if not isinstance(a, dict):
+            raise MangoError(f"{path}: agents[{i}] is not a table")
         for key in ("observation", "action"):
             streams = a.get(key)
             if not isinstance(streams, list) or not streams or not all(
                     isinstance(s, dict) and isinstance(s.get("topic"), str) and isinstance(s.get("field"), str)
                     for s in streams):  # fmt: skip
                 raise MangoError(f"{path}: agents[{i}].{key} must be a list of {{ topic = ..., field = ... }}")
-    rate = mapping.get("rate")
-    if not isinstance(rate, (int, float)) or rate <= 0:
-        raise MangoError(f"{path}: 'rate' (Hz of the common clock) must be a positive number")
-    by = (mapping.get("episodes") or {}).get("by", "file")
+        if "name" in a:
+            files.component(a["name"], "agent name", f"{path}: agents[{i}].name")
+            if len(a["name"]) > MAX_MAPPING_NAME:
+                raise MangoError(f"{path}: agents[{i}].name is longer than {MAX_MAPPING_NAME} characters")
+    numbers.real(mapping.get("rate"), f"{path}: 'rate' (Hz of the common clock)", 0.0, MAX_RATE, lo_open=True)
+    episodes = mapping.get("episodes") or {}
+    if not isinstance(episodes, dict):
+        raise MangoError(f"{path}: [episodes] must be a table")
+    by = episodes.get("by", "file")
     if by not in ("file", "topic", "gap"):
         raise MangoError(f"{path}: episodes.by must be 'file', 'topic' or 'gap', got {by!r}")
-    if by == "topic" and not isinstance(mapping["episodes"].get("topic"), str):
+    if by == "topic" and not isinstance(episodes.get("topic"), str):
         raise MangoError(f"{path}: episodes.by = 'topic' needs episodes.topic")
-    if by == "gap" and not isinstance(mapping["episodes"].get("gap"), (int, float)):
-        raise MangoError(f"{path}: episodes.by = 'gap' needs episodes.gap (seconds)")
+    if by == "gap":
+        if "gap" not in episodes:
+            raise MangoError(f"{path}: episodes.by = 'gap' needs episodes.gap (seconds)")
+        numbers.real(episodes["gap"], f"{path}: episodes.gap (seconds)", 0.0, lo_open=True)
+    if mapping.get("env") is not None and not isinstance(mapping["env"], str):
+        raise MangoError(f"{path}: 'env' must be a simulator name")
     return mapping
 
 
@@ -322,7 +539,10 @@ def _field(payload: dict, path: str, where: str) -> list[float]:
     values = x if isinstance(x, list) else [x]
     if not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         raise MangoError(f"{where}: field {path!r} is not a number or a list of numbers")
-    return [float(v) for v in values]
+    try:
+        return [float(v) for v in values]
+    except OverflowError:
+        raise MangoError(f"{where}: field {path!r} holds an integer too large for a float") from None
 
 
 def _resample(times: np.ndarray, values: np.ndarray, clock: np.ndarray) -> np.ndarray:
@@ -361,7 +581,9 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
                     vals = [_field(p, s.field, where) for _, p in seen[s.topic]]
                     if len({len(v) for v in vals}) != 1:
                         raise MangoError(f"{where}: field {s.field!r} changes length between messages")
-                    series[s] = (np.asarray([t for t, _ in seen[s.topic]], np.int64), np.asarray(vals, np.float64))
+                    values = np.asarray(vals, np.float64)
+                    check_finite(values, f"{s.topic} {s.field}", str(path))  # row: the message's index
+                    series[s] = (np.asarray([t for t, _ in seen[s.topic]], np.int64), values)
         if by == "topic":
             marks = np.asarray([t for t, _ in seen[mapping["episodes"]["topic"]]], np.int64)
         elif by == "gap":
@@ -385,7 +607,12 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
             if stop < start:
                 raise MangoError(f"{path}: the streams do not overlap in time in the episode starting at "
                                  f"{lo / NS:.3f} s (one ends before another begins); they are not aligned")  # fmt: skip
-            clock = start + np.arange(int((stop - start) * rate // NS) + 1, dtype=np.int64) * round(NS / rate)
+            ticks = int((stop - start) * rate // NS) + 1
+            read = sum(len(ts) for ts, _ in cut.values())
+            if ticks > MAX_UPSAMPLE * read:
+                raise MangoError(f"{path}: the episode starting at {lo / NS:.3f} s would make {ticks:,} rows at "
+                                 f"{rate} Hz from {read:,} messages; lower 'rate' in {mapping_path}")  # fmt: skip
+            clock = start + np.arange(ticks, dtype=np.int64) * round(NS / rate)
             if len(clock) < 2:
                 raise MangoError(f"{path}: the episode starting at {lo / NS:.3f} s spans less than two ticks of "
                                  f"{rate} Hz")  # fmt: skip
@@ -403,7 +630,7 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
     for k in range(len(agents)):
         check_finite(obs[k], f"agents[{k}].observation", str(paths[0]))
         check_finite(actions[k], f"agents[{k}].action", str(paths[0]))
-    names = tuple(str(a.get("name", f"agent_{k}")) for k, a in enumerate(agents))
+    names = tuple(a.get("name", f"agent_{k}") for k, a in enumerate(agents))
     return MultiEntitySource(
         files=(*tuple(file_identity(p, FORMAT) for p in paths), file_identity(Path(mapping_path), "mango-mapping")),
         agent_names=names,
