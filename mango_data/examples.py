@@ -19,13 +19,13 @@ episode's last row, ``qpos``/``qvel`` are the simulator state of that row, every
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mango_data import files
 from mango_data.errors import MangoError
 
 
@@ -161,8 +161,8 @@ def make_example(
 def save_ogbench_npz(out: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` as OGBench's generators do (``np.savez_compressed``), to a temporary name beside ``out`` that
     is renamed at the end, so ``out`` is never partial."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".npz", dir=out.parent)
+    files.make_dirs(out.parent)
+    fd, tmp = files.temporary_file(out, suffix=".npz")  # the umask's permissions, not mkstemp's 0600
     os.close(fd)
     try:
         np.savez_compressed(tmp, **arrays)

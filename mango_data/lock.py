@@ -8,32 +8,68 @@ mango.lock DIR`` fails unless DIR's manifest carries the pinned hash *and* its a
 
 from __future__ import annotations
 
-import json
+import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from mango_data import files
 from mango_data.dataset import open_dataset, validate
 from mango_data.errors import MangoError
 
 
+def printable(text: str) -> str:
+    """``text`` as valid Unicode: a name or path that is not valid UTF-8 (lone surrogates, as Python decodes such
+    bytes) keeps its bad bytes as ``\\xNN`` escapes, so it can be written to TOML and compared again."""
+    return text.encode("utf-8", "surrogateescape" if _only_escapes(text) else "backslashreplace").decode(
+        "utf-8", "backslashreplace")  # fmt: skip
+
+
+def _only_escapes(text: str) -> bool:
+    return all(not 0xD800 <= ord(c) <= 0xDFFF or 0xDC80 <= ord(c) <= 0xDCFF for c in text)
+
+
+def toml_string(text: str) -> str:
+    """A TOML basic string holding ``text`` exactly (after ``printable``): quotes, backslashes and control
+    characters escaped, everything else as it is."""
+    out = []
+    for c in printable(text):
+        if c in '"\\':
+            out.append("\\" + c)
+        elif ord(c) < 0x20 or ord(c) == 0x7F:
+            out.append(f"\\u{ord(c):04x}")
+        else:
+            out.append(c)
+    return '"' + "".join(out) + '"'
+
+
+def _where(path: str) -> str:
+    """How a lock records a dataset's location: a URL as given, a local path absolute."""
+    return printable(path if files.is_url(path) else os.path.abspath(path))
+
+
 def lock_entry(path: str) -> str:
-    """The TOML table pinning the dataset at ``path``."""
+    """The TOML table pinning the dataset at ``path`` (checked to parse back to the same values)."""
     ds = open_dataset(path)
     m = ds.manifest
+    sources = m.get("source") or []
     lines = [
         "[[dataset]]",
-        f"name = {json.dumps(m['name'])}",
-        f"path = {json.dumps(str(path))}",
-        f"content_sha256 = {json.dumps(ds.content_sha256)}",
+        f"name = {toml_string(str(m.get('name')))}",
+        f"path = {toml_string(_where(str(path)))}",
+        f"content_sha256 = {toml_string(ds.content_sha256)}",
         f"format_version = {int(m['format_version'])}",
         f"rows = {int(m['rows'])}",
         f"episodes = {int(m['episodes'])}",
         "sources = [" + ", ".join(
-            f"{{ name = {json.dumps(s['name'])}, sha256 = {json.dumps(s['sha256'])} }}" for s in m.get("source", [])
+            f"{{ name = {toml_string(str(s.get('name')))}, sha256 = {toml_string(str(s.get('sha256')))} }}"
+            for s in sources if isinstance(s, dict)
         ) + "]",
     ]  # fmt: skip
-    return "\n".join(lines) + "\n"
+    entry = "\n".join(lines) + "\n"
+    parsed = tomllib.loads(entry)["dataset"][0]  # never append what would make the lock file unreadable
+    assert parsed["content_sha256"] == ds.content_sha256 and parsed["name"] == printable(str(m.get("name")))
+    return entry
 
 
 @dataclass(frozen=True)
@@ -42,22 +78,38 @@ class Verdict:
     message: str
 
 
+def _pin_for(pins: list, wanted: str, path: str, lock_file: Path) -> dict:
+    """The pin of the dataset named ``wanted`` at ``path``: among the pins of that name, those recorded at this
+    path if any (two datasets may share a name); the last one appended wins."""
+    named = [p for p in pins if isinstance(p, dict) and p.get("name") == wanted]
+    if not named:
+        known = ", ".join(str(p.get("name")) for p in pins if isinstance(p, dict)) or "none"
+        raise MangoError(f"{lock_file}: pins no dataset named {wanted!r} (pinned: {known})")
+    here = [p for p in named if p.get("path") == _where(path)]
+    if here:
+        return here[-1]
+    places = sorted({str(p.get("path")) for p in named})
+    if len(places) > 1:
+        raise MangoError(f"{lock_file}: pins {len(places)} datasets named {wanted!r} ({', '.join(places)}), none at "
+                         f"{_where(path)}; verify the dataset at one of those paths")  # fmt: skip
+    return named[-1]
+
+
 def verify(path: str, lock_file: str | Path, name: str | None = None) -> Verdict:
-    """Whether the dataset at ``path`` is the version ``lock_file`` pins for its name (or for ``name``)."""
+    """Whether the dataset at ``path`` is the version ``lock_file`` pins for its name (or for ``name``) and, where
+    several datasets share the name, its path."""
     lock_file = Path(lock_file)
-    try:
-        pins = tomllib.loads(lock_file.read_text()).get("dataset", [])
-    except FileNotFoundError:
-        raise MangoError(f"{lock_file}: no such lock file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise MangoError(f"{lock_file}: not a valid lock file ({exc})") from None
+    if not files.exists(lock_file):
+        raise MangoError(f"{lock_file}: no such lock file")
+    pins = files.read_toml(lock_file, "lock file").get("dataset", [])
+    if not isinstance(pins, list):
+        raise MangoError(f"{lock_file}: 'dataset' must be an array of tables ([[dataset]])")
     ds = open_dataset(path)
-    wanted = name or ds.manifest["name"]
-    matches = [p for p in pins if isinstance(p, dict) and p.get("name") == wanted]
-    if not matches:
-        raise MangoError(f"{lock_file}: pins no dataset named {wanted!r} (pinned: "
-                         f"{', '.join(str(p.get('name')) for p in pins) or 'none'})")  # fmt: skip
-    pinned = matches[-1]["content_sha256"]  # the last pin of a name wins, as appended
+    wanted = printable(name or str(ds.manifest.get("name")))
+    pin = _pin_for(pins, wanted, str(path), lock_file)
+    pinned = pin.get("content_sha256")
+    if not isinstance(pinned, str):
+        raise MangoError(f"{lock_file}: the pin of {wanted!r} has no content_sha256 string")
     if ds.content_sha256 != pinned:
         return Verdict(False, f"{path}: content_sha256 {ds.content_sha256[:16]}… differs from the {pinned[:16]}… "
                               f"{lock_file} pins for {wanted!r}")  # fmt: skip

@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from mango_data import files
 from mango_data.errors import MangoError
 
 NAME = "maniskill-two-robot"
@@ -183,12 +183,9 @@ class _Episode:
 
 def _temp_beside(path: Path) -> Path:
     """An empty temporary file beside ``path``, with the permissions a new file would get (mkstemp makes it 0600)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)
+    fd, tmp = files.temporary_file(path)
     os.close(fd)
-    return Path(tmp)
+    return tmp
 
 
 def make_maniskill_example(

@@ -192,28 +192,29 @@ def scan_records(f, path: Path) -> None:
     """Walk the file's top-level records without decompressing anything (constant memory): every record must fit
     in the file, and every chunk must declare an uncompressed size its compressed bytes can give (a zstd frame
     may not declare more than the chunk says), so that no read or decompression is larger than the input allows."""
+    bad = f"{path}: not a readable MCAP file (truncated or corrupt?):"
     size = f.seek(0, os.SEEK_END)
     f.seek(0)
     if f.read(8) != MAGIC:
-        raise MangoError(f"{path}: not an MCAP file (bad magic)")
+        raise MangoError(f"{bad} bad magic")
     pos = 8
     while pos + 9 <= size:
         f.seek(pos)
         opcode, length = struct.unpack("<BQ", f.read(9))
         if pos + 9 + length > size:
-            raise MangoError(f"{path}: a record at byte {pos:,} declares {length:,} bytes, past the end of the "
-                             f"{size:,}-byte file (truncated or corrupt?)")  # fmt: skip
+            raise MangoError(f"{bad} a record at byte {pos:,} declares {length:,} bytes, past the end of the "
+                             f"{size:,}-byte file")  # fmt: skip
         if opcode == CHUNK:
             head = f.read(min(length, 32))  # start and end times, uncompressed size, its CRC, compression's length
             if len(head) < 32:
-                raise MangoError(f"{path}: the chunk at byte {pos:,} is cut short")
+                raise MangoError(f"{bad} the chunk at byte {pos:,} is cut short")
             (uncompressed,), (name_len,) = struct.unpack_from("<Q", head, 16), struct.unpack_from("<I", head, 28)
             if 32 + name_len + 8 > length:
-                raise MangoError(f"{path}: the chunk at byte {pos:,} is malformed")
+                raise MangoError(f"{bad} the chunk at byte {pos:,} is malformed")
             compression = f.read(name_len).decode("utf-8", "replace")
             (compressed,) = struct.unpack("<Q", f.read(8))
             if compressed > length - 40 - name_len:
-                raise MangoError(f"{path}: the chunk at byte {pos:,} declares {compressed:,} bytes, more than it "
+                raise MangoError(f"{bad} the chunk at byte {pos:,} declares {compressed:,} bytes, more than it "
                                  "holds")  # fmt: skip
             if compression == "":
                 ok = uncompressed == compressed
