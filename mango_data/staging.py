@@ -109,22 +109,25 @@ class Staging:
                 same = False
             if same:  # not a directory its last holder removed after we opened it
                 staging = cls(root, resumable=True, lock_fd=fd)
+                staging._check_own()
                 if not resume:
                     staging._clear()
                 return staging
             os.close(fd)
         raise MangoError(f"{root}: keeps being replaced by other conversions to {out}; try again later")
 
-    def _clear(self) -> None:
-        """Remove what an interrupted conversion left, which is only ever staging's own entries: anything else
-        there was not made by Mango, so it is refused, not deleted."""
-        entries = sorted(self.root.iterdir())
-        for p in entries:
+    def _check_own(self) -> None:
+        """Staging holds only its own entries; anything else there was not made by Mango, and since staging is
+        removed when the conversion ends, it is refused rather than deleted with it."""
+        for p in sorted(self.root.iterdir()):
             if p.name not in STAGING_ENTRIES and not (p.name.startswith(f".{CONVERSION}.") and p.name.endswith(".tmp")):
                 self.release()
-                raise MangoError(f"{p}: is not something a conversion's staging directory holds; refusing to clear "
+                raise MangoError(f"{p}: is not something a conversion's staging directory holds; refusing to use "
                                  f"{self.root} (move it away, or choose another --out)")  # fmt: skip
-        for p in entries:
+
+    def _clear(self) -> None:
+        """Remove what an interrupted conversion left (``_check_own`` passed: only staging's own entries)."""
+        for p in sorted(self.root.iterdir()):
             files.remove_tree(p)
 
     @property

@@ -364,12 +364,17 @@ def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], n
         short = next(t for t, v in rows.items() if len(v) != n)
         raise MangoError(f"{path}: {short} has {len(rows[short])} messages, the export has {n} rows (truncated?)")
     markers = rows["/episode"]
-    state = np.asarray([m["data"] for m in rows["/state"]], dtype=np.float64)
-    action = np.asarray([m["data"] for m in rows["/action"]], dtype=np.float64)
-    for key, x in (("/state", state), ("/action", action)):
-        if x.ndim != 2:
+    vectors = {}
+    for key in ("/state", "/action"):
+        try:
+            x = np.asarray([m["data"] for m in rows[key]], dtype=np.float64)
+        except (ValueError, TypeError, OverflowError):
+            x = None
+        if x is None or x.ndim != 2:
             raise MangoError(f"{path}: {key} messages do not all hold a list of numbers of one length")
         check_finite(x, key, str(path))  # float64 first: beyond float32's range is refused, not written as inf
+        vectors[key] = x
+    state, action = vectors["/state"], vectors["/action"]
     arrays: dict[str, np.ndarray] = {
         "data/state": state.astype(np.float32),
         "data/action": action.astype(np.float32),
@@ -460,7 +465,10 @@ def _check_export(path: Path, manifest: dict, arrays: dict[str, np.ndarray], end
     reward = params.get("reward")
     if not isinstance(reward, dict) or not isinstance(reward.get("columns", []), list):
         raise MangoError(f"{where}: params.reward is not a reward spec")
-    spec = RewardSpec(**{**reward, "columns": tuple(reward.get("columns", []))})
+    try:
+        spec = RewardSpec(**{**reward, "columns": tuple(reward.get("columns", []))})
+    except MangoError as exc:
+        raise MangoError(f"{where}: params.reward: {exc}") from None
     if any(c >= d for c in spec.columns):
         raise MangoError(f"{where}: params.reward.columns go past data/state's {d}")
     if kind == "multi-entity":
@@ -471,8 +479,11 @@ def _check_export(path: Path, manifest: dict, arrays: dict[str, np.ndarray], end
     else:
         from mango_data.factorization import load_factorization
 
-        fact = load_factorization(params.get("factorization"), params.get("neighbour_depth", 0))
-        layout = fact.layout_for_width(d, where)
+        try:
+            fact = load_factorization(params.get("factorization"), params.get("neighbour_depth", 0))
+            layout = fact.layout_for_width(d, where)
+        except MangoError as exc:
+            raise MangoError(f"{where}: params: {str(exc).removeprefix(where + ': ')}") from None
         if [x.to_json() for x in fact.agent_columns(layout)] != agents:
             raise MangoError(f"{where}: agents differ from factorization {fact.name!r}")
     _rebuild(dict(arrays), kind, params, agents)  # what the import will compute must compute
