@@ -72,7 +72,8 @@ def test_force_refuses_a_lookalike_dataset_and_deletes_nothing(small, tmp_path):
     (mine / "p" / "a.jpg").write_text("x")
     (mine / "manifest.json").write_text('{"format":"mango-shards"}')
     before = tree(mine)
-    refused(mango("convert", src, "-f", "2x4", "--out", mine, "--force"), f"{mine}/manifest.json: format_version None is not a format version",
+    refused(mango("convert", src, "-f", "2x4", "--out", mine, "--force"),
+            f"{mine}/manifest.json: format_version None is not a format version",
             "so it is not a Mango dataset; refusing to replace it, even with --force")  # fmt: skip
     refused(mango("merge", small[1], small[1], "--out", mine, "--force"), "refusing to replace it, even with --force")
     assert tree(mine) == before
