@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
@@ -134,6 +135,12 @@ def _check_structure(m: dict, where: str) -> None:
             cols = a.get(key)
             need(isinstance(cols, list) and all(_is_column(c) for c in cols),
                  f"agents[{k}].{key} is not a list of column indices")  # fmt: skip
+        for key in ("joints", "obs_names"):
+            need(all(isinstance(x, str) for x in a[key]), f"agents[{k}].{key} is not a list of strings")
+        need(len(a["obs_names"]) == len(a["obs_columns"]), f"agents[{k}] has {len(a['obs_names'])} obs_names for "
+             f"{len(a['obs_columns'])} obs_columns")  # fmt: skip
+        need(a.get("camera") is None or isinstance(a["camera"], str), f"agents[{k}].camera is not a string")
+    _check_description(m, need)
     need(isinstance(m["shards"], list) and bool(m["shards"]), "shards is not a non-empty list")
     for i, shard in enumerate(m["shards"]):
         need(isinstance(shard, dict), f"shards[{i}] is not an object")
@@ -142,6 +149,56 @@ def _check_structure(m: dict, where: str) -> None:
         need(isinstance(shard.get("arrays"), dict), f"shards[{i}].arrays is not an object")
         for name, entry in shard["arrays"].items():
             array_entry(entry, f"shards[{i}].arrays[{name!r}]")
+
+
+def _numbers(x: object) -> bool:
+    """A number or a (nested) list of numbers, as the manifest's stats hold."""
+    if isinstance(x, list):
+        return all(_numbers(v) for v in x)
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _check_description(m: dict, need: Callable[[bool, str], None]) -> None:
+    """The fields that say what the dataset is and how it was made, with the types every reader relies on."""
+    from mango_data.relabel import GoalSampling, RewardSpec
+
+    def text(x: object) -> bool:
+        return isinstance(x, str)
+
+    need(text(m.get("name")), "name is not a string")
+    need(m.get("kind", "joint-control") in ("joint-control", "multi-entity"), "kind is not joint-control or "
+         "multi-entity")  # fmt: skip
+    described = m.get("dataset")
+    need(described is None or (isinstance(described, dict) and all(
+        described.get(k) is None or text(described[k]) for k in ("name", "split", "env"))),
+        "dataset is not an object of name, split and env strings")  # fmt: skip
+    need(m.get("recipe") is None or text(m["recipe"]), "recipe is not a string")
+    sources = m.get("source", [])
+    need(isinstance(sources, list) and all(isinstance(f, dict) and text(f.get("name")) and text(f.get("sha256"))
+                                           for f in sources), "source is not a list of files with a name and a sha256")
+    stats = m.get("stats", {})
+    need(isinstance(stats, dict) and all(isinstance(v, dict) and all(_numbers(x) for x in v.values())
+                                         for v in stats.values()), "stats is not an object of per-array numbers")
+    params = m["params"]
+    need(text(params.get("factorization")), "params.factorization is not a string")
+    for key in ("neighbour_depth", "seed"):
+        need(key not in params or (isinstance(params[key], int) and not isinstance(params[key], bool)
+                                   and params[key] >= 0), f"params.{key} is not a count")  # fmt: skip
+    cameras = params.get("global_cameras", [])
+    need(isinstance(cameras, list) and all(text(c) for c in cameras), "params.global_cameras is not a list of names")
+    for c in cameras:
+        try:
+            files.component(c, "params.global_cameras entry")
+        except MangoError as exc:
+            need(False, str(exc))
+    for key, spec in (("goals", GoalSampling), ("reward", RewardSpec)):
+        value = params.get(key)
+        need(isinstance(value, dict), f"params.{key} is not an object")
+        assert isinstance(value, dict)
+        try:
+            spec(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+        except (TypeError, MangoError) as exc:
+            need(False, f"params.{key} is unusable ({exc})")
 
 
 Identity = tuple[int, ...]

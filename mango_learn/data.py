@@ -27,6 +27,10 @@ from mango_data.relabel import (
 from mango_learn.checks import Count, Discount, Positive, Probability
 from mango_learn.nets import IMAGE_FEATURES
 
+# Every array the sampler reads (with Dataset.array, which verifies each against the manifest's checksums as it
+# decodes); multi-entity datasets with cameras add data/agents/<k>/image.
+SAMPLER_ARRAYS = ("data/state", "data/action", "meta/episode_ends", "data/valid", "data/goal_index", "data/reward")
+
 
 @dataclass(frozen=True)
 class SamplerConfig:

@@ -388,6 +388,27 @@ def test_an_eval_whose_dataset_vanished_runs_from_the_run_record(dataset_copy, t
     assert json.loads((run / "eval-step-2.json").read_text())["dataset_checked"] is False
 
 
+def test_the_sampler_reads_only_through_the_verifying_array(antmaze_2x4, monkeypatch):
+    from mango_data.dataset import Dataset
+    from mango_learn.data import SAMPLER_ARRAYS, Sampler
+
+    calls = []
+    real = Dataset.array
+
+    def array(self, name, verify=True):
+        calls.append((name, verify))
+        return real(self, name, verify)
+
+    def bypass(*args, **kwargs):
+        raise AssertionError("a read that skips verification")
+
+    monkeypatch.setattr(Dataset, "array", array)
+    for other in ("shard_array", "episodes_array", "episode"):
+        monkeypatch.setattr(Dataset, other, bypass)
+    Sampler(mango_data.open(str(antmaze_2x4)), SamplerConfig(), torch.device("cpu"), seed=0)
+    assert {n for n, _ in calls} == set(SAMPLER_ARRAYS) and all(v for _, v in calls)
+
+
 def test_every_torch_load_is_weights_only():
     root = Path(mango_learn.__file__).parent
     calls = 0

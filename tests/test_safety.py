@@ -410,3 +410,31 @@ def test_an_output_that_cannot_be_created_is_one_line(small, tmp_path):
     refused(mango("convert", src, "-f", "2x4", "--out", tmp_path / "file" / "ds"), f"{tmp_path / 'file'}")
     refused(mango("subsample", ds, "--out", "/proc/mango-cannot/ds", "--episodes", 1), "/proc/mango-cannot")
     assert (tmp_path / "file").read_text() == "x"
+
+
+@pytest.mark.parametrize(("edit", "needle"), [
+    (lambda m: m.__setitem__("dataset", 5), "dataset is not an object of name, split and env strings"),
+    (lambda m: m["params"].pop("reward"), "params.reward is not an object"),
+    (lambda m: m["params"].pop("factorization"), "params.factorization is not a string"),
+    (lambda m: m.__setitem__("stats", "x"), "stats is not an object of per-array numbers"),
+    (lambda m: m.__setitem__("name", 5), "name is not a string"),
+    (lambda m: m.__setitem__("source", [5]), "source is not a list of files with a name and a sha256"),
+    (lambda m: m.__setitem__("kind", 7), "kind is not joint-control or multi-entity"),
+    (lambda m: m["agents"][0].__setitem__("joints", [1, 2]), "agents[0].joints is not a list of strings"),
+    (lambda m: m["params"].__setitem__("goals", "x"), "params.goals is not an object"),
+    (lambda m: m["params"]["reward"].__setitem__("hit", "0"), "params.reward is unusable (reward hit: expected a"),
+    (lambda m: m["params"].__setitem__("global_cameras", ["../x"]), "params.global_cameras entry '../x' must be a single"),
+])  # fmt: skip
+def test_a_manifest_field_of_the_wrong_type_is_one_line_everywhere(small, tmp_path, edit, needle):
+    """Every reader (inspect, plot, curation, export, lock) relies on these types, so opening checks them."""
+    _, ds = small
+    out = tmp_path / "ds"
+    shutil.copytree(ds, out)
+    m = json.loads((out / "manifest.json").read_text())
+    edit(m)
+    (out / "manifest.json").write_text(json.dumps(m))
+    for args in (["inspect", out], ["lock", out], ["subsample", out, "--out", tmp_path / "s", "--episodes", 1],
+                 ["plot", out, "--out", tmp_path / "p.png"], ["export", out, "--out", tmp_path / "x.mcap"]):
+        refused(mango(*args), f"{out}/manifest.json: malformed manifest: {needle}")
+    refused(mango("validate", out), needle, prefix="invalid:")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]

@@ -493,7 +493,7 @@ def _shape_lie(zarrs: list[Path]) -> None:
 @pytest.mark.parametrize("edit,pattern", [
     (_blosc_lie, r"'data/action' chunk 0\.0: its \d+ bytes do not declare one chunk of 3,200 bytes \(blosc\)"),
     (_shape_lie, r"'data/state' declares shape \(100000000, 8\) \(3,200,000,000 bytes\) but only 1 of its "
-                 r"1,000,000 chunks exist"),
+                 r"1,000,000 chunks exist \(chunk 1\.0 is missing\)"),
 ])  # fmt: skip
 def test_dp_zarr_declared_sizes_are_checked_first(tmp_path, baseline_kb, edit, pattern):
     zarrs = helpers.robofactory_zarr(tmp_path, [4, 5])

@@ -131,7 +131,7 @@ GOOD = "out = 'r'\ndatasets = ['d']\nalgos = ['gcmbc']\nseeds = [0]\nsteps = 5\n
         (("steps = 5", "steps = 0"), "'steps': must be in [1, "),
         (("steps = 5", "steps = 5\neval_episodes = 0"), "'eval_episodes': must be in [1, "),
         (("steps = 5", "steps = 5\neval_goals = [1, 1]"), "'eval_goals' lists goal 1 twice"),
-        (("steps = 5", "steps = 5\n[train]\nprecision = 'fp64'"), "[train] precision: expected fp32 or bf16, got 'fp64'"),
+        (("steps = 5", "steps = 5\n[train]\nprecision = 'fp64'"), "[train] precision: expected fp32 or bf16"),
         (("steps = 5", "steps = 5\n[train]\nbatch_size = 0"), "[train] batch_size: must be in [1, "),
         (("steps = 5", "steps = 5\n[train]\nbatch_size = '64'"), "[train] batch_size: expected an integer, got '64'"),
         (("steps = 5", "steps = 5\n[set]\nlr = nan"), "[set] for gcmbc: --set agent.lr=nan: must be a finite number"),

@@ -36,7 +36,6 @@ import itertools
 import json
 import os
 import struct
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,8 +123,8 @@ def export_mcap(ds, out: str | Path, episodes: list[int] | None = None, rate: fl
     n = int(ends[-1])
     image_streams = [(f"/agent_{k}/image", f"data/agents/{k}/image") for k, a in enumerate(ds.agents) if a.camera]
     image_streams += [(f"/images/{n[len('data/images/'):]}", n) for n in ds.array_names if n.startswith("data/images/")]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    files.make_dirs(out.parent)
+    fd, tmp_name = files.temporary_file(out)  # the umask's permissions, as any new file
     try:
         with os.fdopen(fd, "wb") as f:
             w = Writer(f, compression=CompressionType.ZSTD)

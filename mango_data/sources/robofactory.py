@@ -31,7 +31,6 @@ AGENT_FILE = re.compile(r"^(?P<task>.+)_Agent(?P<agent>\d+)_(?P<num>\d+)\.zarr$"
 MAX_ENTRIES = 1_000_000  # files and directories a store may hold
 METADATA_BYTES = 16 << 20  # .zarray, .zgroup, .zattrs, .zmetadata
 DEFLATE_RATIO = 1032  # deflate's ceiling: bytes out per byte in
-FILL_SLACK = 64 << 20  # bytes of fill value an array may declare beyond what its chunk files can hold
 ARRAYS = ("meta/episode_ends", "data/state", "data/action", "data/head_camera")  # what a conversion reads
 
 
@@ -112,8 +111,8 @@ def _chunk_files(array_dir: Path, grid: tuple[int, ...], separator: str) -> dict
 def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
     """Refuse, before any chunk is decoded, an array that declares more than its files can hold: each chunk file's
     own header (Blosc's ``nbytes``, zstd's frame content size, lz4's length) must say exactly one chunk's bytes,
-    an uncompressed chunk must be one chunk long, and the fill value that missing chunks read as is bounded by
-    the bytes present (a tiny store could otherwise declare terabytes). Filters are refused."""
+    an uncompressed chunk must be one chunk long, and every chunk of the declared shape must exist (zarr reads a
+    missing one as fill values, so a tiny store could otherwise declare terabytes). Filters are refused."""
     meta = z.metadata
     if getattr(meta, "zarr_format", 2) != 2:
         raise MangoError(f"{where}: '{key}' is a zarr format {meta.zarr_format} array; RoboFactory writes format 2")
@@ -132,10 +131,8 @@ def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
     if codec not in (None, "blosc", "zstd", "zlib", "gzip", "lz4"):
         raise MangoError(f"{where}: '{key}' is compressed with {codec!r}, which Mango cannot bound before decoding "
                          "(RoboFactory uses blosc)")  # fmt: skip
-    stored = 0
     for index, chunk in sorted(present.items()):
         size = chunk.stat().st_size
-        stored += size
         label = f"{where}: '{key}' chunk {'.'.join(map(str, index))}"
         if codec is None:
             ok = size == chunk_bytes
@@ -158,12 +155,19 @@ def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
         if not ok:
             raise MangoError(f"{label}: its {size:,} bytes do not declare one chunk of {chunk_bytes:,} bytes "
                              f"({codec or 'uncompressed'}); a size bomb or a damaged chunk")  # fmt: skip
-    declared = itemsize * math.prod(shape)
-    missing = math.prod(grid) - len(present)
-    if missing and declared > stored * DEFLATE_RATIO + FILL_SLACK:
-        raise MangoError(f"{where}: '{key}' declares shape {shape} ({declared:,} bytes) but only {len(present):,} "
-                         f"of its {math.prod(grid):,} chunks exist ({stored:,} bytes); refusing to fill the "
-                         "rest")  # fmt: skip
+    total = math.prod(grid)
+    if len(present) != total:  # zarr would read a missing chunk as fill values: damage (or a bomb), not data
+        first = next(".".join(map(str, i)) for i in _grid(grid) if i not in present)
+        raise MangoError(f"{where}: '{key}' declares shape {shape} ({itemsize * math.prod(shape):,} bytes) but only "
+                         f"{len(present):,} of its {total:,} chunks exist (chunk {first} is missing); RoboFactory "
+                         "writes every chunk, so the store is damaged")  # fmt: skip
+
+
+def _grid(grid: tuple[int, ...]):
+    """The chunk indices of a grid in order (lazily: a declared grid can be huge)."""
+    import itertools
+
+    return itertools.product(*(range(n) for n in grid))
 
 
 def _open(path: Path) -> zarr.Group:

@@ -238,5 +238,5 @@ def test_a_mango_export_with_a_damaged_manifest(originals, monkeypatch):
     from mango_data.sources import mcap
 
     monkeypatch.setattr(mcap, "mango_metadata", lambda path: {"manifest": {"agents": []}, "rows": "3"})
-    with pytest.raises(MangoError, match=r"its Mango metadata or messages are malformed \(KeyError: 'arrays'\)"):
+    with pytest.raises(MangoError, match=r"the embedded Mango manifest lacks agents, params or arrays"):
         mcap.read_mango_mcap(originals["mcap"])

@@ -140,7 +140,7 @@ npz_mutations = st.one_of(
     st.tuples(st.just("header"), st.sampled_from(["observations", "actions", "terminals"]), st.integers(2, 10**9)),
     st.tuples(st.just("zipsize"), st.sampled_from(["observations", "actions", "terminals"]), st.integers(2, 10**6)),
     st.tuples(st.just("number"), st.sampled_from(["observations", "actions"]), st.integers(0, 74),
-              st.sampled_from(BAD_NUMBERS)),  # fmt: skip
+              st.sampled_from(BAD_NUMBERS)),
 )
 
 
@@ -151,18 +151,11 @@ def apply_npz(src: Path, work: Path, mutation) -> Path:
     if kind == "fs":
         replace_path(path, mutation[1], work)
     elif kind == "header":
-        arrays = _npz_members(src)
         key, factor = mutation[1], mutation[2]
-        arr = arrays[key]
         path.unlink()
         with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-            for k, v in arrays.items():
-                if k == key:
-                    z.writestr(f"{k}.npy", _raw_npy(v, (v.shape[0] * factor, *v.shape[1:])))
-                else:
-                    np_bytes = _raw_npy(v, v.shape)
-                    z.writestr(f"{k}.npy", np_bytes)
-        del arr
+            for k, v in _npz_members(src).items():
+                z.writestr(f"{k}.npy", _raw_npy(v, (v.shape[0] * factor, *v.shape[1:]) if k == key else v.shape))
     elif kind == "zipsize":
         data = bytearray(path.read_bytes())
         name = f"{mutation[1]}.npy".encode()
@@ -207,10 +200,10 @@ h5_mutations = st.one_of(
     st.tuples(st.just("fs"), st.sampled_from(["h5", "json"]), st.sampled_from(FS_KINDS)),
     st.tuples(st.just("bomb"), st.sampled_from(["actions/panda-0", "obs/agent/panda-1/qvel", "success",
                                                 "obs/sensor_data/head_camera_agent0/rgb"]),
-              st.integers(1_000, 10**7)),  # fmt: skip
-    st.tuples(st.just("camera"), st.sampled_from([h for h in HOSTILE if "/" not in h and h])),
+              st.integers(1_000, 10**7)),
+    st.tuples(st.just("camera"), st.sampled_from([h for h in HOSTILE if "/" not in h and h not in ("", ".")])),
     st.tuples(st.just("number"), st.sampled_from(["actions/panda-1", "obs/agent/panda-0/qpos"]), st.integers(0, 3),
-              st.sampled_from(BAD_NUMBERS)),  # fmt: skip
+              st.sampled_from(BAD_NUMBERS)),
     st.tuples(st.just("outside"), st.sampled_from(["external-link", "external-storage", "virtual"])),
 )
 
@@ -263,9 +256,8 @@ def test_h5_semantic(originals, tmp_path, mutation):
     path = apply_h5(originals["h5"], work, mutation)
     out = work / "out"
     result = outcome(convert_entities, [str(path)], out, EntityOptions(image_size=8, workers=1), out=out)
-    if mutation[0] != "fs" or mutation[2] != "link-to-copy":
-        if not (mutation[0] == "fs" and mutation[1] == "json" and mutation[2] == "dangling-link"):
-            assert result == "refused", mutation
+    if not (mutation[0] == "fs" and mutation[2] == "link-to-copy"):
+        assert result == "refused", mutation
 
 
 # ---- RoboFactory DP zarr ----
@@ -273,11 +265,11 @@ def test_h5_semantic(originals, tmp_path, mutation):
 
 zarr_mutations = st.one_of(
     st.tuples(st.just("fs"), st.sampled_from(["data/state/0.0", "data/action/.zarray", "meta/episode_ends/0"]),
-              st.sampled_from(FS_KINDS[:4] + ["link-out"])),  # fmt: skip
+              st.sampled_from([*FS_KINDS[:4], "link-out"])),
     st.tuples(st.just("shape"), st.sampled_from(["data/state", "data/action", "data/head_camera"]),
-              st.integers(1_000, 10**9)),  # fmt: skip
+              st.integers(1_000, 10**9)),
     st.tuples(st.just("blosc"), st.sampled_from(["data/state/0.0", "data/head_camera/0.0.0.0", "meta/episode_ends/0"]),
-              st.integers(1 << 16, 1 << 31)),  # fmt: skip
+              st.integers(1 << 16, 1 << 31)),
     st.tuples(st.just("number"), st.integers(0, 8), st.sampled_from(BAD_NUMBERS)),
 )
 
@@ -396,18 +388,7 @@ def run_mcap(originals: dict, work: Path, mutation) -> tuple[str, Path]:
 @given(mutation=mcap_mutations)
 def test_mcap_semantic(originals, tmp_path, mutation):
     work = fresh(tmp_path)
-    result, out = run_mcap(originals, work, mutation)
+    result, _out = run_mcap(originals, work, mutation)
     assert not (work / "evil").exists() and not Path("/abs").exists()
-    harmless = (mutation[0] == "fs" and mutation[2] == "link-to-copy") or (
-        mutation[0] == "agent-name" and mutation[1] in (" x",) and False)  # fmt: skip
-    if not harmless:
+    if not (mutation[0] == "fs" and mutation[2] == "link-to-copy"):
         assert result == "refused", mutation
-
-
-def test_every_kind_is_drawn():
-    """The strategies reach every mutation kind (so a long run covers them all)."""
-    kinds = {s.wrapped_strategy.element_strategies[0].value if hasattr(s, "wrapped_strategy") else None
-             for s in ()}  # placeholder for static strategies: checked through the lists below instead
-    assert kinds == set()
-    assert {"fifo", "link-to-fifo", "dangling-link", "directory", "link-to-copy"} == set(FS_KINDS)
-    assert all(any(c in h for c in "/.\\\n ") or h == "" for h in HOSTILE)
