@@ -176,6 +176,9 @@ def staged(out: Path, target: RemoteTarget | None, resume: bool, on_shard: Shard
     staging.on_shard = on_shard
     try:
         yield staging
+    except OSError as exc:  # the filesystem refused a write: a full disk, a read-only directory, a quota
+        staging.release() if resume else staging.remove()
+        raise write_error(out, exc, resume) from None
     except Exception:
         staging.release() if resume else staging.remove()
         raise
@@ -183,6 +186,13 @@ def staged(out: Path, target: RemoteTarget | None, resume: bool, on_shard: Shard
         staging.release() if staging.resumable else staging.remove()
         raise
     staging.remove()
+
+
+def write_error(out: Path | str, exc: OSError, kept: bool = False) -> MangoError:
+    """A write that the filesystem refused, as one line naming the output (and the file, when the OS says)."""
+    what = f" ({exc.filename})" if exc.filename else ""
+    left = "what was finished is kept for --resume" if kept else "nothing was left behind"
+    return MangoError(f"{out}: cannot be written{what}: {exc.strerror or exc}; {left}")
 
 
 def conversion_record(

@@ -22,7 +22,7 @@ import numpy as np
 
 from mango_data import files, numbers
 from mango_data import format as fmt
-from mango_data.convert import ArraySpec, derived_stats, make_manifest, plan_shards, write_shards
+from mango_data.convert import ArraySpec, derived_stats, make_manifest, plan_shards, write_error, write_shards
 from mango_data.dataset import Dataset, open_dataset
 from mango_data.errors import MangoError
 from mango_data.publish import check_output, finish, prepare_output, publish
@@ -103,6 +103,9 @@ def _write(
         manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
                                  len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
         finish(tmp, local, manifest, target, force)
+    except OSError as exc:
+        files.remove_tree(tmp)
+        raise write_error(out, exc) from None
     except BaseException:
         files.remove_tree(tmp)
         raise
@@ -174,6 +177,12 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
                             _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
                      for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
         publish(staging, out_path, force)
+    except MangoError as exc:  # a part failed: name it where the user asked for it, not in staging
+        files.remove_tree(staging)
+        raise MangoError(str(exc).replace(str(staging), str(out_path))) from None
+    except OSError as exc:
+        files.remove_tree(staging)
+        raise write_error(out, exc) from None
     except BaseException:
         files.remove_tree(staging)
         raise

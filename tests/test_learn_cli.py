@@ -77,7 +77,9 @@ def test_a_dataset_of_another_kind_is_refused(antmaze_2x4, tmp_path):
     manifest["content_sha256"] = manifest_content_sha256(manifest)
     (other / "manifest.json").write_text(json.dumps(manifest))
     p = learn("fit", "gcmbc", other, "--out", tmp_path / "run", "--steps", "2")
-    assert p.returncode == 1 and "'point-cloud' dataset" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    # refused by the learner, or already by the manifest's structural check (mango_data.dataset)
+    assert "'point-cloud' dataset" in p.stderr or "kind is not joint-control or multi-entity" in p.stderr, p.stderr
 
 
 def test_ogbench_overrides_follow_the_dataset():

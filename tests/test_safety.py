@@ -438,3 +438,28 @@ def test_a_manifest_field_of_the_wrong_type_is_one_line_everywhere(small, tmp_pa
         refused(mango(*args), f"{out}/manifest.json: malformed manifest: {needle}")
     refused(mango("validate", out), needle, prefix="invalid:")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 300 KiB tmpfs: writes fail with ENOSPC part way (needs root, as CI runs)."""
+    mount = tmp_path / "small"
+    mount.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(mount)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip()}); CI runs as root and can")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, full_disk):
+    src = helpers.uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [500] * 20)  # 10,000 rows, ~2.4 MB
+    ds = tmp_path / "ds"
+    assert mango("convert", src, "-f", "2x4", "--out", ds).returncode == 0
+    for args, out in ((["convert", src, "-f", "2x4"], "big"), (["merge", ds, ds], "merged"),
+                      (["split", ds, "--fractions", "0.5,0.5"], "parts")):  # fmt: skip
+        refused(mango(*args, "--out", full_disk / out), f"{full_disk / out}", "No space left on device",
+                "nothing was left behind")  # fmt: skip
+        assert list(full_disk.iterdir()) == []
