@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("convert", "train", "eval", "manipulation", "expert")
+SECTIONS = ("convert", "verify", "train", "eval", "manipulation", "expert")
 
 
 def _run(module: str, argv: list[str]) -> dict[str, Any]:
@@ -54,6 +54,13 @@ def convert_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
     out = _run("convert", argv)
     rows = [_figure("convert", f"convert {out['rows']:,} rows, {r['workers']} worker(s)", r["wall_s"], "s",
                     out["limit_s"], "np.load of the source + raw write (I/O)") for r in out["runs"]]  # fmt: skip
+    return out, rows
+
+
+def verify_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    out = _run("verify_load", ["--workdir", str(work / "verify"), *(["--quick"] if quick else [])])
+    rows = [_figure("verify", f"load {out['rows']:,} rows with checksums (what fit reads)", out["verify_median_s"],
+                    "s", out["plain_median_s"] * 1.10, "the same load without verification + 10%")]  # fmt: skip
     return out, rows
 
 

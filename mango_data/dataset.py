@@ -332,45 +332,51 @@ class Dataset:
     def array(self, name: str, verify: bool = True) -> np.ndarray:
         """The whole logical array ``name`` (all shards; ``meta/episode_ends`` made dataset-global).
 
-        ``verify``: hash the decoded bytes while reading (in a second thread, a block behind the decoder) and refuse
-        them unless each shard's part has the shard entry's sha256 and the whole the manifest's, which
-        ``content_sha256`` covers (``check_identity``). A MangoError names the shard and the array."""
+        ``verify``: hash the decoded bytes while reading (in a second thread, a block behind the decoder: one pass,
+        since the logical checksum is over the shards' bytes in order) and refuse them unless they have the
+        manifest's checksum, which ``content_sha256`` covers (``check_identity``). Only on a mismatch are the
+        shards' own checksums computed, from the values already read, to name the shard. A MangoError names it."""
         if name not in self.manifest["arrays"]:
             raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
         logical = hashlib.sha256()
         parts = []
+        hash_blocks = verify and name != fmt.EPISODE_ENDS  # episode ends are hashed dataset-global, at the end
         with ThreadPoolExecutor(max_workers=1) as hasher:  # one thread: updates stay in row order
+            pending = []
             for shard in self.shards:
                 entry = shard.arrays.get(name)
                 if entry is None:
                     raise MangoError(f"{_join(self.root, shard.path)}: the manifest's shard entry lacks {name!r}")
                 rows = int(entry["shape"][0]) if entry["shape"] else 0
                 step = fmt.IMAGE_BLOCK_ROWS if _is_image(name) else fmt.BLOCK_ROWS
-                digest = hashlib.sha256()
-                pending = []
                 blocks = []
                 for lo in range(0, max(rows, 1), step):
-                    block = self._read(shard, name, slice(lo, lo + step))
+                    block = np.ascontiguousarray(self._read(shard, name, slice(lo, lo + step)))
                     blocks.append(block)
-                    if verify:
-                        data = np.ascontiguousarray(block)
-                        pending.append(hasher.submit(_update, (digest, logical), data))
+                    if hash_blocks:
+                        pending.append(hasher.submit(logical.update, block.data))
                 part = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-                for f in pending:
-                    f.result()
-                if verify and digest.hexdigest() != entry["sha256"]:
-                    raise MangoError(f"{_join(self.root, shard.path)}/{name}: checksum mismatch (the stored values "
-                                     "are not the ones the manifest records); run mango-data validate --deep")
                 parts.append(part + shard.row_offset if name == fmt.EPISODE_ENDS else part)
+            for f in pending:
+                f.result()
+        whole = parts[0] if len(parts) == 1 else np.concatenate(parts)
         if verify:
-            global_bytes = (np.concatenate(parts) if name == fmt.EPISODE_ENDS else None)
-            expected = self.manifest["arrays"][name]["sha256"]
-            got = (hashlib.sha256(np.ascontiguousarray(global_bytes).data) if global_bytes is not None
-                   else logical).hexdigest()  # fmt: skip
-            if got != expected:
-                raise MangoError(f"{self.root}: array {name} does not match the manifest's checksum of the whole "
-                                 "array; run mango-data validate --deep")  # fmt: skip
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+            if name == fmt.EPISODE_ENDS:
+                logical.update(np.ascontiguousarray(whole).data)
+            if logical.hexdigest() != self.manifest["arrays"][name]["sha256"]:
+                raise MangoError(self._mismatch(name, parts))
+        return whole
+
+    def _mismatch(self, name: str, parts: list[np.ndarray]) -> str:
+        """The message for an array that does not hash to the manifest's checksum: the first shard whose values
+        differ from its entry's, or the whole array."""
+        for shard, part in zip(self.shards, parts, strict=True):
+            local = part - shard.row_offset if name == fmt.EPISODE_ENDS else part
+            if hashlib.sha256(np.ascontiguousarray(local).data).hexdigest() != shard.arrays[name]["sha256"]:
+                return (f"{_join(self.root, shard.path)}/{name}: checksum mismatch (the stored values are not the "
+                        "ones the manifest records); run mango-data validate --deep")  # fmt: skip
+        return (f"{self.root}: array {name} does not match the manifest's checksum of the whole array; run "
+                "mango-data validate --deep")  # fmt: skip
 
     def shard_episode_ends(self) -> list[np.ndarray]:
         """Each shard's dataset-global episode ends (reads only ``meta/episode_ends``)."""
@@ -408,11 +414,6 @@ class Dataset:
                         if name != fmt.EPISODE_ENDS}  # fmt: skip
             first += shard.episodes
         raise AssertionError("episode counts in the manifest do not add up")
-
-
-def _update(digests: tuple, data: np.ndarray) -> None:
-    for d in digests:
-        d.update(data.data)
 
 
 def _memory_bytes() -> int:
