@@ -164,10 +164,20 @@ def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
 
 
 def _grid(grid: tuple[int, ...]):
-    """The chunk indices of a grid in order (lazily: a declared grid can be huge)."""
-    import itertools
-
-    return itertools.product(*(range(n) for n in grid))
+    """The chunk indices of a grid in C order, one at a time (``itertools.product`` would hold every range: a
+    declared grid can be huge)."""
+    if any(n <= 0 for n in grid):
+        return
+    index = [0] * len(grid)
+    while True:
+        yield tuple(index)
+        for d in reversed(range(len(grid))):
+            index[d] += 1
+            if index[d] < grid[d]:
+                break
+            index[d] = 0
+        else:
+            return
 
 
 def _open(path: Path) -> zarr.Group:
