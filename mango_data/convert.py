@@ -209,7 +209,7 @@ def conversion_record(
     return {
         "kind": kind,
         "tool": {"name": "mango-data", "version": __version__},
-        "source": sources,
+        "source": [{k: v for k, v in s.items() if k != "path"} for s in sources],  # the same bytes moved: the same
         "params": params,
         "agents": agents,
         "arrays": {name: [spec.dtype.name, list(spec.tail)] for name, spec in arrays.items()},

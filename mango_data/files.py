@@ -113,24 +113,32 @@ def _kind(mode: int) -> str:
     return "special file"
 
 
-def read_bytes(path: str | os.PathLike, what: str, limit: int) -> bytes:
-    """The bytes of the regular file ``path`` (opened without blocking, checked again on the open descriptor, so a
-    FIFO swapped in meanwhile is refused too), refused past ``limit`` bytes without reading them."""
-    p = Path(path)
-    regular_file(p, what)
+def open_regular(path: str | os.PathLike, what: str):
+    """``path`` opened for binary reading if it is a regular file: ``regular_file`` refuses a FIFO, a device or a
+    socket without opening it, the open itself does not block (``O_NONBLOCK``) and the open descriptor is checked
+    again, so a FIFO swapped in meanwhile is refused too. The caller closes the file."""
+    resolved = regular_file(path, what)
     try:
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        fd = os.open(resolved, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
-        raise MangoError(f"{p}: cannot be read ({exc.strerror})") from None
-    with os.fdopen(fd, "rb") as f:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise MangoError(f"{p}: is not a regular file (a {_kind(st.st_mode)}); refusing to read it as {what}")
-        if st.st_size > limit:
-            raise MangoError(f"{p}: {st.st_size:,} bytes, more than the {limit:,} a {what} may have")
+        raise MangoError(f"{path}: cannot be read ({exc.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise MangoError(f"{path}: is not a regular file (a {_kind(st.st_mode)}); refusing to read it as {what}")
+    return os.fdopen(fd, "rb")
+
+
+def read_bytes(path: str | os.PathLike, what: str, limit: int) -> bytes:
+    """The bytes of the regular file ``path`` (``open_regular``), refused past ``limit`` bytes without reading
+    them."""
+    with open_regular(path, what) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limit:
+            raise MangoError(f"{path}: {size:,} bytes, more than the {limit:,} a {what} may have")
         data = f.read(limit + 1)
     if len(data) > limit:
-        raise MangoError(f"{p}: more than the {limit:,} bytes a {what} may have")
+        raise MangoError(f"{path}: more than the {limit:,} bytes a {what} may have")
     return data
 
 

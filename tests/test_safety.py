@@ -423,7 +423,7 @@ def test_an_output_that_cannot_be_created_is_one_line(small, tmp_path):
     (lambda m: m["agents"][0].__setitem__("joints", [1, 2]), "agents[0].joints is not a list of strings"),
     (lambda m: m["params"].__setitem__("goals", "x"), "params.goals is not an object"),
     (lambda m: m["params"]["reward"].__setitem__("hit", "0"), "params.reward is unusable (reward hit: expected a"),
-    (lambda m: m["params"].__setitem__("global_cameras", ["../x"]), "global_cameras entry '../x' must be a single"),
+    (lambda m: m["params"].__setitem__("global_cameras", ["../x"]), "params.global_cameras entry '../x' must be"),
 ])  # fmt: skip
 def test_a_manifest_field_of_the_wrong_type_is_one_line_everywhere(small, tmp_path, edit, needle):
     """Every reader (inspect, plot, curation, export, lock) relies on these types, so opening checks them."""

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
-import stat
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -87,19 +85,7 @@ class MultiEntitySource:
     where: str  # the file(s), for error messages
 
 
-def open_regular(path: str | os.PathLike, what: str):
-    """``path`` opened for binary reading if it is a regular file: ``files.regular_file`` refuses a FIFO, a device or
-    a socket without opening it, the open itself does not block (``O_NONBLOCK``) and the open descriptor is checked
-    again, so a FIFO swapped in meanwhile is refused too. The caller closes the file."""
-    resolved = files.regular_file(path, what)
-    try:
-        fd = os.open(resolved, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except OSError as exc:
-        raise MangoError(f"{path}: cannot be read ({exc.strerror})") from None
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise MangoError(f"{path}: is not a regular file; refusing to read it as {what}")
-    return os.fdopen(fd, "rb")
+open_regular = files.open_regular  # re-exported for the format modules
 
 
 def file_identity(path: Path, fmt: str) -> SourceFile:
