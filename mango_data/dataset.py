@@ -202,6 +202,7 @@ def _check_description(m: dict, need: Callable[[bool, str], None]) -> None:
 
 
 Identity = tuple[int, ...]
+READ_BLOCKS = 4  # zarr shard files per read in Dataset.array: zarr decodes their chunks in parallel
 
 
 def _identity(root: str) -> Identity | None:
@@ -243,6 +244,7 @@ class Dataset:
             for s in manifest["shards"]
         )
         self._groups: dict[str, zarr.Group] = {}
+        self._arrays: dict[tuple[str, str], zarr.Array] = {}
 
     def __repr__(self) -> str:
         return (
@@ -299,16 +301,25 @@ class Dataset:
         self.check_unchanged()
         return data
 
+    def _zarr_array(self, shard: ShardInfo, name: str) -> zarr.Array:
+        """The zarr array ``name`` of ``shard``, opened (and its declared size checked) once."""
+        key = (shard.path, name)
+        if key not in self._arrays:
+            group = self.group(shard)
+            where = f"{_join(self.root, shard.path)}/{name}"
+            try:
+                array = group[name]
+            except KeyError:
+                raise MangoError(f"{_join(self.root, shard.path)}: has no array {name!r}") from None
+            except Exception as exc:  # zarr raises assorted errors for broken array metadata
+                raise MangoError(f"{where}: cannot be opened ({type(exc).__name__}: {exc})") from None
+            check_declared_size(array, shard, name, where)
+            self._arrays[key] = array
+        return self._arrays[key]
+
     def _read_unchecked(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
-        group = self.group(shard)
+        array = self._zarr_array(shard, name)
         where = f"{_join(self.root, shard.path)}/{name}"
-        try:
-            array = group[name]
-        except KeyError:
-            raise MangoError(f"{_join(self.root, shard.path)}: has no array {name!r}") from None
-        except Exception as exc:  # zarr raises assorted errors for broken array metadata
-            raise MangoError(f"{where}: cannot be opened ({type(exc).__name__}: {exc})") from None
-        check_declared_size(array, shard, name, where)
         try:
             return array[rows]
         except Exception as exc:  # a corrupt chunk surfaces as whatever the codec raises
@@ -348,7 +359,7 @@ class Dataset:
                 if entry is None:
                     raise MangoError(f"{_join(self.root, shard.path)}: the manifest's shard entry lacks {name!r}")
                 rows = int(entry["shape"][0]) if entry["shape"] else 0
-                step = fmt.IMAGE_BLOCK_ROWS if _is_image(name) else fmt.BLOCK_ROWS
+                step = READ_BLOCKS * (fmt.IMAGE_BLOCK_ROWS if _is_image(name) else fmt.BLOCK_ROWS)
                 blocks = []
                 for lo in range(0, max(rows, 1), step):
                     block = np.ascontiguousarray(self._read(shard, name, slice(lo, lo + step)))
