@@ -1,8 +1,10 @@
 """The benchmark suite: ``python -m benchmarks all --json out.json`` (or one section: convert, train, eval,
-manipulation, expert), each figure printed beside the limit it is measured against.
+manipulation, expert, verify), each figure printed beside the limit it is measured against.
 
 - ``convert`` (P1): `mango-data convert` of an antmaze-sized OGBench file vs reading the source and writing its bytes
   raw (I/O), for 1 and 2 workers (``benchmarks/convert.py``);
+- ``verify``: loading what the learner reads with checksum verification vs without (+10 % allowed)
+  (``benchmarks/verify_load.py``);
 - ``train`` (P2, P3): the sampler's batch time vs one plain gather of the same bytes, and gradient steps/s of every
   algorithm vs the matmul-FLOP limit at this CPU's measured fp32/bf16 rate (``benchmarks/train_step.py``);
 - ``eval`` (P4): OGBench's evaluation protocol vs the simulator alone (``benchmarks/eval.py``);
