@@ -9,42 +9,8 @@ from pathlib import Path
 import click
 
 from mango_data import __version__, files, numbers
+from mango_data.cli_support import MangoGroup, ProgressBar
 from mango_data.errors import MangoError
-
-
-class MangoGroup(click.Group):
-    """A command group that turns MangoError into a one-line `Error: ...` and exit status 1 (no traceback)."""
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except MangoError as exc:
-            raise click.ClickException(str(exc)) from None
-        except OSError as exc:  # the environment refused a read or a write (a full disk, a read-only directory)
-            where = f"{exc.filename}: " if exc.filename else ""
-            raise click.ClickException(f"{where}{exc.strerror or exc}") from None
-
-
-class _Progress:
-    """A progress bar on stderr, only when stderr is a terminal."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.bar = None
-        self.shown = 0
-
-    def __call__(self, done: int, total: int) -> None:
-        if not sys.stderr.isatty():
-            return
-        if self.bar is None:
-            self.bar = click.progressbar(length=total, label=self.label, file=sys.stderr, show_eta=True)
-            self.bar.__enter__()
-        self.bar.update(done - self.shown)
-        self.shown = done
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(None, None, None)
 
 
 @click.group(cls=MangoGroup)
@@ -178,7 +144,7 @@ def convert(
     goals = GoalSampling(p_cur, p_traj, p_rand, offsets == "geometric",
                          discount if discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
     reward = RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold)
-    bar = _Progress("converting")
+    bar = ProgressBar("converting")
     shard_events: list[str] = []
 
     def on_shard(index: int, event: str) -> None:
@@ -324,7 +290,7 @@ def example(name: str, out: str, episodes: int | None, episode_rows: int | None,
     if name == "list":
         click.echo("\n".join([*EXAMPLES, MANISKILL_EXAMPLE]))
         return
-    bar = _Progress(f"simulating {name}")
+    bar = ProgressBar(f"simulating {name}")
     try:
         path = make_example(name, files.local_path(out, "--out"), episodes, episode_rows, seed, force, progress=bar)
     finally:
@@ -342,7 +308,7 @@ def demo(out: str, force: bool) -> None:
     from mango_data.demo import run_demo
     from mango_data.summary import format_summary, summarize
 
-    bar = _Progress("demo")
+    bar = ProgressBar("demo")
     try:
         source, dataset = run_demo(files.local_path(out, "--out"), force=force, progress=bar)
     finally:
@@ -512,7 +478,7 @@ def collect(env: str, kind: str, episodes: int, out: str, noise: float | None, e
     from mango_data.collect import make_spec
 
     spec = make_spec(env, kind, episodes, noise, expert, seed, episode_steps, val_episodes)
-    bar = _Progress(f"collecting {env} {kind}")
+    bar = ProgressBar(f"collecting {env} {kind}")
     try:
         result = run_collect(spec, files.local_path(out, "--out"), workers, force, progress=bar)
     finally:

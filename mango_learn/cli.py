@@ -3,40 +3,14 @@
 from __future__ import annotations
 
 import sys
-import time
 
 import click
 
 from mango_data import numbers
-from mango_data.cli import MangoGroup
+from mango_data.cli_support import MangoGroup, TrainingBar
 from mango_data.errors import MangoError
 from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
 from mango_learn import __version__
-
-
-class _TrainingBar:
-    """Steps/s and the main losses on stderr, only when stderr is a terminal."""
-
-    def __init__(self) -> None:
-        self.start = time.perf_counter()
-        self.first_step: int | None = None
-        self.enabled = sys.stderr.isatty()
-
-    def __call__(self, step: int, total: int, metrics: dict[str, float]) -> None:
-        if not self.enabled:
-            return
-        if self.first_step is None:
-            self.first_step, self.start = step, time.perf_counter()
-            return
-        rate = (step - self.first_step) / max(time.perf_counter() - self.start, 1e-9)
-        losses = "  ".join(f"{k.split('/')[-1] if '/' in k else k}={v:.4g}" for k, v in metrics.items()
-                           if k.endswith("_loss"))  # fmt: skip
-        width = 30
-        done = int(width * step / total)
-        sys.stderr.write(f"\r[{'#' * done}{'-' * (width - done)}] {step}/{total}  {rate:.1f} steps/s  {losses}\x1b[K")
-        if step == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 @click.group(cls=MangoGroup)
@@ -82,7 +56,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
     if not resume and dataset is None:
         raise MangoError("give the DATASET to train on (or --resume an existing run)")
     run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, force=force, sets=overrides,
-                  progress=_TrainingBar(),
+                  progress=TrainingBar(),
                   announce=lambda text: click.echo(text, err=True), **train)  # fmt: skip
     click.echo(f"trained {run.config.algo} to step {run.step} in {out} "
                f"(dataset {run.dataset['name']}, {run.dataset['content_sha256'][:12]}…)")  # fmt: skip
@@ -177,7 +151,7 @@ def expert_train(env_id, steps, out, seed, envs, sets, resume, force) -> None:  
     given = {k: v for k, v in dict(env=env_id, steps=steps, seed=seed, envs=envs).items() if v is not None}
     config, sac = parse_config(parse_sets(sets), ExpertConfig(**given))
     run = train_expert(out, config if (steps is not None or not resume) else None, sac, resume=resume, force=force,
-                       progress=_TrainingBar())
+                       progress=TrainingBar())
     click.echo(f"trained the expert to step {run.step} in {out} (expert weights: {out}/expert.pt)")
 
 
