@@ -30,7 +30,7 @@ def npz_path(workdir: Path, kind: str, episodes: int) -> Path:
 
 
 def collect_kind(workdir: Path, kind: str, episodes: int, workers: int) -> tuple[Path, dict]:
-    from mango_data.collect import collect, make_spec
+    from mango_data.sim.collect import collect, make_spec
 
     out = npz_path(workdir, kind, episodes)
     record = out.with_suffix(".json")
@@ -79,9 +79,9 @@ def statistics(path: Path, info: dict) -> dict:
 
 
 def coverage_picture(workdir: Path, path: Path, kind: str, out_png: Path) -> None:
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.dataset import open_dataset
-    from mango_data.plots import plot
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.curation.plots import plot
+    from mango_data.format.reader import open_dataset
 
     converted = workdir / f"antmaze-medium-{kind}-2x4"
     if not converted.exists():

@@ -5,7 +5,7 @@ What is measured:
 - The source: an OGBench-format ``.npz`` (``observations`` float32 [T, 29], ``actions`` float32 [T, 8], ``terminals``
   bool [T], ``qpos`` float32 [T, 15], ``qvel`` float32 [T, 14], written with ``np.savez_compressed``), 1000 episodes of
   1001 rows by default, the size of OGBench's antmaze navigate files. To keep the data realistic without simulating a
-  million steps, a small block of real episodes is simulated with ``mango_data.examples.make_example`` and tiled
+  million steps, a small block of real episodes is simulated with ``mango_data.sim.examples.make_example`` and tiled
   (whole episodes, so ``terminals`` stay correct) up to the requested number of episodes. Both files are cached in the
   work directory, so reruns skip building.
 - The limit (``limit_s``): the wall time of ``np.load`` decompressing every array of the file plus writing each one
@@ -52,7 +52,7 @@ def log(message: str) -> None:
 
 def simulated_block(workdir: Path, episodes: int, episode_rows: int) -> Path:
     """A small file of real simulated episodes (cached)."""
-    from mango_data.examples import make_example
+    from mango_data.sim.examples import make_example
 
     path = workdir / f"block-{episodes}x{episode_rows}.npz"
     if path.exists():
@@ -82,7 +82,7 @@ def source_file(workdir: Path, episodes: int, episode_rows: int) -> Path:
     terminals = arrays["terminals"]
     assert int(terminals.sum()) == episodes and terminals[-1] and terminals[episode_rows - 1 :: episode_rows].all()
     path.parent.mkdir(parents=True, exist_ok=True)
-    from mango_data.examples import save_ogbench_npz
+    from mango_data.sim.npz import save_ogbench_npz
 
     save_ogbench_npz(path, arrays)
     log(f"wrote {path} ({path.stat().st_size / MB:.0f} MiB) in {time.perf_counter() - start:.1f}s")

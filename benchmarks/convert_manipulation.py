@@ -10,8 +10,8 @@ work directory and reused.
 What is timed (medians of ``--repeat`` rounds, rounds interleaved):
 - the limit, ``decode_s``: ``h5py`` reading every camera frame of every trajectory (gzip decoding, what any reader of
   the file must do), with nothing else;
-- ``convert_s`` for each ``--workers`` value: ``mango-data convert`` (``mango_data.entities.convert_entities``) to
-  ``--image-size`` 64: read, decode, resize (PIL box filter), relabel, hash, compress and write every array.
+- ``convert_s`` for each ``--workers`` value: ``mango-data convert`` (``mango_data.convert.entities.convert_entities``)
+  to ``--image-size`` 64: read, decode, resize (PIL box filter), relabel, hash, compress and write every array.
 ``ratio = convert_s / decode_s`` (the goal is ≤ 1.5). Whether the outputs of all worker counts share one
 ``content_sha256`` is checked. One JSON object goes to stdout; progress to stderr.
 """
@@ -96,7 +96,7 @@ def decode_all(path: Path) -> int:
 
 
 def convert_once(path: Path, out: Path, workers: int, size: int) -> tuple[float, str]:
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
     from mango_data.relabel import GoalStages
 
     shutil.rmtree(out, ignore_errors=True)

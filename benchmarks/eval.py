@@ -4,10 +4,11 @@ What is measured:
 
 - The policy: a real run directory, ``mango_learn.fit("gcmbc", ...)`` with OGBench's default networks (hidden
   512,512,512) trained ``TRAIN_STEPS`` steps (batch 256) on a small 2x4 antmaze-medium dataset
-  (``mango_data.examples.make_example`` of 4 episodes x 201 rows, converted with ``mango_data.convert.convert``), loaded
-  with ``mango_learn.load_policy`` (CPU). Dataset and run are cached in the work directory. Such a policy practically
-  never reaches a goal, so every episode runs until the time limit (1000 steps); the exact number of env steps the
-  evaluation made (the sum over tasks of episodes x mean_length) is recorded as ``env_steps``.
+  (``mango_data.sim.examples.make_example`` of 4 episodes x 201 rows, converted with
+  ``mango_data.convert.joint.convert``), loaded with ``mango_learn.load_policy`` (CPU). Dataset and run are cached
+  in the work directory. Such a policy practically never reaches a goal, so every episode runs until the time limit
+  (1000 steps); the exact number of env steps the evaluation made (the sum over tasks of episodes x mean_length) is
+  recorded as ``env_steps``.
 - The evaluation (``eval_s``): the wall time of ``mango_learn.evaluate.run_tasks(policy, env, tasks, episodes, seed)``
   (5 tasks x 50 episodes by default), construction of its env instances included. The policy is wrapped so that the
   time spent inside ``act_from_state`` (``policy_s``, its share of ``eval_s``) is summed as well.
@@ -61,14 +62,14 @@ def log(message: str) -> None:
 
 def trained_run(workdir: Path) -> Path:
     """A GCMBC run directory trained a few steps on a small 2x4 antmaze-medium dataset (everything cached)."""
-    from mango_learn.train import CHECKPOINT
+    from mango_learn.run import CHECKPOINT
 
     run = workdir / f"run-{ALGO}-{TRAIN_STEPS}"
     if (run / CHECKPOINT).exists():
         log(f"reusing run {run}")
         return run
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.examples import make_example
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.sim.examples import make_example
 
     source = workdir / f"{DATASET}-{DATASET_EPISODES}x{DATASET_EPISODE_ROWS}.npz"
     if not source.exists():

@@ -51,7 +51,7 @@ def max_rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def dataset(workdir: Path, episodes: int) -> Path:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
     from tests.helpers import uneven_episodes
 
     out = workdir / f"random-{episodes}x1001-2x4"

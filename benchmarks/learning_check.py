@@ -37,9 +37,9 @@ def log(message: str) -> None:
 
 
 def dataset(workdir: Path, task: str, episodes: int, workers: int) -> Path:
-    from mango_data.collect import collect, make_spec
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.examples import make_example
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.sim.collect import collect, make_spec
+    from mango_data.sim.examples import make_example
 
     env, factorization, _, _ = TASKS[task]
     if task == "pointmaze":

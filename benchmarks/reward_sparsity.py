@@ -47,8 +47,8 @@ def learning_check():
 
 
 def antmaze_dataset(workdir: Path, episodes: int, rows: int) -> Path:
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.examples import make_example
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.sim.examples import make_example
 
     src = workdir / f"antmaze-medium-navigate-v0-{episodes}x{rows}" / "antmaze-medium-navigate-v0.npz"
     out = workdir / f"antmaze-{episodes}x{rows}-2x4"

@@ -4,8 +4,8 @@ What is measured:
 
 - The datasets: an OGBench-format antmaze source of 1000 episodes of 1001 rows by default, built the way
   ``benchmarks/convert.py`` builds it (its ``source_file``: a small block of real simulated episodes, tiled), converted
-  with ``mango_data.convert.convert`` into one Mango dataset per factorization (2x4 and 4x2 by default). Everything is
-  cached in the work directory, so reruns skip building.
+  with ``mango_data.convert.joint.convert`` into one Mango dataset per factorization (2x4 and 4x2 by default).
+  Everything is cached in the work directory, so reruns skip building.
 - Gradient steps/s, for every algorithm of ``mango_learn.agents.AGENTS`` x factorization x precision (fp32, bf16):
   a run made by ``mango_learn.train.start`` (batch 1024, default networks: hidden 512,512,512), warmed up with 3 steps
   of ``mango_learn.train.train``, then ``--steps`` more steps of ``train`` itself (its total raised with
@@ -85,7 +85,7 @@ def convert_benchmark() -> ModuleType:
 def mango_dataset(workdir: Path, source: Path, factorization: str, tag: str) -> Path:
     """The source converted with ``factorization`` (cached; ``convert`` renames a finished output into place)."""
     import mango_data
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     out = workdir / f"mango-{tag}-{factorization}"
     if out.exists():

@@ -5,7 +5,7 @@ What is measured:
 
 - The dataset: an antmaze-layout OGBench file of ``--rows`` rows (random values in OGBench's exact layout: 29
   observation columns, 8 actions, ``--episode-rows`` rows per episode; values do not change the cost of reading),
-  converted with ``mango_data.convert.convert`` under ``--factorization``. Both are cached in the work directory.
+  converted with ``mango_data.convert.joint.convert`` under ``--factorization``. Both are cached in the work directory.
 - The load (``verify_s`` / ``plain_s``): ``Dataset.array(name, verify=...)`` of every array the learner's sampler
   reads (``mango_learn.data.SAMPLER_ARRAYS``), on a freshly opened dataset, with verification on (what ``fit`` does:
   each shard's decoded bytes and the whole logical array hashed against the manifest, in a second thread a block
@@ -59,7 +59,7 @@ def source_file(workdir: Path, rows: int, episode_rows: int, seed: int = 0) -> P
 
 def dataset(workdir: Path, rows: int, episode_rows: int, factorization: str) -> Path:
     import mango_data
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
     from mango_data.errors import MangoError
 
     out = workdir / f"mango-{rows}x{episode_rows}-{factorization}"

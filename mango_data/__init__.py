@@ -2,9 +2,10 @@
 
 __version__ = "0.1.0"
 
-import mango_data.codecs  # noqa: F401  (zarr decodes zstd chunks through BoundedZstdCodec)
-from mango_data.dataset import Dataset, ValidationReport, open_dataset, validate
+import mango_data.format.codecs  # noqa: F401  (zarr decodes zstd chunks through BoundedZstdCodec)
 from mango_data.errors import MangoError
+from mango_data.format.reader import Dataset, open_dataset
+from mango_data.format.validate import ValidationReport, validate
 
 open = open_dataset
 

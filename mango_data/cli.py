@@ -80,153 +80,40 @@ def cli() -> None:
 @click.option("--executor", type=click.Choice(["serial", "ray"]),
               help="With a --recipe pattern: convert the recipes one after another, or as Ray tasks.")
 @click.option("--address", help="With --executor ray: an existing Ray cluster [default: a local Ray].")
-def convert(
-    sources,
-    out,
-    factorization,
-    recipe,
-    source_dir,
-    split,
-    seed,
-    shard_rows,
-    workers,
-    force,
-    resume,
-    neighbour_depth,
-    p_cur,
-    p_traj,
-    p_rand,
-    offsets,
-    discount,
-    reward_kind,
-    reward_hit,
-    reward_miss,
-    reward_threshold,
-    image_size,
-    goal_stages,
-    mapping,
-    executor,
-    address,
-) -> None:
+def convert(**options) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
     (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, or a --recipe's file."""
-    from mango_data.convert import ConvertOptions
-    from mango_data.convert import convert as run
-    from mango_data.recipes import find_source, get_recipe
-    from mango_data.relabel import GoalSampling, GoalStages, RewardSpec
-    from mango_data.sources import is_manipulation_source
+    from mango_data.convert import ConvertRequest, convert_sources
 
-    if recipe and (executor or any(c in recipe for c in "*?[")):
-        given = dict(sources=sources, factorization=factorization, neighbour_depth=neighbour_depth,
-                     p_cur=p_cur != 0.2, p_traj=p_traj != 0.5, p_rand=p_rand != 0.3, offsets=offsets != "geometric",
-                     discount=discount, reward=reward_kind != "index", reward_hit=reward_hit != 0.0,
-                     reward_miss=reward_miss != -1.0, image_size=image_size, goal_stages=goal_stages,
-                     mapping=mapping)  # fmt: skip
-        extra = [k for k, v in given.items() if v]
-        if extra:
-            raise MangoError(f"--recipe {recipe!r} converts each recipe with its own settings; drop "
-                             f"{', '.join('SOURCES' if k == 'sources' else '--' + k.replace('_', '-') for k in extra)}")
-        _convert_recipes(recipe, out, source_dir, split, seed, shard_rows, workers, force, resume,
-                         executor or "serial", address)  # fmt: skip
-        return
-    if executor or address:
-        raise MangoError("--executor and --address apply to a --recipe pattern, e.g. --recipe 'antmaze-*'")
-    rec = None
-    if recipe:
-        rec = get_recipe(recipe)
-        if factorization and factorization != rec.factorization:
-            raise MangoError(f"recipe {rec.name} uses factorization {rec.factorization}, not {factorization}")
-        factorization = rec.factorization
-        if not sources:
-            sources = (find_source(rec, source_dir, split),)
-    if not sources:
-        raise MangoError("give a SOURCE file or --recipe NAME")
-    goals = GoalSampling(p_cur, p_traj, p_rand, offsets == "geometric",
-                         discount if discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
-    reward = RewardSpec(reward_kind, reward_hit, reward_miss, reward_threshold)
-    bar = ProgressBar("converting")
-    shard_events: list[str] = []
-
-    def on_shard(index: int, event: str) -> None:
-        shard_events.append(event)
-    if any(Path(s).suffix == ".mcap" for s in sources):
-        from mango_data.curate import write_arrays
-        from mango_data.entities import EntityOptions, convert_entities
-        from mango_data.sources.mcap import read_mango_mcap, read_mapped_mcap
-
-        paths = [Path(s) for s in sources]
-        if mapping is None:
-            if len(paths) != 1:
-                raise MangoError("import one Mango-exported .mcap at a time (or give --mapping for robot logs)")
-            if resume:
-                raise MangoError(f"{paths[0]}: --resume applies to conversions, not to importing a Mango export")
-            base, arrays, ends = read_mango_mcap(paths[0])
-            manifest = write_arrays(out, arrays, ends, base, force=force)
-        else:
-            entity_options = EntityOptions(image_size=0, seed=seed, goals=goals, reward=reward, shard_rows=shard_rows,
-                                           workers=workers, force=force, resume=resume)  # fmt: skip
-            manifest = convert_entities(read_mapped_mcap(paths, mapping), out, entity_options, progress=bar,
-                                        on_shard=on_shard)  # fmt: skip
-        bar.close()
-    elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
-        from mango_data.entities import FACTORIZATION, EntityOptions, convert_entities
-
-        if factorization not in (None, FACTORIZATION):
-            raise MangoError(f"manipulation sources have one agent per robot; drop --factorization {factorization}")
-        stages = goal_stages or (rec.goal_stages if rec else None)
-        entity_options = EntityOptions(
-            image_size=image_size if image_size is not None else (rec.image_size if rec else 64),
-            seed=seed, goals=goals, reward=reward, goal_stages=GoalStages.parse(stages) if stages else None,
-            shard_rows=shard_rows, workers=workers, force=force, resume=resume,
-        )  # fmt: skip
-        try:
-            manifest = convert_entities(list(sources), out, entity_options, recipe=rec, progress=bar,
-                                        on_shard=on_shard)  # fmt: skip
-        finally:
-            bar.close()
-    else:
-        if image_size is not None or goal_stages:
-            raise MangoError("--image-size and --goal-stages apply to manipulation sources (.h5, .zarr)")
-        if len(sources) != 1:
-            raise MangoError(f"{', '.join(map(str, sources))}: convert one OGBench .npz file at a time")
-        if not factorization:
-            raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
-        options = ConvertOptions(factorization=factorization, neighbour_depth=neighbour_depth, seed=seed,
-                                 goals=goals, reward=reward, shard_rows=shard_rows, workers=workers,
-                                 force=force, resume=resume)  # fmt: skip
-        try:
-            manifest = run(sources[0], out, options, recipe=rec, progress=bar, on_shard=on_shard)
-        finally:
-            bar.close()
-    click.echo(
-        f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
-        f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
-    )
-    if resume:
-        click.echo(f"resumed: {shard_events.count('reused')} of {len(shard_events)} shard(s) reused (verified by "
-                   "their checksums), the rest written")  # fmt: skip
-    click.echo(f"content_sha256 {manifest['content_sha256']}")
-
-
-def _convert_recipes(pattern, out, source_dir, split, seed, shard_rows, workers, force, resume, executor, address):
-    from mango_data.batch import RecipeJob, convert_many, match_recipes
-
-    names = match_recipes(pattern)
-    jobs = [RecipeJob(name, f"{str(out).rstrip('/')}/{name}", source_dir, split, seed, shard_rows, workers, force,
-                      resume) for name in names]  # fmt: skip
-
-    def log(outcome: dict) -> None:
+    def log(outcome: dict) -> None:  # a recipe pattern's recipes, one line each as they end
         what = {"done": lambda o: f"{o['rows']:,} rows, content_sha256 {o['content_sha256'][:12]}…",
                 "exists": lambda o: "already converted (--force to redo)",
                 "failed": lambda o: o["error"]}[outcome["status"]](outcome)  # fmt: skip
         click.echo(f"{outcome['recipe']}: {outcome['status']}: {what}")
 
-    outcomes = convert_many(jobs, executor, address, log=log)
-    failed = sum(o["status"] == "failed" for o in outcomes)
-    click.echo(f"{len(outcomes)} recipes into {out}: {sum(o['status'] == 'done' for o in outcomes)} converted, "
-               f"{sum(o['status'] == 'exists' for o in outcomes)} already there, {failed} failed")  # fmt: skip
-    if failed:
-        sys.exit(1)
+    out = options["out"]
+    bar = ProgressBar("converting")
+    try:
+        result = convert_sources(ConvertRequest(**options), progress=bar, log=log)
+    finally:
+        bar.close()
+    if result.outcomes is not None:
+        outcomes = result.outcomes
+        failed = sum(o["status"] == "failed" for o in outcomes)
+        click.echo(f"{len(outcomes)} recipes into {out}: {sum(o['status'] == 'done' for o in outcomes)} converted, "
+                   f"{sum(o['status'] == 'exists' for o in outcomes)} already there, {failed} failed")  # fmt: skip
+        if failed:
+            sys.exit(1)
+        return
+    manifest, events = result.manifest, result.shard_events
+    click.echo(
+        f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
+        f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
+    )
+    if options["resume"]:
+        click.echo(f"resumed: {events.count('reused')} of {len(events)} shard(s) reused (verified by "
+                   "their checksums), the rest written")  # fmt: skip
+    click.echo(f"content_sha256 {manifest['content_sha256']}")
 
 
 @cli.command()
@@ -234,8 +121,8 @@ def _convert_recipes(pattern, out, source_dir, split, seed, shard_rows, workers,
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def inspect(path: str, as_json: bool) -> None:
     """Summarize the dataset at PATH: agents and their columns, episodes, rows, per-array stats."""
-    from mango_data.dataset import open_dataset
-    from mango_data.summary import format_summary, summarize
+    from mango_data.curation.summary import format_summary, summarize
+    from mango_data.format.reader import open_dataset
 
     s = summarize(open_dataset(path))
     click.echo(json.dumps(s, indent=1) if as_json else format_summary(s))
@@ -247,7 +134,7 @@ def inspect(path: str, as_json: bool) -> None:
               help="Also find what was changed: recompute every derived array and name each bad array's first bad row.")
 def validate(path: str, deep: bool) -> None:
     """Check the dataset at PATH: structure, shapes, episodes, goals, rewards and every checksum."""
-    from mango_data.dataset import validate as run
+    from mango_data.format.validate import validate as run
 
     report = run(path, deep=deep)
     for problem in report.problems:
@@ -285,7 +172,7 @@ def recipes(as_json: bool) -> None:
 def example(name: str, out: str, episodes: int | None, episode_rows: int | None, seed: int, force: bool) -> None:
     """Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator (or, for
     maniskill-two-robot, a ManiSkill3 multi-agent .h5 + .json; needs the maniskill extra and Vulkan)."""
-    from mango_data.examples import EXAMPLES, MANISKILL_EXAMPLE, make_example
+    from mango_data.sim.examples import EXAMPLES, MANISKILL_EXAMPLE, make_example
 
     if name == "list":
         click.echo("\n".join([*EXAMPLES, MANISKILL_EXAMPLE]))
@@ -303,10 +190,10 @@ def example(name: str, out: str, episodes: int | None, episode_rows: int | None,
 @click.option("--force", is_flag=True, help="Replace the demo's own files from an earlier run.")
 def demo(out: str, force: bool) -> None:
     """The embedded default: simulate a small antmaze-medium dataset, convert it (2x4), validate, inspect."""
-    from mango_data.dataset import open_dataset
-    from mango_data.dataset import validate as check
-    from mango_data.demo import run_demo
-    from mango_data.summary import format_summary, summarize
+    from mango_data.curation.summary import format_summary, summarize
+    from mango_data.format.reader import open_dataset
+    from mango_data.format.validate import validate as check
+    from mango_data.sim.demo import run_demo
 
     bar = ProgressBar("demo")
     try:
@@ -342,7 +229,7 @@ def _wrote(manifest: dict, where: str) -> None:
 @click.option("--force", is_flag=True, help="Replace an existing directory of Mango datasets at --out.")
 def split(path: str, fractions: str, out: str, names: str | None, seed: int, force: bool) -> None:
     """Split the dataset at PATH by episode into parts, each a valid dataset of its own."""
-    from mango_data.curate import split as run
+    from mango_data.curation.curate import split as run
 
     parts = names.split(",") if names else None
     for m, name in zip(run(path, _floats(fractions, "--fractions"), out, seed, parts, force),
@@ -356,7 +243,7 @@ def split(path: str, fractions: str, out: str, names: str | None, seed: int, for
 @click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
 def merge(paths: tuple[str, ...], out: str, force: bool) -> None:
     """Merge the episodes of PATHS (same factorization, layout and reward) into one dataset."""
-    from mango_data.curate import merge as run
+    from mango_data.curation.curate import merge as run
 
     _wrote(run(list(paths), out, force), out)
 
@@ -370,7 +257,7 @@ def merge(paths: tuple[str, ...], out: str, force: bool) -> None:
 @click.option("--force", is_flag=True)
 def subsample(path: str, out: str, episodes: int | None, fraction: float | None, seed: int, force: bool) -> None:
     """Keep a random subset of the episodes of PATH."""
-    from mango_data.curate import subsample as run
+    from mango_data.curation.curate import subsample as run
 
     _wrote(run(path, out, episodes, fraction, seed, force), out)
 
@@ -384,7 +271,7 @@ def subsample(path: str, out: str, episodes: int | None, fraction: float | None,
 @click.option("--force", is_flag=True)
 def filter_command(path: str, out: str, success_only: bool, min_length: int | None, seed: int, force: bool) -> None:
     """Keep the episodes of PATH that succeed and/or are long enough."""
-    from mango_data.curate import filter_episodes
+    from mango_data.curation.curate import filter_episodes
 
     _wrote(filter_episodes(path, out, success_only, min_length, seed, force), out)
 
@@ -398,8 +285,8 @@ def filter_command(path: str, out: str, success_only: bool, min_length: int | No
               help="The episode --kind frames shows.")
 def plot(path: str, out: str, kind: str, episode: int) -> None:
     """Draw a picture of the dataset at PATH."""
-    from mango_data.dataset import open_dataset
-    from mango_data.plots import plot as draw
+    from mango_data.curation.plots import plot as draw
+    from mango_data.format.reader import open_dataset
 
     drawn = draw(open_dataset(path), out, kind, episode)
     click.echo(f"wrote {out} ({drawn})")
@@ -415,8 +302,8 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
 @click.option("--force", is_flag=True, help="Replace an existing --out file.")
 def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float, force: bool) -> None:
     """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows."""
-    from mango_data.dataset import open_dataset
-    from mango_data.sources.mcap import export_mcap
+    from mango_data.curation.export import export_mcap
+    from mango_data.format.reader import open_dataset
 
     chosen = None
     if episodes:
@@ -433,7 +320,7 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
 @click.argument("path")
 def lock(path: str) -> None:
     """Print a lock entry pinning the dataset at PATH (append it to mango.lock)."""
-    from mango_data.lock import lock_entry
+    from mango_data.format.lock import lock_entry
 
     click.echo(lock_entry(path), nl=False)
 
@@ -444,7 +331,7 @@ def lock(path: str) -> None:
 @click.option("--name", help="The pinned name to check against [default: the dataset's name].")
 def verify(path: str, lock_file: str, name: str | None) -> None:
     """Check that the dataset at PATH is the version the lock file pins; exit 1 if not."""
-    from mango_data.lock import verify as run
+    from mango_data.format.lock import verify as run
 
     verdict = run(path, lock_file, name)
     if not verdict.ok:
@@ -474,8 +361,8 @@ def verify(path: str, lock_file: str, name: str | None) -> None:
 def collect(env: str, kind: str, episodes: int, out: str, noise: float | None, expert: str | None, seed: int,
             workers: int, episode_steps: int | None, val_episodes: int | None, force: bool) -> None:  # fmt: skip
     """Collect a new maze dataset in ENV (e.g. antmaze-medium-v0) by OGBench's procedure, in OGBench's file format."""
-    from mango_data.collect import collect as run_collect
-    from mango_data.collect import make_spec
+    from mango_data.sim.collect import collect as run_collect
+    from mango_data.sim.collect import make_spec
 
     spec = make_spec(env, kind, episodes, noise, expert, seed, episode_steps, val_episodes)
     bar = ProgressBar(f"collecting {env} {kind}")

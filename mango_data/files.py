@@ -14,7 +14,7 @@ The rules, built once:
   renamed; temporary files and directories get the permissions an ordinary ``open``/``mkdir`` would give (``tempfile``
   makes them 0600 / 0700), so a shared data directory can read what Mango writes.
 - **Deletion is of what Mango made.** ``remove_tree`` never follows a symbolic link; callers decide *what* is theirs
-  (``mango_data.publish`` for datasets, ``mango_learn.files`` for run directories).
+  (``mango_data.format.publish`` for datasets, ``mango_learn.files`` for run directories).
 """
 
 from __future__ import annotations

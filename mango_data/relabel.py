@@ -11,13 +11,14 @@ any other: it is a real state that the last transition reaches.
 
 Rewards are sparse goal rewards: ``index`` gives ``hit`` (0) when the goal *is* the current row (OGBench's
 ``gc_negative`` reward, ``success = (t == goal_index)``) and ``miss`` (-1) otherwise; ``distance`` gives ``hit`` when
-the current state's goal columns (torso xy, or the ball's xy) are within ``threshold`` of the goal's.
+the current state's goal columns (torso xy, or the ball's xy) are within ``threshold`` of the goal's. Multi-entity
+datasets have one reward per agent (``entity_rewards``), each on the agent's own observation columns.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -209,6 +210,17 @@ def goal_reward(rows: Any, goal_index: Any, spec: RewardSpec, state: Any = None)
     if isinstance(reached, np.ndarray):
         return np.where(reached, np.float32(spec.hit), np.float32(spec.miss)).astype(np.float32)
     return (reached.float() * (spec.hit - spec.miss) + spec.miss).float()
+
+
+def entity_rewards(state: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, agents: list[dict]) -> np.ndarray:
+    """float32 [R, N]: each agent's goal reward (multi-entity datasets); ``distance`` compares the agent's own
+    observation columns (``agents``: the manifest's agent entries)."""
+    rows = np.arange(state.shape[0], dtype=np.int64)
+    out = []
+    for agent in agents:
+        agent_spec = replace(spec, columns=tuple(agent["obs_columns"])) if spec.kind == "distance" else spec
+        out.append(goal_reward(rows, goal_index, agent_spec, state))
+    return np.stack(out, axis=1).astype(np.float32)
 
 
 def shaped_goal_reward(

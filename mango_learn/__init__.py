@@ -1,10 +1,20 @@
-"""mango_learn: goal-conditioned offline multi-agent RL baselines trained from Mango shards."""
+"""mango_learn: goal-conditioned offline multi-agent RL baselines trained from Mango shards.
 
-__version__ = "0.1.0"
+- ``run``: the run directory — its file names, config and checkpoint I/O, lock and replacement rules, the algorithm
+  lookup and the run's dataset. ``train``, ``policy``, ``evaluate``, ``expert``, ``report`` and ``sweep`` use it.
+- ``checks``, ``config``: values and run configuration; ``data``: the batch sampler; ``nets``, ``agents``: networks
+  and algorithms.
+- ``train``: a run started or resumed, the training loop (its periodic evaluator is passed in) and checkpoints.
+- ``policy``: acting with a run; ``evaluate``: scoring a policy in the simulator (imports no training code).
+- ``fitting``: ``fit``, the training loop with ``evaluate`` as its evaluator (the one module that joins the two).
+- ``expert``: the SAC ant expert (``mango_data.sim.actor`` reads its weights without this package).
+- ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line.
+"""
 
 from mango_learn import agents
 from mango_learn.evaluate import evaluate
+from mango_learn.fitting import fit
 from mango_learn.policy import Policy, load_policy
-from mango_learn.train import fit
+from mango_learn.version import __version__
 
 __all__ = ["Policy", "__version__", "agents", "evaluate", "fit", "load_policy"]

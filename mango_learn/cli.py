@@ -10,7 +10,7 @@ from mango_data import numbers
 from mango_data.cli_support import MangoGroup, TrainingBar
 from mango_data.errors import MangoError
 from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
-from mango_learn import __version__
+from mango_learn.version import __version__
 
 
 @click.group(cls=MangoGroup)
@@ -44,7 +44,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 
     ALGO: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde."""
     from mango_learn.config import parse_sets
-    from mango_learn.train import fit as run_fit
+    from mango_learn.fitting import fit as run_fit
 
     overrides = parse_sets(sets)
     for key, value in (("hidden", hidden), ("lr", lr), ("goals", goals)):

@@ -13,9 +13,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from mango_data.dataset import Dataset
 from mango_data.errors import MangoError
 from mango_data.factorization import load_factorization
+from mango_data.format.reader import Dataset
 from mango_data.relabel import (
     GoalSampling,
     RewardSpec,

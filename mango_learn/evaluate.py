@@ -21,7 +21,8 @@ import numpy as np
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn.files import CHECKPOINT, EVAL_PREFIX, run_dir
+from mango_learn.policy import load_policy
+from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
 
 Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
 
@@ -186,8 +187,6 @@ def evaluate(
 
     The run's dataset, when it is still there, must be the one the run was trained on, with an intact manifest (its
     env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``."""
-    from mango_learn.policy import load_policy
-
     run = run_dir(run, "RUN")
     out = files.local_path(out, "--out") if out is not None else None
     video_dir = files.local_path(video, "--video") if video is not None else None
@@ -224,8 +223,6 @@ def evaluate(
 def check_dataset(run: Path, record: dict) -> bool:
     """Whether the run's dataset was there to check; a MangoError if it is there but its manifest was edited
     (``check_identity``) or it is not the dataset the run was trained on."""
-    from mango_learn.train import open_dataset
-
     path = record["path"]
     if not files.is_url(path) and not files.exists(Path(path)):
         return False

@@ -13,9 +13,9 @@ lockstep with one batched policy call; each env step still gets one update.
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (training metrics and evaluations), ``checkpoint.pt``
 (networks, optimizer, replay buffer, generator: ``torch.load(weights_only=True)``) and ``expert.pt``, the small file
-``mango-data collect`` loads (the actor's weights and the provenance). At every checkpoint the running episodes are
-cut (as a time limit: bootstrapped) and the environments are reseeded from (seed, env, checkpoint index), so a run
-resumed from a checkpoint is the same, bit for bit on CPU, as one that never stopped.
+``mango-data collect`` loads (the actor's weights and the provenance, read by ``mango_data.sim.actor``). At every
+checkpoint the running episodes are cut (as a time limit: bootstrapped) and the environments are reseeded from (seed,
+env, checkpoint index), so a run resumed from a checkpoint is the same, bit for bit on CPU, as one that never stopped.
 """
 
 from __future__ import annotations
@@ -33,12 +33,14 @@ import torch
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import __version__, checks
-from mango_learn import files as run_files
+from mango_data.sim import actor as runtime_actor
+from mango_learn import checks
+from mango_learn import run as run_files
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
 from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.config import parse_value
-from mango_learn.files import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
+from mango_learn.run import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
+from mango_learn.version import __version__
 
 ENV = "online-ant-xy-v0"
 DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
@@ -160,7 +162,7 @@ def train_expert(
     progress: Progress | None = None,
 ) -> ExpertRun:
     """Train (or resume) the expert in ``out`` until ``config.steps``; writes ``expert.pt`` at every checkpoint. The
-    run directory is locked while it trains; ``force`` replaces only an expert or fit run (``mango_learn.files``)."""
+    run directory is locked while it trains; ``force`` replaces only an expert or fit run (``mango_learn.run``)."""
     out = run_files.run_dir(out)
     if config is not None:
         checks.check_config(config, "expert")
@@ -396,7 +398,8 @@ class Expert:
 
 
 def shipped_expert_path() -> Path:
-    return Path(__file__).parent / "experts" / "ant-xy.pt"
+    """The expert Mango ships: package data of ``mango_data.sim``, where ``mango-data collect`` finds it."""
+    return runtime_actor.shipped_expert_path()
 
 
 def parse_config(sets: dict[str, str], base: ExpertConfig) -> tuple[ExpertConfig, SACConfig]:

@@ -11,7 +11,7 @@ from mango_data import numbers
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent
 from mango_learn.data import AgentLayout
-from mango_learn.files import CHECKPOINT, CONFIG, load_checkpoint, read_config, run_dir
+from mango_learn.run import CHECKPOINT, CONFIG, get_agent_class, load_checkpoint, read_config, run_dir, saved_config
 
 
 class Policy:
@@ -88,11 +88,9 @@ class Policy:
 def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | None = None) -> Policy:
     """The policy of the run directory ``run`` (its latest checkpoint unless ``checkpoint`` is given); a damaged
     ``config.json`` or checkpoint is a one-line MangoError naming the file."""
-    from mango_learn.train import _saved_config, get_agent_class
-
     run = run_dir(run, "RUN")
     config = read_config(run)
-    algo, cfg, record = _saved_config(run, config)
+    algo, cfg, record = saved_config(run, config)
     path = Path(checkpoint) if checkpoint else run / CHECKPOINT
     dev = torch.device(device)
     layout = AgentLayout.of(*_layout_record(record, str(run / CONFIG)), dev, _image_size(record, run))

@@ -45,7 +45,7 @@ from typing import Any
 from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import checks
-from mango_learn.files import CHECKPOINT, CONFIG, RESULT
+from mango_learn.run import CHECKPOINT, CONFIG, RESULT, get_agent_class
 
 KEYS = {"out", "data_dir", "tasks", "datasets", "algos", "seeds", "steps", "eval_episodes", "eval_goals", "train",
         "set", "resources", "ray"}  # fmt: skip
@@ -196,7 +196,6 @@ def _set_text(where: str, key: str, value: object) -> str:
 def _check_sets(where: str, algos: list[str], sets: dict[str, str]) -> None:
     """Every [set] value as each algorithm's run would parse it (before any run starts)."""
     from mango_learn.config import TrainConfig, build_config
-    from mango_learn.train import get_agent_class
 
     for algo in algos:
         try:
@@ -260,7 +259,8 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns its summary (never raises a MangoError: it is reported)."""
     import torch
 
-    import mango_learn
+    from mango_learn.evaluate import evaluate
+    from mango_learn.fitting import fit
 
     if threads:
         torch.set_num_threads(threads)
@@ -273,14 +273,14 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
                 "wall_s": 0.0}  # fmt: skip
     try:
         if state == "partial":
-            mango_learn.fit(run.algo, run.dataset, run.out, steps=run.steps, resume_run=True)
+            fit(run.algo, run.dataset, run.out, steps=run.steps, resume_run=True)
         else:
             out = Path(run.out)
             force = files.exists(out / CONFIG)  # a run of this sweep (`fit` refuses anything that is not a run)
-            mango_learn.fit(run.algo, run.dataset, run.out, steps=run.steps, seed=run.seed, sets=dict(run.sets),
-                            force=force, **run.train)  # fmt: skip
-        result = mango_learn.evaluate(run.out, tasks=run.eval_goals, episodes=run.eval_episodes, seed=run.seed,
-                                      out=Path(run.out) / RESULT)  # fmt: skip
+            fit(run.algo, run.dataset, run.out, steps=run.steps, seed=run.seed, sets=dict(run.sets), force=force,
+                **run.train)  # fmt: skip
+        result = evaluate(run.out, tasks=run.eval_goals, episodes=run.eval_episodes, seed=run.seed,
+                          out=Path(run.out) / RESULT)  # fmt: skip
     except MangoError as e:
         return {**summary, "status": "failed", "error": str(e), "wall_s": round(time.perf_counter() - start, 1)}
     return {**summary, "status": "done", "overall_success": result["overall_success"],

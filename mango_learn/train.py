@@ -1,15 +1,16 @@
-"""`mango-learn fit`: the training loop, the run directory, checkpoints and exact resume.
+"""Training: a run started or resumed, the training loop, its checkpoints and exact resume (``mango_learn.fitting``
+puts them together as ``mango-learn fit``).
 
-A run directory holds ``config.json`` (the resolved config, the dataset's name and ``content_sha256``),
-``metrics.jsonl`` (one JSON object per logged step), ``checkpoint.pt`` (the latest: parameters, optimizer and RNG
-states; ``torch.load(weights_only=True)``) and ``checkpoints/step-N.pt`` every ``checkpoint_every`` steps. On CPU a
-resumed run equals an uninterrupted one bit for bit: the batch generator's state is part of the checkpoint.
+A run directory (``mango_learn.run``) holds ``config.json`` (the resolved config, the dataset's name and
+``content_sha256``), ``metrics.jsonl`` (one JSON object per logged step), ``checkpoint.pt`` (the latest: parameters,
+optimizer and RNG states; ``torch.load(weights_only=True)``) and ``checkpoints/step-N.pt`` every ``checkpoint_every``
+steps. On CPU a resumed run equals an uninterrupted one bit for bit: the batch generator's state is part of the
+checkpoint. The loop evaluates every ``eval_every`` steps with the evaluator it is given (it knows no simulator).
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -21,23 +22,24 @@ import torch
 import mango_data
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import __version__, checks
-from mango_learn import files as run_files
-from mango_learn.agents import AGENTS
+from mango_learn import run as run_files
 from mango_learn.agents.base import Agent
 from mango_learn.config import RunConfig, TrainConfig, build_config
-from mango_learn.data import Sampler, SamplerConfig
-from mango_learn.files import (
+from mango_learn.data import Sampler
+from mango_learn.run import (
     CHECKPOINT,
-    CHECKPOINTS,
     CONFIG,
     METRICS,
     MetricsLog,
     RunLock,
     atomic_save,
+    get_agent_class,
+    open_dataset,
     run_dir,
+    saved_config,
     write_json,
 )
+from mango_learn.version import __version__
 
 Progress = Callable[[int, int, dict[str, float]], None]  # (step, total steps, latest metrics)
 
@@ -60,6 +62,9 @@ class Run:
             self.lock = None
 
 
+Evaluator = Callable[[Run], dict[str, float]]  # scores of the run's current networks, e.g. {"eval/overall_success": …}
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -68,12 +73,6 @@ def resolve_device(name: str) -> torch.device:
     if name not in ("cpu", "cuda"):
         raise MangoError(f"--device {name!r}: expected auto, cpu or cuda")
     return torch.device(name)
-
-
-def get_agent_class(algo: str) -> type[Agent]:
-    if algo not in AGENTS:
-        raise MangoError(f"unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
-    return AGENTS[algo]
 
 
 def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
@@ -112,14 +111,6 @@ def compile_networks(agent: Agent, device: torch.device) -> None:
             module.compile(mode=mode, dynamic=False)
 
 
-def open_dataset(path: str) -> mango_data.Dataset:
-    """The dataset at ``path``, its manifest checked against its own ``content_sha256`` (an edited name, env or
-    recipe is refused before it can change the overrides or the simulator); its arrays are verified as they load."""
-    ds = mango_data.open(path)
-    ds.check_identity()
-    return ds
-
-
 def start(
     algo: str,
     dataset: str,
@@ -129,7 +120,7 @@ def start(
     force: bool = False,
 ) -> Run:
     """A new run at ``out``, locked until the run is released (``fit`` does). An existing run there is refused, or
-    with ``force`` replaced (``mango_learn.files.run_entries``: only a marked run holding only run files); anything
+    with ``force`` replaced (``mango_learn.run.run_entries``: only a marked run holding only run files); anything
     else that is not an empty directory is refused, and nothing in it is touched."""
     agent_cls = get_agent_class(algo)
     out = run_dir(out)
@@ -165,24 +156,6 @@ def start(
     return run
 
 
-def _saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
-    """A run's ``config.json``, every section checked (a one-line MangoError naming the file and the key)."""
-    where = str(out / CONFIG)
-    algo = saved.get("algo")
-    if not isinstance(algo, str):
-        raise MangoError(f"{where}: not a mango-learn run config (no algo)")
-    agent_cls = get_agent_class(algo)
-    dataset = saved.get("dataset")
-    if not (isinstance(dataset, dict) and isinstance(dataset.get("path"), str)
-            and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
-        raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
-    cfg = RunConfig(algo, checks.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
-                    checks.build(SamplerConfig, saved.get("sampler"), f"{where}: sampler"),
-                    checks.build(TrainConfig, saved.get("train"), f"{where}: train"),
-                    saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
-    return algo, cfg, dataset
-
-
 def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -> Run:
     """Reopen the run at ``out`` from its latest checkpoint, optionally with a new total of ``steps``."""
     out = run_dir(out)
@@ -195,7 +168,7 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
     lock = RunLock(out)
     try:
         saved = run_files.read_config(out)
-        saved_algo, cfg, record = _saved_config(out, saved)
+        saved_algo, cfg, record = saved_config(out, saved)
         if algo is not None and algo != saved_algo:
             raise MangoError(f"{out}: holds a {saved_algo} run, not {algo}")
         algo = saved_algo
@@ -230,9 +203,14 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
     return run
 
 
-def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
-    """Train ``run`` up to ``run.config.train.steps``; returns the last logged metrics."""
+def train(run: Run, progress: Progress | None = None, evaluator: Evaluator | None = None) -> dict[str, float]:
+    """Train ``run`` up to ``run.config.train.steps``; returns the last logged metrics. Every ``eval_every`` steps
+    (and at the last) ``evaluator(run)`` scores the current networks and its scores are logged; it must leave the
+    training state as it found it (``mango_learn.fitting.evaluate_in_simulator`` does)."""
     tc = run.config.train
+    if tc.eval_every and evaluator is None:
+        raise MangoError(f"train.eval_every {tc.eval_every}: give the training loop an evaluator "
+                         "(mango_learn.fit evaluates in the simulator)")  # fmt: skip
     agent, sampler, optimizers = run.agent, run.sampler, run.optimizers
     autocast = (
         torch.autocast(device_type=sampler.device.type, dtype=torch.bfloat16)
@@ -252,7 +230,7 @@ def train(run: Run, progress: Progress | None = None) -> dict[str, float]:
                 last = {k: float(v.detach()) for k, v in metrics.items()}
                 log.write({"step": run.step, "loss": float(loss.detach()), **last})
             if tc.eval_every and (run.step % tc.eval_every == 0 or final):
-                scores = evaluate_now(run)
+                scores = evaluator(run)
                 last = {**last, **scores}
                 log.write({"step": run.step, **scores})
             if progress is not None and (run.step % 10 == 0 or final):
@@ -291,26 +269,6 @@ def gradient_step(
     return total, metrics
 
 
-def evaluate_now(run: Run) -> dict[str, float]:
-    """Success rates of the current networks on the env's tasks (``eval_episodes`` each); training state is not
-    touched (the policy is deterministic, the simulator's randomness is its own)."""
-    from mango_learn.evaluate import run_tasks
-    from mango_learn.policy import Policy
-
-    tc = run.config.train
-    env_id = tc.eval_env or run.dataset.get("env")
-    if not env_id:
-        raise MangoError(f"{run.dataset['name']}: names no simulator; set train.eval_env to evaluate during fit")
-    policy = Policy(run.agent, run.sampler.layout, {"algo": run.config.algo, "dataset": run.dataset})
-    try:
-        results = run_tasks(policy, env_id, episodes=tc.eval_episodes, seed=run.step)
-    finally:
-        run.agent.train()
-    scores = {f"eval/task_{r.task_id}": r.success for r in results}
-    scores["eval/overall_success"] = sum(r.success for r in results) / len(results)
-    return scores
-
-
 def save_checkpoint(run: Run, periodic: bool = False) -> None:
     state = {
         "step": run.step,
@@ -321,53 +279,9 @@ def save_checkpoint(run: Run, periodic: bool = False) -> None:
     }
     atomic_save(state, run.path / CHECKPOINT)
     if periodic:
-        files.make_dirs(run.path / CHECKPOINTS)
-        atomic_save(state, run.path / CHECKPOINTS / f"step-{run.step:08d}.pt")
-
-
-def fit(
-    algo: str,
-    dataset: str,
-    out: str | Path,
-    steps: int | None = None,
-    resume_run: bool = False,
-    force: bool = False,
-    sets: dict[str, str] | None = None,
-    progress: Progress | None = None,
-    announce: Callable[[str], None] | None = None,
-    **train_settings: Any,
-) -> Run:
-    """Train ``algo`` on ``dataset`` into the run directory ``out`` (``resume_run``: continue it to ``steps``).
-
-    ``train_settings`` are TrainConfig fields (batch_size, seed, device, precision, log_every, checkpoint_every);
-    ``sets`` are ``--set`` style overrides of any agent or sampler field. Every value is checked (type and range) and
-    the run directory is locked while it trains."""
-    if steps is not None:
-        steps = numbers.count(steps, "--steps")
-    if sets is not None and not (isinstance(sets, dict) and all(isinstance(k, str) for k in sets)):
-        raise MangoError(f"sets: expected a dict of setting names to values, got {type(sets).__name__}")
-    if not isinstance(algo, str) or not isinstance(dataset, str | os.PathLike):
-        raise MangoError(f"fit: algo and dataset must be strings, got {algo!r} and {dataset!r}")
-    if resume_run:
-        if sets or train_settings:
-            raise MangoError("--resume continues a run with its own config; only --steps may change")
-        run = resume(out, steps, algo=algo or None)
-    else:
-        known = {f.name for f in dataclasses.fields(TrainConfig)} - {"steps"}
-        unknown = sorted(set(train_settings) - known)
-        if unknown:
-            raise MangoError(f"fit: unknown training setting {unknown[0]!r}; known: {', '.join(sorted(known))}")
-        defaults = get_agent_class(algo).train_defaults
-        tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **{**defaults, **train_settings})
-        checks.check_config(tc, "train")
-        run = start(algo, str(dataset), out, tc, sets, force=force)
-    try:
-        if announce is not None:
-            announce(describe(run))
-        train(run, progress)
-    finally:
-        run.release()
-    return run
+        path = run_files.periodic_checkpoint(run.path, run.step)
+        files.make_dirs(path.parent)
+        atomic_save(state, path)
 
 
 def describe(run: Run) -> str:

@@ -32,7 +32,7 @@ def _hermetic_home(tmp_path, monkeypatch):
 
 
 def _converted(sim_root, source, factorization):
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     out = sim_root / f"antmaze-{factorization}"
     if not out.exists():
@@ -65,7 +65,7 @@ def local_ray():
 @pytest.fixture(scope="session")
 def pointmaze_2x1(sim_root):
     """4 episodes x 201 rows of PointMaze (the example's oracle), converted under 2x1."""
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     src = helpers.simulated_npz(sim_root, "pointmaze-medium-navigate-v0", episodes=4, episode_rows=201)
     out = sim_root / "pointmaze-2x1"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data.examples import make_example
+from mango_data.sim.examples import make_example
 
 
 @cache

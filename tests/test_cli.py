@@ -182,21 +182,21 @@ def test_mango_learn_stub():
 def test_progress_bar_only_on_a_terminal(antmaze_npz, tmp_path, monkeypatch, capsys):
     import io
 
-    from mango_data import cli as cli_module
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.cli_support import ProgressBar
+    from mango_data.convert.joint import ConvertOptions, convert
 
     class Tty(io.StringIO):
         def isatty(self):
             return True
 
-    quiet = cli_module._Progress("converting")
+    quiet = ProgressBar("converting")
     convert(antmaze_npz, tmp_path / "a", ConvertOptions("2x4", shard_rows=130), progress=quiet)
     quiet.close()
     assert quiet.bar is None and capsys.readouterr().err == ""
 
     tty = Tty()
     monkeypatch.setattr(sys, "stderr", tty)
-    bar = cli_module._Progress("converting")
+    bar = ProgressBar("converting")
     convert(antmaze_npz, tmp_path / "b", ConvertOptions("2x4", shard_rows=130), progress=bar)
     bar.close()
     assert bar.bar is not None and bar.shown == bar.bar.length

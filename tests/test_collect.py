@@ -9,8 +9,9 @@ import pytest
 from click.testing import CliRunner
 
 from mango_data.cli import cli
-from mango_data.collect import EXPLORE_INTERVAL, _Collector, collect, make_spec
 from mango_data.errors import MangoError
+from mango_data.sim.actor import ExpertActor
+from mango_data.sim.collect import EXPLORE_INTERVAL, _Collector, collect, make_spec
 from tests.helpers import untrained_expert
 
 
@@ -100,6 +101,26 @@ def test_same_seed_same_file_any_workers_other_seed_differs(tmp_path):
     other = make_spec("antmaze-medium-v0", "stitch", 9, expert=expert, episode_steps=21, val_episodes=2, seed=1)
     collect(other, tmp_path / "s1.npz")
     assert not np.array_equal(_arrays(tmp_path / "s1.npz")["qpos"], a["qpos"])
+
+
+def test_a_policy_callable_drives_the_ant(tmp_path):
+    expert = untrained_expert(tmp_path / "expert.pt")
+    spec = make_spec("antmaze-medium-v0", "stitch", 2, noise=0.0, expert=str(expert), episode_steps=21,
+                     val_episodes=0)  # fmt: skip
+    seen = []
+
+    def still(obs):
+        seen.append(obs.shape)
+        return np.zeros((len(obs), 8))
+
+    collect(spec, tmp_path / "still.npz", policy=still)
+    assert set(seen) == {(1, 29)} and len(seen) == 42
+    assert not _arrays(tmp_path / "still.npz")["actions"].any()
+    collect(spec, tmp_path / "default.npz")  # no policy: the actor of spec.expert
+    collect(spec, tmp_path / "given.npz", policy=ExpertActor(expert))
+    assert _arrays(tmp_path / "default.npz")["qpos"].tobytes() == _arrays(tmp_path / "given.npz")["qpos"].tobytes()
+    with pytest.raises(MangoError, match="driven by its oracle direction"):
+        collect(make_spec("pointmaze-medium-v0", "stitch", 1), tmp_path / "p.npz", policy=still)
 
 
 def test_bad_requests_are_one_line_errors(tmp_path):

@@ -7,10 +7,10 @@ import pytest
 import zarr
 
 import mango_data
-from mango_data import format as fmt
-from mango_data.convert import ConvertOptions, convert
+from mango_data.convert.joint import ConvertOptions, convert
 from mango_data.errors import MangoError
 from mango_data.factorization import load_factorization
+from mango_data.format import spec as fmt
 from mango_data.relabel import GoalSampling, RewardSpec
 from tests.helpers import load_arrays, uneven_episodes, write_npz
 
@@ -332,7 +332,7 @@ def test_existing_output_is_refused_and_force_replaces_only_mango_datasets(antma
 
 
 def test_failure_midway_leaves_nothing(antmaze_npz, tmp_path, monkeypatch):
-    import mango_data.convert as conv
+    import mango_data.convert.joint as conv
 
     def boom(*a, **k):
         raise RuntimeError("disk full")
@@ -399,7 +399,7 @@ def test_two_conversions_to_one_out_one_wins(tmp_path):
 
 
 def test_publish_never_replaces_what_appeared_meanwhile(tmp_path):
-    from mango_data.publish import publish
+    from mango_data.format.publish import publish
 
     other = tmp_path / "out"
     other.mkdir()

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import mango_data
-from mango_data.curate import episode_rows, filter_episodes, merge, split, subsample
-from mango_data.entities import EntityOptions, convert_entities
+from mango_data.convert.entities import EntityOptions, convert_entities
+from mango_data.curation.curate import episode_rows, filter_episodes, merge, split, subsample
 from mango_data.errors import MangoError
 from tests import helpers
 
@@ -22,7 +22,7 @@ def mango(*args, cwd=None):
 @pytest.fixture(scope="module")
 def uneven(tmp_path_factory):
     """A joint-control dataset with episodes of different lengths (so row accounting is not trivial)."""
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     root = tmp_path_factory.mktemp("uneven")
     src = helpers.uneven_episodes(root / "antmaze-medium-navigate-v0.npz", [30, 45, 12, 60, 25, 33, 40, 18])
@@ -81,7 +81,7 @@ def test_merge_round_trips_a_split(uneven, tmp_path):
     tail = merged.array("data/goal_index")[a.num_rows :]
     np.testing.assert_array_equal(tail, b.array("data/goal_index") + a.num_rows)
     other = tmp_path / "other"
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     convert(helpers.uneven_episodes(tmp_path / "x.npz", [20, 20]), other, ConvertOptions("4x2"))
     with pytest.raises(MangoError, match="agents differ"):
@@ -160,7 +160,7 @@ def test_fsspec_urls_for_curation_and_reading(uneven, tmp_path):
 
 
 def test_plots(uneven, tmp_path):
-    from mango_data.plots import plot
+    from mango_data.curation.plots import plot
 
     ds = mango_data.open(str(uneven))
     assert plot(ds, tmp_path / "cov.png") == "coverage"
@@ -179,9 +179,9 @@ def test_plots(uneven, tmp_path):
 
 
 def test_a_subset_reads_only_the_shards_it_needs(tmp_path, monkeypatch):
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.curate import select
-    from mango_data.dataset import Dataset
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.curation.curate import select
+    from mango_data.format.reader import Dataset
 
     src = helpers.uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [30, 30, 30, 30, 30, 30])
     convert(src, tmp_path / "ds", ConvertOptions("2x4", shard_rows=60))

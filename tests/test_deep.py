@@ -12,10 +12,10 @@ import zarr
 from click.testing import CliRunner
 
 import mango_data
-from mango_data import format as fmt
 from mango_data.cli import cli
-from mango_data.convert import ConvertOptions, convert
-from mango_data.entities import EntityOptions, convert_entities
+from mango_data.convert.entities import EntityOptions, convert_entities
+from mango_data.convert.joint import ConvertOptions, convert
+from mango_data.format import spec as fmt
 from mango_data.relabel import GoalStages, RewardSpec
 from tests import helpers
 
@@ -58,7 +58,7 @@ def _one_problem(ds) -> str:
 
 
 def test_clean_datasets_pass(joint, entity, tmp_path):
-    from mango_data.curate import subsample
+    from mango_data.curation.curate import subsample
 
     for ds in (joint, entity):
         report = mango_data.validate(str(ds), deep=True)

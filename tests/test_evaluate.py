@@ -10,7 +10,7 @@ import pytest
 
 import mango_learn
 from mango_data.errors import MangoError
-from mango_data.examples import oracle_action
+from mango_data.sim.examples import oracle_action
 from mango_learn.evaluate import make_env, run_tasks
 
 
@@ -99,6 +99,26 @@ def test_periodic_evaluation_is_logged_and_keeps_resume_exact(pointmaze_2x1, tmp
     b = mango_learn.fit("gcmbc", "", tmp_path / "b", steps=6, resume_run=True)
     assert all(torch.equal(v, b.agent.state_dict()[k]) for k, v in a.agent.state_dict().items())
     assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
+
+
+def test_the_training_loop_calls_the_evaluator_it_is_given(pointmaze_2x1, tmp_path):
+    from mango_data.errors import MangoError
+    from mango_learn.config import TrainConfig
+    from mango_learn.train import start, train
+
+    config = TrainConfig(steps=4, batch_size=16, eval_every=2, log_every=2)
+    run = start("gcmbc", str(pointmaze_2x1), tmp_path / "a", config, {"hidden": "16"})
+    try:
+        with pytest.raises(MangoError, match="eval_every 2: give the training loop an evaluator"):
+            train(run)  # the loop knows no simulator
+        assert run.step == 0
+        seen = []
+        last = train(run, evaluator=lambda r: seen.append(r.step) or {"eval/score": float(r.step)})
+    finally:
+        run.release()
+    assert seen == [2, 4] and last["eval/score"] == 4.0
+    lines = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["eval/score"] for x in lines if "eval/score" in x] == [2.0, 4.0]
 
 
 def _result(name, algo, successes):

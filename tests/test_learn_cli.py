@@ -9,7 +9,7 @@ import sys
 import torch
 from click.testing import CliRunner
 
-from mango_data.format import manifest_content_sha256
+from mango_data.format.spec import manifest_content_sha256
 from mango_learn.agents import AGENTS
 from mango_learn.agents.ihiql import IHIQL
 from mango_learn.cli import cli
@@ -78,7 +78,7 @@ def test_a_dataset_of_another_kind_is_refused(antmaze_2x4, tmp_path):
     (other / "manifest.json").write_text(json.dumps(manifest))
     p = learn("fit", "gcmbc", other, "--out", tmp_path / "run", "--steps", "2")
     assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
-    # refused by the learner, or already by the manifest's structural check (mango_data.dataset)
+    # refused by the learner, or already by the manifest's structural check (mango_data.format.manifest)
     assert "'point-cloud' dataset" in p.stderr or "kind is not joint-control or multi-entity" in p.stderr, p.stderr
 
 
@@ -107,7 +107,7 @@ def test_ogbench_overrides_follow_the_dataset():
 def test_training_progress_bar_on_a_terminal(monkeypatch):
     import io
 
-    from mango_learn.cli import _TrainingBar
+    from mango_data.cli_support import TrainingBar as _TrainingBar
 
     class Tty(io.StringIO):
         def isatty(self):

@@ -16,10 +16,10 @@ pytest.importorskip("mani_skill")
 
 import mango_data
 from mango_data.cli import cli
-from mango_data.entities import EntityOptions, convert_entities
+from mango_data.convert.entities import EntityOptions, convert_entities
+from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
-from mango_data.images import resize_frames
-from mango_data.maniskill_example import ENV_ID, make_maniskill_example, require_maniskill
+from mango_data.sim.maniskill_example import ENV_ID, make_maniskill_example, require_maniskill
 
 pytestmark = [pytest.mark.maniskill, pytest.mark.filterwarnings("ignore::DeprecationWarning:mani_skill")]
 

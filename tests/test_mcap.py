@@ -10,9 +10,11 @@ import pytest
 from mcap.reader import make_reader
 
 import mango_data
-from mango_data.entities import EntityOptions, convert_entities
+from mango_data.convert.entities import EntityOptions, convert_entities
+from mango_data.curation.export import export_mcap
 from mango_data.errors import MangoError
-from mango_data.sources.mcap import export_mcap, read_mango_mcap, read_mapped_mcap
+from mango_data.sources.mango_mcap import read_mango_mcap
+from mango_data.sources.mcap import read_mapped_mcap
 from tests import helpers
 
 
@@ -61,7 +63,7 @@ def test_export_import_round_trips_exactly(manip, tmp_path):
 
 
 def test_exporting_some_episodes(tmp_path):
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     src = helpers.uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [10, 20, 15, 12])
     convert(src, tmp_path / "ds", ConvertOptions("4x2"))

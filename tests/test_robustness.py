@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import mango_data
-from mango_data import format as fmt
-from mango_data.convert import ConvertOptions, convert
+from mango_data.convert.joint import ConvertOptions, convert
 from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
 from tests import helpers
 
 ENV = {**os.environ, "MANGO_OFFLINE": "1", "MUJOCO_GL": "egl"}
@@ -42,7 +42,7 @@ def test_readers_of_a_dataset_replaced_with_force_never_see_a_mix(tmp_path):
     versions = {convert(src, tmp_path / f"ref-{s}", ConvertOptions("2x4", seed=s, shard_rows=5000))["content_sha256"]
                 for s in (1, 2)}  # fmt: skip
     convert(src, out, ConvertOptions("2x4", seed=2, shard_rows=5000))
-    replace = ("from mango_data.convert import ConvertOptions, convert\n"
+    replace = ("from mango_data.convert.joint import ConvertOptions, convert\n"
                f"for seed in (1, 2, 1, 2):\n"
                f"    convert({str(src)!r}, {str(out)!r}, ConvertOptions('2x4', seed=seed, shard_rows=5000, "
                "workers=1, force=True))\n")  # fmt: skip
@@ -92,7 +92,7 @@ def test_a_reader_of_a_replaced_dataset_gets_one_line(tmp_path):
 
 def _interrupt_after(monkeypatch, finished: int) -> None:
     """Make the next conversion stop like a Ctrl-C once ``finished`` shards are complete."""
-    from mango_data.staging import Staging
+    from mango_data.format.staging import Staging
 
     done = Staging.done
 
@@ -210,7 +210,7 @@ def test_without_resume_an_interrupted_conversion_starts_over(tmp_path, monkeypa
 
 
 def test_an_interrupted_manipulation_conversion_resumes(tmp_path, monkeypatch):
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
 
     h5 = helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", [20] * 6)  # 126 rows
     options = EntityOptions(image_size=8, shard_rows=50, workers=2)

@@ -389,7 +389,7 @@ def test_an_eval_whose_dataset_vanished_runs_from_the_run_record(dataset_copy, t
 
 
 def test_the_sampler_reads_only_through_the_verifying_array(antmaze_2x4, monkeypatch):
-    from mango_data.dataset import Dataset
+    from mango_data.format.reader import Dataset
     from mango_learn.data import SAMPLER_ARRAYS, Sampler
 
     calls = []
@@ -418,7 +418,7 @@ def test_every_torch_load_is_weights_only():
                 calls += 1
                 kw = {k.arg: k.value for k in node.keywords}
                 assert "weights_only" in kw and ast.literal_eval(kw["weights_only"]) is True, f"{path}:{node.lineno}"
-    assert calls >= 2  # mango_learn.files.load_checkpoint and expert.Expert
+    assert calls >= 2  # mango_learn.run.load_checkpoint and expert.Expert
 
 
 # 8. Errors name the input -----------------------------------------------------------------------------------------

@@ -181,7 +181,7 @@ def test_url_outputs_stay_urls(small, tmp_path):
 
 def test_convert_to_a_url_in_process_uploads_it(small):
     """The same URL through the library: a dataset in fsspec's memory filesystem that validates."""
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     src, _ = small
     url = "memory://safety-bucket/ds"

@@ -214,8 +214,8 @@ def test_devices_and_dangling_links_are_refused(tmp_path):
 
 
 def test_a_symlinked_source_is_recorded_by_its_resolved_path(tmp_path):
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
+    from mango_data.convert.joint import ConvertOptions, convert
 
     real = helpers.uneven_episodes(tmp_path / "real" / "antmaze-medium-navigate-v0.npz", [10, 12])
     link = tmp_path / "antmaze-medium-navigate-v0.npz"
@@ -391,7 +391,7 @@ def plant_chunk(ds: Path, name: str, frame: bytes, monkeypatch) -> None:
     """Rewrite the first shard's ``name`` through zarr, its first inner chunk encoded as ``frame``."""
     import zarr
 
-    from mango_data.codecs import BoundedZstdCodec
+    from mango_data.format.codecs import BoundedZstdCodec
 
     shard = ds / "shards" / "shard-00000.zarr"
     z = zarr.open_group(str(shard), mode="r+")[name]
@@ -412,7 +412,7 @@ def plant_chunk(ds: Path, name: str, frame: bytes, monkeypatch) -> None:
 
 @pytest.fixture
 def small_dataset(tmp_path):
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     src = helpers.uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [20, 30])
     convert(src, tmp_path / "ds", ConvertOptions("2x4"))
@@ -449,12 +449,12 @@ def test_zstd_frames_that_cannot_be_bounded_are_refused(small_dataset, monkeypat
 def test_bounded_codec_writes_what_zarr_writes(small_dataset):
     import zarr
 
-    from mango_data.codecs import BoundedZstdCodec
+    from mango_data.format.codecs import BoundedZstdCodec
 
     meta = json.loads((small_dataset / "shards" / "shard-00000.zarr" / "data" / "state" / "zarr.json").read_text())
     inner = meta["codecs"][0]["configuration"]["codecs"]
     assert {"name": "zstd", "configuration": {"level": 1, "checksum": True}} in inner
-    assert zarr.config.get("codecs.zstd") == "mango_data.codecs.BoundedZstdCodec"
+    assert zarr.config.get("codecs.zstd") == "mango_data.format.codecs.BoundedZstdCodec"
     assert BoundedZstdCodec(level=1, checksum=True).to_dict() == {"name": "zstd",
                                                                   "configuration": {"level": 1, "checksum": True}}
     assert mango_data.validate(str(small_dataset)).ok
@@ -546,8 +546,8 @@ def test_deep_json_sidecar_and_huge_mapping_are_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    from mango_data.entities import EntityOptions, convert_entities
-    from mango_data.sources.mcap import export_mcap
+    from mango_data.convert.entities import EntityOptions, convert_entities
+    from mango_data.curation.export import export_mcap
 
     root = tmp_path_factory.mktemp("export")
     src = helpers.maniskill_h5(root / "LiftBarrier-rf.h5", [4, 5])
@@ -625,8 +625,8 @@ TAMPERINGS = {
 def test_a_tampered_export_never_writes_an_invalid_dataset(export, tmp_path, case):
     """Refused in one line before anything is written, or (for edits that change nothing ``validate`` checks)
     imported into a dataset that validates."""
-    from mango_data.curate import write_arrays
-    from mango_data.sources.mcap import read_mango_mcap
+    from mango_data.format.writer import write_arrays
+    from mango_data.sources.mango_mcap import read_mango_mcap
 
     a, b = TAMPERINGS[case]
     src = rewrite_export(export, tmp_path / "t.mcap", **a, **b)
@@ -651,7 +651,8 @@ JOINT_TAMPERINGS = {
 
 @pytest.mark.parametrize("case", sorted(JOINT_TAMPERINGS))
 def test_a_tampered_joint_control_export_is_refused(small_dataset, tmp_path, case):
-    from mango_data.sources.mcap import export_mcap, read_mango_mcap
+    from mango_data.curation.export import export_mcap
+    from mango_data.sources.mango_mcap import read_mango_mcap
 
     export_mcap(mango_data.open(str(small_dataset)), tmp_path / "a.mcap")
     src = rewrite_export(tmp_path / "a.mcap", tmp_path / "t.mcap", manifest=JOINT_TAMPERINGS[case])

@@ -22,7 +22,7 @@ import numpy as np
 
 from mango_data import files
 from mango_data.errors import MangoError
-from mango_data.sources import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
+from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
 
 FORMAT = "maniskill-h5"
 TRAJECTORY = re.compile(r"^traj_(\d+)$")

@@ -1,14 +1,9 @@
-"""MCAP: export of Mango datasets (for Foxglove) and import of robot logs.
+"""MCAP: reading robot logs (and the container checks every MCAP read passes).
 
-**Export** writes one channel per stream, JSON-encoded with JSON schemas (``jsonschema``) so Foxglove shows them:
-``/state``, ``/action``, ``/goal`` (``{"data": [...]}``), ``/reward`` (``{"reward": x}`` or, multi-entity, one per
-agent), ``/episode`` (``{"episode", "step", "row", "valid", "goal_index"[, "success", "stage_goal_index"]}``), per
-agent ``/agent_<k>/obs|action|goal`` and ``/agent_<k>/image``, and ``/images/<camera>`` for global cameras, images as
-``foxglove.RawImage`` (``rgb8``, base64 data). Row r of the exported rows is logged at ``r / rate`` seconds. The
-dataset's manifest (of the exported episodes) is the MCAP metadata record ``mango``, so such a file imports back
-without a mapping and gives the same arrays and ``content_sha256``.
+Every file is first walked record by record (``scan_records``) so that no read or decompression is larger than the
+input allows. An MCAP that Mango exported is read back by ``mango_data.sources.mango_mcap``.
 
-**Import** of other logs takes a mapping (TOML, parsed as data): which topic and field make each agent's observation
+An import of other logs takes a mapping (TOML, parsed as data): which topic and field make each agent's observation
 and action, the resampling rate (every stream held at its latest message on a common clock of ``rate`` Hz, from the
 moment every stream has spoken to the moment the first one stops) and the episode boundaries (``by = "file"``: one
 file per episode; ``"topic"``: a message on ``topic`` starts an episode; ``"gap"``: a silence of ``gap`` seconds on
@@ -30,10 +25,7 @@ action = [{ topic = "/left/command", field = "data" }]
 
 from __future__ import annotations
 
-import base64
-import binascii
 import itertools
-import json
 import os
 import struct
 from dataclasses import dataclass
@@ -42,13 +34,11 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files, numbers
-from mango_data import format as fmt
-from mango_data.codecs import ChunkTooLarge, zstd_header
 from mango_data.errors import MangoError
-from mango_data.sources import FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
+from mango_data.format.codecs import ChunkTooLarge, zstd_header
+from mango_data.sources.base import FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
 
 FORMAT = "mcap"
-METADATA = "mango"
 NS = 1_000_000_000
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK, FOOTER = 0x06, 0x02
@@ -58,133 +48,6 @@ MIN_MESSAGE_BYTES = 31  # a message record's fixed part: opcode, length, channel
 MAX_RATE = 1e6  # Hz: a common clock faster than a microsecond tick is never meant
 MAX_UPSAMPLE = 1000  # rows a mapped import may make per message read (a fast clock over slow streams)
 MAX_MAPPING_NAME = 256
-
-
-def _vector_schema(title: str) -> dict:
-    return {"title": title, "type": "object", "properties": {"data": {"type": "array", "items": {"type": "number"}}}}
-
-
-RAW_IMAGE_SCHEMA = {
-    "title": "foxglove.RawImage",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-        "frame_id": {"type": "string"},
-        "width": {"type": "integer"},
-        "height": {"type": "integer"},
-        "encoding": {"type": "string"},
-        "step": {"type": "integer"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-    },
-}
-EPISODE_SCHEMA = {
-    "title": "mango.Episode",
-    "type": "object",
-    "properties": {k: {"type": t} for k, t in (("episode", "integer"), ("step", "integer"), ("row", "integer"),
-                                               ("valid", "boolean"), ("goal_index", "integer"),
-                                               ("success", "boolean"))},
-}  # fmt: skip
-REWARD_SCHEMA = {"title": "mango.Reward", "type": "object",
-                 "properties": {"reward": {"type": ["number", "array"], "items": {"type": "number"}}}}  # fmt: skip
-
-
-def _floats(row: np.ndarray) -> list[float]:
-    return [float(x) for x in row]  # float32 → float64 is exact, and back again
-
-
-def export_mcap(ds, out: str | Path, episodes: list[int] | None = None, rate: float = 10.0,
-                force: bool = False) -> dict:  # fmt: skip
-    """Write the episodes ``episodes`` (default all) of the Mango dataset ``ds`` to the MCAP file ``out``."""
-    from mcap.writer import CompressionType, Writer
-
-    from mango_data.curate import _lineage, select
-
-    out = Path(out)
-    if rate <= 0:
-        raise MangoError(f"--rate must be > 0, got {rate}")
-    if out.exists() and not force:
-        raise MangoError(f"{out}: already exists; pass --force to replace it")
-    if out.suffix != ".mcap":
-        raise MangoError(f"{out}: an MCAP file must end in .mcap")
-    manifest = dict(ds.manifest)
-    if episodes is None:
-        arrays = {name: ds.array(name) for name in ds.array_names if name != fmt.EPISODE_ENDS}
-        ends = ds.episode_ends
-    else:
-        bad = [e for e in episodes if not 0 <= e < ds.num_episodes]
-        if bad or not episodes:
-            raise MangoError(f"--episodes: {ds.root} has episodes 0..{ds.num_episodes - 1} (got {bad or 'none'})")
-        arrays, ends = select(ds, np.asarray(sorted(set(episodes)), dtype=np.int64), seed=0)
-        from mango_data.curate import _rebuild
-
-        lineage = _lineage("export", [ds], episodes=sorted(set(episodes)))
-        manifest["params"] = {**manifest["params"], "derived_from": lineage}
-        _rebuild(arrays, manifest["kind"], manifest["params"], manifest["agents"])
-    n = int(ends[-1])
-    image_streams = [(f"/agent_{k}/image", f"data/agents/{k}/image") for k, a in enumerate(ds.agents) if a.camera]
-    image_streams += [(f"/images/{n[len('data/images/'):]}", n) for n in ds.array_names if n.startswith("data/images/")]
-    files.make_dirs(out.parent)
-    fd, tmp_name = files.temporary_file(out)  # the umask's permissions, as any new file
-    try:
-        with os.fdopen(fd, "wb") as f:
-            w = Writer(f, compression=CompressionType.ZSTD)
-            w.start(profile="", library="mango-data")
-
-            def channel(topic: str, schema: dict) -> int:
-                sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
-                return w.register_channel(topic, "json", sid)
-
-            vec = {t: channel(t, _vector_schema(f"mango.{t.strip('/').replace('/', '.')}"))
-                   for t in ("/state", "/action", "/goal")}  # fmt: skip
-            agent_ch = {(k, kind): channel(f"/agent_{k}/{kind}", _vector_schema(f"mango.agent.{kind}"))
-                        for k in range(len(ds.agents)) for kind in ("obs", "action", "goal")}  # fmt: skip
-            reward_ch, episode_ch = channel("/reward", REWARD_SCHEMA), channel("/episode", EPISODE_SCHEMA)
-            image_ch = {topic: channel(topic, RAW_IMAGE_SCHEMA) for topic, _ in image_streams}
-            starts = np.concatenate([[0], ends[:-1]])
-            episode_of = np.repeat(np.arange(len(ends)), ends - starts)
-            extras = [k for k in ("data/success", "data/stage_goal_index") if k in arrays]
-            seq = 0
-            for r in range(n):
-                t = round(r * NS / rate)
-
-                def put(ch: int, payload: dict, t: int = t) -> None:
-                    nonlocal seq
-                    w.add_message(ch, log_time=t, data=json.dumps(payload).encode(), publish_time=t, sequence=seq)
-                    seq += 1
-
-                e = int(episode_of[r])
-                marker = {"episode": e, "step": r - int(starts[e]), "row": r, "valid": bool(arrays["data/valid"][r]),
-                          "goal_index": int(arrays["data/goal_index"][r])}  # fmt: skip
-                if "data/success" in extras:
-                    marker["success"] = bool(arrays["data/success"][r])
-                if "data/stage_goal_index" in extras:
-                    marker["stage_goal_index"] = [int(x) for x in arrays["data/stage_goal_index"][r]]
-                put(episode_ch, marker)
-                put(vec["/state"], {"data": _floats(arrays["data/state"][r])})
-                put(vec["/action"], {"data": _floats(arrays["data/action"][r])})
-                put(vec["/goal"], {"data": _floats(arrays["data/goal"][r])})
-                rew = arrays["data/reward"][r]
-                put(reward_ch, {"reward": _floats(rew) if np.ndim(rew) else float(rew)})
-                for k in range(len(ds.agents)):
-                    for kind in ("obs", "action", "goal"):
-                        put(agent_ch[(k, kind)], {"data": _floats(arrays[f"data/agents/{k}/{kind}"][r])})
-                for topic, name in image_streams:
-                    img = arrays[name][r]
-                    put(image_ch[topic], {"timestamp": {"sec": t // NS, "nsec": t % NS}, "frame_id": topic,
-                                          "width": int(img.shape[1]), "height": int(img.shape[0]), "encoding": "rgb8",
-                                          "step": int(img.shape[1] * 3),
-                                          "data": base64.b64encode(img.tobytes()).decode()})  # fmt: skip
-            exported = {k: manifest[k] for k in ("name", "kind", "params", "agents", "dataset", "recipe", "source")}
-            exported["arrays"] = list(manifest["arrays"])
-            exported["content_sha256"] = ds.content_sha256 if episodes is None else None
-            w.add_metadata(METADATA, {"manifest": json.dumps(exported), "rate": repr(float(rate)),
-                                      "rows": str(n), "episodes": str(len(ends))})  # fmt: skip
-            w.finish()
-        os.replace(tmp_name, out)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return {"path": str(out), "rows": n, "episodes": len(ends), "messages": seq}
 
 
 def scan_records(f, path: Path) -> None:
@@ -234,7 +97,7 @@ def scan_records(f, path: Path) -> None:
             break
 
 
-def _reader(path: Path):
+def open_reader(path: Path):
     from mcap.reader import make_reader
 
     f = open_regular(path, "an MCAP file")  # closed by the caller, with the reader
@@ -254,9 +117,9 @@ def _reader(path: Path):
         raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
 
 
-def _messages(path: Path, topics: list[str] | None = None):
+def messages(path: Path, topics: list[str] | None = None):
     """(topic, log_time, decoded JSON) of every message, in log-time order; corrupt data → MangoError."""
-    f, reader = _reader(path)
+    f, reader = open_reader(path)
     with f:
         try:
             for _, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
@@ -272,46 +135,10 @@ def _messages(path: Path, topics: list[str] | None = None):
                              f"{type(exc).__name__}: {exc}") from None  # fmt: skip
 
 
-def mango_metadata(path: Path) -> dict | None:
-    """The manifest a Mango export embedded, or None for another MCAP."""
-    f, reader = _reader(path)
-    with f:
-        try:
-            for record in reader.iter_metadata():
-                if record.name == METADATA:
-                    text = record.metadata.get("manifest")
-                    if not isinstance(text, str):
-                        raise MangoError(f"{path}: its '{METADATA}' metadata holds no manifest")
-                    return {**record.metadata,
-                            "manifest": files.parse_json(text, f"{path}: the embedded Mango manifest")}  # fmt: skip
-        except MangoError:
-            raise
-        except Exception as exc:
-            raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
-    return None
 
-
-def read_mango_mcap(path: Path) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
-    """(base manifest, arrays, episode ends) of an MCAP that Mango exported, checked as ``validate`` would check the
-    dataset they make (structure, columns, episode flags, goal rows, finite float32 values, reward spec), so that a
-    tampered export is refused before anything is written."""
-    meta = mango_metadata(path)
-    if meta is None:
-        raise MangoError(f"{path}: was not exported by Mango (no '{METADATA}' metadata); give --mapping MAP.toml")
-    try:
-        manifest, arrays, ends = _read_export(path, meta)
-        _check_export(path, manifest, arrays, ends)
-        return manifest, arrays, ends
-    except MangoError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError, binascii.Error) as exc:  # damaged input
-        raise MangoError(f"{path}: its Mango metadata or messages are malformed ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None  # fmt: skip
-
-
-def _message_counts(path: Path) -> dict[str, int] | None:
+def message_counts(path: Path) -> dict[str, int] | None:
     """Messages per topic from the summary's statistics, without reading a message (None without a summary)."""
-    f, reader = _reader(path)
+    f, reader = open_reader(path)
     with f:
         try:
             summary = reader.get_summary()
@@ -326,166 +153,6 @@ def _message_counts(path: Path) -> dict[str, int] | None:
                 counts[channel.topic] = counts.get(channel.topic, 0) + count
         return counts
 
-
-def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
-    manifest = meta["manifest"]
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("agents"), list) or not isinstance(
-            manifest.get("params"), dict) or not isinstance(manifest.get("arrays"), list):  # fmt: skip
-        raise MangoError(f"{path}: the embedded Mango manifest lacks agents, params or arrays")
-    rows_text = meta.get("rows")
-    if not isinstance(rows_text, str) or not rows_text.isdigit() or len(rows_text) > 15:
-        raise MangoError(f"{path}: the export's 'rows' is {rows_text!r}, not a count")
-    n = numbers.count(int(rows_text), f"{path}: the export's 'rows'")
-    size = os.stat(path).st_size
-    if n * MIN_MESSAGE_BYTES * 3 > size * CHUNK_RATIO:
-        raise MangoError(f"{path}: declares {n:,} rows, more than its {size:,} bytes can hold")
-    names = manifest["arrays"]
-    cameras = manifest["params"].get("global_cameras", [])
-    if not isinstance(cameras, list):
-        raise MangoError(f"{path}: the embedded manifest's params.global_cameras is not a list")
-    for c in cameras:  # they name arrays, so directories
-        files.component(c, "camera name", f"{path}: the embedded manifest's params.global_cameras")
-    image_topics = {f"/agent_{k}/image": f"data/agents/{k}/image" for k, a in enumerate(manifest["agents"])
-                    if isinstance(a, dict) and a.get("camera")}  # fmt: skip
-    image_topics.update({f"/images/{c}": f"data/images/{c}" for c in cameras})
-    rows: dict[str, list] = {t: [] for t in ("/state", "/action", "/episode", *image_topics)}
-    counts = _message_counts(path)
-    if counts is not None:  # the summary's counts, checked before a message is read
-        short = next((t for t in rows if counts.get(t, 0) != n), None)
-        if short is not None:
-            raise MangoError(f"{path}: {short} has {counts.get(short, 0)} messages, the export has {n} rows "
-                             "(truncated?)")  # fmt: skip
-    for topic, _, payload in _messages(path, list(rows)):
-        if len(rows[topic]) >= n:
-            raise MangoError(f"{path}: {topic} has more messages than the export's {n} rows")
-        rows[topic].append(payload)
-    if any(len(v) != n for v in rows.values()):
-        short = next(t for t, v in rows.items() if len(v) != n)
-        raise MangoError(f"{path}: {short} has {len(rows[short])} messages, the export has {n} rows (truncated?)")
-    markers = rows["/episode"]
-    vectors = {}
-    for key in ("/state", "/action"):
-        try:
-            x = np.asarray([m["data"] for m in rows[key]], dtype=np.float64)
-        except (ValueError, TypeError, OverflowError):
-            x = None
-        if x is None or x.ndim != 2:
-            raise MangoError(f"{path}: {key} messages do not all hold a list of numbers of one length")
-        check_finite(x, key, str(path))  # float64 first: beyond float32's range is refused, not written as inf
-        vectors[key] = x
-    state, action = vectors["/state"], vectors["/action"]
-    arrays: dict[str, np.ndarray] = {
-        "data/state": state.astype(np.float32),
-        "data/action": action.astype(np.float32),
-        "data/valid": _flags([m["valid"] for m in markers], "valid", path),
-        "data/goal_index": _integers([m["goal_index"] for m in markers], "goal_index", path),
-    }
-    if "data/success" in names:
-        arrays["data/success"] = _flags([m["success"] for m in markers], "success", path)
-    if "data/stage_goal_index" in names:
-        arrays["data/stage_goal_index"] = _integers([m["stage_goal_index"] for m in markers], "stage_goal_index",
-                                                    path)  # fmt: skip
-    for topic, name in image_topics.items():
-        frames = [np.frombuffer(base64.b64decode(m["data"], validate=True), np.uint8).reshape(m["height"],
-                                                                                             m["width"], 3)
-                  for m in rows[topic]]  # fmt: skip
-        if len({f.shape for f in frames}) != 1:
-            raise MangoError(f"{path}: {topic} frames change size")
-        arrays[name] = np.stack(frames)
-    episode = _integers([m["episode"] for m in markers], "episode", path)
-    if episode.ndim != 1 or np.any(np.diff(episode) < 0):
-        raise MangoError(f"{path}: /episode numbers go backwards")
-    ends = [*(np.flatnonzero(np.diff(episode)) + 1).tolist(), n]
-    return manifest, arrays, np.asarray(ends, dtype=np.int64)
-
-
-def _flags(values: list, key: str, path: Path) -> np.ndarray:
-    if not all(isinstance(v, bool) for v in values):
-        raise MangoError(f"{path}: /episode '{key}' is not true/false in every message")
-    return np.asarray(values, dtype=bool)
-
-
-def _integers(values: list, key: str, path: Path) -> np.ndarray:
-    flat = [v for x in values for v in (x if isinstance(x, list) else [x])]
-    if not all(isinstance(v, int) and not isinstance(v, bool) and -(2**62) < v < 2**62 for v in flat):
-        raise MangoError(f"{path}: /episode '{key}' is not an integer in every message")
-    return np.asarray(values, dtype=np.int64)
-
-
-def _check_export(path: Path, manifest: dict, arrays: dict[str, np.ndarray], ends: np.ndarray) -> None:
-    """What ``validate`` would refuse in the dataset these arrays make, refused now, before anything is written."""
-    from mango_data.curate import _rebuild
-    from mango_data.relabel import RewardSpec
-
-    where = f"{path}: the embedded Mango manifest"
-    kind, agents, params = manifest.get("kind"), manifest["agents"], manifest["params"]
-    if kind not in ("joint-control", "multi-entity"):
-        raise MangoError(f"{where}: kind {kind!r} is not 'joint-control' or 'multi-entity'")
-    n, d, a = len(arrays["data/state"]), arrays["data/state"].shape[1], arrays["data/action"].shape[1]
-    if not agents:
-        raise MangoError(f"{where}: has no agents")
-    for k, agent in enumerate(agents):
-        if not isinstance(agent, dict) or not isinstance(agent.get("name"), str):
-            raise MangoError(f"{where}: agents[{k}] is not an agent with a name")
-        for key, width in (("obs_columns", d), ("action_columns", a)):
-            cols = agent.get(key)
-            if not isinstance(cols, list) or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c < width
-                                                     for c in cols):  # fmt: skip
-                raise MangoError(f"{where}: agents[{k}].{key} are not columns of the {width}-wide data")
-        for key in ("joints", "obs_names"):
-            if not isinstance(agent.get(key), list):
-                raise MangoError(f"{where}: agents[{k}].{key} is not a list")
-    expected = fmt.expected_array_names(manifest)
-    if list(manifest["arrays"]) != expected:
-        raise MangoError(f"{where}: arrays {list(manifest['arrays'])} differ from the format's {expected}")
-    for key in ("dataset", "recipe", "name"):
-        value = manifest.get(key)
-        if key == "dataset" and value is not None and not (isinstance(value, dict) and all(
-                isinstance(v, str | None) for v in value.values())):  # fmt: skip
-            raise MangoError(f"{where}: dataset is not an object of names")
-        if key != "dataset" and value is not None and not isinstance(value, str):
-            raise MangoError(f"{where}: {key} is not a name")
-    if not isinstance(manifest.get("source", []), list):
-        raise MangoError(f"{where}: source is not a list")
-    valid = np.ones(n, dtype=bool)
-    valid[ends - 1] = False
-    if not np.array_equal(arrays["data/valid"], valid):
-        raise MangoError(f"{path}: /episode 'valid' is not false exactly on each episode's last row")
-    gi = arrays["data/goal_index"]
-    if gi.shape != (n,) or gi.min() < 0 or gi.max() >= n:
-        raise MangoError(f"{path}: /episode 'goal_index' leaves rows 0..{n - 1}")
-    stages = arrays.get("data/stage_goal_index")
-    if stages is not None:
-        starts = np.repeat(np.concatenate([[0], ends[:-1]]), np.diff(ends, prepend=0))
-        last = np.repeat(ends - 1, np.diff(ends, prepend=0))
-        if (stages.ndim != 2 or len(stages) != n or not ((stages >= starts[:, None]) & (stages <= last[:, None])).all()
-                or np.any(np.diff(stages, axis=1) < 0)):  # fmt: skip
-            raise MangoError(f"{path}: /episode 'stage_goal_index' leaves its episode or goes backwards")
-    reward = params.get("reward")
-    if not isinstance(reward, dict) or not isinstance(reward.get("columns", []), list):
-        raise MangoError(f"{where}: params.reward is not a reward spec")
-    try:
-        spec = RewardSpec(**{**reward, "columns": tuple(reward.get("columns", []))})
-    except MangoError as exc:
-        raise MangoError(f"{where}: params.reward: {exc}") from None
-    if any(c >= d for c in spec.columns):
-        raise MangoError(f"{where}: params.reward.columns go past data/state's {d}")
-    if kind == "multi-entity":
-        obs = [c for agent in agents for c in agent["obs_columns"]]
-        act = [c for agent in agents for c in agent["action_columns"]]
-        if obs != list(range(d)) or act != list(range(a)):
-            raise MangoError(f"{where}: the agents' columns do not tile data/state ({d}) and data/action ({a})")
-    else:
-        from mango_data.factorization import load_factorization
-
-        try:
-            fact = load_factorization(params.get("factorization"), params.get("neighbour_depth", 0))
-            layout = fact.layout_for_width(d, where)
-        except MangoError as exc:
-            raise MangoError(f"{where}: params: {str(exc).removeprefix(where + ': ')}") from None
-        if [x.to_json() for x in fact.agent_columns(layout)] != agents:
-            raise MangoError(f"{where}: agents differ from factorization {fact.name!r}")
-    _rebuild(dict(arrays), kind, params, agents)  # what the import will compute must compute
 
 
 @dataclass(frozen=True)
@@ -579,7 +246,7 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
     lengths: list[int] = []
     for path in paths:
         seen: dict[str, list[tuple[int, dict]]] = {t: [] for t in topics}
-        for topic, t, payload in _messages(path, topics):
+        for topic, t, payload in messages(path, topics):
             seen[topic].append((t, payload))
         missing = [t for t in topics if not seen[t]]
         if missing:
@@ -658,3 +325,4 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
         format=FORMAT,
         where=", ".join(map(str, paths)),
     )
+

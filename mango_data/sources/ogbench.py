@@ -19,7 +19,7 @@ import numpy as np
 from numpy.lib import format as npy
 
 from mango_data.errors import MangoError
-from mango_data.sources import JointControlSource, SourceFile, check_finite, file_identity, open_regular
+from mango_data.sources.base import JointControlSource, SourceFile, check_finite, file_identity, open_regular
 
 REQUIRED_KEYS = ("observations", "actions", "terminals")
 ROW_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")  # every array with one entry per row

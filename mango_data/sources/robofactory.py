@@ -22,9 +22,9 @@ import numpy as np
 import zarr
 
 from mango_data import files
-from mango_data.codecs import ChunkTooLarge, check_zstd
 from mango_data.errors import MangoError
-from mango_data.sources import Camera, FrameReader, MultiEntitySource, SourceFile, check_finite, open_regular
+from mango_data.format.codecs import ChunkTooLarge, check_zstd
+from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, SourceFile, check_finite, open_regular
 
 FORMAT = "robofactory-dp-zarr"
 AGENT_FILE = re.compile(r"^(?P<task>.+)_Agent(?P<agent>\d+)_(?P<num>\d+)\.zarr$")

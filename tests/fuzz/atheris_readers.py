@@ -25,8 +25,9 @@ from pathlib import Path
 
 READERS = ("npz", "h5", "zarr", "mcap", "dataset")
 MODULES = ("mango_data.sources.ogbench", "mango_data.sources.maniskill", "mango_data.sources.robofactory",
-           "mango_data.sources.mcap", "mango_data.entities", "mango_data.convert", "mango_data.dataset",
-           "mango_data.deep", "mango_data.staging")  # fmt: skip
+           "mango_data.sources.mcap", "mango_data.sources.mango_mcap", "mango_data.convert.entities",
+           "mango_data.convert.joint", "mango_data.format.manifest", "mango_data.format.reader",
+           "mango_data.format.validate", "mango_data.format.deep", "mango_data.format.staging")  # fmt: skip
 
 
 def edits_from(fdp) -> list:

@@ -57,8 +57,8 @@ def clean_or_mango_error(fn, *args):
 
 def make_originals(root: Path) -> dict:
     """A valid file of every format read, in ``root``."""
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.sources.mcap import export_mcap
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.curation.export import export_mcap
 
     npz = helpers.uneven_episodes(root / "antmaze-medium-navigate-v0.npz", [20, 30, 25])
     h5 = helpers.maniskill_h5(root / "LiftBarrier-rf.h5", [4, 6])
@@ -87,7 +87,7 @@ def fuzz_npz(originals: dict, work: Path, edits: list, part: str | None = None) 
 
 
 def fuzz_h5(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
 
     path = work / "LiftBarrier-rf.h5"
     path.write_bytes(mutate(originals["h5"].read_bytes(), edits))
@@ -99,7 +99,7 @@ def fuzz_h5(originals: dict, work: Path, edits: list, part: str | None = None) -
 
 
 def fuzz_zarr(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
 
     copies = []
     for p in originals["zarr"]:
@@ -117,7 +117,7 @@ def fuzz_zarr(originals: dict, work: Path, edits: list, part: str | None = None)
 
 
 def fuzz_mcap(originals: dict, work: Path, edits: list, part: str | None = None) -> None:
-    from mango_data.sources.mcap import read_mango_mcap
+    from mango_data.sources.mango_mcap import read_mango_mcap
 
     path = work / "ds.mcap"
     path.write_bytes(mutate(originals["mcap"].read_bytes(), edits))
@@ -235,7 +235,7 @@ def test_column_indices_past_any_array(originals, tmp_path):
 
 
 def test_a_mango_export_with_a_damaged_manifest(originals, monkeypatch):
-    from mango_data.sources import mcap
+    from mango_data.sources import mango_mcap as mcap
 
     monkeypatch.setattr(mcap, "mango_metadata", lambda path: {"manifest": {"agents": []}, "rows": "3"})
     with pytest.raises(MangoError, match=r"the embedded Mango manifest lacks agents, params or arrays"):

@@ -94,8 +94,8 @@ def replace_path(path: Path, kind: str, work: Path) -> None:
 
 @pytest.fixture(scope="module")
 def originals(tmp_path_factory):
-    from mango_data.convert import ConvertOptions, convert
-    from mango_data.sources.mcap import export_mcap
+    from mango_data.convert.joint import ConvertOptions, convert
+    from mango_data.curation.export import export_mcap
 
     root = tmp_path_factory.mktemp("semantic-originals")
     npz = helpers.uneven_episodes(root / "antmaze-medium-navigate-v0.npz", [20, 30, 25])
@@ -180,7 +180,7 @@ def apply_npz(src: Path, work: Path, mutation) -> Path:
 @FUZZ
 @given(mutation=npz_mutations)
 def test_npz_semantic(originals, tmp_path, mutation):
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
 
     work = fresh(tmp_path)
     path = apply_npz(originals["npz"], work, mutation)
@@ -250,7 +250,7 @@ def apply_h5(src: Path, work: Path, mutation) -> Path:
 @FUZZ
 @given(mutation=h5_mutations)
 def test_h5_semantic(originals, tmp_path, mutation):
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
 
     work = fresh(tmp_path)
     path = apply_h5(originals["h5"], work, mutation)
@@ -311,7 +311,7 @@ def apply_zarr(srcs: list[Path], work: Path, mutation) -> list[Path]:
 @FUZZ
 @given(mutation=zarr_mutations)
 def test_zarr_semantic(originals, tmp_path, mutation):
-    from mango_data.entities import EntityOptions, convert_entities
+    from mango_data.convert.entities import EntityOptions, convert_entities
 
     work = fresh(tmp_path)
     copies = apply_zarr(originals["zarr"], work, mutation)
@@ -339,9 +339,10 @@ def _rewrite(src: Path, dst: Path, manifest=None, message=None) -> None:
 
 
 def run_mcap(originals: dict, work: Path, mutation) -> tuple[str, Path]:
-    from mango_data.curate import write_arrays
-    from mango_data.entities import EntityOptions, convert_entities
-    from mango_data.sources.mcap import read_mango_mcap, read_mapped_mcap
+    from mango_data.convert.entities import EntityOptions, convert_entities
+    from mango_data.format.writer import write_arrays
+    from mango_data.sources.mango_mcap import read_mango_mcap
+    from mango_data.sources.mcap import read_mapped_mcap
 
     export, log, mapping = work / "ds.mcap", work / "log.mcap", work / "map.toml"
     shutil.copyfile(originals["mcap"], export)

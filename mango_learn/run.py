@@ -1,4 +1,6 @@
-"""Run directories: what a run writes, and the only code that locks, replaces or deletes one.
+"""The run directory: what a run writes, how its config and checkpoints are read and written, and the only code that
+locks, replaces or deletes one. ``train``, ``policy``, ``evaluate``, ``expert``, ``report`` and ``sweep`` reach a run
+directory only through this module.
 
 A run directory (``mango-learn fit`` and ``mango-learn expert train``) holds exactly the files listed in
 ``RUN_FILES`` and ``RUN_DIRS`` below, and its ``config.json`` carries the marker ``"format": "mango-run"``. So:
@@ -7,13 +9,16 @@ A run directory (``mango-learn fit`` and ``mango-learn expert train``) holds exa
   the marker, and every entry in it is a file a run writes (a symbolic link never is): otherwise it refuses in one
   line naming the first foreign entry, and deletes nothing. The old run's evaluations go first, so ``report`` never
   shows a replaced run.
-- **One writer per run.** ``lock`` takes an exclusive ``flock`` on the directory itself (no lock file to leave
+- **One writer per run.** ``RunLock`` takes an exclusive ``flock`` on the directory itself (no lock file to leave
   behind): a second ``fit`` into the same ``--out`` fails at once in one line.
 - **Writes are whole or absent.** Every file is written through ``mango_data.files.write_atomic`` (a temporary file
   beside it with the umask's permissions, flushed, renamed): a full disk or a read-only directory is a one-line error
   that leaves the previous file, never a torn one or a stray temporary file.
 - **Reads are bounded and named.** ``config.json`` and ``metrics.jsonl`` are read as regular files of bounded size,
   checkpoints with ``torch.load(weights_only=True)``; a damaged file is a one-line error naming it.
+
+A fit run's ``config.json`` is read back (``saved_config``) into its algorithm (``get_agent_class``), its checked
+``RunConfig`` and the record of its dataset, which ``open_dataset`` opens with its identity checked.
 """
 
 from __future__ import annotations
@@ -29,15 +34,21 @@ import stat
 from pathlib import Path
 from typing import Any
 
+import mango_data
 from mango_data import files
 from mango_data.errors import MangoError
+from mango_learn import checks
+from mango_learn.agents import AGENTS
+from mango_learn.agents.base import Agent
+from mango_learn.config import RunConfig, TrainConfig
+from mango_learn.data import SamplerConfig
 
 RUN_FORMAT = "mango-run"
 RUN_FORMAT_VERSION = 1
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 CHECKPOINT = "checkpoint.pt"
-CHECKPOINTS = "checkpoints"
+CHECKPOINTS = "checkpoints"  # checkpoints/step-<step, 8 digits>.pt: every checkpoint_every steps
 EXPERT = "expert.pt"
 RESULT = "RESULT.json"  # a sweep's final evaluation of the run
 EVAL_PREFIX = "eval-step-"  # eval-step-<step>.json: what `mango-learn eval` writes and `report` aggregates
@@ -54,6 +65,11 @@ def _names(*patterns: str) -> re.Pattern:
 RUN_FILES = _names(re.escape(CONFIG), re.escape(METRICS), re.escape(CHECKPOINT), re.escape(EXPERT),
                    re.escape(RESULT), rf"{EVAL_PREFIX}[0-9]+\.json")  # fmt: skip
 RUN_DIRS = {CHECKPOINTS: _names(r"step-[0-9]+\.pt")}
+
+
+def periodic_checkpoint(out: Path, step: int) -> Path:
+    """Where the checkpoint kept at ``step`` is written (``RUN_DIRS`` matches it)."""
+    return out / CHECKPOINTS / f"step-{step:08d}.pt"
 
 
 def marker(kind: str) -> dict[str, Any]:
@@ -272,3 +288,36 @@ def truncate_metrics(path: Path, step: int) -> None:
     new = "".join(line + "\n" for line in keep)
     if new != text:
         files.write_atomic(path, new.encode())
+
+
+def get_agent_class(algo: str) -> type[Agent]:
+    if algo not in AGENTS:
+        raise MangoError(f"unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
+    return AGENTS[algo]
+
+
+def saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
+    """A fit run's ``config.json`` (``saved``, as ``read_config`` returned it), every section checked: its algorithm,
+    its ``RunConfig`` and its dataset record (a one-line MangoError naming the file and the key)."""
+    where = str(out / CONFIG)
+    algo = saved.get("algo")
+    if not isinstance(algo, str):
+        raise MangoError(f"{where}: not a mango-learn run config (no algo)")
+    agent_cls = get_agent_class(algo)
+    dataset = saved.get("dataset")
+    if not (isinstance(dataset, dict) and isinstance(dataset.get("path"), str)
+            and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
+        raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
+    cfg = RunConfig(algo, checks.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
+                    checks.build(SamplerConfig, saved.get("sampler"), f"{where}: sampler"),
+                    checks.build(TrainConfig, saved.get("train"), f"{where}: train"),
+                    saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
+    return algo, cfg, dataset
+
+
+def open_dataset(path: str) -> mango_data.Dataset:
+    """The dataset at ``path``, its manifest checked against its own ``content_sha256`` (an edited name, env or
+    recipe is refused before it can change the overrides or the simulator); its arrays are verified as they load."""
+    ds = mango_data.open(path)
+    ds.check_identity()
+    return ds

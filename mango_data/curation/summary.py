@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mango_data.dataset import Dataset
+from mango_data.format.reader import Dataset
 
 
 def summarize(ds: Dataset) -> dict:

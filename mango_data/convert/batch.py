@@ -44,7 +44,7 @@ def match_recipes(pattern: str) -> list[str]:
 
 def convert_recipe(job: RecipeJob) -> dict[str, Any]:
     """One recipe with its own settings; returns the manifest."""
-    from mango_data.convert import ConvertOptions, convert
+    from mango_data.convert.joint import ConvertOptions, convert
     from mango_data.recipes import find_source, get_recipe
     from mango_data.relabel import GoalSampling, GoalStages
 
@@ -52,7 +52,7 @@ def convert_recipe(job: RecipeJob) -> dict[str, Any]:
     source = find_source(rec, job.source_dir, job.split)
     goals = GoalSampling(discount=rec.discount)
     if rec.kind == "manipulation":
-        from mango_data.entities import EntityOptions, convert_entities
+        from mango_data.convert.entities import EntityOptions, convert_entities
 
         options = EntityOptions(image_size=rec.image_size, seed=job.seed, goals=goals,
                                 goal_stages=GoalStages.parse(rec.goal_stages) if rec.goal_stages else None,
@@ -102,3 +102,13 @@ def convert_many(jobs: list[RecipeJob], executor: str = "serial", address: str |
     else:
         raise MangoError(f"--executor {executor!r}: expected serial or ray")
     return [outcomes[job.recipe] for job in jobs]
+
+
+def convert_pattern(pattern: str, out: str | Path, source_dir: str | Path | None = None, split: str = "train",
+                    seed: int = 0, shard_rows: int = 1_000_000, workers: int | None = None, force: bool = False,
+                    resume: bool = False, executor: str = "serial", address: str | None = None,
+                    log: Callable[[dict], None] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Every recipe ``pattern`` matches, each into ``out/<recipe>``; returns their outcomes in recipe order."""
+    jobs = [RecipeJob(name, f"{str(out).rstrip('/')}/{name}", source_dir, split, seed, shard_rows, workers, force,
+                      resume) for name in match_recipes(pattern)]  # fmt: skip
+    return convert_many(jobs, executor, address, log=log)

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mango_data import files
-from mango_data.dataset import open_dataset, validate
 from mango_data.errors import MangoError
+from mango_data.format.reader import open_dataset
+from mango_data.format.validate import validate
 
 
 def printable(text: str) -> str:

@@ -29,8 +29,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mango_data import files
-from mango_data import format as fmt
 from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
 
 try:
     import fcntl

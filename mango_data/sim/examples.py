@@ -1,7 +1,7 @@
 """Small datasets in OGBench's exact file format, made by running the real OGBench simulator (no downloads).
 
-The antmaze examples are collected the way OGBench collected its ant datasets (``mango_data.collect``, navigate):
-a directional SAC expert — Mango's own, shipped with ``mango_learn``, since OGBench's is not released — steered by
+The antmaze examples are collected the way OGBench collected its ant datasets (``mango_data.sim.collect``, navigate):
+a directional SAC expert — Mango's own, shipped with ``mango_data.sim``, since OGBench's is not released — steered by
 the maze's BFS oracle, with N(0, 0.2²) action noise. Antsoccer has no expert (OGBench's dribbling expert is a second,
 12M-step SAC run), so its example uses a scripted controller: a noisy trotting gait (diagonal legs in phase, random
 frequency and heading per episode, Gaussian noise as in OGBench's generator), not goal-directed. PointMaze uses
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data import files
 from mango_data.errors import MangoError
+from mango_data.sim.npz import KEYS, save_ogbench_npz
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class Example:
     env: str  # OGBench simulator id
     episodes: int  # default number of episodes
     episode_rows: int  # default rows per episode (OGBench's navigate files use 1001)
-    controller: str = "gait"  # expert (ant: mango_data.collect), gait (scripted ant) or oracle (point mass)
+    controller: str = "gait"  # expert (ant: mango_data.sim.collect), gait (scripted ant) or oracle (point mass)
 
 
 EXAMPLES = {
@@ -80,8 +80,8 @@ def make_example(
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Run the simulator and write ``out`` (an .npz in OGBench's format). Returns the path."""
-    if name == MANISKILL_EXAMPLE:  # ManiSkill3's TwoRobotStackCube-v1, an .h5 + .json (mango_data.maniskill_example)
-        from mango_data.maniskill_example import make_maniskill_example
+    if name == MANISKILL_EXAMPLE:  # ManiSkill3's TwoRobotStackCube-v1, an .h5 + .json (sim.maniskill_example)
+        from mango_data.sim.maniskill_example import make_maniskill_example
 
         return make_maniskill_example(out, 2 if episodes is None else episodes,
                                       20 if episode_rows is None else episode_rows, seed, force, progress)  # fmt: skip
@@ -98,7 +98,7 @@ def make_example(
     if out.exists() and not force:
         raise MangoError(f"{out}: already exists; pass --force to overwrite it")
     if spec.controller == "expert":
-        from mango_data.collect import collect, make_spec
+        from mango_data.sim.collect import collect, make_spec
 
         task = make_spec(spec.env, "navigate", episodes, seed=seed, episode_steps=episode_rows, val_episodes=0)
         rows = None if progress is None else (lambda done, total: progress(done * episode_rows, total * episode_rows))
@@ -112,8 +112,7 @@ def make_example(
     env.action_space.seed(seed)
     rng = np.random.default_rng(seed)
     free_cells = [tuple(int(x) for x in ij) for ij in np.argwhere(env.unwrapped.maze_map == 0)]
-    keys = ("observations", "actions", "terminals", "qpos", "qvel")
-    data: dict[str, list] = {k: [] for k in keys}
+    data: dict[str, list] = {k: [] for k in KEYS}
     total = episodes * episode_rows
     global_state = np.random.get_state()  # OGBench's maze draws its noise from numpy's global generator
     np.random.seed(seed)
@@ -156,17 +155,3 @@ def make_example(
 
     save_ogbench_npz(out, arrays)
     return out
-
-
-def save_ogbench_npz(out: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write ``arrays`` as OGBench's generators do (``np.savez_compressed``), to a temporary name beside ``out`` that
-    is renamed at the end, so ``out`` is never partial."""
-    files.make_dirs(out.parent)
-    fd, tmp = files.temporary_file(out, suffix=".npz")  # the umask's permissions, not mkstemp's 0600
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

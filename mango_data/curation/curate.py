@@ -10,29 +10,22 @@ values; what depends on row numbers is rebuilt:
   stays the parent's. ``data/goal``, the agents' goals and the rewards follow from the new goal rows.
 - ``data/stage_goal_index`` (manipulation) lies inside its own episode, so it only moves.
 - merged datasets keep every goal (each in its own parent's rows, shifted).
+
+Every result is written through ``mango_data.format.writer.write_arrays``, as the converters' shards are.
 """
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mango_data import files, numbers
-from mango_data import format as fmt
-from mango_data.convert import ArraySpec, derived_stats, make_manifest, plan_shards, write_error, write_shards
-from mango_data.dataset import Dataset, open_dataset
 from mango_data.errors import MangoError
-from mango_data.publish import check_output, finish, prepare_output, publish
-from mango_data.relabel import RewardSpec, goal_reward
-
-
-@dataclass(frozen=True)
-class _Rows:
-    lo: int
-    hi: int
+from mango_data.format import spec as fmt
+from mango_data.format.publish import check_output, publish
+from mango_data.format.reader import Dataset, open_dataset
+from mango_data.format.writer import write_arrays, write_error
 
 
 def episode_rows(episode_ends: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -41,78 +34,6 @@ def episode_rows(episode_ends: np.ndarray, episodes: np.ndarray) -> tuple[np.nda
     lengths = (episode_ends - starts)[episodes]
     rows = np.concatenate([np.arange(starts[e], episode_ends[e]) for e in episodes]) if len(episodes) else np.zeros(0)
     return rows.astype(np.int64), np.cumsum(lengths).astype(np.int64)
-
-
-def _rewards(kind: str, state: np.ndarray, goal_index: np.ndarray, params: dict, agents: list[dict]) -> np.ndarray:
-    r = params["reward"]
-    spec = RewardSpec(r["kind"], r["hit"], r["miss"], r["threshold"], tuple(r["columns"]))
-    if kind == "multi-entity":
-        from mango_data.entities import entity_rewards
-
-        return entity_rewards(state, goal_index, spec, agents)
-    return goal_reward(np.arange(state.shape[0], dtype=np.int64), goal_index, spec, state)
-
-
-def _rebuild(arrays: dict[str, np.ndarray], kind: str, params: dict, agents: list[dict]) -> None:
-    """Recompute every array derived from ``data/state``, ``data/action`` and ``data/goal_index`` (in place)."""
-    state, gi = arrays["data/state"], arrays["data/goal_index"]
-    arrays["data/goal"] = state[gi]
-    for k, agent in enumerate(agents):
-        arrays[f"data/agents/{k}/obs"] = state[:, agent["obs_columns"]]
-        arrays[f"data/agents/{k}/action"] = arrays["data/action"][:, agent["action_columns"]]
-        arrays[f"data/agents/{k}/goal"] = arrays["data/goal"][:, agent["obs_columns"]]
-    arrays["data/reward"] = _rewards(kind, state, gi, params, agents)
-
-
-def write_arrays(out: Path | str, arrays: dict[str, np.ndarray], episode_ends: np.ndarray, base: dict,
-                 name: str | None = None, force: bool = False) -> dict:  # fmt: skip
-    """A dataset from in-memory arrays with ``base``'s kind, agents and params unchanged (an import of a dataset
-    exported by Mango: the same arrays and params give the same ``content_sha256``)."""
-    return _write(out, arrays, episode_ends, base, None, name, force)
-
-
-def _write(
-    out: Path | str,
-    arrays: dict[str, np.ndarray],
-    episode_ends: np.ndarray,
-    base: dict,
-    derived_from: dict | None,
-    name: str | None,
-    force: bool,
-    shard_rows: int = fmt.DEFAULT_SHARD_ROWS,
-) -> dict:
-    """Write a dataset whose arrays are all in memory, with the parent's kind, agents and params (plus
-    ``derived_from``, unless None: then the params are the parent's exactly)."""
-    if len(episode_ends) == 0:
-        raise MangoError(f"{out}: the selection holds no episode; nothing to write")
-    kind, agents = base["kind"], base["agents"]
-    params = {**base["params"], "derived_from": derived_from} if derived_from is not None else dict(base["params"])
-    _rebuild(arrays, kind, params, agents)
-    names = fmt.expected_array_names(base)[1:]
-    specs = {n: ArraySpec(arrays[n].dtype, arrays[n].shape[1:], lambda b, n=n: arrays[n][b.lo : b.hi]) for n in names}
-    local, target = prepare_output(out, force)
-    tmp = files.temporary_dir(local.parent, f".{local.name}.tmp-")
-    try:
-        images = any(n.endswith("/image") or n.startswith("data/images/") for n in names)
-        block_rows = fmt.IMAGE_BLOCK_ROWS if images else fmt.BLOCK_ROWS
-        shards = plan_shards(episode_ends, shard_rows, str(out))
-        entries, logical = write_shards(tmp, shards, episode_ends, specs, _Rows, block_rows,
-                                        min(8, os.cpu_count() or 1), None)  # fmt: skip
-        stats = derived_stats(arrays["data/state"], arrays["data/action"], arrays["data/goal_index"],
-                              arrays["data/reward"], agents)  # fmt: skip
-        manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
-                                 len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
-        finish(tmp, local, manifest, target, force)
-    except OSError as exc:
-        files.remove_tree(tmp)
-        raise write_error(out, exc) from None
-    except BaseException:
-        files.remove_tree(tmp)
-        raise
-    finally:
-        if target is not None:
-            files.remove_tree(local.parent)  # the upload build directory prepare_output made
-    return manifest
 
 
 def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -132,7 +53,7 @@ def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.n
     return arrays, new_ends
 
 
-def _lineage(operation: str, parents: list[Dataset], **args) -> dict:
+def lineage_of(operation: str, parents: list[Dataset], **args) -> dict:
     return {"operation": operation, **args,
             "parents": [{"name": p.manifest["name"], "content_sha256": p.content_sha256} for p in parents]}  # fmt: skip
 
@@ -141,7 +62,7 @@ def subset(ds: Dataset, episodes: np.ndarray, out: Path | str, lineage: dict, se
     if len(episodes) == 0:
         raise MangoError(f"{out}: the selection holds no episode; nothing to write")
     arrays, ends = select(ds, np.sort(np.asarray(episodes, dtype=np.int64)), seed)
-    return _write(out, arrays, ends, ds.manifest, lineage, None, force)
+    return write_arrays(out, arrays, ends, ds.manifest, force=force, derived_from=lineage)
 
 
 def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, names: list[str] | None = None,
@@ -168,13 +89,13 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
     out_path = Path(out)
     if "://" in str(out):
         return [subset(ds, part, f"{str(out).rstrip('/')}/{name}",
-                       _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, force)
+                       lineage_of("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, force)
                 for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
     check_output(out_path, force)
     staging = files.temporary_dir(out_path.parent, f".{out_path.name}.tmp-")
     try:
         manifests = [subset(ds, part, staging / name,
-                            _lineage("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
+                            lineage_of("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
                      for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
         publish(staging, out_path, force)
     except MangoError as exc:  # a part failed: name it where the user asked for it, not in staging
@@ -202,7 +123,7 @@ def subsample(path: str, out: str | Path, episodes: int | None = None, fraction:
     if not 1 <= count <= e:
         raise MangoError(f"{path}: cannot keep {count} of its {e} episodes")
     chosen = np.random.default_rng(seed).choice(e, size=count, replace=False)
-    return subset(ds, chosen, out, _lineage("subsample", [ds], episodes=int(count), seed=seed), seed, force)
+    return subset(ds, chosen, out, lineage_of("subsample", [ds], episodes=int(count), seed=seed), seed, force)
 
 
 def filter_episodes(path: str, out: str | Path, success_only: bool = False, min_length: int | None = None,
@@ -222,7 +143,7 @@ def filter_episodes(path: str, out: str | Path, success_only: bool = False, min_
         success = ds.array("data/success")
         keep &= np.logical_or.reduceat(success, np.concatenate([[0], ends[:-1]]))
     args = {"success_only": success_only, "min_length": min_length}
-    return subset(ds, np.flatnonzero(keep), out, _lineage("filter", [ds], **args), seed, force)
+    return subset(ds, np.flatnonzero(keep), out, lineage_of("filter", [ds], **args), seed, force)
 
 
 def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
@@ -253,4 +174,5 @@ def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
         ends.append(ds.episode_ends + offset)
         offset += ds.num_rows
     merged = {name: np.concatenate(parts) for name, parts in arrays.items()}
-    return _write(out, merged, np.concatenate(ends), first, _lineage("merge", dss), None, force)
+    return write_arrays(out, merged, np.concatenate(ends), first, force=force, derived_from=lineage_of("merge", dss))
+

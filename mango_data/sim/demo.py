@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mango_data.convert import ConvertOptions, convert
+from mango_data.convert.joint import ConvertOptions, convert
 from mango_data.errors import MangoError
-from mango_data.examples import make_example
+from mango_data.sim.examples import make_example
 
 DEMO_DATASET = "antmaze-medium-navigate-v0"
 DEMO_FACTORIZATION = "2x4"

@@ -22,8 +22,9 @@ import sys
 from pathlib import Path, PurePosixPath
 
 from mango_data import files
-from mango_data import format as fmt
 from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
+from mango_data.format.manifest import load_manifest
 
 REFUSE = "refusing to replace it, even with --force"
 
@@ -78,8 +79,6 @@ def _not_a_dataset(exc: MangoError) -> str:
 def check_is_dataset(root: Path) -> None:
     """A MangoError (naming the first foreign entry) unless the local directory ``root`` is wholly a Mango
     dataset, as ``--force`` requires before replacing it."""
-    from mango_data.dataset import load_manifest
-
     if not files.is_real_dir(root):
         raise MangoError(f"{root}: is not a directory (a symbolic link?); {REFUSE}")
     try:
@@ -163,8 +162,6 @@ class RemoteTarget:
             return
         if not force:
             raise MangoError(f"{self.url}: already exists and is not empty; pass --force to replace it")
-        from mango_data.dataset import load_manifest
-
         try:
             manifest = load_manifest(self.url)
         except MangoError as exc:

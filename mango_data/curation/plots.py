@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data.dataset import Dataset
 from mango_data.errors import MangoError
+from mango_data.format.reader import Dataset
 
 KINDS = ("auto", "coverage", "frames", "actions")
 

@@ -27,18 +27,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mango_data import format as fmt
-from mango_data.dataset import (
-    Dataset,
-    ShardInfo,
-    ValidationReport,
-    _is_image,
-    _join,
-    _stats_match,
-    check_declared_size,
-    metadata_problems,
-)
 from mango_data.errors import MangoError
+from mango_data.factorization import load_factorization
+from mango_data.format import spec as fmt
+from mango_data.format.derived import derived_stats, stats_match
+from mango_data.format.manifest import join
+from mango_data.format.reader import Dataset, ShardInfo, check_declared_size, is_image, metadata_problems
+from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, entity_rewards, goal_reward, relabel_rows
 
 Culprit = Callable[[np.ndarray], tuple[int, str] | None]  # bad rows t of a relation -> (this array's row, why)
 
@@ -76,31 +71,32 @@ class _Deep:
         return all(name in self.full for name in names)
 
 
-def check_deep(ds: Dataset, report: ValidationReport) -> None:
-    """Append to ``report`` everything wrong with ``ds``, each located as well as the redundancy allows."""
-    d = _Deep(ds, report.problems)
+def check_deep(ds: Dataset, problems: list[str]) -> int:
+    """Append to ``problems`` everything wrong with ``ds``, each located as well as the redundancy allows; returns
+    how many shard arrays were read."""
+    d = _Deep(ds, problems)
     m = ds.manifest
     try:
         names = fmt.expected_array_names(m)
     except (KeyError, TypeError) as exc:
         d.problems.append(f"{ds.root}: manifest agents or params are unusable: {exc}")
-        return
+        return 0
     if list(m["arrays"]) != names:
         d.problems.append(f"{ds.root}: manifest arrays {list(m['arrays'])} differ from the format's {names}")
-        return
+        return 0
     if not _check_shards(d, names):
-        return
-    for name in names:
-        report.arrays_checked += _read_array(d, name)
+        return 0
+    checked = sum(_read_array(d, name) for name in names)
     _check_agents(d)
     _relations(d)
     _report(d, names)
     if not d.problems:
         _check_manifest_hashes(d)
+    return checked
 
 
 def _where(d: _Deep, shard: ShardInfo, name: str) -> str:
-    return f"{_join(d.ds.root, shard.path)}/{name}"
+    return f"{join(d.ds.root, shard.path)}/{name}"
 
 
 def _check_shards(d: _Deep, names: list[str]) -> bool:
@@ -110,12 +106,12 @@ def _check_shards(d: _Deep, names: list[str]) -> bool:
     offset = 0
     for shard in ds.shards:
         if shard.row_offset != offset:
-            d.problems.append(f"{_join(ds.root, shard.path)}: row_offset {shard.row_offset}, expected {offset}")
+            d.problems.append(f"{join(ds.root, shard.path)}: row_offset {shard.row_offset}, expected {offset}")
             ok = False
         offset += shard.rows
         missing = [name for name in names if name not in shard.arrays]
         if missing:
-            d.problems.append(f"{_join(ds.root, shard.path)}: the manifest's shard entry lacks {', '.join(missing)}")
+            d.problems.append(f"{join(ds.root, shard.path)}: the manifest's shard entry lacks {', '.join(missing)}")
             ok = False
         try:
             attrs = dict(ds.group(shard).attrs)
@@ -128,7 +124,7 @@ def _check_shards(d: _Deep, names: list[str]) -> bool:
             d.problems.extend(metadata)
             ok = False
         if attrs.get("format") != fmt.FORMAT or attrs.get("row_offset") != shard.row_offset:
-            d.problems.append(f"{_join(ds.root, shard.path)}: group attributes say format {attrs.get('format')!r}, "
+            d.problems.append(f"{join(ds.root, shard.path)}: group attributes say format {attrs.get('format')!r}, "
                               f"row_offset {attrs.get('row_offset')!r}; the manifest {shard.row_offset}")  # fmt: skip
             ok = False
     if offset != ds.num_rows:
@@ -178,7 +174,7 @@ def _read_array(d: _Deep, name: str) -> int:
                 raise MangoError(f"{where}: stored dtype {z.dtype.name}, the manifest says {entry['dtype']}")
             digest = hashlib.sha256()
             rows = z.shape[0]
-            step = (z.shards or z.chunks)[0] if _is_image(name) else max(rows, 1)
+            step = (z.shards or z.chunks)[0] if is_image(name) else max(rows, 1)
             blocks = []
             for lo in range(0, rows, step):
                 block = np.ascontiguousarray(_decode(z, lo, min(lo + step, rows), where))
@@ -186,7 +182,7 @@ def _read_array(d: _Deep, name: str) -> int:
                 if name == fmt.EPISODE_ENDS:
                     block = block + shard.row_offset
                 logical.update(np.ascontiguousarray(block).data)
-                if not _is_image(name):
+                if not is_image(name):
                     blocks.append(block)
         except KeyError:
             d.problems.append(f"{where}: array missing")
@@ -203,7 +199,7 @@ def _read_array(d: _Deep, name: str) -> int:
             _check_local_ends(d, shard, blocks[0] - shard.row_offset if blocks else np.zeros(0, np.int64))
         parts.extend(blocks)
     if name not in d.unreadable:
-        if not _is_image(name):
+        if not is_image(name):
             d.full[name] = np.concatenate(parts) if parts else np.zeros(0)
         if logical.hexdigest() != ds.manifest["arrays"][name]["sha256"] and name not in d.edited:
             d.problems.append(f"{ds.root}: manifest arrays[{name!r}].sha256 is not the hash of its shards' values")
@@ -232,8 +228,6 @@ def _check_local_ends(d: _Deep, shard: ShardInfo, ends: np.ndarray) -> None:
 
 def _check_agents(d: _Deep) -> None:
     """The agents' columns: the factorization's (joint control), or tiling the state and action (multi-entity)."""
-    from mango_data.factorization import load_factorization
-
     m, root = d.ds.manifest, d.ds.root
     if not d.has("data/state", "data/action"):
         return
@@ -275,8 +269,6 @@ def _first(bad: np.ndarray, why: Callable[[int], str]) -> tuple[int, str]:
 
 
 def _relations(d: _Deep) -> None:
-    from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, goal_reward, relabel_rows
-
     m, full = d.ds.manifest, d.full
     n, params = d.ds.num_rows, m["params"]
     multi = m.get("kind") == "multi-entity"
@@ -325,8 +317,6 @@ def _relations(d: _Deep) -> None:
         d.problems.append(f"{d.ds.root}: manifest params.reward is unusable: {exc}")
         spec = None
     if spec is not None and d.has("data/reward", "data/goal_index", "data/state") and len(in_range) == n:
-        from mango_data.entities import entity_rewards
-
         state, reward = full["data/state"], full["data/reward"]
         rows = np.arange(n)
         expected = entity_rewards(state, gi, spec, m["agents"]) if multi else goal_reward(rows, gi, spec, state)
@@ -448,8 +438,6 @@ def _report(d: _Deep, names: list[str]) -> None:
 
 def _check_manifest_hashes(d: _Deep) -> None:
     """With the arrays right: the content hash and the stats in the manifest are theirs."""
-    from mango_data.convert import derived_stats
-
     ds, m = d.ds, d.ds.manifest
     if fmt.manifest_content_sha256(m) != ds.content_sha256:
         d.problems.append(f"{ds.root}: content_sha256 is not the hash of the manifest's arrays, agents, params and "
@@ -461,7 +449,7 @@ def _check_manifest_hashes(d: _Deep) -> None:
                           ds.agents)  # fmt: skip
     stored = m.get("stats")
     for name in stats:
-        if not isinstance(stored, dict) or not _stats_match({name: stats[name]}, {name: stored.get(name)}):
+        if not isinstance(stored, dict) or not stats_match({name: stats[name]}, {name: stored.get(name)}):
             d.problems.append(f"{ds.root}: manifest stats of {name} are not those of the array")
             return
     if isinstance(stored, dict) and stored.keys() != stats.keys():

@@ -5,8 +5,9 @@ Each step the controller is given the unit direction toward the maze's BFS oracl
 (``get_oracle_subgoal(xy, goal)``) — or, for ``explore``, a random direction redrawn every 10 steps — and its
 action gets Gaussian noise and is clipped to [-1, 1]:
 
-- the ant is driven by a directional expert (``mango-learn expert train``; Mango ships one) that sees
-  ``[state without xy (27), direction (2)]`` and acts at temperature 0 (tanh of its mean);
+- the ant is driven by a directional policy: a callable mapping observations [B, 29] =
+  ``[state without xy (27), direction (2)]`` to actions [B, 8]. By default it is the expert file's actor at temperature
+  0 (tanh of its mean, ``mango_data.sim.actor``): the one Mango ships, or one ``mango-learn expert train`` made;
 - the point mass's oracle action *is* the direction (OGBench's ``actor_fn = ob[-2:]``).
 
 Kinds: ``navigate`` starts in a random free cell with a goal in a random non-corridor ("vertex") cell and draws a new
@@ -35,13 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from mango_data.errors import MangoError
+from mango_data.sim.actor import ExpertActor, shipped_expert_path
+from mango_data.sim.npz import KEYS, save_ogbench_npz
 
 KINDS = ("navigate", "stitch", "explore")
 MAZES = ("medium", "large", "giant", "teleport")
 STITCH_CELLS = 4  # BFS distance of a stitch goal
 EXPLORE_INTERVAL = 10  # steps between random directions in explore
-KEYS = ("observations", "actions", "terminals", "qpos", "qvel")
 Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
+Policy = Callable[[np.ndarray], np.ndarray]  # the ant's: observations [B, 29] → actions [B, 8]
 
 
 @dataclass(frozen=True)
@@ -103,8 +106,6 @@ def make_spec(env: str, kind: str, episodes: int, noise: float | None = None, ex
         raise MangoError(f"--noise {noise}: must be a finite number ≥ 0")
     if robot == "ant":
         if expert is None:
-            from mango_learn.expert import shipped_expert_path
-
             expert = str(shipped_expert_path())
         if not Path(expert).is_file():
             raise MangoError(f"{expert}: no such expert file (train one with `mango-learn expert train`)")
@@ -117,10 +118,11 @@ def make_spec(env: str, kind: str, episodes: int, noise: float | None = None, ex
 
 
 def collect(spec: CollectSpec, out: str | Path, workers: int = 1, force: bool = False,
-            progress: Progress | None = None) -> CollectResult:  # fmt: skip
-    """Run ``spec`` and write ``out`` (and ``<out>-val.npz``), both renamed into place only when both are done."""
-    from mango_data.examples import save_ogbench_npz
+            progress: Progress | None = None, policy: Policy | None = None) -> CollectResult:  # fmt: skip
+    """Run ``spec`` and write ``out`` (and ``<out>-val.npz``), both renamed into place only when both are done.
 
+    ``policy`` drives the ant (default: the actor of ``spec.expert``); it is pickled to each worker process when
+    ``workers`` > 1, and must be deterministic for the file not to depend on ``workers``."""
     out = Path(out)
     if out.suffix != ".npz":
         raise MangoError(f"{out}: the output must be an .npz file (OGBench's format)")
@@ -130,9 +132,14 @@ def collect(spec: CollectSpec, out: str | Path, workers: int = 1, force: bool = 
             raise MangoError(f"{path}: already exists; pass --force to overwrite it")
     if workers < 1:
         raise MangoError(f"--workers {workers}: need at least 1")
+    if spec.robot != "ant":
+        if policy is not None:
+            raise MangoError(f"policy: {spec.env} is driven by its oracle direction, not a policy")
+    elif policy is None:
+        policy = ExpertActor(spec.expert)
     start = time.perf_counter()
     total = spec.episodes + spec.val_episodes
-    episodes = _run_all(spec, total, workers, progress)
+    episodes = _run_all(spec, policy, total, workers, progress)
     train, val = episodes[: spec.episodes], episodes[spec.episodes :]
     arrays = {k: np.concatenate([e.arrays[k] for e in train]) for k in KEYS}
     staged = [(out, arrays)]
@@ -162,10 +169,11 @@ class Episode:
     in_goal_cell: bool
 
 
-def _run_all(spec: CollectSpec, total: int, workers: int, progress: Progress | None) -> list[Episode]:
+def _run_all(spec: CollectSpec, policy: Policy | None, total: int, workers: int, progress: Progress | None
+             ) -> list[Episode]:  # fmt: skip
     if workers == 1 or total == 1:
         episodes = []
-        with _Collector(spec) as collector:
+        with _Collector(spec, policy) as collector:
             for i in range(total):
                 episodes.append(collector.episode(i))
                 if progress is not None:
@@ -175,7 +183,8 @@ def _run_all(spec: CollectSpec, total: int, workers: int, progress: Progress | N
 
     chunks = [list(range(i, min(i + 8, total))) for i in range(0, total, 8)]
     results: dict[int, list[Episode]] = {}
-    with mp.get_context("spawn").Pool(min(workers, len(chunks)), initializer=_init_worker, initargs=(spec,)) as pool:
+    with mp.get_context("spawn").Pool(min(workers, len(chunks)), initializer=_init_worker,
+                                        initargs=(spec, policy)) as pool:  # fmt: skip
         for first, chunk in pool.imap_unordered(_work, chunks):
             results[first] = chunk
             if progress is not None:
@@ -186,9 +195,9 @@ def _run_all(spec: CollectSpec, total: int, workers: int, progress: Progress | N
 _WORKER: _Collector | None = None
 
 
-def _init_worker(spec: CollectSpec) -> None:
+def _init_worker(spec: CollectSpec, policy: Policy | None) -> None:
     global _WORKER
-    _WORKER = _Collector(spec).__enter__()
+    _WORKER = _Collector(spec, policy).__enter__()
 
 
 def _work(indices: list[int]) -> tuple[int, list[Episode]]:
@@ -197,9 +206,10 @@ def _work(indices: list[int]) -> tuple[int, list[Episode]]:
 
 
 class _Collector:
-    """One simulator and controller; ``episode(i)`` is a pure function of (spec, i)."""
+    """One simulator and controller; ``episode(i)`` is a pure function of (spec, policy, i). ``policy`` drives the
+    ant (default: the actor of ``spec.expert``) and is ignored for the point mass."""
 
-    def __init__(self, spec: CollectSpec) -> None:
+    def __init__(self, spec: CollectSpec, policy: Policy | None = None) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         import gymnasium
         import ogbench  # noqa: F401  (registers the environments)
@@ -212,14 +222,12 @@ class _Collector:
         self.vertex_cells = [c for c in self.all_cells if not self._corridor(c)]
         self.tolerance = 0.5 if spec.robot == "ant" else 1.0  # OGBench's success radius
         self._subgoals: dict[tuple, np.ndarray] = {}
-        self.expert = None
+        self.policy: Policy | None = None
         if spec.robot == "ant":
             import torch
 
-            from mango_learn.expert import Expert
-
-            torch.set_num_threads(1)
-            self.expert = Expert(spec.expert)
+            torch.set_num_threads(1)  # one core per simulator (and the same arithmetic in every worker)
+            self.policy = policy if policy is not None else ExpertActor(spec.expert)
 
     def __enter__(self) -> _Collector:
         return self
@@ -278,7 +286,7 @@ class _Collector:
                 goal = self.vertex_cells[int(rng.integers(len(self.vertex_cells)))]
             ob, _ = env.reset(seed=int(seeds[1] % 2**31), options={"task_info": {"init_ij": init, "goal_ij": goal}})
             rows = spec.episode_steps
-            data = {"observations": np.empty((rows, len(ob)), np.float32), "actions": np.empty((rows, 2 if self.expert
+            data = {"observations": np.empty((rows, len(ob)), np.float32), "actions": np.empty((rows, 2 if self.policy
                     is None else 8), np.float32), "terminals": np.zeros(rows, bool)}  # fmt: skip
             qpos, qvel = [], []
             reached = 0
@@ -292,11 +300,11 @@ class _Collector:
                 else:
                     subgoal = self._oracle_subgoal(xy, maze.cur_goal_xy)
                     direction = (subgoal - xy) / (np.linalg.norm(subgoal - xy) + 1e-6)
-                if self.expert is None:
+                if self.policy is None:
                     action = direction.copy()
                 else:
                     state = maze.get_ob(ob_type="states")
-                    action = self.expert.act(np.concatenate([state[2:], direction])[None])[0]
+                    action = np.asarray(self.policy(np.concatenate([state[2:], direction])[None]), np.float64)[0]
                 action = np.clip(action + rng.normal(0.0, spec.noise, action.shape), -1.0, 1.0)
                 next_ob, _, terminated, truncated, info = env.step(action)
                 if info["success"] and spec.kind == "navigate":

@@ -1,11 +1,13 @@
-"""Converting manipulation demonstrations (ManiSkill / RoboFactory) into multi-entity Mango datasets.
+"""Multi-entity conversion: manipulation demonstrations (ManiSkill / RoboFactory, or mapped MCAP logs), as read by
+``mango_data.sources``, turned into rows of a Mango dataset, written through ``mango_data.format.writer``.
 
 One row per observation: a ManiSkill trajectory of T actions gives T+1 rows, the last with a zero action and
 ``data/valid`` false, so the final state (where a successful demo reaches its goal) can be a goal. Per agent k:
 ``data/agents/k/obs`` its proprioception (qpos ‖ qvel), ``action``, ``goal`` (its obs at ``goal_index``) and
-``image`` (its camera at ``--image-size``, see ``mango_data.images``); global cameras go to ``data/images/<name>``;
-``data/reward`` is [R, N], one goal reward per agent (``distance``: within the threshold on the agent's own
-observation columns). Image goals are given by ``goal_index``, not copied. See docs/format.md.
+``image`` (its camera at ``--image-size``, see ``mango_data.convert.images``); global cameras go to
+``data/images/<name>``; ``data/reward`` is [R, N], one goal reward per agent (``mango_data.relabel.entity_rewards``;
+``distance``: within the threshold on the agent's own observation columns). Image goals are given by ``goal_index``,
+not copied. See docs/format.md.
 """
 
 from __future__ import annotations
@@ -18,25 +20,26 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files
-from mango_data import format as fmt
-from mango_data.convert import (
+from mango_data.convert.images import RESIZE, resize_frames
+from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
+from mango_data.format.derived import derived_stats
+from mango_data.format.publish import RemoteTarget, finish, prepare_output
+from mango_data.format.staging import ShardEvent, Staging
+from mango_data.format.writer import (
     ArraySpec,
     Progress,
     check_resume,
     conversion_record,
-    derived_stats,
     make_manifest,
     plan_shards,
     staged,
     write_shards,
 )
-from mango_data.errors import MangoError
-from mango_data.images import RESIZE, resize_frames
-from mango_data.publish import RemoteTarget, finish, prepare_output
 from mango_data.recipes import Recipe
-from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, goal_reward, relabel_rows
-from mango_data.sources import FrameReader, MultiEntitySource, load_entity_source
-from mango_data.staging import ShardEvent, Staging
+from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, entity_rewards, relabel_rows
+from mango_data.sources import load_entity_source
+from mango_data.sources.base import FrameReader, MultiEntitySource
 
 FACTORIZATION = "per-robot"  # the agents are the source's robots; nothing to factorize
 
@@ -163,16 +166,6 @@ def _agents_json(src: MultiEntitySource, image: bool) -> list[dict]:
         })  # fmt: skip
         col, acol = col + d, acol + a
     return agents
-
-
-def entity_rewards(state: np.ndarray, goal_index: np.ndarray, spec: RewardSpec, agents: list[dict]) -> np.ndarray:
-    """float32 [R, N]: each agent's goal reward; ``distance`` compares the agent's own observation columns."""
-    rows = np.arange(state.shape[0], dtype=np.int64)
-    out = []
-    for agent in agents:
-        agent_spec = replace(spec, columns=tuple(agent["obs_columns"])) if spec.kind == "distance" else spec
-        out.append(goal_reward(rows, goal_index, agent_spec, state))
-    return np.stack(out, axis=1).astype(np.float32)
 
 
 def _convert(

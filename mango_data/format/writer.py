@@ -1,4 +1,12 @@
-"""Converting a source file into a Mango dataset (format v1)."""
+"""The writer: the one module through which every dataset's shards are written (converters, curation, imports).
+
+A writer client describes each logical array as an ``ArraySpec`` (its dtype, its shape past the row axis and how to
+cut its rows out of a block of global rows), packs whole episodes into shards (``plan_shards``), writes them
+(``write_shards``: the arrays advance together block by block, hashed in row order) and records the manifest
+(``make_manifest``); ``staged`` and ``conversion_record`` make a conversion resumable (``mango_data.format.staging``),
+``mango_data.format.publish`` puts the finished dataset in place. ``write_arrays`` does all of it for arrays already
+in memory (curation, the import of a Mango export). See docs/format.md.
+"""
 
 from __future__ import annotations
 
@@ -7,42 +15,22 @@ import hashlib
 import os
 import warnings
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zarr
 
 from mango_data import __version__, files
-from mango_data import format as fmt
 from mango_data.errors import MangoError
-from mango_data.factorization import AgentColumns, Factorization, load_factorization
-from mango_data.publish import RemoteTarget, finish, prepare_output
-from mango_data.recipes import Recipe
-from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
-from mango_data.sources import load_source
-from mango_data.sources.ogbench import dataset_name_of, env_id_of
-from mango_data.staging import ShardEvent, Staging
+from mango_data.format import spec as fmt
+from mango_data.format.derived import derived_stats, rebuild_derived
+from mango_data.format.publish import RemoteTarget, finish, prepare_output
+from mango_data.format.staging import ShardEvent, Staging
 
 Progress = Callable[[int, int], None]  # (bytes done, bytes total)
-STATS_BLOCK_ROWS = 1 << 16
-
-
-@dataclass(frozen=True)
-class ConvertOptions:
-    """Everything that decides a conversion's output (besides the source)."""
-
-    factorization: str  # name of a factorization in manifests/factorizations (2x4, 2x4d, 4x2)
-    neighbour_depth: int = 0  # add the angles of joints this many edges away from an agent's own (0: none)
-    seed: int = 0  # seed of the goal relabeling
-    goals: GoalSampling = field(default_factory=GoalSampling)
-    reward: RewardSpec = field(default_factory=RewardSpec)
-    shard_rows: int = fmt.DEFAULT_SHARD_ROWS  # at most this many rows per shard (whole episodes); not hashed
-    workers: int | None = None  # threads handing blocks to zarr (None: one per CPU); not hashed
-    force: bool = False  # replace an existing Mango dataset at the output
-    resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
 
 
 @dataclass(frozen=True)
@@ -51,115 +39,19 @@ class ArraySpec:
 
     dtype: np.dtype
     tail: tuple[int, ...]
-    rows: Callable[[_RowBlock], np.ndarray]  # this array's rows of a block
+    rows: Callable[[object], np.ndarray]  # this array's rows of a block
 
     def row_bytes(self) -> int:
         return int(np.dtype(self.dtype).itemsize * int(np.prod(self.tail, dtype=np.int64)))
 
 
 @dataclass(frozen=True)
-class _Shard:
+class Shard:
     index: int
     row_offset: int
     rows: int
     episode_ends: np.ndarray  # global, exclusive
 
-
-def convert(
-    source: str | Path,
-    out: str | Path,
-    options: ConvertOptions,
-    recipe: Recipe | None = None,
-    progress: Progress | None = None,
-    on_shard: ShardEvent | None = None,
-) -> dict:
-    """Convert ``source`` into a Mango dataset at ``out`` and return its manifest.
-
-    The output is built in a staging directory beside ``out`` (``mango_data.staging``) and renamed into place at
-    the end, so a failure leaves nothing at ``out``; with ``options.resume`` the shards an interrupted conversion
-    finished there are reused once verified. ``on_shard(index, "reused" | "written")`` reports each shard.
-    """
-    if options.shard_rows < 1:
-        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
-    if options.workers is not None and options.workers < 1:
-        raise MangoError(f"--workers must be >= 1, got {options.workers}")
-    options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
-    fact = load_factorization(options.factorization, options.neighbour_depth)
-    check_resume(out, options.resume)
-    out, target = prepare_output(out, options.force)
-    background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
-    try:
-        with staged(out, target, options.resume, on_shard) as staging:
-            return _convert(source, out, options, fact, recipe, progress, target, background, staging)
-    finally:
-        background.shutdown(wait=True, cancel_futures=True)
-        if target is not None:
-            files.remove_tree(out.parent)  # the upload build directory prepare_output made
-
-
-def _convert(
-    source: str | Path,
-    out: Path,
-    options: ConvertOptions,
-    fact: Factorization,
-    recipe: Recipe | None,
-    progress: Progress | None,
-    target: RemoteTarget | None,
-    background: ThreadPoolExecutor,
-    staging: Staging,
-) -> dict:
-    relabeling: list[Future] = []
-
-    def on_episodes(episode_ends: np.ndarray) -> None:
-        relabeling.append(background.submit(relabel_rows, episode_ends, options.goals, options.seed))
-
-    src = load_source(source, on_episodes)
-    layout = fact.layout_for_width(src.observations.shape[1], src.where)
-    if src.actions.shape[1] != len(fact.actuators):
-        raise MangoError(
-            f"{src.where}: actions have {src.actions.shape[1]} columns but factorization {fact.name!r} "
-            f"controls {len(fact.actuators)} actuators ({', '.join(fact.actuators)})"
-        )
-    agents = fact.agent_columns(layout)
-    reward_spec = options.reward
-    if reward_spec.kind == "distance" and not reward_spec.columns:
-        reward_spec = replace(reward_spec, columns=layout.goal_xy)
-    shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
-
-    n = src.observations.shape[0]
-    goal_index = relabeling[0].result()
-    reward = goal_reward(np.arange(n, dtype=np.int64), goal_index, reward_spec, src.observations)
-    valid = np.ones(n, dtype=bool)
-    valid[src.episode_ends - 1] = False
-    arrays = _joint_control_arrays(agents, src.observations.shape[1], src.actions.shape[1], goal_index, reward, valid)
-
-    params = {
-        "factorization": fact.name,
-        "neighbour_depth": fact.neighbour_depth,
-        "layout": layout.name,
-        "seed": options.seed,
-        "goals": options.goals.to_json(),
-        "reward": reward_spec.to_json(),
-    }
-    dataset_name, split = dataset_name_of(Path(source))
-    agents_json = [a.to_json() for a in agents]
-    sources = [f.to_json() for f in src.files]
-    staging.begin(conversion_record("joint-control", sources, params, agents_json, arrays, fmt.BLOCK_ROWS, shards))
-    stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
-    obs, act = src.observations, src.actions
-
-    def block(lo: int, hi: int) -> _RowBlock:
-        return _RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
-
-    shard_entries, logical = write_shards(
-        staging.dataset, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress, staging
-    )
-    dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
-    manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
-                             shard_entries, stats.result(), len(src.episode_ends), dataset,
-                             recipe.name if recipe else None, sources)  # fmt: skip
-    finish(staging.dataset, out, manifest, target, options.force)
-    return manifest
 
 
 def check_resume(out: str | Path, resume: bool) -> None:
@@ -202,7 +94,7 @@ def conversion_record(
     agents: list[dict],
     arrays: dict[str, ArraySpec],
     block_rows: int,
-    shards: list[_Shard],
+    shards: list[Shard],
 ) -> dict:
     """What a conversion is, for ``--resume`` to check that it continues the same one: everything its shards'
     bytes depend on."""
@@ -255,7 +147,7 @@ def make_manifest(
     return manifest
 
 
-def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_Shard]:
+def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[Shard]:
     """Pack whole episodes, in order, into as few shards of at most ``shard_rows`` rows as greedy packing needs,
     balanced so that no shard is a small tail (1,001,000 rows at 1,000,000 become two shards of about 500,000)."""
     starts = np.concatenate([[0], episode_ends[:-1]])
@@ -289,50 +181,13 @@ def plan_shards(episode_ends: np.ndarray, shard_rows: int, where: str) -> list[_
     shards = []
     for i, (first, last) in enumerate(groups):
         offset = int(starts[first])
-        shards.append(_Shard(i, offset, int(episode_ends[last - 1]) - offset, episode_ends[first:last]))
+        shards.append(Shard(i, offset, int(episode_ends[last - 1]) - offset, episode_ends[first:last]))
     return shards
-
-
-@dataclass(frozen=True)
-class _RowBlock:
-    """Global rows ``lo .. hi`` of a joint-control source, with the goal rows gathered once for every array."""
-
-    state: np.ndarray
-    action: np.ndarray
-    goal: np.ndarray
-    lo: int
-    hi: int
-
-
-def _joint_control_arrays(
-    agents: tuple[AgentColumns, ...],
-    d: int,
-    a: int,
-    goal_index: np.ndarray,
-    reward: np.ndarray,
-    valid: np.ndarray,
-) -> dict[str, ArraySpec]:
-    f32, names = np.dtype(np.float32), fmt.joint_control_array_names(len(agents))
-    arrays = {
-        "data/state": ArraySpec(f32, (d,), lambda b: b.state),
-        "data/action": ArraySpec(f32, (a,), lambda b: b.action),
-        "data/valid": ArraySpec(np.dtype(bool), (), lambda b: valid[b.lo : b.hi]),
-        "data/goal_index": ArraySpec(np.dtype(np.int64), (), lambda b: goal_index[b.lo : b.hi]),
-        "data/goal": ArraySpec(f32, (d,), lambda b: b.goal),
-        "data/reward": ArraySpec(f32, (), lambda b: reward[b.lo : b.hi]),
-    }
-    for k, agent in enumerate(agents):
-        oc, ac = np.array(agent.obs_columns), np.array(agent.action_columns)
-        arrays[f"data/agents/{k}/obs"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
-        arrays[f"data/agents/{k}/action"] = ArraySpec(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
-        arrays[f"data/agents/{k}/goal"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
-    assert list(arrays) == names[1:]
-    return arrays
 
 
 def write_shards(
     root: Path,
-    shards: list[_Shard],
+    shards: list[Shard],
     episode_ends: np.ndarray,
     arrays: dict[str, ArraySpec],
     make_block: Callable[[int, int], object],
@@ -439,7 +294,7 @@ def write_shards(
 
 def _reuse(
     staging: Staging,
-    shard: _Shard,
+    shard: Shard,
     local_ends: np.ndarray,
     arrays: dict[str, ArraySpec],
     block_rows: int,
@@ -502,70 +357,56 @@ def _create(group: zarr.Group, name: str, spec: ArraySpec, rows: int, block_rows
     )
 
 
-class _ColumnStats:
-    """Per-column (weighted) sums in float64, accumulated block by block in a fixed order."""
+@dataclass(frozen=True)
+class RowRange:
+    """The block ``write_arrays`` hands its arrays: global rows ``lo .. hi``."""
 
-    def __init__(self) -> None:
-        self.count = 0.0
-        self.total: np.ndarray | float = 0.0
-        self.total_sq: np.ndarray | float = 0.0
-        self.lo: np.ndarray | None = None
-        self.hi: np.ndarray | None = None
-
-    def add(self, b: np.ndarray, weight: np.ndarray | None = None) -> None:
-        """Add a float64 block [rows, columns]; ``weight`` counts how often each row occurs."""
-        if weight is None:
-            self.count += b.shape[0]
-            self.total = self.total + b.sum(0)
-            self.total_sq = self.total_sq + np.einsum("ij,ij->j", b, b)
-        else:
-            keep = weight > 0
-            if not keep.any():
-                return
-            w = weight.astype(np.float64)
-            self.count += float(w.sum())
-            self.total = self.total + np.einsum("i,ij->j", w, b)
-            self.total_sq = self.total_sq + np.einsum("i,ij,ij->j", w, b, b)
-            b = b[keep]
-        mn, mx = b.min(0), b.max(0)
-        self.lo = mn if self.lo is None else np.minimum(self.lo, mn)
-        self.hi = mx if self.hi is None else np.maximum(self.hi, mx)
-
-    def result(self) -> dict[str, np.ndarray]:
-        mean = np.asarray(self.total) / self.count
-        std = np.sqrt(np.maximum(np.asarray(self.total_sq) / self.count - mean * mean, 0.0))
-        assert self.lo is not None and self.hi is not None
-        return {"mean": mean, "std": std, "min": self.lo, "max": self.hi}
+    lo: int
+    hi: int
 
 
-def derived_stats(state: np.ndarray, action: np.ndarray, goal_index: np.ndarray, reward: np.ndarray, agents) -> dict:
-    """Per-column mean/std/min/max of the float arrays, over fixed blocks (independent of sharding and workers).
+def write_arrays(
+    out: Path | str,
+    arrays: dict[str, np.ndarray],
+    episode_ends: np.ndarray,
+    base: dict,
+    name: str | None = None,
+    force: bool = False,
+    derived_from: dict | None = None,
+    shard_rows: int = fmt.DEFAULT_SHARD_ROWS,
+) -> dict:
+    """Write a dataset whose arrays are all in memory, with ``base``'s kind, agents and params (plus ``derived_from``,
+    the lineage of a curated dataset, unless None: then the params are ``base``'s exactly, as for the import of a
+    dataset exported by Mango, whose same arrays and params give the same ``content_sha256``). The arrays derived
+    from ``data/state``, ``data/action`` and ``data/goal_index`` are recomputed (in ``arrays``, in place)."""
+    if len(episode_ends) == 0:
+        raise MangoError(f"{out}: the selection holds no episode; nothing to write")
+    kind, agents = base["kind"], base["agents"]
+    params = {**base["params"], "derived_from": derived_from} if derived_from is not None else dict(base["params"])
+    rebuild_derived(arrays, kind, params, agents)
+    names = fmt.expected_array_names(base)[1:]
+    specs = {n: ArraySpec(arrays[n].dtype, arrays[n].shape[1:], lambda b, n=n: arrays[n][b.lo : b.hi]) for n in names}
+    local, target = prepare_output(out, force)
+    tmp = files.temporary_dir(local.parent, f".{local.name}.tmp-")
+    try:
+        images = any(n.endswith("/image") or n.startswith("data/images/") for n in names)
+        block_rows = fmt.IMAGE_BLOCK_ROWS if images else fmt.BLOCK_ROWS
+        shards = plan_shards(episode_ends, shard_rows, str(out))
+        entries, logical = write_shards(tmp, shards, episode_ends, specs, RowRange, block_rows,
+                                        min(8, os.cpu_count() or 1), None)  # fmt: skip
+        stats = derived_stats(arrays["data/state"], arrays["data/action"], arrays["data/goal_index"],
+                              arrays["data/reward"], agents)  # fmt: skip
+        manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
+                                 len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
+        finish(tmp, local, manifest, target, force)
+    except OSError as exc:
+        files.remove_tree(tmp)
+        raise write_error(out, exc) from None
+    except BaseException:
+        files.remove_tree(tmp)
+        raise
+    finally:
+        if target is not None:
+            files.remove_tree(local.parent)  # the upload build directory prepare_output made
+    return manifest
 
-    ``data/goal`` = ``state[goal_index]``, so its stats are the state's weighted by how often each row is a goal.
-    ``agents`` are manifest agent entries or anything with ``obs_columns`` and ``action_columns``; their arrays'
-    stats are column picks."""
-    n = state.shape[0]
-    goal_weight = np.bincount(goal_index, minlength=n)
-    acc = {name: _ColumnStats() for name in ("data/state", "data/action", "data/goal", "data/reward")}
-    for lo in range(0, n, STATS_BLOCK_ROWS):
-        hi = min(lo + STATS_BLOCK_ROWS, n)
-        block = state[lo:hi].astype(np.float64)
-        acc["data/state"].add(block)
-        acc["data/goal"].add(block, goal_weight[lo:hi])
-        acc["data/action"].add(action[lo:hi].astype(np.float64))
-        acc["data/reward"].add(reward[lo:hi].astype(np.float64).reshape(hi - lo, -1))
-    base = {name: a.result() for name, a in acc.items()}
-
-    def pick(s: dict, cols) -> dict:
-        return {k: v[list(cols)] for k, v in s.items()}
-
-    out = dict(base)
-    for k, agent in enumerate(agents):
-        obs, act = (agent["obs_columns"], agent["action_columns"]) if isinstance(agent, dict) else (
-            agent.obs_columns, agent.action_columns)  # fmt: skip
-        out[f"data/agents/{k}/obs"] = pick(base["data/state"], obs)
-        out[f"data/agents/{k}/action"] = pick(base["data/action"], act)
-        out[f"data/agents/{k}/goal"] = pick(base["data/goal"], obs)
-    if reward.ndim == 1:
-        out["data/reward"] = {k: float(v[0]) for k, v in out["data/reward"].items()}
-    return {name: {k: np.asarray(v).tolist() for k, v in st.items()} for name, st in out.items()}

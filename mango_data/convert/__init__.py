@@ -1,0 +1,159 @@
+"""Conversion: a source's arrays turned into the rows of a Mango dataset, written through ``mango_data.format.writer``.
+
+Reading each source format is ``mango_data.sources``' job (one module per format); here each kind of dataset has its
+converter: ``joint`` (OGBench: one robot split into agents by a factorization), ``entities`` (ManiSkill, RoboFactory
+and mapped MCAP logs: one agent per robot, with cameras; ``images`` resizes their frames), ``batch`` (many recipes at
+once, serially or as Ray tasks). ``convert_sources`` is ``mango-data convert``: it decides from the sources (and the
+recipe) which converter applies and which options apply to it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mango_data.convert.batch import convert_pattern
+from mango_data.convert.entities import FACTORIZATION, EntityOptions, convert_entities
+from mango_data.convert.joint import ConvertOptions, convert
+from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
+from mango_data.format.writer import Progress, write_arrays
+from mango_data.recipes import Recipe, find_source, get_recipe
+from mango_data.relabel import GoalSampling, GoalStages, RewardSpec
+from mango_data.sources import is_manipulation_source
+from mango_data.sources.mango_mcap import read_mango_mcap
+from mango_data.sources.mcap import read_mapped_mcap
+
+
+@dataclass(frozen=True)
+class ConvertRequest:
+    """What ``mango-data convert`` was asked, option by option (None: not given, so the recipe's or the default)."""
+
+    sources: tuple[Path, ...] = ()
+    out: str = ""
+    factorization: str | None = None
+    recipe: str | None = None  # a recipe's name, or a pattern of names (converted one by one, or as Ray tasks)
+    source_dir: Path | None = None
+    split: str = "train"
+    seed: int = 0
+    shard_rows: int = fmt.DEFAULT_SHARD_ROWS
+    workers: int | None = None
+    force: bool = False
+    resume: bool = False
+    neighbour_depth: int = 0
+    p_cur: float = 0.2
+    p_traj: float = 0.5
+    p_rand: float = 0.3
+    offsets: str = "geometric"
+    discount: float | None = None
+    reward_kind: str = "index"
+    reward_hit: float = 0.0
+    reward_miss: float = -1.0
+    reward_threshold: float = 0.5
+    image_size: int | None = None
+    goal_stages: str | None = None
+    mapping: Path | None = None
+    executor: str | None = None
+    address: str | None = None
+
+
+@dataclass
+class Converted:
+    """One conversion's manifest and each shard's event ("reused" or "written"), or a recipe pattern's outcomes."""
+
+    manifest: dict | None = None
+    shard_events: list[str] = field(default_factory=list)
+    outcomes: list[dict] | None = None  # per recipe: {"recipe", "out", "status": done | exists | failed, ...}
+
+
+def convert_sources(request: ConvertRequest, progress: Progress | None = None,
+                    log: Callable[[dict], None] | None = None) -> Converted:  # fmt: skip
+    """Convert what ``request`` names: an OGBench .npz (joint control), manipulation sources (a ManiSkill /
+    RoboFactory .h5, RoboFactory's .zarr files), MCAP files (a Mango export, or robot logs with a mapping), a recipe's
+    file, or every recipe a pattern matches (``log`` hears each one's outcome as it ends)."""
+    r = request
+    if r.recipe and (r.executor or any(c in r.recipe for c in "*?[")):
+        _refuse_per_recipe_options(r)
+        return Converted(outcomes=convert_pattern(r.recipe, r.out, r.source_dir, r.split, r.seed, r.shard_rows,
+                                                  r.workers, r.force, r.resume, r.executor or "serial", r.address,
+                                                  log))  # fmt: skip
+    if r.executor or r.address:
+        raise MangoError("--executor and --address apply to a --recipe pattern, e.g. --recipe 'antmaze-*'")
+    rec, factorization, sources = None, r.factorization, r.sources
+    if r.recipe:
+        rec = get_recipe(r.recipe)
+        if factorization and factorization != rec.factorization:
+            raise MangoError(f"recipe {rec.name} uses factorization {rec.factorization}, not {factorization}")
+        factorization = rec.factorization
+        if not sources:
+            sources = (find_source(rec, r.source_dir, r.split),)
+    if not sources:
+        raise MangoError("give a SOURCE file or --recipe NAME")
+    goals = GoalSampling(r.p_cur, r.p_traj, r.p_rand, r.offsets == "geometric",
+                         r.discount if r.discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
+    reward = RewardSpec(r.reward_kind, r.reward_hit, r.reward_miss, r.reward_threshold)
+    done = Converted()
+
+    def on_shard(index: int, event: str) -> None:
+        done.shard_events.append(event)
+
+    if any(Path(s).suffix == ".mcap" for s in sources):
+        paths = [Path(s) for s in sources]
+        if r.mapping is None:
+            done.manifest = import_mango_mcap(paths, r.out, r.force, r.resume)
+        else:
+            options = EntityOptions(image_size=0, seed=r.seed, goals=goals, reward=reward, shard_rows=r.shard_rows,
+                                    workers=r.workers, force=r.force, resume=r.resume)  # fmt: skip
+            done.manifest = convert_entities(read_mapped_mcap(paths, r.mapping), r.out, options, progress=progress,
+                                             on_shard=on_shard)  # fmt: skip
+    elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
+        if factorization not in (None, FACTORIZATION):
+            raise MangoError(f"manipulation sources have one agent per robot; drop --factorization {factorization}")
+        done.manifest = convert_entities(list(sources), r.out, _entity_options(r, rec, goals, reward), recipe=rec,
+                                         progress=progress, on_shard=on_shard)  # fmt: skip
+    else:
+        if r.image_size is not None or r.goal_stages:
+            raise MangoError("--image-size and --goal-stages apply to manipulation sources (.h5, .zarr)")
+        if len(sources) != 1:
+            raise MangoError(f"{', '.join(map(str, sources))}: convert one OGBench .npz file at a time")
+        if not factorization:
+            raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
+        options = ConvertOptions(factorization=factorization, neighbour_depth=r.neighbour_depth, seed=r.seed,
+                                 goals=goals, reward=reward, shard_rows=r.shard_rows, workers=r.workers,
+                                 force=r.force, resume=r.resume)  # fmt: skip
+        done.manifest = convert(sources[0], r.out, options, recipe=rec, progress=progress, on_shard=on_shard)
+    return done
+
+
+def import_mango_mcap(paths: list[Path], out: str | Path, force: bool = False, resume: bool = False) -> dict:
+    """The dataset an MCAP file that Mango exported holds, written again at ``out``: the same arrays and params give
+    the same ``content_sha256``."""
+    if len(paths) != 1:
+        raise MangoError("import one Mango-exported .mcap at a time (or give --mapping for robot logs)")
+    if resume:
+        raise MangoError(f"{paths[0]}: --resume applies to conversions, not to importing a Mango export")
+    base, arrays, ends = read_mango_mcap(paths[0])
+    return write_arrays(out, arrays, ends, base, force=force)
+
+
+def _entity_options(r: ConvertRequest, rec: Recipe | None, goals: GoalSampling, reward: RewardSpec) -> EntityOptions:
+    stages = r.goal_stages or (rec.goal_stages if rec else None)
+    return EntityOptions(
+        image_size=r.image_size if r.image_size is not None else (rec.image_size if rec else 64),
+        seed=r.seed, goals=goals, reward=reward, goal_stages=GoalStages.parse(stages) if stages else None,
+        shard_rows=r.shard_rows, workers=r.workers, force=r.force, resume=r.resume,
+    )  # fmt: skip
+
+
+def _refuse_per_recipe_options(r: ConvertRequest) -> None:
+    """A recipe pattern converts each recipe with its own settings: options that would override them are refused."""
+    given = dict(sources=r.sources, factorization=r.factorization, neighbour_depth=r.neighbour_depth,
+                 p_cur=r.p_cur != 0.2, p_traj=r.p_traj != 0.5, p_rand=r.p_rand != 0.3, offsets=r.offsets != "geometric",
+                 discount=r.discount, reward=r.reward_kind != "index", reward_hit=r.reward_hit != 0.0,
+                 reward_miss=r.reward_miss != -1.0, image_size=r.image_size, goal_stages=r.goal_stages,
+                 mapping=r.mapping)  # fmt: skip
+    extra = [k for k, v in given.items() if v]
+    if extra:
+        raise MangoError(f"--recipe {r.recipe!r} converts each recipe with its own settings; drop "
+                         f"{', '.join('SOURCES' if k == 'sources' else '--' + k.replace('_', '-') for k in extra)}")

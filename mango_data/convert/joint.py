@@ -1,0 +1,183 @@
+"""Joint-control conversion: an OGBench source's arrays (read by ``mango_data.sources.ogbench``) turned into rows of a
+Mango dataset (format v1/v2), written through ``mango_data.format.writer``."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from mango_data import files
+from mango_data.errors import MangoError
+from mango_data.factorization import AgentColumns, Factorization, load_factorization
+from mango_data.format import spec as fmt
+from mango_data.format.derived import derived_stats
+from mango_data.format.publish import RemoteTarget, finish, prepare_output
+from mango_data.format.staging import ShardEvent, Staging
+from mango_data.format.writer import (
+    ArraySpec,
+    Progress,
+    check_resume,
+    conversion_record,
+    make_manifest,
+    plan_shards,
+    staged,
+    write_shards,
+)
+from mango_data.recipes import Recipe
+from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
+from mango_data.sources import load_source
+from mango_data.sources.ogbench import dataset_name_of, env_id_of
+
+
+@dataclass(frozen=True)
+class ConvertOptions:
+    """Everything that decides a conversion's output (besides the source)."""
+
+    factorization: str  # name of a factorization in manifests/factorizations (2x4, 2x4d, 4x2)
+    neighbour_depth: int = 0  # add the angles of joints this many edges away from an agent's own (0: none)
+    seed: int = 0  # seed of the goal relabeling
+    goals: GoalSampling = field(default_factory=GoalSampling)
+    reward: RewardSpec = field(default_factory=RewardSpec)
+    shard_rows: int = fmt.DEFAULT_SHARD_ROWS  # at most this many rows per shard (whole episodes); not hashed
+    workers: int | None = None  # threads handing blocks to zarr (None: one per CPU); not hashed
+    force: bool = False  # replace an existing Mango dataset at the output
+    resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
+
+
+
+def convert(
+    source: str | Path,
+    out: str | Path,
+    options: ConvertOptions,
+    recipe: Recipe | None = None,
+    progress: Progress | None = None,
+    on_shard: ShardEvent | None = None,
+) -> dict:
+    """Convert ``source`` into a Mango dataset at ``out`` and return its manifest.
+
+    The output is built in a staging directory beside ``out`` (``mango_data.format.staging``) and renamed into place at
+    the end, so a failure leaves nothing at ``out``; with ``options.resume`` the shards an interrupted conversion
+    finished there are reused once verified. ``on_shard(index, "reused" | "written")`` reports each shard.
+    """
+    if options.shard_rows < 1:
+        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
+    if options.workers is not None and options.workers < 1:
+        raise MangoError(f"--workers must be >= 1, got {options.workers}")
+    options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
+    fact = load_factorization(options.factorization, options.neighbour_depth)
+    check_resume(out, options.resume)
+    out, target = prepare_output(out, options.force)
+    background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
+    try:
+        with staged(out, target, options.resume, on_shard) as staging:
+            return _convert(source, out, options, fact, recipe, progress, target, background, staging)
+    finally:
+        background.shutdown(wait=True, cancel_futures=True)
+        if target is not None:
+            files.remove_tree(out.parent)  # the upload build directory prepare_output made
+
+
+def _convert(
+    source: str | Path,
+    out: Path,
+    options: ConvertOptions,
+    fact: Factorization,
+    recipe: Recipe | None,
+    progress: Progress | None,
+    target: RemoteTarget | None,
+    background: ThreadPoolExecutor,
+    staging: Staging,
+) -> dict:
+    relabeling: list[Future] = []
+
+    def on_episodes(episode_ends: np.ndarray) -> None:
+        relabeling.append(background.submit(relabel_rows, episode_ends, options.goals, options.seed))
+
+    src = load_source(source, on_episodes)
+    layout = fact.layout_for_width(src.observations.shape[1], src.where)
+    if src.actions.shape[1] != len(fact.actuators):
+        raise MangoError(
+            f"{src.where}: actions have {src.actions.shape[1]} columns but factorization {fact.name!r} "
+            f"controls {len(fact.actuators)} actuators ({', '.join(fact.actuators)})"
+        )
+    agents = fact.agent_columns(layout)
+    reward_spec = options.reward
+    if reward_spec.kind == "distance" and not reward_spec.columns:
+        reward_spec = replace(reward_spec, columns=layout.goal_xy)
+    shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
+
+    n = src.observations.shape[0]
+    goal_index = relabeling[0].result()
+    reward = goal_reward(np.arange(n, dtype=np.int64), goal_index, reward_spec, src.observations)
+    valid = np.ones(n, dtype=bool)
+    valid[src.episode_ends - 1] = False
+    arrays = _joint_control_arrays(agents, src.observations.shape[1], src.actions.shape[1], goal_index, reward, valid)
+
+    params = {
+        "factorization": fact.name,
+        "neighbour_depth": fact.neighbour_depth,
+        "layout": layout.name,
+        "seed": options.seed,
+        "goals": options.goals.to_json(),
+        "reward": reward_spec.to_json(),
+    }
+    dataset_name, split = dataset_name_of(Path(source))
+    agents_json = [a.to_json() for a in agents]
+    sources = [f.to_json() for f in src.files]
+    staging.begin(conversion_record("joint-control", sources, params, agents_json, arrays, fmt.BLOCK_ROWS, shards))
+    stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
+    obs, act = src.observations, src.actions
+
+    def block(lo: int, hi: int) -> _RowBlock:
+        return _RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
+
+    shard_entries, logical = write_shards(
+        staging.dataset, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress, staging
+    )
+    dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
+    manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
+                             shard_entries, stats.result(), len(src.episode_ends), dataset,
+                             recipe.name if recipe else None, sources)  # fmt: skip
+    finish(staging.dataset, out, manifest, target, options.force)
+    return manifest
+
+
+@dataclass(frozen=True)
+class _RowBlock:
+    """Global rows ``lo .. hi`` of a joint-control source, with the goal rows gathered once for every array."""
+
+    state: np.ndarray
+    action: np.ndarray
+    goal: np.ndarray
+    lo: int
+    hi: int
+
+
+def _joint_control_arrays(
+    agents: tuple[AgentColumns, ...],
+    d: int,
+    a: int,
+    goal_index: np.ndarray,
+    reward: np.ndarray,
+    valid: np.ndarray,
+) -> dict[str, ArraySpec]:
+    f32, names = np.dtype(np.float32), fmt.joint_control_array_names(len(agents))
+    arrays = {
+        "data/state": ArraySpec(f32, (d,), lambda b: b.state),
+        "data/action": ArraySpec(f32, (a,), lambda b: b.action),
+        "data/valid": ArraySpec(np.dtype(bool), (), lambda b: valid[b.lo : b.hi]),
+        "data/goal_index": ArraySpec(np.dtype(np.int64), (), lambda b: goal_index[b.lo : b.hi]),
+        "data/goal": ArraySpec(f32, (d,), lambda b: b.goal),
+        "data/reward": ArraySpec(f32, (), lambda b: reward[b.lo : b.hi]),
+    }
+    for k, agent in enumerate(agents):
+        oc, ac = np.array(agent.obs_columns), np.array(agent.action_columns)
+        arrays[f"data/agents/{k}/obs"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
+        arrays[f"data/agents/{k}/action"] = ArraySpec(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
+        arrays[f"data/agents/{k}/goal"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
+    assert list(arrays) == names[1:]
+    return arrays

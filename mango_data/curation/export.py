@@ -1,0 +1,151 @@
+"""MCAP export of Mango datasets (for Foxglove): ``mango-data export``.
+
+One channel per stream, JSON-encoded with JSON schemas (``jsonschema``) so Foxglove shows them:
+``/state``, ``/action``, ``/goal`` (``{"data": [...]}``), ``/reward`` (``{"reward": x}`` or, multi-entity, one per
+agent), ``/episode`` (``{"episode", "step", "row", "valid", "goal_index"[, "success", "stage_goal_index"]}``), per
+agent ``/agent_<k>/obs|action|goal`` and ``/agent_<k>/image``, and ``/images/<camera>`` for global cameras, images as
+``foxglove.RawImage`` (``rgb8``, base64 data). Row r of the exported rows is logged at ``r / rate`` seconds. The
+dataset's manifest (of the exported episodes) is the MCAP metadata record ``mango``, so such a file imports back
+without a mapping (``mango_data.sources.mango_mcap``) and gives the same arrays and ``content_sha256``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mango_data import files
+from mango_data.curation.curate import lineage_of, select
+from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
+from mango_data.format.derived import rebuild_derived
+from mango_data.format.reader import Dataset
+from mango_data.sources.mango_mcap import METADATA
+from mango_data.sources.mcap import NS
+
+
+def _vector_schema(title: str) -> dict:
+    return {"title": title, "type": "object", "properties": {"data": {"type": "array", "items": {"type": "number"}}}}
+
+
+RAW_IMAGE_SCHEMA = {
+    "title": "foxglove.RawImage",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "frame_id": {"type": "string"},
+        "width": {"type": "integer"},
+        "height": {"type": "integer"},
+        "encoding": {"type": "string"},
+        "step": {"type": "integer"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}
+EPISODE_SCHEMA = {
+    "title": "mango.Episode",
+    "type": "object",
+    "properties": {k: {"type": t} for k, t in (("episode", "integer"), ("step", "integer"), ("row", "integer"),
+                                               ("valid", "boolean"), ("goal_index", "integer"),
+                                               ("success", "boolean"))},
+}  # fmt: skip
+REWARD_SCHEMA = {"title": "mango.Reward", "type": "object",
+                 "properties": {"reward": {"type": ["number", "array"], "items": {"type": "number"}}}}  # fmt: skip
+
+
+def _floats(row: np.ndarray) -> list[float]:
+    return [float(x) for x in row]  # float32 → float64 is exact, and back again
+
+
+def export_mcap(ds: Dataset, out: str | Path, episodes: list[int] | None = None, rate: float = 10.0,
+                force: bool = False) -> dict:  # fmt: skip
+    """Write the episodes ``episodes`` (default all) of the Mango dataset ``ds`` to the MCAP file ``out``."""
+    from mcap.writer import CompressionType, Writer
+
+    out = Path(out)
+    if rate <= 0:
+        raise MangoError(f"--rate must be > 0, got {rate}")
+    if out.exists() and not force:
+        raise MangoError(f"{out}: already exists; pass --force to replace it")
+    if out.suffix != ".mcap":
+        raise MangoError(f"{out}: an MCAP file must end in .mcap")
+    manifest = dict(ds.manifest)
+    if episodes is None:
+        arrays = {name: ds.array(name) for name in ds.array_names if name != fmt.EPISODE_ENDS}
+        ends = ds.episode_ends
+    else:
+        bad = [e for e in episodes if not 0 <= e < ds.num_episodes]
+        if bad or not episodes:
+            raise MangoError(f"--episodes: {ds.root} has episodes 0..{ds.num_episodes - 1} (got {bad or 'none'})")
+        arrays, ends = select(ds, np.asarray(sorted(set(episodes)), dtype=np.int64), seed=0)
+        lineage = lineage_of("export", [ds], episodes=sorted(set(episodes)))
+        manifest["params"] = {**manifest["params"], "derived_from": lineage}
+        rebuild_derived(arrays, manifest["kind"], manifest["params"], manifest["agents"])
+    n = int(ends[-1])
+    image_streams = [(f"/agent_{k}/image", f"data/agents/{k}/image") for k, a in enumerate(ds.agents) if a.camera]
+    image_streams += [(f"/images/{n[len('data/images/'):]}", n) for n in ds.array_names if n.startswith("data/images/")]
+    files.make_dirs(out.parent)
+    fd, tmp_name = files.temporary_file(out)  # the umask's permissions, as any new file
+    try:
+        with os.fdopen(fd, "wb") as f:
+            w = Writer(f, compression=CompressionType.ZSTD)
+            w.start(profile="", library="mango-data")
+
+            def channel(topic: str, schema: dict) -> int:
+                sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+                return w.register_channel(topic, "json", sid)
+
+            vec = {t: channel(t, _vector_schema(f"mango.{t.strip('/').replace('/', '.')}"))
+                   for t in ("/state", "/action", "/goal")}  # fmt: skip
+            agent_ch = {(k, kind): channel(f"/agent_{k}/{kind}", _vector_schema(f"mango.agent.{kind}"))
+                        for k in range(len(ds.agents)) for kind in ("obs", "action", "goal")}  # fmt: skip
+            reward_ch, episode_ch = channel("/reward", REWARD_SCHEMA), channel("/episode", EPISODE_SCHEMA)
+            image_ch = {topic: channel(topic, RAW_IMAGE_SCHEMA) for topic, _ in image_streams}
+            starts = np.concatenate([[0], ends[:-1]])
+            episode_of = np.repeat(np.arange(len(ends)), ends - starts)
+            extras = [k for k in ("data/success", "data/stage_goal_index") if k in arrays]
+            seq = 0
+            for r in range(n):
+                t = round(r * NS / rate)
+
+                def put(ch: int, payload: dict, t: int = t) -> None:
+                    nonlocal seq
+                    w.add_message(ch, log_time=t, data=json.dumps(payload).encode(), publish_time=t, sequence=seq)
+                    seq += 1
+
+                e = int(episode_of[r])
+                marker = {"episode": e, "step": r - int(starts[e]), "row": r, "valid": bool(arrays["data/valid"][r]),
+                          "goal_index": int(arrays["data/goal_index"][r])}  # fmt: skip
+                if "data/success" in extras:
+                    marker["success"] = bool(arrays["data/success"][r])
+                if "data/stage_goal_index" in extras:
+                    marker["stage_goal_index"] = [int(x) for x in arrays["data/stage_goal_index"][r]]
+                put(episode_ch, marker)
+                put(vec["/state"], {"data": _floats(arrays["data/state"][r])})
+                put(vec["/action"], {"data": _floats(arrays["data/action"][r])})
+                put(vec["/goal"], {"data": _floats(arrays["data/goal"][r])})
+                rew = arrays["data/reward"][r]
+                put(reward_ch, {"reward": _floats(rew) if np.ndim(rew) else float(rew)})
+                for k in range(len(ds.agents)):
+                    for kind in ("obs", "action", "goal"):
+                        put(agent_ch[(k, kind)], {"data": _floats(arrays[f"data/agents/{k}/{kind}"][r])})
+                for topic, name in image_streams:
+                    img = arrays[name][r]
+                    put(image_ch[topic], {"timestamp": {"sec": t // NS, "nsec": t % NS}, "frame_id": topic,
+                                          "width": int(img.shape[1]), "height": int(img.shape[0]), "encoding": "rgb8",
+                                          "step": int(img.shape[1] * 3),
+                                          "data": base64.b64encode(img.tobytes()).decode()})  # fmt: skip
+            exported = {k: manifest[k] for k in ("name", "kind", "params", "agents", "dataset", "recipe", "source")}
+            exported["arrays"] = list(manifest["arrays"])
+            exported["content_sha256"] = ds.content_sha256 if episodes is None else None
+            w.add_metadata(METADATA, {"manifest": json.dumps(exported), "rate": repr(float(rate)),
+                                      "rows": str(n), "episodes": str(len(ends))})  # fmt: skip
+            w.finish()
+        os.replace(tmp_name, out)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return {"path": str(out), "rows": n, "episodes": len(ends), "messages": seq}

@@ -1,0 +1,352 @@
+"""Reading Mango datasets (local directories or fsspec URLs): ``open_dataset`` and ``Dataset``."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import zarr
+
+from mango_data import files
+from mango_data.errors import MangoError
+from mango_data.format import spec as fmt
+from mango_data.format.manifest import is_url, join, load_manifest, safe_relative
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    name: str
+    joints: tuple[str, ...]
+    obs_columns: tuple[int, ...]  # columns of data/state that make this agent's observation
+    obs_names: tuple[str, ...]
+    action_columns: tuple[int, ...]  # columns of data/action this agent controls
+    camera: str | None = None  # multi-entity: the camera whose frames are data/agents/<k>/image
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    path: str
+    rows: int
+    episodes: int
+    row_offset: int  # dataset-global row of the shard's first row
+    arrays: dict  # name -> {shape, dtype, sha256}
+
+
+
+Identity = tuple[int, ...]
+READ_BLOCKS = 4  # zarr shard files per read in Dataset.array: zarr decodes their chunks in parallel
+
+
+def _identity(root: str) -> Identity | None:
+    """What a local dataset directory is right now: its inode and its manifest's inode, size and mtime (None for
+    URLs, or when nothing is there). A ``--force`` replacement changes it, an in-place manifest edit too."""
+    if is_url(root):
+        return None
+    try:
+        d, m = os.stat(root), os.stat(os.path.join(root, fmt.MANIFEST))
+    except OSError:
+        return ()
+    return (d.st_dev, d.st_ino, m.st_ino, m.st_size, m.st_mtime_ns)
+
+
+class Dataset:
+    """A Mango dataset: episodes, agents and arrays, read lazily from its shards.
+
+    A local dataset remembers what its directory was when the manifest was read; every read checks it afterwards,
+    so a dataset replaced meanwhile (``convert --force``) is a MangoError, never arrays of one version mixed with
+    another's, or with the zeros zarr would return for chunks already deleted."""
+
+    def __init__(self, root: str, manifest: dict, identity: Identity | None = None) -> None:
+        self.root = root
+        self.manifest = manifest
+        self.identity = identity
+        self.agents = tuple(
+            AgentInfo(
+                a["name"],
+                tuple(a["joints"]),
+                tuple(a["obs_columns"]),
+                tuple(a["obs_names"]),
+                tuple(a["action_columns"]),
+                a.get("camera"),
+            )
+            for a in manifest["agents"]
+        )
+        self.shards = tuple(
+            ShardInfo(safe_relative(root, s["path"]), s["rows"], s["episodes"], s["row_offset"], s["arrays"])
+            for s in manifest["shards"]
+        )
+        self._groups: dict[str, zarr.Group] = {}
+        self._arrays: dict[tuple[str, str], zarr.Array] = {}
+
+    def __repr__(self) -> str:
+        return (
+            f"Dataset({self.root!r}, rows={self.num_rows}, episodes={self.num_episodes}, "
+            f"agents={[a.name for a in self.agents]}, content_sha256={self.content_sha256[:12]}…)"
+        )
+
+    @property
+    def content_sha256(self) -> str:
+        return self.manifest["content_sha256"]
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.manifest["rows"])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.manifest["episodes"])
+
+    @property
+    def array_names(self) -> list[str]:
+        return list(self.manifest["arrays"])
+
+    def group(self, shard: ShardInfo) -> zarr.Group:
+        if shard.path not in self._groups:
+            where = join(self.root, shard.path)
+            if not is_url(self.root):
+                _refuse_links_out(self.root, where)
+            try:
+                self._groups[shard.path] = zarr.open_group(where, mode="r", zarr_format=3)
+            except FileNotFoundError:
+                raise MangoError(f"{where}: shard is missing") from None
+            except Exception as exc:  # zarr raises assorted errors for damaged group metadata
+                raise MangoError(f"{where}: cannot open shard: {type(exc).__name__}: {exc}") from None
+        return self._groups[shard.path]
+
+    def check_unchanged(self) -> None:
+        """A MangoError if the dataset directory is no longer the one this was opened from."""
+        if self.identity is not None and _identity(self.root) != self.identity:
+            raise MangoError(f"{self.root}: was replaced while being read (by a --force conversion?); open it again")
+
+    def shard_array(self, shard: ShardInfo, name: str) -> np.ndarray:
+        return self._read(shard, name, slice(None))
+
+    def _read(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
+        """Rows ``rows`` of ``name`` in ``shard``; a missing array or a chunk that fails to decode (bad checksum,
+        truncated file, broken metadata) is a MangoError naming the shard and the array; so is a dataset replaced
+        while this read it."""
+        try:
+            data = self._read_unchecked(shard, name, rows)
+        except MangoError:
+            self.check_unchanged()  # files gone because the dataset was replaced are not damage
+            raise
+        self.check_unchanged()
+        return data
+
+    def _zarr_array(self, shard: ShardInfo, name: str) -> zarr.Array:
+        """The zarr array ``name`` of ``shard``, opened (and its declared size checked) once."""
+        key = (shard.path, name)
+        if key not in self._arrays:
+            group = self.group(shard)
+            where = f"{join(self.root, shard.path)}/{name}"
+            try:
+                array = group[name]
+            except KeyError:
+                raise MangoError(f"{join(self.root, shard.path)}: has no array {name!r}") from None
+            except Exception as exc:  # zarr raises assorted errors for broken array metadata
+                raise MangoError(f"{where}: cannot be opened ({type(exc).__name__}: {exc})") from None
+            check_declared_size(array, shard, name, where)
+            self._arrays[key] = array
+        return self._arrays[key]
+
+    def _read_unchecked(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
+        array = self._zarr_array(shard, name)
+        where = f"{join(self.root, shard.path)}/{name}"
+        try:
+            return array[rows]
+        except Exception as exc:  # a corrupt chunk surfaces as whatever the codec raises
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            raise MangoError(f"{where}: cannot be decoded (truncated or corrupt? {type(exc).__name__}: "
+                             f"{first})") from None  # fmt: skip
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        """Dataset-global cumulative episode ends (int64 [E])."""
+        return self.array(fmt.EPISODE_ENDS)
+
+    def check_identity(self) -> None:
+        """A MangoError unless ``content_sha256`` is the hash of what the manifest says: the arrays' checksums, the
+        params, the agents and (format v2) what the dataset is (kind, dataset, env, recipe, counts). Cheap: no array
+        is read. With ``array``'s checks, everything a reader uses is then pinned by ``content_sha256``."""
+        if fmt.manifest_content_sha256(self.manifest) != self.content_sha256:
+            raise MangoError(f"{join(self.root, fmt.MANIFEST)}: content_sha256 does not match the manifest's "
+                             "arrays, params and description (edited?); refusing to use it")  # fmt: skip
+
+    def array(self, name: str, verify: bool = True) -> np.ndarray:
+        """The whole logical array ``name`` (all shards; ``meta/episode_ends`` made dataset-global).
+
+        ``verify``: hash the decoded bytes while reading (in a second thread, a block behind the decoder: one pass,
+        since the logical checksum is over the shards' bytes in order) and refuse them unless they have the
+        manifest's checksum, which ``content_sha256`` covers (``check_identity``). Only on a mismatch are the
+        shards' own checksums computed, from the values already read, to name the shard. A MangoError names it."""
+        if name not in self.manifest["arrays"]:
+            raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+        logical = hashlib.sha256()
+        parts = []
+        hash_blocks = verify and name != fmt.EPISODE_ENDS  # episode ends are hashed dataset-global, at the end
+        with ThreadPoolExecutor(max_workers=1) as hasher:  # one thread: updates stay in row order
+            pending = []
+            for shard in self.shards:
+                entry = shard.arrays.get(name)
+                if entry is None:
+                    raise MangoError(f"{join(self.root, shard.path)}: the manifest's shard entry lacks {name!r}")
+                rows = int(entry["shape"][0]) if entry["shape"] else 0
+                step = READ_BLOCKS * (fmt.IMAGE_BLOCK_ROWS if is_image(name) else fmt.BLOCK_ROWS)
+                blocks = []
+                for lo in range(0, max(rows, 1), step):
+                    block = np.ascontiguousarray(self._read(shard, name, slice(lo, lo + step)))
+                    blocks.append(block)
+                    if hash_blocks:
+                        pending.append(hasher.submit(logical.update, block.data))
+                part = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+                parts.append(part + shard.row_offset if name == fmt.EPISODE_ENDS else part)
+            for f in pending:
+                f.result()
+        whole = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        if verify:
+            if name == fmt.EPISODE_ENDS:
+                logical.update(np.ascontiguousarray(whole).data)
+            if logical.hexdigest() != self.manifest["arrays"][name]["sha256"]:
+                raise MangoError(self._mismatch(name, parts))
+        return whole
+
+    def _mismatch(self, name: str, parts: list[np.ndarray]) -> str:
+        """The message for an array that does not hash to the manifest's checksum: the first shard whose values
+        differ from its entry's, or the whole array."""
+        for shard, part in zip(self.shards, parts, strict=True):
+            local = part - shard.row_offset if name == fmt.EPISODE_ENDS else part
+            if hashlib.sha256(np.ascontiguousarray(local).data).hexdigest() != shard.arrays[name]["sha256"]:
+                return (f"{join(self.root, shard.path)}/{name}: checksum mismatch (the stored values are not the "
+                        "ones the manifest records); run mango-data validate --deep")  # fmt: skip
+        return (f"{self.root}: array {name} does not match the manifest's checksum of the whole array; run "
+                "mango-data validate --deep")  # fmt: skip
+
+    def shard_episode_ends(self) -> list[np.ndarray]:
+        """Each shard's dataset-global episode ends (reads only ``meta/episode_ends``)."""
+        return [self.shard_array(s, fmt.EPISODE_ENDS) + s.row_offset for s in self.shards]
+
+    def episodes_array(self, name: str, episodes: np.ndarray) -> np.ndarray:
+        """The rows of ``episodes`` (in the order given) of the logical array ``name``, reading only the shards that
+        hold them and, in each, only the chunks their row ranges touch."""
+        if name not in self.manifest["arrays"]:
+            raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+        per_shard = self.shard_episode_ends()
+        counts = np.cumsum([0] + [len(e) for e in per_shard])
+        parts = []
+        for e in np.asarray(episodes, dtype=np.int64):
+            if not 0 <= e < counts[-1]:
+                raise MangoError(f"{self.root}: episode {e} out of range (0..{counts[-1] - 1})")
+            k = int(np.searchsorted(counts, e, side="right") - 1)
+            shard, local = self.shards[k], int(e - counts[k])
+            ends = per_shard[k] - shard.row_offset
+            lo, hi = (int(ends[local - 1]) if local else 0), int(ends[local])
+            parts.append(self._read(shard, name, slice(lo, hi)))
+        return np.concatenate(parts)
+
+    def episode(self, index: int) -> dict[str, np.ndarray]:
+        """Every per-row array of episode ``index``, as a dict of numpy arrays."""
+        if not 0 <= index < self.num_episodes:
+            raise MangoError(f"{self.root}: episode {index} out of range (0..{self.num_episodes - 1})")
+        first = 0
+        for shard in self.shards:
+            if index < first + shard.episodes:
+                ends = self.shard_array(shard, fmt.EPISODE_ENDS)
+                e = index - first
+                lo, hi = (int(ends[e - 1]) if e else 0), int(ends[e])
+                return {name: self._read(shard, name, slice(lo, hi)) for name in self.array_names
+                        if name != fmt.EPISODE_ENDS}  # fmt: skip
+            first += shard.episodes
+        raise AssertionError("episode counts in the manifest do not add up")
+
+
+def _memory_bytes() -> int:
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 1 << 40
+
+
+def check_declared_size(array: zarr.Array, shard: ShardInfo, name: str, where: str) -> None:
+    """Refuse, before allocating, an array whose stored shape is not the one the manifest records for it, or whose
+    size would not fit in this machine's memory (hostile or damaged metadata)."""
+    entry = shard.arrays.get(name)
+    if entry is not None and list(array.shape) != list(entry["shape"]):
+        raise MangoError(f"{where}: stored shape {list(array.shape)} differs from the manifest's {entry['shape']}")
+    size = int(np.prod(array.shape, dtype=np.float64) * array.dtype.itemsize)
+    if size > _memory_bytes():
+        raise MangoError(f"{where}: declares {size / 2**30:.1f} GiB, more than this machine's memory; refusing "
+                         "to read it")  # fmt: skip
+
+
+def _read_metadata(root: str, rel: str) -> object:
+    where = join(root, rel)
+    if is_url(root):
+        import fsspec
+
+        with fsspec.open(where, "rb") as f:
+            return files.parse_json(f.read(files.MAX_JSON_BYTES + 1), where)
+    return files.read_json(where, "zarr metadata")
+
+
+def metadata_problems(ds: Dataset, shard: ShardInfo) -> list[str]:
+    """Where a shard's per-array ``zarr.json`` disagrees with its consolidated metadata (Mango reads the latter,
+    plain zarr readers the former, so both must say the same), or cannot be read."""
+    base = join(ds.root, shard.path)
+    try:
+        root = _read_metadata(ds.root, f"{shard.path}/zarr.json")
+        consolidated = root["consolidated_metadata"]["metadata"]
+        if not isinstance(consolidated, dict):
+            raise TypeError("not an object")
+    except MangoError as exc:
+        return [str(exc)]
+    except (OSError, KeyError, TypeError) as exc:
+        return [f"{base}/zarr.json: has no usable consolidated metadata ({type(exc).__name__}: {exc})"]
+    problems = []
+    for name, entry in consolidated.items():
+        if not isinstance(entry, dict):
+            problems.append(f"{base}/zarr.json: consolidated metadata of {name!r} is not an object")
+            continue
+        try:
+            files.component(name.replace("/", "_"), "consolidated metadata name", base)
+            own = _read_metadata(ds.root, f"{shard.path}/{name}/zarr.json")
+        except MangoError as exc:
+            problems.append(str(exc))
+            continue
+        except OSError as exc:
+            problems.append(f"{base}/{name}/zarr.json: cannot be read ({exc})")
+            continue
+        expected = {k: v for k, v in entry.items() if k != "consolidated_metadata"}
+        if isinstance(own, dict):
+            own = {k: v for k, v in own.items() if k != "consolidated_metadata"}
+        if own != expected:
+            problems.append(f"{base}/{name}/zarr.json: differs from the shard's consolidated metadata (which Mango "
+                            "reads); plain zarr readers would see other shapes or codecs")  # fmt: skip
+    return problems
+
+
+def _refuse_links_out(root: str, shard_dir: str) -> None:
+    """A shard (or any file in it) that is a symbolic link leading outside the dataset directory is refused."""
+    base = os.path.realpath(root)
+    for where in [shard_dir, *(os.path.join(d, f) for d, dirs, names in os.walk(shard_dir) for f in names + dirs)]:
+        if os.path.islink(where) or where == shard_dir:
+            real = os.path.realpath(where)
+            if real != base and not real.startswith(base + os.sep):
+                raise MangoError(f"{where}: leads outside the dataset ({real}); refusing to read it")
+
+
+def open_dataset(path: str) -> Dataset:
+    """Open the Mango dataset at ``path`` (a directory or an fsspec URL such as ``s3://bucket/ds``)."""
+    root = str(path)
+    for _ in range(10):
+        before = _identity(root)
+        manifest = load_manifest(root)
+        if _identity(root) == before:  # the manifest read is the one of the directory identified
+            return Dataset(root, manifest, before)
+    raise MangoError(f"{root}: is being replaced over and over while it is opened; try again later")
+
+
+def is_image(name: str) -> bool:
+    return name.startswith("data/images/") or name.endswith("/image")

@@ -1,0 +1,133 @@
+"""The parts and their allowed imports (docs/architecture.md), checked on the source with ``ast``.
+
+Every import counts, module-level or inside a function: a lazy import is still a dependency, and a cycle through one
+is still a cycle."""
+
+import ast
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("mango_data", "mango_learn")
+CLI = ("mango_data.cli", "mango_learn.cli", "mango_data.cli_support")  # and their submodules
+MAX_LINES = 480  # "about 450": split by responsibility, not by count
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _is(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+def _imports(name: str, path: Path) -> set[str]:
+    """The project modules ``name`` imports (``from pkg import mod`` is the module; ``from mod import x`` is mod)."""
+    out = set()
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, base] if base else anchor)
+            for alias in node.names:
+                out.add(f"{base}.{alias.name}" if f"{base}.{alias.name}" in MODULES else base)
+    return {m for m in out if m in MODULES and m != name}
+
+
+GRAPH = {name: _imports(name, path) for name, path in MODULES.items()}
+
+
+def test_the_graph_sees_the_project():
+    """The parse finds every package and the imports the CLIs are known to make (so the rules below can fail)."""
+    assert {"mango_data", "mango_learn", "mango_data.cli", "mango_learn.cli", "mango_data.errors"} <= set(MODULES)
+    assert "mango_data.cli_support" in GRAPH["mango_learn.cli"]
+    assert any(_is(m, "mango_data") for m in GRAPH["mango_learn.cli"])
+
+
+def test_mango_data_never_imports_the_learner():
+    bad = sorted((a, b) for a, deps in GRAPH.items() if _is(a, "mango_data") for b in deps if _is(b, "mango_learn"))
+    assert not bad, bad
+
+
+def test_the_format_package_knows_no_converter_source_curation_or_simulator():
+    forbidden = ("mango_data.convert", "mango_data.sources", "mango_data.curation", "mango_data.sim")
+    assert any(m.startswith("mango_data.format.") for m in MODULES)  # a package: spec, reader, writer, ...
+    bad = sorted((a, b) for a, deps in GRAPH.items() if _is(a, "mango_data.format")
+                 for b in deps if any(_is(b, f) for f in forbidden))  # fmt: skip
+    assert not bad, bad
+
+
+def test_sources_only_read():
+    """A source module reads a format: it writes no dataset and curates nothing."""
+    forbidden = ("mango_data.convert", "mango_data.curation", "mango_data.format.writer", "mango_data.format.publish",
+                 "mango_data.sim")  # fmt: skip
+    bad = sorted((a, b) for a, deps in GRAPH.items() if _is(a, "mango_data.sources")
+                 for b in deps if any(_is(b, f) for f in forbidden))  # fmt: skip
+    assert not bad, bad
+
+
+def test_no_library_module_imports_a_cli():
+    bad = sorted((a, b) for a, deps in GRAPH.items() if not any(_is(a, c) for c in CLI)
+                 for b in deps if any(_is(b, c) for c in CLI))  # fmt: skip
+    assert not bad, bad
+
+
+def _cycle(package: str) -> list[str] | None:
+    """One import cycle among ``package``'s modules, or None (depth-first search, colours)."""
+    nodes = [m for m in MODULES if _is(m, package)]
+    colour: dict[str, int] = defaultdict(int)  # 0 new, 1 on the stack, 2 done
+    stack: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        colour[node] = 1
+        stack.append(node)
+        for dep in sorted(GRAPH[node]):
+            if not _is(dep, package):
+                continue
+            if colour[dep] == 1:
+                return [*stack[stack.index(dep) :], dep]
+            if colour[dep] == 0 and (found := visit(dep)):
+                return found
+        stack.pop()
+        colour[node] = 2
+        return None
+
+    for node in nodes:
+        if colour[node] == 0 and (found := visit(node)):
+            return found
+    return None
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_import_cycle_inside_a_package(package):
+    cycle = _cycle(package)
+    assert cycle is None, " -> ".join(cycle or [])
+
+
+def test_a_cycle_would_be_found():
+    """The search itself: a made-up two-module cycle is reported."""
+    GRAPH["mango_data.errors"].add("mango_data.files")
+    try:
+        assert _cycle("mango_data") is not None
+    finally:
+        GRAPH["mango_data.errors"].discard("mango_data.files")
+    assert "mango_data.files" not in GRAPH["mango_data.errors"]
+
+
+def test_no_file_is_over_about_450_lines():
+    long = {name: n for name, path in MODULES.items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
+    assert not long, long
