@@ -8,9 +8,10 @@ from pathlib import Path
 
 import click
 
-from mango_data import __version__, files, numbers
+from mango_data import files, numbers
 from mango_data.cli_support import MangoGroup, ProgressBar
 from mango_data.errors import MangoError
+from mango_data.version import __version__
 
 
 @click.group(cls=MangoGroup)

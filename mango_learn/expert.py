@@ -372,19 +372,8 @@ class Expert:
 
     def __init__(self, path: str | Path) -> None:
         path = Path(path)
-        try:
-            state = torch.load(path, weights_only=True, map_location="cpu")
-        except FileNotFoundError:
-            raise MangoError(f"{path}: no such expert file") from None
-        except Exception as e:  # a damaged or foreign file: torch raises many kinds
-            raise MangoError(f"{path}: not a Mango expert file ({type(e).__name__}: {str(e).splitlines()[0]})"
-                             ) from None  # fmt: skip
-        if not isinstance(state, dict) or "actor" not in state:
-            raise MangoError(f"{path}: not a Mango expert file (no actor weights)")
+        state, hidden, obs_dim, action_dim = runtime_actor.read_expert_file(path)
         self.info = {k: v for k, v in state.items() if k != "actor"}
-        hidden = checks.check_value(f"{path}: hidden", state.get("hidden"), checks.Widths)
-        obs_dim = numbers.integer(state.get("obs_dim"), f"{path}: obs_dim", 1, 1 << 16)
-        action_dim = numbers.integer(state.get("action_dim"), f"{path}: action_dim", 1, 1 << 16)
         sac = SAC(SACConfig(hidden=hidden, precision="fp32"), obs_dim, action_dim)
         try:
             sac.actor.load_state_dict(state["actor"])

@@ -410,15 +410,15 @@ def test_the_sampler_reads_only_through_the_verifying_array(antmaze_2x4, monkeyp
 
 
 def test_every_torch_load_is_weights_only():
-    root = Path(mango_learn.__file__).parent
+    roots = [Path(mango_learn.__file__).parent, Path(mango_data.__file__).parent]
     calls = 0
-    for path in root.rglob("*.py"):
+    for path in (p for root in roots for p in root.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Call) and ast.unparse(node.func) == "torch.load":
                 calls += 1
                 kw = {k.arg: k.value for k in node.keywords}
                 assert "weights_only" in kw and ast.literal_eval(kw["weights_only"]) is True, f"{path}:{node.lineno}"
-    assert calls >= 2  # mango_learn.run.load_checkpoint and expert.Expert
+    assert calls >= 2  # mango_learn.run.load_checkpoint and mango_data.sim.actor.read_expert_file
 
 
 # 8. Errors name the input -----------------------------------------------------------------------------------------

@@ -23,12 +23,13 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from mango_data import __version__, files
+from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats, rebuild_derived
 from mango_data.format.publish import RemoteTarget, finish, prepare_output
 from mango_data.format.staging import ShardEvent, Staging
+from mango_data.version import __version__
 
 Progress = Callable[[int, int], None]  # (bytes done, bytes total)
 

@@ -29,28 +29,35 @@ def shipped_expert_path() -> Path:
     return Path(__file__).parent / "experts" / "ant-xy.pt"
 
 
+def read_expert_file(path: Path) -> tuple[dict, tuple[int, ...], int, int]:
+    """An expert file's fields, checked: (the whole state, hidden widths, obs_dim, action_dim); one MangoError line
+    for a missing, damaged or foreign file. Loaded with ``torch.load(weights_only=True)``."""
+    import torch
+
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise MangoError(f"{path}: no such expert file") from None
+    except Exception as e:  # a damaged or foreign file: torch raises many kinds
+        raise MangoError(f"{path}: not a Mango expert file ({type(e).__name__}: {str(e).splitlines()[0]})"
+                         ) from None  # fmt: skip
+    if not isinstance(state, dict) or "actor" not in state:
+        raise MangoError(f"{path}: not a Mango expert file (no actor weights)")
+    hidden = _widths(state.get("hidden"), f"{path}: hidden")
+    obs_dim = numbers.integer(state.get("obs_dim"), f"{path}: obs_dim", 1, 1 << 16)
+    action_dim = numbers.integer(state.get("action_dim"), f"{path}: action_dim", 1, 1 << 16)
+    return state, hidden, obs_dim, action_dim
+
+
 class ExpertActor:
     """``actor(obs)`` maps a batch [B, obs_dim] (for the ant: [state without xy (27), unit direction (2)]) to
     tanh(mean) [B, action_dim] as float64 — the policy ``collect`` drives the ant with. ``info``: the file's other
     fields (env, step, seed, eval_speed, …). Picklable, so it can be handed to worker processes."""
 
     def __init__(self, path: str | Path) -> None:
-        import torch
-
         path = Path(path)
-        try:
-            state = torch.load(path, weights_only=True, map_location="cpu")
-        except FileNotFoundError:
-            raise MangoError(f"{path}: no such expert file") from None
-        except Exception as e:  # a damaged or foreign file: torch raises many kinds
-            raise MangoError(f"{path}: not a Mango expert file ({type(e).__name__}: {str(e).splitlines()[0]})"
-                             ) from None  # fmt: skip
-        if not isinstance(state, dict) or "actor" not in state:
-            raise MangoError(f"{path}: not a Mango expert file (no actor weights)")
+        state, hidden, obs_dim, action_dim = read_expert_file(path)
         self.info = {k: v for k, v in state.items() if k != "actor"}
-        hidden = _widths(state.get("hidden"), f"{path}: hidden")
-        obs_dim = numbers.integer(state.get("obs_dim"), f"{path}: obs_dim", 1, 1 << 16)
-        action_dim = numbers.integer(state.get("action_dim"), f"{path}: action_dim", 1, 1 << 16)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         weights = _fit(state["actor"], _shapes(obs_dim, hidden, action_dim), path)
         self.layers = [(weights[f"trunk.layers.{i}.weight"], weights[f"trunk.layers.{i}.bias"])
