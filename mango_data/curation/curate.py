@@ -25,7 +25,7 @@ from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.publish import check_output, publish
 from mango_data.format.reader import Dataset, open_dataset
-from mango_data.format.writer import write_arrays, write_error
+from mango_data.format.writer import removed_on_failure, write_arrays
 
 
 def episode_rows(episode_ends: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -93,20 +93,11 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
                 for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
     check_output(out_path, force)
     staging = files.temporary_dir(out_path.parent, f".{out_path.name}.tmp-")
-    try:
+    with removed_on_failure(staging, out_path):  # a part that fails is named under --out, not in staging
         manifests = [subset(ds, part, staging / name,
                             lineage_of("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
                      for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
         publish(staging, out_path, force)
-    except MangoError as exc:  # a part failed: name it where the user asked for it, not in staging
-        files.remove_tree(staging)
-        raise MangoError(str(exc).replace(str(staging), str(out_path))) from None
-    except OSError as exc:
-        files.remove_tree(staging)
-        raise write_error(out, exc) from None
-    except BaseException:
-        files.remove_tree(staging)
-        raise
     return manifests
 
 

@@ -88,6 +88,23 @@ def write_error(out: Path | str, exc: OSError, kept: bool = False) -> MangoError
     return MangoError(f"{out}: cannot be written{what}: {exc.strerror or exc}; {left}")
 
 
+@contextmanager
+def removed_on_failure(tmp: Path, out: Path | str) -> Iterator[None]:
+    """Build in ``tmp`` for ``out``: if the block fails, ``tmp`` is removed; a write the filesystem refused becomes
+    ``write_error``, and a message naming a path inside ``tmp`` names it under ``out`` instead."""
+    try:
+        yield
+    except MangoError as exc:
+        files.remove_tree(tmp)
+        raise MangoError(str(exc).replace(str(tmp), str(out))) from None
+    except OSError as exc:
+        files.remove_tree(tmp)
+        raise write_error(out, exc) from None
+    except BaseException:
+        files.remove_tree(tmp)
+        raise
+
+
 def conversion_record(
     kind: str,
     sources: list[dict],
@@ -390,22 +407,18 @@ def write_arrays(
     local, target = prepare_output(out, force)
     tmp = files.temporary_dir(local.parent, f".{local.name}.tmp-")
     try:
-        images = any(n.endswith("/image") or n.startswith("data/images/") for n in names)
-        block_rows = fmt.IMAGE_BLOCK_ROWS if images else fmt.BLOCK_ROWS
-        shards = plan_shards(episode_ends, shard_rows, str(out))
-        entries, logical = write_shards(tmp, shards, episode_ends, specs, RowRange, block_rows,
-                                        min(8, os.cpu_count() or 1), None)  # fmt: skip
-        stats = derived_stats(arrays["data/state"], arrays["data/action"], arrays["data/goal_index"],
-                              arrays["data/reward"], agents)  # fmt: skip
-        manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
-                                 len(episode_ends), base.get("dataset"), base.get("recipe"), base.get("source", []))
-        finish(tmp, local, manifest, target, force)
-    except OSError as exc:
-        files.remove_tree(tmp)
-        raise write_error(out, exc) from None
-    except BaseException:
-        files.remove_tree(tmp)
-        raise
+        with removed_on_failure(tmp, out):
+            images = any(n.endswith("/image") or n.startswith("data/images/") for n in names)
+            block_rows = fmt.IMAGE_BLOCK_ROWS if images else fmt.BLOCK_ROWS
+            shards = plan_shards(episode_ends, shard_rows, str(out))
+            entries, logical = write_shards(tmp, shards, episode_ends, specs, RowRange, block_rows,
+                                            min(8, os.cpu_count() or 1), None)  # fmt: skip
+            stats = derived_stats(arrays["data/state"], arrays["data/action"], arrays["data/goal_index"],
+                                  arrays["data/reward"], agents)  # fmt: skip
+            manifest = make_manifest(kind, name or local.name, params, agents, logical, entries, stats,
+                                     len(episode_ends), base.get("dataset"), base.get("recipe"),
+                                     base.get("source", []))  # fmt: skip
+            finish(tmp, local, manifest, target, force)
     finally:
         if target is not None:
             files.remove_tree(local.parent)  # the upload build directory prepare_output made
