@@ -78,6 +78,8 @@ def cli() -> None:
 @click.option("--goal-stages", help="Manipulation: sequential goals, e.g. 0.2,0.4,0.6,0.8,1 or success.")
 @click.option("--mapping", type=click.Path(dir_okay=False, path_type=Path),
               help="MCAP robot logs: the TOML mapping of topics to agents (not needed for Mango's own exports).")
+@click.option("--env", help="The simulator the data comes from, e.g. antmaze-large-v0 [default: the recipe's, or "
+              "OGBench's pairing by the file name]; eval and plot use it.")
 @click.option("--executor", type=click.Choice(["serial", "ray"]),
               help="With a --recipe pattern: convert the recipes one after another, or as Ray tasks.")
 @click.option("--address", help="With --executor ray: an existing Ray cluster [default: a local Ray].")
@@ -111,6 +113,9 @@ def convert(**options) -> None:
         f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
         f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
     )
+    if not (manifest.get("dataset") or {}).get("env"):
+        click.echo(f"warning: no simulator is known for {out} (not a recipe, and its file name is not an OGBench "
+                   "dataset's); pass --env so that eval and plot can use it", err=True)  # fmt: skip
     if options["resume"]:
         click.echo(f"resumed: {events.count('reused')} of {len(events)} shard(s) reused (verified by "
                    "their checksums), the rest written")  # fmt: skip
@@ -242,11 +247,12 @@ def split(path: str, fractions: str, out: str, names: str | None, seed: int, for
 @click.argument("paths", nargs=-1, required=True)
 @click.option("--out", "-o", required=True, help="Dataset directory (or fsspec URL) to write.")
 @click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
-def merge(paths: tuple[str, ...], out: str, force: bool) -> None:
-    """Merge the episodes of PATHS (same factorization, layout and reward) into one dataset."""
+@click.option("--allow-mixed", is_flag=True, help="Merge datasets of different tasks (each parent's is recorded).")
+def merge(paths: tuple[str, ...], out: str, force: bool, allow_mixed: bool) -> None:
+    """Merge the episodes of PATHS (same factorization, layout, reward and task) into one dataset."""
     from mango_data.curation.curate import merge as run
 
-    _wrote(run(list(paths), out, force), out)
+    _wrote(run(list(paths), out, force, allow_mixed), out)
 
 
 @cli.command()

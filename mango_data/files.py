@@ -39,6 +39,17 @@ def is_url(path: object) -> bool:
     return "://" in str(path)
 
 
+URL_EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}  # scheme -> the extra that installs its back-end
+
+
+def url_error(url: str, exc: Exception) -> MangoError:
+    """A URL whose fsspec back-end is missing or that fsspec cannot parse, as one line saying what to install."""
+    scheme = str(url).split("://", 1)[0]
+    extra = URL_EXTRAS.get(scheme)
+    hint = f"; pip install 'mango[{extra}]'" if extra and isinstance(exc, ImportError) else ""
+    return MangoError(f"{url}: cannot be opened ({exc}){hint}")
+
+
 def local_path(path: str | os.PathLike, what: str) -> Path:
     """``path`` as a local path, refusing a URL where only local files make sense (``what`` names the option)."""
     if is_url(path):

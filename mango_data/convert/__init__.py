@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mango_data import files
 from mango_data.convert.batch import convert_pattern
 from mango_data.convert.entities import FACTORIZATION, EntityOptions, convert_entities
 from mango_data.convert.joint import ConvertOptions, convert
@@ -54,6 +55,7 @@ class ConvertRequest:
     image_size: int | None = None
     goal_stages: str | None = None
     mapping: Path | None = None
+    env: str | None = None  # the simulator the data comes from [default: the recipe's, or the file name's]
     executor: str | None = None
     address: str | None = None
 
@@ -73,6 +75,8 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
     RoboFactory .h5, RoboFactory's .zarr files), MCAP files (a Mango export, or robot logs with a mapping), a recipe's
     file, or every recipe a pattern matches (``log`` hears each one's outcome as it ends)."""
     r = request
+    if r.env is not None:
+        files.component(r.env, "--env")
     if r.recipe and (r.executor or any(c in r.recipe for c in "*?[")):
         _refuse_per_recipe_options(r)
         return Converted(outcomes=convert_pattern(r.recipe, r.out, r.source_dir, r.split, r.seed, r.shard_rows,
@@ -101,10 +105,12 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
     if any(Path(s).suffix == ".mcap" for s in sources):
         paths = [Path(s) for s in sources]
         if r.mapping is None:
+            if r.env:
+                raise MangoError("--env applies to conversions; a Mango export keeps its own env")
             done.manifest = import_mango_mcap(paths, r.out, r.force, r.resume)
         else:
             options = EntityOptions(image_size=0, seed=r.seed, goals=goals, reward=reward, shard_rows=r.shard_rows,
-                                    workers=r.workers, force=r.force, resume=r.resume)  # fmt: skip
+                                    workers=r.workers, force=r.force, resume=r.resume, env=r.env)  # fmt: skip
             done.manifest = convert_entities(read_mapped_mcap(paths, r.mapping), r.out, options, progress=progress,
                                              on_shard=on_shard)  # fmt: skip
     elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
@@ -121,7 +127,7 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
             raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
         options = ConvertOptions(factorization=factorization, neighbour_depth=r.neighbour_depth, seed=r.seed,
                                  goals=goals, reward=reward, shard_rows=r.shard_rows, workers=r.workers,
-                                 force=r.force, resume=r.resume)  # fmt: skip
+                                 force=r.force, resume=r.resume, env=r.env)  # fmt: skip
         done.manifest = convert(sources[0], r.out, options, recipe=rec, progress=progress, on_shard=on_shard)
     return done
 
@@ -142,7 +148,7 @@ def _entity_options(r: ConvertRequest, rec: Recipe | None, goals: GoalSampling, 
     return EntityOptions(
         image_size=r.image_size if r.image_size is not None else (rec.image_size if rec else 64),
         seed=r.seed, goals=goals, reward=reward, goal_stages=GoalStages.parse(stages) if stages else None,
-        shard_rows=r.shard_rows, workers=r.workers, force=r.force, resume=r.resume,
+        shard_rows=r.shard_rows, workers=r.workers, force=r.force, resume=r.resume, env=r.env,
     )  # fmt: skip
 
 
@@ -152,7 +158,7 @@ def _refuse_per_recipe_options(r: ConvertRequest) -> None:
                  p_cur=r.p_cur != 0.2, p_traj=r.p_traj != 0.5, p_rand=r.p_rand != 0.3, offsets=r.offsets != "geometric",
                  discount=r.discount, reward=r.reward_kind != "index", reward_hit=r.reward_hit != 0.0,
                  reward_miss=r.reward_miss != -1.0, image_size=r.image_size, goal_stages=r.goal_stages,
-                 mapping=r.mapping)  # fmt: skip
+                 mapping=r.mapping, env=r.env)  # fmt: skip
     extra = [k for k, v in given.items() if v]
     if extra:
         raise MangoError(f"--recipe {r.recipe!r} converts each recipe with its own settings; drop "

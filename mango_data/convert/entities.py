@@ -57,6 +57,7 @@ class EntityOptions:
     workers: int | None = None  # threads decoding and resizing frames, and writing (None: one per CPU); not hashed
     force: bool = False
     resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
+    env: str | None = None  # the simulator (None: the recipe's, else the one the source names)
 
 
 @dataclass(frozen=True)
@@ -243,7 +244,7 @@ def _convert(
             shard_entries, logical = write_shards(staging.dataset, shards, src.episode_ends, arrays, block,
                                                   block_rows, options.workers, progress, staging)  # fmt: skip
             stats_result = stats.result()
-        dataset = {"name": src.name, "split": "train", "env": recipe.env if recipe else src.env_id}
+        dataset = {"name": src.name, "split": "train", "env": options.env or (recipe.env if recipe else src.env_id)}
         manifest = make_manifest("multi-entity", recipe.name if recipe else out.name, params, agents, logical,
                                  shard_entries, stats_result, len(src.episode_ends), dataset,
                                  recipe.name if recipe else None, sources)  # fmt: skip

@@ -46,6 +46,7 @@ class ConvertOptions:
     workers: int | None = None  # threads handing blocks to zarr (None: one per CPU); not hashed
     force: bool = False  # replace an existing Mango dataset at the output
     resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
+    env: str | None = None  # the simulator (None: the recipe's, else OGBench's pairing by the file name, if any)
 
 
 
@@ -138,7 +139,8 @@ def _convert(
     shard_entries, logical = write_shards(
         staging.dataset, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress, staging
     )
-    dataset = {"name": dataset_name, "split": split, "env": recipe.env if recipe else env_id_of(dataset_name)}
+    env = options.env or (recipe.env if recipe else env_id_of(dataset_name))
+    dataset = {"name": dataset_name, "split": split, "env": env}
     manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
                              shard_entries, stats.result(), len(src.episode_ends), dataset,
                              recipe.name if recipe else None, sources)  # fmt: skip

@@ -54,8 +54,12 @@ def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.n
 
 
 def lineage_of(operation: str, parents: list[Dataset], **args) -> dict:
+    """What a curated dataset was made by: the operation, its arguments, and each parent's name, content_sha256,
+    task (its ``dataset``: OGBench name, split, env) and recipe (hashed with the params)."""
     return {"operation": operation, **args,
-            "parents": [{"name": p.manifest["name"], "content_sha256": p.content_sha256} for p in parents]}  # fmt: skip
+            "parents": [{"name": p.manifest["name"], "content_sha256": p.content_sha256,
+                         "dataset": p.manifest.get("dataset"), "recipe": p.manifest.get("recipe")}
+                        for p in parents]}  # fmt: skip
 
 
 def subset(ds: Dataset, episodes: np.ndarray, out: Path | str, lineage: dict, seed: int, force: bool) -> dict:
@@ -137,9 +141,12 @@ def filter_episodes(path: str, out: str | Path, success_only: bool = False, min_
     return subset(ds, np.flatnonzero(keep), out, lineage_of("filter", [ds], **args), seed, force)
 
 
-def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
+def merge(paths: list[str], out: str | Path, force: bool = False, allow_mixed: bool = False) -> dict:
     """The episodes of every dataset of ``paths``, in order. They must have the same kind, agents (the same
-    factorization and layout), reward and array layout."""
+    factorization and layout), reward and array layout, and the same task (``dataset``: name, env; and recipe)
+    unless ``allow_mixed``: then the result's task is what the parents share (a name or env they do not share is
+    left empty, so ``eval`` asks for ``--env``), its sources are all of theirs, and its lineage records every
+    parent's task."""
     if len(paths) < 2:
         raise MangoError("give two or more datasets to merge")
     dss = [open_dataset(p) for p in paths]
@@ -156,6 +163,7 @@ def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
             if a != b:
                 raise MangoError(f"{ds.root}: its {what} differ from {dss[0].root}'s; only datasets of the same "
                                  "factorization, layout and reward merge")  # fmt: skip
+    base = _merged_description(dss, allow_mixed)
     arrays: dict[str, list[np.ndarray]] = {n: [] for n in dss[0].array_names if n != fmt.EPISODE_ENDS}
     ends, offset = [], 0
     for ds in dss:
@@ -165,5 +173,27 @@ def merge(paths: list[str], out: str | Path, force: bool = False) -> dict:
         ends.append(ds.episode_ends + offset)
         offset += ds.num_rows
     merged = {name: np.concatenate(parts) for name, parts in arrays.items()}
-    return write_arrays(out, merged, np.concatenate(ends), first, force=force, derived_from=lineage_of("merge", dss))
+    return write_arrays(out, merged, np.concatenate(ends), base, force=force, derived_from=lineage_of("merge", dss))
+
+
+def _merged_description(dss: list[Dataset], allow_mixed: bool) -> dict:
+    """The first parent's manifest, with the task the parents share (refusing different tasks unless
+    ``allow_mixed``) and every parent's sources."""
+    first = dss[0].manifest
+    task = [(ds.manifest.get("dataset") or {}, ds.manifest.get("recipe")) for ds in dss]
+    for ds, (described, recipe) in zip(dss[1:], task[1:], strict=True):
+        if (described, recipe) != task[0] and not allow_mixed:
+            theirs, ours = described.get("name") or recipe, task[0][0].get("name") or task[0][1]
+            raise MangoError(f"{ds.root}: its task ({theirs}, env {described.get('env')}) differs from "
+                             f"{dss[0].root}'s ({ours}, env {task[0][0].get('env')}); pass --allow-mixed to merge "
+                             "different tasks (every parent's task is then recorded in the lineage)")  # fmt: skip
+    shared = {k: v if all(d.get(k) == v for d, _ in task) else None for k, v in task[0][0].items()}
+    sources, seen = [], set()
+    for ds in dss:
+        for f in ds.manifest.get("source", []):
+            if (f.get("name"), f.get("sha256")) not in seen:
+                seen.add((f.get("name"), f.get("sha256")))
+                sources.append(f)
+    recipe = task[0][1] if all(r == task[0][1] for _, r in task) else None
+    return {**first, "dataset": shared or first.get("dataset"), "recipe": recipe, "source": sources}
 

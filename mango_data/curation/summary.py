@@ -39,6 +39,21 @@ def summarize(ds: Dataset) -> dict:
     }
 
 
+def describe_lineage(lineage: dict) -> str:
+    """``split (fractions [0.9, 0.1], seed 0, part train) of ds 1a2b3c4d5e6f`` — a curated dataset's operation, its
+    arguments and every parent (name, content_sha256 and, where the parents differ, task)."""
+    args = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lineage.items() if k not in ("operation", "parents"))
+    parents = lineage.get("parents") or []
+    tasks = {str((p.get("dataset") or {}).get("name")) for p in parents if isinstance(p, dict)}
+
+    def parent(p: dict) -> str:
+        task = (p.get("dataset") or {}).get("name")
+        return f"{p.get('name')} {str(p.get('content_sha256'))[:12]}" + (f" [{task}]" if len(tasks) > 1 else "")
+
+    return (f"{lineage.get('operation')}{f' ({args})' if args else ''} of "
+            f"{', '.join(parent(p) for p in parents if isinstance(p, dict))}")  # fmt: skip
+
+
 def _reduce(values: float | list[float], kind: str) -> float:
     """One number per array: min of mins, max of maxes, mean of column means/stds."""
     v = np.atleast_1d(np.asarray(values, dtype=np.float64))
@@ -65,13 +80,17 @@ def format_summary(s: dict) -> str:
         f"  [{ds.get('name')}/{ds.get('split')}, env {ds.get('env')}]",
         f"rows            {s['rows']:,} ({s['valid_rows']:,} valid transitions) in {s['episodes']:,} episodes "
         f"(length {el['min']}..{el['max']}, mean {el['mean']:.1f}), {s['shards']} shard(s)",
-        f"factorization   {p['factorization']} on the {p['layout']} layout, neighbour depth {p['neighbour_depth']}",
-        f"goals           seed {p['seed']}: cur {g['p_cur']} / traj {g['p_traj']} / rand {g['p_rand']}, "
+        f"factorization   {p['factorization']} on the {p.get('layout')} layout, neighbour depth "
+        f"{p.get('neighbour_depth', 0)}",
+        f"goals           seed {p.get('seed')}: cur {g['p_cur']} / traj {g['p_traj']} / rand {g['p_rand']}, "
         f"{'geometric' if g['geometric'] else 'uniform'} offsets, discount {g['discount']}",
         f"reward          {r['kind']}: {r['hit']} at the goal, {r['miss']} elsewhere"
         + (f" (goal columns {r['columns']} within {r['threshold']})" if r["kind"] == "distance" else ""),
         f"tool            {s['tool']['name']} {s['tool']['version']}, created {s['created']}",
     ]
+    lineage = p.get("derived_from")
+    if isinstance(lineage, dict):
+        head.insert(-1, f"lineage         {describe_lineage(lineage)}")
     if s.get("kind") == "multi-entity":
         stages = p.get("goal_stages")
         head.insert(-1, f"images          {p['image_size']}x{p['image_size']} per agent camera"

@@ -31,6 +31,8 @@ def _read_manifest_bytes(root: str, where: str) -> bytes:
                 data = f.read(files.MAX_JSON_BYTES + 1)
         except FileNotFoundError:
             raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})") from None
+        except (ImportError, ValueError) as exc:  # no back-end for the scheme, or a URL fsspec cannot parse
+            raise files.url_error(root, exc) from None
         if len(data) > files.MAX_JSON_BYTES:
             raise MangoError(f"{where}: more than the {files.MAX_JSON_BYTES:,} bytes a manifest may have")
         return data

@@ -150,7 +150,7 @@ class RemoteTarget:
         try:
             self.fs, self.path = fsspec.core.url_to_fs(self.url)
         except (ValueError, ImportError) as exc:
-            raise MangoError(f"{url}: not a usable fsspec URL ({exc})") from None
+            raise files.url_error(url, exc) from None
         self.name = files.component(self.path.rstrip("/").rsplit("/", 1)[-1] or "dataset", "output name", url)
 
     def check(self, force: bool) -> None:
