@@ -1,17 +1,31 @@
-"""What both command lines share: the group that turns errors into one line, and the progress bars.
+"""What both command lines share: the group that turns errors into one line, the ``--quiet`` option and progress.
 
 Library modules never import this (nor either CLI): they raise ``MangoError`` and report progress through plain
-callables; the CLIs pass these bars as those callables.
+callables; the CLIs pass the reporters below as those callables.
+
+Progress goes to stderr, and where it goes decides how: on a terminal, a tqdm bar; anywhere else (a pipe, a file,
+nohup, SLURM, CI), one compact line every ``MANGO_PROGRESS_INTERVAL`` seconds (default 10; 0: at every update), so a
+log shows the command advancing without a bar's carriage returns. ``--quiet`` turns both off.
 """
 
 from __future__ import annotations
 
+import math
+import os
 import sys
 import time
+from collections.abc import Callable, Sequence
+from typing import TextIO
 
 import click
 
 from mango_data.errors import MangoError
+
+INTERVAL_ENV = "MANGO_PROGRESS_INTERVAL"
+DEFAULT_INTERVAL_S = 10.0
+
+quiet_option = click.option("--quiet", "-q", is_flag=True,
+                            help="No progress output (bar or periodic lines); the result lines still print.")
 
 
 class MangoGroup(click.Group):
@@ -27,48 +41,183 @@ class MangoGroup(click.Group):
             raise click.ClickException(f"{where}{exc.strerror or exc}") from None
 
 
-class ProgressBar:
-    """A progress bar on stderr, only when stderr is a terminal."""
+def progress_interval() -> float:
+    """Seconds between progress lines when stderr is not a terminal: ``MANGO_PROGRESS_INTERVAL``, else 10."""
+    text = os.environ.get(INTERVAL_ENV, "").strip()
+    if not text:
+        return DEFAULT_INTERVAL_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise MangoError(f"{INTERVAL_ENV}={text!r}: expected the seconds between progress lines, a number ≥ 0")
+    return value
 
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.bar = None
-        self.shown = 0
 
-    def __call__(self, done: int, total: int) -> None:
-        if not sys.stderr.isatty():
+def duration(seconds: float) -> str:
+    """``seconds`` the way a progress line says it: 42s, 3m05s, 2h07m."""
+    s = max(0, round(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
+
+
+def losses(metrics: dict[str, float]) -> str:
+    """The ``*_loss`` metrics, by their last name (``value/value_loss`` → ``value_loss=0.25``)."""
+    return " ".join(f"{k.rsplit('/', 1)[-1]}={v:.4g}" for k, v in metrics.items() if k.endswith("_loss"))
+
+
+class _Reporter:
+    """The part every reporter shares: quiet, a terminal's tqdm bar, or a line every interval; and the rate
+    (measured from the first update of a phase, so start-up time is not counted)."""
+
+    unit = "it"
+
+    def __init__(self, quiet: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
+        self.quiet = quiet
+        self.clock = clock
+        self.interval = progress_interval()  # a bad MANGO_PROGRESS_INTERVAL fails before any work
+        self.bar = None  # the tqdm bar (a terminal)
+        self.lines = 0  # progress lines written (not a terminal)
+        self.terminal: bool | None = None  # decided at the first update
+        self.total: int | None = None
+        self.done = 0
+        self._since = clock()  # when the last line was written (or the reporter made)
+        self._first: tuple[int, float] | None = None  # (done, time) at the phase's first update
+        self._finished = False  # the phase's bar reached its total and was closed
+
+    @staticmethod
+    def _stream() -> TextIO:
+        return sys.stderr  # looked up at each write: a test (or click's runner) may have replaced it
+
+    def _is_terminal(self) -> bool:
+        try:
+            return bool(self._stream().isatty())
+        except (AttributeError, ValueError):  # closed or not a file
+            return False
+
+    def _update(self, done: int, total: int, new_phase: bool) -> bool:
+        """Advance the state; True when the caller should draw (a bar or a line)."""
+        if self.quiet:
+            return False
+        if self.terminal is None:
+            self.terminal = self._is_terminal()
+        if new_phase or self.total is None:
+            self.close()
+            self._first, self._finished = None, False
+        now = self.clock()
+        if self._first is None:
+            self._first = (done, now)
+        self.total, self.done = total, done
+        if self.terminal:
+            return True
+        if now - self._since >= self.interval:
+            self._since = now
+            return True
+        return False
+
+    def rate(self) -> float | None:
+        """Units per second since the phase's first update (None until time has passed)."""
+        if self._first is None:
+            return None
+        elapsed = self.clock() - self._first[1]
+        return (self.done - self._first[0]) / elapsed if elapsed > 0 and self.done > self._first[0] else None
+
+    def eta(self) -> str | None:
+        rate = self.rate()
+        return None if rate is None or self.total is None else duration((self.total - self.done) / rate)
+
+    def _bar(self, desc: str, initial: int = 0):
+        from tqdm import tqdm
+
+        return tqdm(total=self.total, initial=initial, desc=desc, unit=f" {self.unit}", file=self._stream(),
+                    dynamic_ncols=True, leave=True)  # fmt: skip
+
+    def _advance_bar(self, desc: str, postfix: str = "") -> None:
+        if self._finished:
             return
         if self.bar is None:
-            self.bar = click.progressbar(length=total, label=self.label, file=sys.stderr, show_eta=True)
-            self.bar.__enter__()
-        self.bar.update(done - self.shown)
-        self.shown = done
+            self.bar = self._bar(desc, initial=self._first[0] if self._first else 0)
+        if postfix:
+            self.bar.set_postfix_str(postfix, refresh=False)
+        self.bar.update(self.done - self.bar.n)
+        if self.done >= (self.total or 0):
+            self.close()
+            self._finished = True
+
+    def _line(self, text: str) -> None:
+        stream = self._stream()
+        stream.write(text + "\n")
+        stream.flush()
+        self.lines += 1
 
     def close(self) -> None:
         if self.bar is not None:
-            self.bar.__exit__(None, None, None)
+            self.bar.close()
+            self.bar = None
 
 
-class TrainingBar:
-    """Steps/s and the main losses on stderr, only when stderr is a terminal."""
+class ProgressBar(_Reporter):
+    """``(done, total)`` progress of a count (rows, episodes) on stderr. A ``total`` that changes, or a ``done`` that
+    goes back, starts a new phase (the demo simulates, then converts), labelled by the next of ``label``'s names."""
 
-    def __init__(self) -> None:
-        self.start = time.perf_counter()
-        self.first_step: int | None = None
-        self.enabled = sys.stderr.isatty()
+    def __init__(self, label: str | Sequence[str], unit: str = "rows", quiet: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+        super().__init__(quiet, clock)
+        self.labels = [label] if isinstance(label, str) else list(label)
+        self.phase = -1
+        self.unit = unit
+
+    @property
+    def label(self) -> str:
+        return self.labels[min(max(self.phase, 0), len(self.labels) - 1)]
+
+    def __call__(self, done: int, total: int) -> None:
+        new_phase = self.total is not None and (total != self.total or done < self.done)
+        if self.quiet:
+            return
+        if new_phase or self.total is None:
+            self.phase += 1
+        if not self._update(done, total, new_phase):
+            return
+        if self.terminal:
+            self._advance_bar(self.label)
+            return
+        parts = [f"{self.label}: {done:,}/{total:,} {self.unit} ({100 * done / max(total, 1):.0f}%)"]
+        rate, eta = self.rate(), self.eta()
+        if rate is not None:
+            parts.append(f"{rate:,.1f} {self.unit}/s")
+        if eta is not None:
+            parts.append(f"ETA {eta}")
+        self._line(", ".join(parts))
+
+
+class TrainingBar(_Reporter):
+    """``(step, total, metrics)`` progress of training on stderr: steps/s, the ``*_loss`` metrics and the ETA."""
+
+    unit = "steps"
+
+    def __init__(self, label: str = "training", quiet: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+        super().__init__(quiet, clock)
+        self.label = label
 
     def __call__(self, step: int, total: int, metrics: dict[str, float]) -> None:
-        if not self.enabled:
+        if not self._update(step, total, self.total is not None and total != self.total):
             return
-        if self.first_step is None:
-            self.first_step, self.start = step, time.perf_counter()
+        shown = losses(metrics)
+        if self.terminal:
+            self._advance_bar(self.label, shown)
             return
-        rate = (step - self.first_step) / max(time.perf_counter() - self.start, 1e-9)
-        losses = "  ".join(f"{k.split('/')[-1] if '/' in k else k}={v:.4g}" for k, v in metrics.items()
-                           if k.endswith("_loss"))  # fmt: skip
-        width = 30
-        done = int(width * step / total)
-        sys.stderr.write(f"\r[{'#' * done}{'-' * (width - done)}] {step}/{total}  {rate:.1f} steps/s  {losses}\x1b[K")
-        if step == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        parts = [f"{self.label}: step {step:,}/{total:,} ({100 * step / max(total, 1):.0f}%)"]
+        rate, eta = self.rate(), self.eta()
+        if rate is not None:
+            parts.append(f"{rate:,.1f} steps/s")
+        if shown:
+            parts.append(shown)
+        if eta is not None:
+            parts.append(f"ETA {eta}")
+        self._line(", ".join(parts))

@@ -42,7 +42,9 @@ def test_split_accounts_for_every_row_and_remaps_goals(uneven, tmp_path):
         part = mango_data.open(str(tmp_path / "parts" / name))
         assert mango_data.validate(part.root).ok
         assert m["params"]["derived_from"]["parents"] == [{"name": parent.manifest["name"],
-                                                           "content_sha256": parent.content_sha256}]  # fmt: skip
+                                                           "content_sha256": parent.content_sha256,
+                                                           "dataset": parent.manifest["dataset"],
+                                                           "recipe": parent.manifest["recipe"]}]  # fmt: skip
         # every episode of the part is one of the parent's, rows unchanged
         pstate = part.array("data/state")
         starts = np.concatenate([[0], part.episode_ends[:-1]])

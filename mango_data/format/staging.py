@@ -51,6 +51,29 @@ def staging_dir(out: Path) -> Path:
 STAGING_ENTRIES = {CONVERSION, "dataset", "done"}  # all a staging directory ever holds (and temporary files)
 
 
+def finished_shards(out: str | os.PathLike) -> int:
+    """How many shards an interrupted conversion to ``out`` finished (completion records in its staging directory):
+    what ``--resume`` could reuse and a run without it discards. 0 for a URL, for no (or a foreign) staging
+    directory, and while another conversion holds it (it is not interrupted). Never raises, never changes it."""
+    if "://" in str(out):
+        return 0
+    root = staging_dir(Path(out))
+    try:
+        if not (files.is_real_dir(root) and (root / CONVERSION).is_file()):
+            return 0
+        if fcntl is not None:
+            fd = os.open(root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_NOFOLLOW", 0))
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return 0
+            finally:
+                os.close(fd)  # drops the shared lock at once
+        return sum(1 for _ in (root / "done").glob("shard-*.json"))
+    except OSError:
+        return 0
+
+
 def _shard_files(shard_dir: Path) -> dict[str, int] | None:
     """Every file of a shard directory, by path relative to it, with its size (None if it holds a symbolic link:
     not something Mango wrote, so never reused)."""

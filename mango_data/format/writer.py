@@ -31,7 +31,7 @@ from mango_data.format.publish import RemoteTarget, finish, prepare_output
 from mango_data.format.staging import ShardEvent, Staging
 from mango_data.version import __version__
 
-Progress = Callable[[int, int], None]  # (bytes done, bytes total)
+Progress = Callable[[int, int], None]  # (rows done, rows in all)
 
 
 @dataclass(frozen=True)
@@ -225,8 +225,7 @@ def write_shards(
     With ``staging`` (``root`` is ``staging.dataset``), a shard an interrupted run finished is reused when it verifies
     (``_reuse``), and each shard written gets its completion record."""
     n = int(episode_ends[-1])
-    total = sum(a.row_bytes() for a in arrays.values()) * n
-    done = 0
+    done = 0  # rows written or reused, for ``progress``
     logical = {name: hashlib.sha256() for name in arrays}
     ends_hash = hashlib.sha256(np.ascontiguousarray(episode_ends, dtype=np.int64).data)
 
@@ -248,9 +247,9 @@ def write_shards(
                 if reused is not None:
                     entries.append(reused)
                     staging.record_reused(shard.index)
-                    done += sum(a.row_bytes() for a in arrays.values()) * shard.rows
+                    done += shard.rows
                     if progress is not None:
-                        progress(done, total)
+                        progress(done, n)
                     continue
                 staging.forget(shard.index)
             group = zarr.open_group(str(root / path), mode="w-", zarr_format=3)
@@ -274,9 +273,9 @@ def write_shards(
                 for f in in_flight:
                     f.result()
                 in_flight = [pool.submit(store, zs[name], local_lo, data) for name, data in datas.items()]
-                done += sum(d.nbytes for d in datas.values())
+                done += hi - lo
                 if progress is not None:
-                    progress(done, total)
+                    progress(done, n)
             for f in in_flight:
                 f.result()
             zarr.consolidate_metadata(str(root / path))
