@@ -12,7 +12,8 @@ later run finds it, and holds an exclusive lock (``flock``) on it while it runs:
                               decoded values) and the size of each of its files
 
 A second conversion to the same ``--out`` while one runs fails at once. Without ``--resume``, whatever an earlier,
-interrupted conversion left there is removed and the conversion starts over. With ``--resume`` it must be the same
+interrupted conversion left there is removed and the conversion starts over (``mango-data convert`` first says how
+many finished shards ``--resume`` would have reused: ``finished_shards``). With ``--resume`` it must be the same
 conversion (``conversion.json`` equal, else a MangoError naming what differs); each finished shard whose files are
 all there with their recorded sizes and whose arrays decode to their recorded checksums is reused, any other is
 written again. The result is what an uninterrupted run gives: the same arrays and ``content_sha256``.
