@@ -9,9 +9,24 @@ from pathlib import Path
 import click
 
 from mango_data import files, numbers
-from mango_data.cli_support import MangoGroup, ProgressBar
+from mango_data.cli_support import MangoGroup, ProgressBar, quiet_option
 from mango_data.errors import MangoError
+from mango_data.factorization import factorization_names, load_factorization
+from mango_data.sim.examples import EXAMPLES, MANISKILL_EXAMPLE
 from mango_data.version import __version__
+
+
+def _factorization_help() -> str:
+    """Every factorization the manifests define, by body: ``2x4, 2x4d or 4x2 (ant); 2x1 (point)``."""
+    by_body: dict[str, list[str]] = {}
+    for name in factorization_names():
+        by_body.setdefault(load_factorization(name).body, []).append(name)
+    return "; ".join(f"{', '.join(n[:-1]) + ' or ' + n[-1] if len(n) > 1 else n[0]} ({body})"
+                     for body, n in by_body.items())  # fmt: skip
+
+
+_FACTORIZATIONS = _factorization_help()
+_EXAMPLE_NAMES = [*EXAMPLES, MANISKILL_EXAMPLE]
 
 
 @click.group(cls=MangoGroup)
@@ -23,7 +38,7 @@ def cli() -> None:
 @cli.command()
 @click.argument("sources", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, help="Dataset directory (or fsspec URL) to write.")
-@click.option("--factorization", "-f", help="How agents split the robot: 2x4, 2x4d or 4x2 (OGBench sources).")
+@click.option("--factorization", "-f", help=f"How agents split the robot (OGBench sources): {_FACTORIZATIONS}.")
 @click.option("--recipe", help="A MangoBench recipe (see `mango-data recipes`); sets source, factorization, discount.")
 @click.option(
     "--source-dir",
@@ -83,7 +98,8 @@ def cli() -> None:
 @click.option("--executor", type=click.Choice(["serial", "ray"]),
               help="With a --recipe pattern: convert the recipes one after another, or as Ray tasks.")
 @click.option("--address", help="With --executor ray: an existing Ray cluster [default: a local Ray].")
-def convert(**options) -> None:
+@quiet_option
+def convert(quiet: bool, **options) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
     (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, or a --recipe's file."""
     from mango_data.convert import ConvertRequest, convert_sources
@@ -95,7 +111,9 @@ def convert(**options) -> None:
         click.echo(f"{outcome['recipe']}: {outcome['status']}: {what}")
 
     out = options["out"]
-    bar = ProgressBar("converting")
+    if not options["resume"]:
+        _resume_hint(out)
+    bar = ProgressBar("converting", "rows", quiet=quiet)
     try:
         result = convert_sources(ConvertRequest(**options), progress=bar, log=log)
     finally:
@@ -168,22 +186,24 @@ def recipes(as_json: bool) -> None:
         click.echo(f"{r.name:34} {r.dataset:30} {r.env:22} {r.family:12} {size}")
 
 
-@cli.command()
+@cli.command(help="Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator (or, for "
+             f"{MANISKILL_EXAMPLE}, a ManiSkill3 multi-agent .h5 + .json; needs the maniskill extra and Vulkan).\n\n"
+             "NAME is one of these (`list` prints them):\n\n\b\n" + "\n".join(f"  {n}" for n in _EXAMPLE_NAMES))
 @click.argument("name")
 @click.option("--out", "-o", required=True, help="FILE.npz to write.")
 @click.option("--episodes", type=numbers.COUNT, help="Number of episodes [default: the example's].")
 @click.option("--episode-rows", type=numbers.Integer(2), help="Rows per episode [default: the example's].")
 @click.option("--seed", default=0, show_default=True, type=numbers.SEED)
 @click.option("--force", is_flag=True, help="Overwrite --out.")
-def example(name: str, out: str, episodes: int | None, episode_rows: int | None, seed: int, force: bool) -> None:
-    """Write NAME, a small dataset in OGBench's file format, by running the OGBench simulator (or, for
-    maniskill-two-robot, a ManiSkill3 multi-agent .h5 + .json; needs the maniskill extra and Vulkan)."""
-    from mango_data.sim.examples import EXAMPLES, MANISKILL_EXAMPLE, make_example
+@quiet_option
+def example(name: str, out: str, episodes: int | None, episode_rows: int | None, seed: int, force: bool,
+            quiet: bool) -> None:  # fmt: skip
+    from mango_data.sim.examples import make_example
 
     if name == "list":
-        click.echo("\n".join([*EXAMPLES, MANISKILL_EXAMPLE]))
+        click.echo("\n".join(_EXAMPLE_NAMES))
         return
-    bar = ProgressBar(f"simulating {name}")
+    bar = ProgressBar(f"simulating {name}", "rows", quiet=quiet)
     try:
         path = make_example(name, files.local_path(out, "--out"), episodes, episode_rows, seed, force, progress=bar)
     finally:
@@ -194,14 +214,15 @@ def example(name: str, out: str, episodes: int | None, episode_rows: int | None,
 @cli.command()
 @click.option("--out", "-o", default="mango-demo", show_default=True, help="Directory for the demo's files.")
 @click.option("--force", is_flag=True, help="Replace the demo's own files from an earlier run.")
-def demo(out: str, force: bool) -> None:
+@quiet_option
+def demo(out: str, force: bool, quiet: bool) -> None:
     """The embedded default: simulate a small antmaze-medium dataset, convert it (2x4), validate, inspect."""
     from mango_data.curation.summary import format_summary, summarize
     from mango_data.format.reader import open_dataset
     from mango_data.format.validate import validate as check
     from mango_data.sim.demo import run_demo
 
-    bar = ProgressBar("demo")
+    bar = ProgressBar(("demo: simulating", "demo: converting"), "rows", quiet=quiet)
     try:
         source, dataset = run_demo(files.local_path(out, "--out"), force=force, progress=bar)
     finally:
@@ -211,6 +232,17 @@ def demo(out: str, force: bool) -> None:
         raise MangoError("; ".join(report.problems))
     click.echo(f"simulated {source}\nconverted and validated {dataset} ({report.arrays_checked} arrays checked)\n")
     click.echo(format_summary(summarize(open_dataset(str(dataset)))))
+
+
+def _resume_hint(out: str) -> None:
+    """Say on stderr that an interrupted conversion to ``out`` left shards ``--resume`` would reuse (this run, without
+    it, discards them and starts over)."""
+    from mango_data.format.staging import finished_shards, staging_dir
+
+    n = finished_shards(out)
+    if n:
+        click.echo(f"{staging_dir(Path(out))}: an interrupted conversion to {out} finished {n} shard(s); --resume "
+                   "would reuse them (without it they are discarded and the conversion starts over)", err=True)
 
 
 def _floats(text: str, option: str) -> list[float]:
@@ -301,14 +333,16 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
 
 @cli.command()
 @click.argument("path")
-@click.option("--format", "fmt_name", type=click.Choice(["mcap"]), default="mcap", show_default=True)
-@click.option("--out", "-o", required=True, help="FILE.mcap to write.")
+@click.option("--format", "fmt_name", type=click.Choice(["mcap", "dp-zarr"]), default="mcap", show_default=True,
+              help="mcap: one MCAP file for Foxglove; dp-zarr: RoboFactory's Diffusion Policy zarr, one per agent.")
+@click.option("--out", "-o", required=True, help="FILE.mcap to write, or (dp-zarr) the directory of per-agent zarrs.")
 @click.option("--episodes", help="Comma-separated episode indices [default: all].")
 @click.option("--rate", default=10.0, show_default=True, type=numbers.Real(0.0, 1e6, lo_open=True),
               help="Control rate (Hz): row r is logged at r / rate s.")
-@click.option("--force", is_flag=True, help="Replace an existing --out file.")
+@click.option("--force", is_flag=True, help="Replace an existing --out (dp-zarr: only a previous dp-zarr export).")
 def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float, force: bool) -> None:
-    """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows."""
+    """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows, or as RoboFactory's
+    per-agent Diffusion Policy zarr files (--format dp-zarr)."""
     from mango_data.curation.export import export_mcap
     from mango_data.format.reader import open_dataset
 
@@ -318,6 +352,17 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
             chosen = [numbers.parse_int(x, "--episodes entry", 0) for x in episodes.split(",") if x.strip()]
         except MangoError as exc:
             raise MangoError(f"--episodes {episodes!r}: expected comma-separated episode indices ({exc})") from None
+    if fmt_name == "dp-zarr":
+        from mango_data.curation.dp_export import export_dp_zarr
+
+        if click.get_current_context().get_parameter_source("rate") != click.core.ParameterSource.DEFAULT:
+            raise MangoError("--rate applies to --format mcap only; a dp-zarr export has no clock")
+        result = export_dp_zarr(open_dataset(path), files.local_path(out, "--out"), chosen, force)
+        dropped = ("; each episode's final observation (no action) left out, as RoboFactory's pipeline does"
+                   if result["dropped_rows"] else "")  # fmt: skip
+        click.echo(f"wrote {out}: {', '.join(result['files'])} ({result['rows']:,} rows of {result['episodes']} "
+                   f"episode(s){dropped})")  # fmt: skip
+        return
     result = export_mcap(open_dataset(path), files.local_path(out, "--out"), chosen, rate, force)
     click.echo(f"wrote {out}: {result['rows']:,} rows of {result['episodes']} episode(s), "
                f"{result['messages']:,} messages")  # fmt: skip
@@ -365,14 +410,16 @@ def verify(path: str, lock_file: str, name: str | None) -> None:
 @click.option("--val-episodes", type=numbers.NON_NEGATIVE,
               help="Episodes in FILE-val.npz [default: a tenth; 0: no file].")
 @click.option("--force", is_flag=True, help="Overwrite FILE.npz and FILE-val.npz.")
+@quiet_option
 def collect(env: str, kind: str, episodes: int, out: str, noise: float | None, expert: str | None, seed: int,
-            workers: int, episode_steps: int | None, val_episodes: int | None, force: bool) -> None:  # fmt: skip
+            workers: int, episode_steps: int | None, val_episodes: int | None, force: bool,
+            quiet: bool) -> None:  # fmt: skip
     """Collect a new maze dataset in ENV (e.g. antmaze-medium-v0) by OGBench's procedure, in OGBench's file format."""
     from mango_data.sim.collect import collect as run_collect
     from mango_data.sim.collect import make_spec
 
     spec = make_spec(env, kind, episodes, noise, expert, seed, episode_steps, val_episodes)
-    bar = ProgressBar(f"collecting {env} {kind}")
+    bar = ProgressBar(f"collecting {env} {kind}", "episodes", quiet=quiet)
     try:
         result = run_collect(spec, files.local_path(out, "--out"), workers, force, progress=bar)
     finally:

@@ -7,7 +7,7 @@ import sys
 import click
 
 from mango_data import numbers
-from mango_data.cli_support import MangoGroup, TrainingBar
+from mango_data.cli_support import MangoGroup, ProgressBar, TrainingBar, quiet_option
 from mango_data.errors import MangoError
 from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
 from mango_learn.version import __version__
@@ -26,7 +26,8 @@ def cli() -> None:
 @click.option("--steps", type=COUNT, help="Gradient steps in all [default: 1,000,000].")
 @click.option("--batch-size", type=COUNT, help="Rows per batch [default: 1024].")
 @click.option("--hidden", help="MLP widths, e.g. 512,512,512.")
-@click.option("--lr", type=POSITIVE, help="Adam learning rate [default: 3e-4].")
+@click.option("--lr", type=POSITIVE,
+              help="Adam learning rate [default: the algorithm's config's lr: 3e-4, gcomiga 5e-4].")
 @click.option("--seed", type=SEED, help="Seed [default: 0].")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="[default: auto]")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="bf16 autocast [default: fp32].")
@@ -38,8 +39,9 @@ def cli() -> None:
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any agent/sampler/train field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out to --steps.")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
+@quiet_option
 def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precision, goals, log_every,
-        checkpoint_every, eval_every, eval_episodes, sets, resume, force) -> None:  # fmt: skip
+        checkpoint_every, eval_every, eval_episodes, sets, resume, force, quiet) -> None:  # fmt: skip
     """Train ALGO on the Mango dataset DATASET into the run directory --out.
 
     ALGO: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde."""
@@ -55,9 +57,12 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
     train = {k: v for k, v in given.items() if v is not None}
     if not resume and dataset is None:
         raise MangoError("give the DATASET to train on (or --resume an existing run)")
-    run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, force=force, sets=overrides,
-                  progress=TrainingBar(),
-                  announce=lambda text: click.echo(text, err=True), **train)  # fmt: skip
+    bar = TrainingBar(quiet=quiet)
+    try:
+        run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, force=force, sets=overrides,
+                      progress=bar, announce=lambda text: click.echo(text, err=True), **train)  # fmt: skip
+    finally:
+        bar.close()
     click.echo(f"trained {run.config.algo} to step {run.step} in {out} "
                f"(dataset {run.dataset['name']}, {run.dataset['content_sha256'][:12]}…)")  # fmt: skip
 
@@ -70,16 +75,20 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 @click.option("--seed", type=SEED, default=0, show_default=True)
 @click.option("--out", help="Write the result here as JSON.")
 @click.option("--video", help="Also render one unscored episode per task into this directory (task-<k>.gif).")
+@quiet_option
 def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
-             video: str | None) -> None:  # fmt: skip
+             video: str | None, quiet: bool) -> None:  # fmt: skip
     """Evaluate RUN on each task's goal in the simulator (OGBench's protocol) and print the success rates."""
     from mango_learn.evaluate import evaluate as run_eval
 
     task_ids = tuple(numbers.parse_int(t, f"--tasks {tasks!r}", 1, 1 << 20) for t in tasks.split(",") if t.strip())
     if not task_ids or len(set(task_ids)) != len(task_ids):
         raise MangoError(f"--tasks {tasks!r}: expected distinct comma-separated task ids, e.g. 1,2,3,4,5")
-    bar = _EpisodeBar()
-    result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video)
+    bar = ProgressBar("evaluating", "episodes", quiet=quiet)
+    try:
+        result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video)
+    finally:
+        bar.close()
     for t in result["tasks"]:
         click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
                    f"mean length {t['mean_length']:.1f}, final distance to goal {t['final_distance']:.2f}")  # fmt: skip
@@ -143,25 +152,21 @@ def expert() -> None:
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any expert or SAC config field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out from its checkpoint (to --steps).")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
-def expert_train(env_id, steps, out, seed, envs, sets, resume, force) -> None:  # fmt: skip
+@quiet_option
+def expert_train(env_id, steps, out, seed, envs, sets, resume, force, quiet) -> None:  # fmt: skip
     """Train the ant expert with SAC (OGBench's main_sac.py recipe) into --out."""
     from mango_learn.config import parse_sets
     from mango_learn.expert import ExpertConfig, parse_config, train_expert
 
     given = {k: v for k, v in dict(env=env_id, steps=steps, seed=seed, envs=envs).items() if v is not None}
     config, sac = parse_config(parse_sets(sets), ExpertConfig(**given))
-    run = train_expert(out, config if (steps is not None or not resume) else None, sac, resume=resume, force=force,
-                       progress=TrainingBar())
+    bar = TrainingBar("training the expert", quiet=quiet)
+    try:
+        run = train_expert(out, config if (steps is not None or not resume) else None, sac, resume=resume,
+                           force=force, progress=bar)
+    finally:
+        bar.close()
     click.echo(f"trained the expert to step {run.step} in {out} (expert weights: {out}/expert.pt)")
-
-
-class _EpisodeBar:
-    """Episodes done, on stderr, only when stderr is a terminal."""
-
-    def __call__(self, done: int, total: int) -> None:
-        if sys.stderr.isatty():
-            sys.stderr.write(f"\revaluating: {done}/{total} episodes" + ("\n" if done == total else ""))
-            sys.stderr.flush()
 
 
 def main() -> None:

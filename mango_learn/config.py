@@ -73,18 +73,49 @@ def dataset_overrides(algo: str, manifest: dict) -> dict[str, Any]:
 
 def build_config(algo: str, agent_cls: type, manifest: dict, sets: dict[str, str], train: TrainConfig) -> RunConfig:
     """Defaults → the algorithm's sampler defaults → the dataset's overrides → the user's ``--set`` values."""
-    cfg = RunConfig(algo, agent_cls.Config(), replace(SamplerConfig(), **agent_cls.sampler_defaults), train)
+    base = RunConfig(algo, agent_cls.Config(), replace(SamplerConfig(), **agent_cls.sampler_defaults), train)
     overrides = dataset_overrides(algo, manifest)
+    cfg = base
     for key, value in overrides.items():
         cfg = _assign(cfg, key, value)
-    cfg.overrides = dict(overrides)
-    for key, text in sets.items():
-        if key == "discount" and hasattr(cfg.agent, "discount"):  # one γ: the agent's and its goal offsets'
-            for qualified in ("agent.discount", "sampler.discount"):
-                cfg = _assign(cfg, qualified, text, parse=True)
-            continue
-        cfg = _assign(cfg, _qualify(cfg, key), text, parse=True)
+    cfg = apply_sets(cfg, sets)
+    given = {q for key in sets for q in _targets(cfg, key)}
+    # the record (and `fit`'s announcement) keeps the overrides that changed a default and that no --set replaced
+    cfg.overrides = {k: v for k, v in overrides.items() if k not in given and _value(base, k) != _value(cfg, k)}
     return cfg
+
+
+def apply_sets(cfg: RunConfig, sets: dict[str, str]) -> RunConfig:
+    """``cfg`` with the ``--set`` values ``sets`` (``key`` or ``section.key`` → text) parsed and assigned."""
+    for key, text in sets.items():
+        for qualified in _targets(cfg, key):
+            cfg = _assign(cfg, qualified, text, parse=True)
+    return cfg
+
+
+def set_differences(cfg: RunConfig, sets: dict[str, str]) -> list[str]:
+    """The ``--set`` values of ``sets`` that would change ``cfg``, each as ``key=text (the run has value)``."""
+    out = []
+    for key, text in sets.items():
+        for qualified in _targets(cfg, key):
+            have, new = _value(cfg, qualified), _value(_assign(cfg, qualified, text, parse=True), qualified)
+            if new != have:
+                shown = ",".join(map(str, have)) if isinstance(have, tuple) else have
+                out.append(f"{key}={text} (the run has {shown})")
+                break
+    return out
+
+
+def _targets(cfg: RunConfig, key: str) -> tuple[str, ...]:
+    """The fields a ``--set key`` assigns: one, or for ``discount`` both γs (the agent's and its goal offsets')."""
+    if key == "discount" and hasattr(cfg.agent, "discount"):
+        return ("agent.discount", "sampler.discount")
+    return (_qualify(cfg, key),)
+
+
+def _value(cfg: RunConfig, qualified: str) -> Any:
+    section, _, name = qualified.partition(".")
+    return getattr(_sections(cfg)[section], name)
 
 
 def parse_sets(items: tuple[str, ...]) -> dict[str, str]:

@@ -20,7 +20,7 @@ from mango_learn.config import TrainConfig
 from mango_learn.evaluate import run_tasks
 from mango_learn.policy import Policy
 from mango_learn.run import get_agent_class
-from mango_learn.train import Evaluator, Progress, Run, describe, resume, start, train
+from mango_learn.train import Evaluator, Progress, Run, check_unchanged, describe, resume, start, train
 
 
 def fit(
@@ -49,8 +49,7 @@ def fit(
     if not isinstance(algo, str) or not isinstance(dataset, str | os.PathLike):
         raise MangoError(f"fit: algo and dataset must be strings, got {algo!r} and {dataset!r}")
     if resume_run:
-        if sets or train_settings:
-            raise MangoError("--resume continues a run with its own config; only --steps may change")
+        check_unchanged(out, algo or None, dataset or None, sets or {}, train_settings)
         run = resume(out, steps, algo=algo or None)
     else:
         known = {f.name for f in dataclasses.fields(TrainConfig)} - {"steps"}

@@ -75,7 +75,7 @@ def aggregate(results: list[dict]) -> dict[tuple[str, str], dict[str, Cell]]:
 
 def markdown(table: dict[tuple[str, str], dict[str, Cell]]) -> str:
     """The paper's layout: one row per dataset, one column per algorithm (overall success %), then per-goal rows."""
-    datasets = sorted({d for d, _ in table})
+    datasets = sorted({d for d, _ in table}, key=task_order)
     algos = sorted({a for _, a in table})
     lines = ["| task | " + " | ".join(algos) + " |", "|---" * (len(algos) + 1) + "|"]
     for d in datasets:
@@ -103,48 +103,50 @@ def csv_text(table: dict[tuple[str, str], dict[str, Cell]]) -> str:
 
 
 def plot(table: dict[tuple[str, str], dict[str, Cell]], path: Path) -> None:
-    """Per-goal success bars (one panel per task, one bar colour per algorithm, std as whiskers), drawn with PIL."""
-    from PIL import Image, ImageDraw
-
-    datasets = sorted({d for d, _ in table})
-    algos = sorted({a for _, a in table})
-    colours = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c"]
-    panel_w, panel_h, margin = 720, 260, 40
-    img = Image.new("RGB", (panel_w, panel_h * len(datasets) + 30), "white")
-    draw = ImageDraw.Draw(img)
-    for j, a in enumerate(algos):
-        draw.rectangle([margin + 110 * j, 8, margin + 110 * j + 10, 18], fill=colours[j % len(colours)])
-        draw.text((margin + 110 * j + 14, 6), a, fill="black")
-    for i, d in enumerate(datasets):
-        top = 30 + i * panel_h
-        keys = sorted({k for (dd, _), cells in table.items() if dd == d for k in cells}, key=_order)
-        draw.text((margin, top + 4), d, fill="black")
-        base, height = top + panel_h - 30, panel_h - 60
-        draw.line([margin, base, panel_w - 10, base], fill="black")
-        for frac in (0.0, 0.5, 1.0):
-            y = base - frac * height
-            draw.text((4, y - 6), f"{int(frac * 100)}%", fill="black")
-        group_w = (panel_w - margin - 20) / len(keys)
-        bar_w = group_w * 0.8 / len(algos)
-        for g, k in enumerate(keys):
-            x0 = margin + g * group_w + group_w * 0.1
-            draw.text((x0, base + 6), k, fill="black")
-            for j, a in enumerate(algos):
-                cell = table.get((d, a), {}).get(k)
-                if cell is None:
-                    continue
-                x = x0 + j * bar_w
-                y = base - cell.mean / 100 * height
-                draw.rectangle([x, y, x + bar_w - 2, base], fill=colours[j % len(colours)])
-                lo, hi = (
-                    base - max(cell.mean - cell.std, 0) / 100 * height,
-                    base - min(cell.mean + cell.std, 100) / 100 * height,
-                )
-                draw.line([x + bar_w / 2, lo, x + bar_w / 2, hi], fill="black")
+    """``figure(table)`` as a PNG at ``path`` (written atomically)."""
     png = io.BytesIO()
-    img.save(png, format="PNG")
+    figure(table).savefig(png, format="png", dpi=100)
     files.make_dirs(path.parent)
     files.write_atomic(path, png.getvalue())
+
+
+def figure(table: dict[tuple[str, str], dict[str, Cell]]):
+    """Per-goal success bars (a matplotlib Figure, no pyplot state): one panel per task in the paper's order, one
+    bar colour per algorithm, the std over runs as error bars, labelled axes and a legend."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    datasets = sorted({d for d, _ in table}, key=task_order)
+    algos = sorted({a for _, a in table})
+    fig = Figure(figsize=(8, 2.8 * len(datasets)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(datasets), 1, squeeze=False)[:, 0]
+    width = 0.8 / len(algos)
+    for ax, d in zip(axes, datasets, strict=True):
+        keys = sorted({k for (dd, _), cells in table.items() if dd == d for k in cells}, key=_order)
+        for j, a in enumerate(algos):
+            cells = table.get((d, a), {})
+            xs = [g + (j - (len(algos) - 1) / 2) * width for g, k in enumerate(keys) if k in cells]
+            means = [cells[k].mean for k in keys if k in cells]
+            stds = [cells[k].std for k in keys if k in cells]
+            ax.bar(xs, means, width, yerr=stds, capsize=3, label=a, color=f"C{j}")
+        ax.set_xticks(range(len(keys)), [k.replace("task ", "goal ") for k in keys])
+        ax.set_ylim(0, 105)
+        ax.set_ylabel("success (%)")
+        ax.set_title(d, fontsize="medium")
+    axes[-1].set_xlabel("evaluation goal (mean ± std over runs)")
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize="small", title="algorithm")
+    return fig
+
+
+def task_order(label: str) -> tuple[int, str]:
+    """The paper's task order — the recipes' (``manifests/recipes.toml``): antmaze navigate, stitch and explore over
+    medium, large and teleport, then giant, antsoccer, manipulation, each with its factorizations — for a report
+    label ``dataset (factorization)``; unknown tasks after, by name."""
+    from mango_data.recipes import recipes
+
+    order = {f"{r.dataset} ({r.factorization})": i for i, r in enumerate(recipes().values())}
+    return order.get(label, len(order)), label
 
 
 def report(paths: list[str | Path], out: str | Path | None = None, plot_path: str | Path | None = None) -> str:
