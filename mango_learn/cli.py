@@ -60,7 +60,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
     bar = TrainingBar(quiet=quiet)
     try:
         run = run_fit(algo, dataset or "", out, steps=steps, resume_run=resume, force=force, sets=overrides,
-                      progress=bar, announce=lambda text: click.echo(text, err=True), **train)  # fmt: skip
+                      progress=bar, announce=lambda text: click.echo(text, err=True), words="cli", **train)  # fmt: skip
     finally:
         bar.close()
     click.echo(f"trained {run.config.algo} to step {run.step} in {out} "

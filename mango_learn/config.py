@@ -93,19 +93,6 @@ def apply_sets(cfg: RunConfig, sets: dict[str, str]) -> RunConfig:
     return cfg
 
 
-def set_differences(cfg: RunConfig, sets: dict[str, str]) -> list[str]:
-    """The ``--set`` values of ``sets`` that would change ``cfg``, each as ``key=text (the run has value)``."""
-    out = []
-    for key, text in sets.items():
-        for qualified in _targets(cfg, key):
-            have, new = _value(cfg, qualified), _value(_assign(cfg, qualified, text, parse=True), qualified)
-            if new != have:
-                shown = ",".join(map(str, have)) if isinstance(have, tuple) else have
-                out.append(f"{key}={text} (the run has {shown})")
-                break
-    return out
-
-
 def _targets(cfg: RunConfig, key: str) -> tuple[str, ...]:
     """The fields a ``--set key`` assigns: one, or for ``discount`` both γs (the agent's and its goal offsets')."""
     if key == "discount" and hasattr(cfg.agent, "discount"):

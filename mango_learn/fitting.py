@@ -1,72 +1,229 @@
-"""`mango-learn fit`: a run started (or resumed), trained, and evaluated in the simulator along the way.
+"""`mango-learn fit` and ``mango_learn.fit``: a run started (or resumed), trained, and evaluated in the simulator along
+the way.
 
 This is where training meets evaluation: ``mango_learn.train`` runs the loop and calls the evaluator it is handed;
 ``evaluate_in_simulator`` (``mango_learn.evaluate.run_tasks`` on the live networks) is the one ``fit`` hands it.
 Neither ``train`` nor ``evaluate`` imports the other.
+
+``fit`` is a Python function first: its settings are typed keyword arguments checked against the config fields'
+declared ranges (``mango_learn.checks``), and its errors name its arguments (``resume=True``, ``out``). The command
+line calls it with ``words="cli"``, so that the same errors name the command's flags (``--resume``, ``--out``).
 """
 
 from __future__ import annotations
 
-import dataclasses
+import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from mango_data import numbers
+from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import checks
-from mango_learn.config import TrainConfig
+from mango_learn.config import TrainConfig, parse_value
+from mango_learn.data import SamplerConfig
 from mango_learn.evaluate import run_tasks
 from mango_learn.policy import Policy
-from mango_learn.run import get_agent_class
-from mango_learn.train import Evaluator, Progress, Run, check_unchanged, describe, resume, start, train
+from mango_learn.run import CONFIG, get_agent_class, open_dataset, read_config, run_dir, saved_config
+from mango_learn.train import Evaluator, Progress, Run, describe, start, train
+from mango_learn.train import resume as resume_run_at
+
+Words = Literal["python", "cli"]
+# What the library below ``fit`` says in the command line's words, and the same in fit's arguments.
+_PYTHON_TERMS = (
+    ("pass --resume to continue it, --force to replace it",
+     "pass resume=True to continue it, force=True to replace it"),
+    ("choose another --out", "choose another out"),
+    ("--device cuda:", "device='cuda':"),
+)
 
 
 def fit(
     algo: str,
-    dataset: str,
-    out: str | Path,
+    dataset: str | os.PathLike | None = None,
+    out: str | os.PathLike | None = None,
+    *,
     steps: int | None = None,
-    resume_run: bool = False,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    hidden: Sequence[int] | None = None,
+    seed: int | None = None,
+    device: Literal["auto", "cpu", "cuda"] | None = None,
+    precision: Literal["fp32", "bf16"] | None = None,
+    discount: float | None = None,
+    goals: Literal["relabel", "stored"] | None = None,
+    log_every: int | None = None,
+    checkpoint_every: int | None = None,
+    eval_every: int | None = None,
+    eval_episodes: int | None = None,
+    eval_env: str | None = None,
+    compile: bool | None = None,
+    resume: bool = False,
     force: bool = False,
-    sets: dict[str, str] | None = None,
+    sets: Mapping[str, Any] | None = None,
     progress: Progress | None = None,
     announce: Callable[[str], None] | None = None,
     evaluator: Evaluator | None = None,
-    **train_settings: Any,
+    words: Words = "python",
+    resume_run: bool = False,
+    **settings: Any,
 ) -> Run:
-    """Train ``algo`` on ``dataset`` into the run directory ``out`` (``resume_run``: continue it to ``steps``).
+    """Train ``algo`` on ``dataset`` into the run directory ``out`` and return the finished ``Run``.
 
-    ``train_settings`` are TrainConfig fields (batch_size, seed, device, precision, log_every, checkpoint_every);
-    ``sets`` are ``--set`` style overrides of any agent or sampler field. Every value is checked (type and range) and
-    the run directory is locked while it trains. Every ``eval_every`` steps ``evaluator`` scores the networks
-    (default: ``evaluate_in_simulator``)."""
+    Args:
+        algo: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde.
+        dataset: a Mango dataset's path or URL (not needed with ``resume``).
+        out: the run directory (local); it must not exist, be empty, or (``force``) hold a run to replace.
+        steps: gradient steps in all (default 1,000,000; with ``resume``, the new total).
+        batch_size, seed, device ("auto" | "cpu" | "cuda"), precision ("fp32" | "bf16"), log_every,
+            checkpoint_every, eval_every, eval_episodes, eval_env, compile: the training loop's settings
+            (``TrainConfig``; ``eval_every > 0`` evaluates in the simulator every that many steps).
+        lr, hidden (MLP widths, e.g. ``(512, 512)``), discount (the agent's and the goal sampler's), goals
+            ("relabel" | "stored"): the most used agent and sampler settings.
+        **settings: any other field of the algorithm's config (e.g. ``expectile=0.9``), of ``SamplerConfig``
+            (``value_p_cur=0.3``, ``subgoal_steps=10``) or of ``TrainConfig``, by name, as a typed value.
+        resume: continue the run at ``out`` to ``steps`` with its own config; any other setting given must equal
+            the run's (so the original call may be repeated), and one that differs is refused, named.
+        force: replace the run at ``out`` (only a mango-learn run is ever replaced).
+        sets: ``--set`` style overrides, ``"key"`` or ``"section.key"`` to a text parsed as ``--set`` parses it
+            (``{"hidden": "32,32"}``) or a value; their errors are worded as ``--set``'s.
+        progress: called as ``progress(step, total, metrics)`` every 10 steps; announce: called once with what is
+            about to be trained; evaluator: scores the networks every ``eval_every`` steps (default:
+            ``evaluate_in_simulator``).
+        words: the vocabulary of error messages: "python" (argument names) or "cli" (the command's flags).
+        resume_run: the former name of ``resume``.
+
+    A setting left ``None`` keeps its default, after the algorithm's own defaults and OGBench's per-dataset
+    overrides. Every value is checked (type and range; ``mango_learn.checks``) before anything is written, and a
+    bad one is a ``MangoError`` naming the argument. The run directory is locked while it trains."""
+    cli = _vocabulary(words) == "cli"
+    given = dict(batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, device=device, precision=precision,
+                 discount=discount, goals=goals, log_every=log_every, checkpoint_every=checkpoint_every,
+                 eval_every=eval_every, eval_episodes=eval_episodes, eval_env=eval_env, compile=compile)  # fmt: skip
+    given = {k: v for k, v in {**given, **settings}.items() if v is not None}
+    if not isinstance(algo, str):
+        raise MangoError(f"fit: algo must be a string, got {algo!r}")
+    if dataset is not None and not isinstance(dataset, str | os.PathLike):
+        raise MangoError(f"fit: dataset must be a path or URL, got {dataset!r}")
+    if out is None:
+        raise MangoError("fit: give out, the run directory")
+    out = run_dir(out, "--out" if cli else "out")
     if steps is not None:
-        steps = numbers.count(steps, "--steps")
-    if sets is not None and not (isinstance(sets, dict) and all(isinstance(k, str) for k in sets)):
-        raise MangoError(f"sets: expected a dict of setting names to values, got {type(sets).__name__}")
-    if not isinstance(algo, str) or not isinstance(dataset, str | os.PathLike):
-        raise MangoError(f"fit: algo and dataset must be strings, got {algo!r} and {dataset!r}")
-    if resume_run:
-        check_unchanged(out, algo or None, dataset or None, sets or {}, train_settings)
-        run = resume(out, steps, algo=algo or None)
-    else:
-        known = {f.name for f in dataclasses.fields(TrainConfig)} - {"steps"}
-        unknown = sorted(set(train_settings) - known)
-        if unknown:
-            raise MangoError(f"fit: unknown training setting {unknown[0]!r}; known: {', '.join(sorted(known))}")
-        defaults = get_agent_class(algo).train_defaults
-        tc = TrainConfig(**({"steps": steps} if steps is not None else {}), **{**defaults, **train_settings})
-        checks.check_config(tc, "train")
-        run = start(algo, str(dataset), out, tc, sets, force=force)
-    try:
-        if announce is not None:
-            announce(describe(run))
-        train(run, progress, evaluator or evaluate_in_simulator)
-    finally:
-        run.release()
+        steps = numbers.count(steps, "--steps" if cli else "steps")
+    sets = _check_sets(sets)
+    agent_cls = get_agent_class(algo)
+    train_values, overrides = _typed(algo, agent_cls, given, sets)
+    with _worded(cli):
+        if resume or resume_run:
+            _refuse_changes(out, algo, dataset, train_values, {**sets, **overrides}, cli)
+            run = resume_run_at(out, steps, algo=algo)
+        else:
+            if not dataset:
+                raise MangoError("give the DATASET to train on (or --resume an existing run)" if cli else
+                                 "fit: give the dataset to train on (or resume=True to continue the run at out)")
+            tc = TrainConfig(**({"steps": steps} if steps is not None else {}),
+                             **{**agent_cls.train_defaults, **train_values})  # fmt: skip
+            checks.check_config(tc, "train")
+            run = start(algo, os.fspath(dataset), out, tc, {**sets, **overrides}, force=force)
+        try:
+            if announce is not None:
+                announce(describe(run))
+            train(run, progress, evaluator or evaluate_in_simulator)
+        finally:
+            run.release()
     return run
+
+
+def _vocabulary(words: object) -> str:
+    if words not in ("python", "cli"):
+        raise MangoError(f"fit: words must be 'python' or 'cli', got {words!r}")
+    return str(words)
+
+
+def _check_sets(sets: object) -> dict[str, Any]:
+    if sets is None:
+        return {}
+    if not (isinstance(sets, Mapping) and all(isinstance(k, str) for k in sets)):
+        raise MangoError(f"sets: expected a dict of setting names to values, got {type(sets).__name__}")
+    return dict(sets)
+
+
+def _sections(agent_cls: type) -> dict[str, dict[str, Any]]:
+    """Each config section's fields and their annotations (ranges included)."""
+    return {"agent": checks.hints(agent_cls.Config), "sampler": checks.hints(SamplerConfig),
+            "train": checks.hints(TrainConfig)}  # fmt: skip
+
+
+def _typed(algo: str, agent_cls: type, given: dict[str, Any], sets: dict[str, Any]) -> tuple[dict, dict]:
+    """The typed settings, checked: (TrainConfig fields, agent and sampler fields as ``section.name`` → value;
+    ``discount`` stays unqualified: it sets the agent's and the sampler's)."""
+    sections = _sections(agent_cls)
+    in_sets = {key.rpartition(".")[2] for key in sets}
+    train_values: dict[str, Any] = {}
+    overrides: dict[str, Any] = {}
+    for name, value in given.items():
+        owners = [s for s, fields in sections.items() if name in fields]
+        if not owners or name == "steps":
+            known = sorted({f for fields in sections.values() for f in fields} - {"steps"})
+            raise MangoError(f"fit: unknown setting {name!r} for {algo}; known: {', '.join(known)}")
+        if name in in_sets:
+            raise MangoError(f"fit: {name} is given twice, as {name}= and in sets")
+        checked = checks.check_value(name, value, sections[owners[0]][name])
+        if owners == ["train"]:
+            train_values[name] = checked
+        else:
+            overrides[name if len(owners) > 1 else f"{owners[0]}.{name}"] = checked
+    return train_values, overrides
+
+
+def _refuse_changes(out: Path, algo: str, dataset: object, train_values: dict, overrides: dict, cli: bool) -> None:
+    """With ``resume``: every setting given must equal the run's own; the ones that differ are refused, named."""
+    if not files.exists(out / CONFIG) or not (train_values or overrides or dataset):
+        return  # nothing to compare (resume reports a missing run itself)
+    saved_algo, cfg, record = saved_config(out, read_config(out))
+    if saved_algo != algo:
+        return  # resume refuses it, naming both
+    sections = _sections(get_agent_class(algo))
+    objects = {"agent": cfg.agent, "sampler": cfg.sampler, "train": cfg.train}
+    differ = []
+    wanted = {f"train.{k}": v for k, v in train_values.items()}
+    for key, value in overrides.items():
+        section, _, name = key.rpartition(".")
+        owners = [section] if section else [s for s, fields in sections.items() if name in fields]
+        if not owners:
+            raise MangoError(f"--set {key}: unknown setting for {algo}")
+        wanted.update({f"{s}.{name}": value for s in owners})
+    for key, value in wanted.items():
+        section, _, name = key.partition(".")
+        if section not in sections or name not in sections[section]:
+            raise MangoError(f"--set {key}: unknown setting for {algo}")
+        hint = sections[section][name]
+        value = parse_value(key, value, hint) if isinstance(value, str) else checks.check_value(key, value, hint)
+        if getattr(objects[section], name) != value:
+            differ.append(f"{name} (the run has {getattr(objects[section], name)!r}, given {value!r})")
+    if dataset and open_dataset(os.fspath(dataset)).content_sha256 != record["content_sha256"]:
+        differ.append(f"dataset ({dataset} is not the dataset the run was trained on, {record['path']})")
+    if differ:
+        resume, steps = ("--resume", "--steps") if cli else ("resume=True", "steps")
+        raise MangoError(f"{out}: {resume} continues the run with its own config, and these differ from it: "
+                         f"{'; '.join(differ)}; only {steps} may change")  # fmt: skip
+
+
+@contextlib.contextmanager
+def _worded(cli: bool) -> Iterator[None]:
+    """MangoErrors from the library below in fit's argument names (unless ``cli``)."""
+    try:
+        yield
+    except MangoError as exc:
+        if cli:
+            raise
+        message = str(exc)
+        for flag, argument in _PYTHON_TERMS:
+            message = message.replace(flag, argument)
+        if message == str(exc):
+            raise
+        raise MangoError(message) from None
 
 
 def evaluate_in_simulator(run: Run) -> dict[str, float]:

@@ -85,14 +85,23 @@ class Policy:
         return torch.as_tensor(np.stack(parts), device=self.device), single
 
 
-def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | None = None) -> Policy:
-    """The policy of the run directory ``run`` (its latest checkpoint unless ``checkpoint`` is given); a damaged
-    ``config.json`` or checkpoint is a one-line MangoError naming the file."""
-    run = run_dir(run, "RUN")
+def load_policy(run: str | Path, device: str | torch.device = "cpu", checkpoint: str | Path | None = None) -> Policy:
+    """The trained policy of a run directory, ready to act (``Policy.act``, ``Policy.act_from_state``).
+
+    Args:
+        run: the run directory ``mango_learn.fit`` (or ``mango-learn fit``) wrote.
+        device: where the networks run: "cpu", "cuda", "cuda:N", "auto" (CUDA when available) or a
+            ``torch.device``.
+        checkpoint: a checkpoint file to load instead of the run's latest (``run/checkpoint.pt``), e.g. one of
+            ``run/checkpoints/step-N.pt``.
+
+    A missing run, a damaged ``config.json`` or checkpoint, or a device that is not there is a one-line
+    ``MangoError`` naming the file or the argument."""
+    run = run_dir(run, "run")
+    dev = _device(device)
     config = read_config(run)
     algo, cfg, record = saved_config(run, config)
     path = Path(checkpoint) if checkpoint else run / CHECKPOINT
-    dev = torch.device(device)
     layout = AgentLayout.of(*_layout_record(record, str(run / CONFIG)), dev, _image_size(record, run))
     agent_cls = get_agent_class(algo)
     agent = agent_cls(cfg.agent, layout.dims).to(dev)
@@ -103,6 +112,23 @@ def load_policy(run: str | Path, device: str = "cpu", checkpoint: str | Path | N
         raise MangoError(f"{path}: does not fit the run's {algo} networks ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None  # fmt: skip
     return Policy(agent, layout, config, step=numbers.integer(state["step"], f"{path}: step", 0))
+
+
+def _device(device: object) -> torch.device:
+    """``device`` as a torch.device that is there (a MangoError naming the argument otherwise)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if not isinstance(device, str | torch.device):
+        raise MangoError(f"device: expected 'cpu', 'cuda', 'cuda:N', 'auto' or a torch.device, got {device!r}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise MangoError(f"device: {device!r} is not a torch device; expected cpu, cuda, cuda:N or auto") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise MangoError(f"device={str(device)!r}: no CUDA device is available (torch.cuda.is_available() is false)")
+    if dev.type not in ("cpu", "cuda"):
+        raise MangoError(f"device={str(device)!r}: expected a cpu or cuda device")
+    return dev
 
 
 def _layout_record(record: dict, where: str) -> tuple[list[dict], int, int]:

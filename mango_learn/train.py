@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +22,9 @@ import torch
 import mango_data
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import checks
 from mango_learn import run as run_files
 from mango_learn.agents.base import Agent
-from mango_learn.config import RunConfig, TrainConfig, build_config, set_differences
+from mango_learn.config import RunConfig, TrainConfig, build_config
 from mango_learn.data import Sampler
 from mango_learn.run import (
     CHECKPOINT,
@@ -155,36 +154,6 @@ def start(
         raise
     run.lock = lock
     return run
-
-
-def check_unchanged(out: str | Path, algo: str | None, dataset: str | os.PathLike | None, sets: dict[str, str],
-                    train_settings: dict[str, Any]) -> None:
-    """Before ``resume``: the run at ``out`` continues with its own config, so ``dataset``, ``sets`` and
-    ``train_settings`` may only repeat what it has (the command that started it, again); a value that differs is a
-    MangoError naming each one. A missing or unreadable run is left for ``resume`` to report."""
-    known = {f.name for f in fields(TrainConfig)} - {"steps"}
-    unknown = sorted(set(train_settings) - known)
-    if unknown:
-        raise MangoError(f"fit: unknown training setting {unknown[0]!r}; known: {', '.join(sorted(known))}")
-    out = run_dir(out)
-    if not (dataset or sets or train_settings) or not files.exists(out / CONFIG):
-        return
-    saved_algo, cfg, record = saved_config(out, run_files.read_config(out))
-    if algo and algo != saved_algo:
-        raise MangoError(f"{out}: holds a {saved_algo} run, not {algo}")
-    differ = []
-    if dataset:
-        given = str(dataset) if files.is_url(str(dataset)) else str(Path(dataset).resolve())
-        if given != record["path"]:
-            differ.append(f"DATASET {dataset} (the run trained on {record['path']})")
-    hints = checks.hints(TrainConfig)
-    for key, value in train_settings.items():
-        if checks.check_value(key, value, hints[key]) != getattr(cfg.train, key):
-            differ.append(f"{key}={value} (the run has {getattr(cfg.train, key)})")
-    differ += set_differences(cfg, sets)
-    if differ:
-        raise MangoError(f"{out}: --resume continues the run with its own config, and these differ from it: "
-                         f"{', '.join(differ)}; drop them (only --steps may change) or start a new run")  # fmt: skip
 
 
 def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -> Run:
@@ -323,5 +292,5 @@ def describe(run: Run) -> str:
     return (
         f"{c.algo} on {run.dataset['name']} ({run.sampler.dims.n_agents} agents, {run.sampler.n_rows:,} rows) "
         f"on {run.sampler.device}, {c.train.precision}, step {run.step} → {c.train.steps:,}, "
-        f"batch {c.train.batch_size}" + (f"\nthe dataset recipe's overrides (OGBench's): {overrides}" if overrides else "")
+        f"batch {c.train.batch_size}" + (f"\noverrides from the dataset's recipe: {overrides}" if overrides else "")
     )

@@ -13,6 +13,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import tomli_w
+
 from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.format.reader import open_dataset
@@ -30,20 +32,6 @@ def _only_escapes(text: str) -> bool:
     return all(not 0xD800 <= ord(c) <= 0xDFFF or 0xDC80 <= ord(c) <= 0xDCFF for c in text)
 
 
-def toml_string(text: str) -> str:
-    """A TOML basic string holding ``text`` exactly (after ``printable``): quotes, backslashes and control
-    characters escaped, everything else as it is."""
-    out = []
-    for c in printable(text):
-        if c in '"\\':
-            out.append("\\" + c)
-        elif ord(c) < 0x20 or ord(c) == 0x7F:
-            out.append(f"\\u{ord(c):04x}")
-        else:
-            out.append(c)
-    return '"' + "".join(out) + '"'
-
-
 def _where(path: str) -> str:
     """How a lock records a dataset's location: a URL as given, a local path absolute."""
     return printable(path if files.is_url(path) else os.path.abspath(path))
@@ -54,20 +42,17 @@ def lock_entry(path: str) -> str:
     ds = open_dataset(path)
     m = ds.manifest
     sources = m.get("source") or []
-    lines = [
-        "[[dataset]]",
-        f"name = {toml_string(str(m.get('name')))}",
-        f"path = {toml_string(_where(str(path)))}",
-        f"content_sha256 = {toml_string(ds.content_sha256)}",
-        f"format_version = {int(m['format_version'])}",
-        f"rows = {int(m['rows'])}",
-        f"episodes = {int(m['episodes'])}",
-        "sources = [" + ", ".join(
-            f"{{ name = {toml_string(str(s.get('name')))}, sha256 = {toml_string(str(s.get('sha256')))} }}"
-            for s in sources if isinstance(s, dict)
-        ) + "]",
-    ]  # fmt: skip
-    entry = "\n".join(lines) + "\n"
+    pin = {
+        "name": printable(str(m.get("name"))),
+        "path": _where(str(path)),
+        "content_sha256": ds.content_sha256,
+        "format_version": int(m["format_version"]),
+        "rows": int(m["rows"]),
+        "episodes": int(m["episodes"]),
+        "sources": [{"name": printable(str(s.get("name"))), "sha256": str(s.get("sha256"))}
+                    for s in sources if isinstance(s, dict)],
+    }  # fmt: skip
+    entry = tomli_w.dumps({"dataset": [pin]})
     parsed = tomllib.loads(entry)["dataset"][0]  # never append what would make the lock file unreadable
     assert parsed["content_sha256"] == ds.content_sha256 and parsed["name"] == printable(str(m.get("name")))
     return entry
