@@ -133,8 +133,14 @@ class _Reporter:
     def _bar(self, desc: str, initial: int = 0):
         from tqdm import tqdm
 
-        return tqdm(total=self.total, initial=initial, desc=desc, unit=f" {self.unit}", file=self._stream(),
-                    dynamic_ncols=True, leave=True)  # fmt: skip
+        stream = self._stream()
+        try:
+            sized = os.get_terminal_size(stream.fileno()).columns > 0
+        except (AttributeError, ValueError, OSError):  # not a real file: let tqdm decide
+            sized = True
+        # a terminal that reports no size (some containers' pseudo-terminals) would get an empty bar: assume 80
+        return tqdm(total=self.total, initial=initial, desc=desc, unit=f" {self.unit}", file=stream, leave=True,
+                    dynamic_ncols=sized, ncols=None if sized else 80)  # fmt: skip
 
     def _advance_bar(self, desc: str, postfix: str = "") -> None:
         if self._finished:

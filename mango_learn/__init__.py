@@ -6,7 +6,9 @@
   and algorithms.
 - ``train``: a run started or resumed, the training loop (its periodic evaluator is passed in) and checkpoints.
 - ``policy``: acting with a run; ``evaluate``: scoring a policy in the simulator (imports no training code).
-- ``fitting``: ``fit``, the training loop with ``evaluate`` as its evaluator (the one module that joins the two).
+- ``fitting``: ``fit``, the training loop with ``evaluate`` as its evaluator (the one module that joins the two);
+  its settings are typed keyword arguments (``fit("gcmbc", ds, out, hidden=(512, 512), precision="bf16")``).
+  docs/python.md shows ``fit``, ``load_policy`` and the sampler in use.
 - ``expert``: the SAC ant expert (``mango_data.sim.actor`` reads its weights without this package).
 - ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line.
 """

@@ -35,6 +35,7 @@ others: its one-line error is reported and the sweep exits non-zero at the end.
 from __future__ import annotations
 
 import fnmatch
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -272,6 +273,7 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
         return {**summary, "status": "skipped", "overall_success": result.get("overall_success", float("nan")),
                 "wall_s": 0.0}  # fmt: skip
     try:
+        _check_evaluable(run)  # before training: a run whose score can never be measured is not trained
         if state == "partial":
             fit(run.algo, run.dataset, run.out, steps=run.steps, resume_run=True)
         else:
@@ -287,6 +289,27 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
             "wall_s": round(time.perf_counter() - start, 1)}  # fmt: skip
 
 
+def _check_evaluable(run: RunSpec) -> None:
+    """A MangoError unless ``run``'s dataset names a simulator that ``evaluate`` can make."""
+    import mango_data
+    from mango_learn.evaluate import make_env
+
+    env_id = (mango_data.open(run.dataset).manifest.get("dataset") or {}).get("env")
+    if not env_id:
+        raise MangoError(f"{run.dataset}: names no simulator, so runs on it cannot be evaluated; convert it with "
+                         "--env (e.g. antmaze-medium-v0)")  # fmt: skip
+    make_env(env_id).close()
+
+
+def finished_runs(out: Path) -> list[str]:
+    """Every run directory under ``out`` with a sweep result (from this spec or an earlier one into ``out``)."""
+    found = []
+    for directory, _, names in os.walk(out, followlinks=False):
+        if RESULT in names and _result(Path(directory)) is not None:
+            found.append(directory)
+    return sorted(found)
+
+
 def sweep(spec: SweepSpec, executor: str = "ray", report_to: str | Path | None = None,
           log: Callable[[str], None] | None = None) -> tuple[list[dict], str]:  # fmt: skip
     """Run every run of ``spec`` (``executor`` ray or serial); returns the run summaries and the report table."""
@@ -298,10 +321,10 @@ def sweep(spec: SweepSpec, executor: str = "ray", report_to: str | Path | None =
 
     def done(summary: dict) -> None:
         summaries.append(summary)
-        what = (f"success {summary['overall_success']:.3f}" if "overall_success" in summary
-                else f"FAILED: {summary.get('error')}")  # fmt: skip
-        log(f"[{len(summaries)}/{len(todo)}] {summary['task']} {summary['algo']} seed {summary['seed']}: "
-            f"{summary['status']}, {what} ({summary['wall_s']:.0f}s)")  # fmt: skip
+        what = (f"{summary['status']}, success {summary['overall_success']:.3f}" if "overall_success" in summary
+                else f"{summary['status']}: {summary.get('error')}")  # fmt: skip
+        log(f"[{len(summaries)}/{len(todo)}] {summary['task']} {summary['algo']} seed {summary['seed']}: {what} "
+            f"({summary['wall_s']:.0f}s)")  # fmt: skip
 
     if executor == "serial":
         for run in todo:
@@ -318,6 +341,7 @@ def sweep(spec: SweepSpec, executor: str = "ray", report_to: str | Path | None =
                    extra_args=(max(1, int(spec.cpus)),))  # fmt: skip
     else:
         raise MangoError(f"--executor {executor!r}: expected ray or serial")
-    finished = [s["out"] for s in summaries if s["status"] in ("done", "skipped")]
-    table = report(finished, out=report_to or spec.out / "report.md") if finished else ""
+    ours = [s["out"] for s in summaries if s["status"] in ("done", "skipped")]
+    finished = sorted(set(ours) | set(finished_runs(Path(spec.out))))  # report.md covers every run in the directory
+    table = report(finished, out=report_to or Path(spec.out) / "report.md") if finished else ""
     return summaries, table

@@ -199,5 +199,5 @@ def test_progress_bar_only_on_a_terminal(antmaze_npz, tmp_path, monkeypatch, cap
     bar = ProgressBar("converting")
     convert(antmaze_npz, tmp_path / "b", ConvertOptions("2x4", shard_rows=130), progress=bar)
     bar.close()
-    assert bar.bar is not None and bar.shown == bar.bar.length
-    assert "converting" in tty.getvalue() and "100%" in tty.getvalue()
+    assert bar.terminal and bar.lines == 0 and bar.done == bar.total and bar.bar is None  # drawn, then closed
+    assert "converting" in tty.getvalue() and "100%" in tty.getvalue() and tty.getvalue().endswith("\n")

@@ -264,3 +264,15 @@ def test_cli(maniskill_ds, tmp_path):
     p = mango("export", maniskill_ds, "--format", "dp-zarr", "--out", tmp_path / "dp")
     assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1 and "pass --force" in p.stderr
     assert "dp-zarr" in mango("export", "--help").stdout
+
+
+def test_values_that_do_not_match_the_manifest_are_not_exported(maniskill_ds, tmp_path):
+    import shutil
+
+    shutil.copytree(maniskill_ds, tmp_path / "ds")
+    z = zarr.open_array(str(tmp_path / "ds" / "shards" / "shard-00000.zarr" / "data" / "agents" / "1" / "image"),
+                        mode="r+")  # fmt: skip
+    z[3, 0, 0, 0] = 255 - z[3, 0, 0, 0]  # a valid chunk with other values
+    with pytest.raises(MangoError, match=r"data/agents/1/image does not match the manifest's checksum"):
+        export_dp_zarr(open_dataset(str(tmp_path / "ds")), tmp_path / "dp")
+    assert not (tmp_path / "dp").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

@@ -130,7 +130,7 @@ def test_training_progress_bar_on_a_terminal(monkeypatch):
 def test_episode_bar_only_on_a_terminal(monkeypatch):
     import io
 
-    from mango_learn.cli import _EpisodeBar
+    from mango_data.cli_support import ProgressBar
 
     class Tty(io.StringIO):
         def isatty(self):
@@ -138,11 +138,12 @@ def test_episode_bar_only_on_a_terminal(monkeypatch):
 
     quiet = io.StringIO()
     monkeypatch.setattr(sys, "stderr", quiet)
-    _EpisodeBar()(1, 4)
-    assert quiet.getvalue() == ""
+    ProgressBar("evaluating", "episodes")(1, 4)
+    assert quiet.getvalue() == ""  # not a terminal: a line only once the interval (10 s) has passed
     tty = Tty()
     monkeypatch.setattr(sys, "stderr", tty)
-    bar = _EpisodeBar()
+    bar = ProgressBar("evaluating", "episodes")
     bar(3, 4)
     bar(4, 4)
-    assert tty.getvalue() == "\revaluating: 3/4 episodes\revaluating: 4/4 episodes\n"
+    out = tty.getvalue()
+    assert out.startswith("\revaluating:") and "4/4" in out and "episodes/s" in out and out.endswith("\n")

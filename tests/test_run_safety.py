@@ -325,11 +325,11 @@ def test_the_python_api_checks_its_arguments(antmaze_2x4, tmp_path):
     fit = mango_learn.fit
     ds, out = str(antmaze_2x4), tmp_path / "run"
     cases = [
-        (dict(steps="5"), "--steps: expected an integer, got '5'"),
-        (dict(steps=2, batch_size=1.5), "train.batch_size: expected an integer, got 1.5"),
-        (dict(steps=2, seed=True), "train.seed: expected an integer, got True"),
-        (dict(steps=2, precision="fp64"), "train.precision: expected fp32 or bf16, got 'fp64'"),
-        (dict(steps=2, batchsize=8), "fit: unknown training setting 'batchsize'"),
+        (dict(steps="5"), "steps: expected an integer, got '5'"),
+        (dict(steps=2, batch_size=1.5), "batch_size: expected an integer, got 1.5"),
+        (dict(steps=2, seed=True), "seed: expected an integer, got True"),
+        (dict(steps=2, precision="fp64"), "precision: expected fp32 or bf16, got 'fp64'"),
+        (dict(steps=2, batchsize=8), "fit: unknown setting 'batchsize' for gcmbc"),
         (dict(steps=2, sets={"lr": float("nan")}), "--set agent.lr: must be a finite number"),
         (dict(steps=2, sets=["lr=1"]), "sets: expected a dict"),
     ]
@@ -337,6 +337,7 @@ def test_the_python_api_checks_its_arguments(antmaze_2x4, tmp_path):
         with pytest.raises(MangoError) as info:
             fit("gcmbc", ds, out, **kwargs)
         assert message in str(info.value), (kwargs, info.value)
+        assert "sets" in kwargs or "--" not in str(info.value), info.value  # Python terms, not the CLI's flags
     assert not out.exists()
 
 

@@ -174,3 +174,33 @@ def test_recipe_patterns_expand_to_tasks(tmp_path):
     assert len(spec.runs) == 3 * 2 * 3 and spec.runs[0].dataset == str(tmp_path / "data" / spec.runs[0].task)
     r = CliRunner().invoke(cli, ["sweep", str(path), "--dry-run"])
     assert r.exit_code == 0 and r.output.count("new ") == 18
+
+
+def test_the_log_the_report_and_unevaluable_datasets(tmp_path, pointmaze_2x1):
+    """One word per outcome in the log; report.md covers every finished run in `out`, not only this sweep's; a
+    dataset naming no simulator fails before anything is trained."""
+    import shutil
+
+    from mango_data.format import spec as fmt
+
+    lines: list[str] = []
+    first = load_spec(_spec(tmp_path, pointmaze_2x1, algos=("gcmbc",), seeds=(0,), steps=10))
+    summaries, _ = sweep(first, "serial", log=lines.append)
+    assert summaries[0]["status"] == "done"
+    assert lines[0].startswith("[1/1] pointmaze-2x1 gcmbc seed 0: done, success ")
+
+    blind = tmp_path / "blind"
+    shutil.copytree(pointmaze_2x1, blind)
+    m = json.loads((blind / "manifest.json").read_text())
+    m["dataset"]["env"] = None
+    m["content_sha256"] = fmt.manifest_content_sha256(m)
+    (blind / "manifest.json").write_text(json.dumps(m))
+    second = load_spec(_spec(tmp_path, blind, algos=("igcivl",), seeds=(1,), steps=10))
+    lines.clear()
+    summaries, table = sweep(second, "serial", log=lines.append)
+    assert summaries[0]["status"] == "failed" and not (tmp_path / second.runs[0].out).exists()  # nothing trained
+    assert lines == [f"[1/1] blind igcivl seed 1: failed: {blind}: names no simulator, so runs on it cannot be "
+                     "evaluated; convert it with --env (e.g. antmaze-medium-v0) (0s)"]  # fmt: skip
+    assert "FAILED" not in lines[0]
+    report_md = (tmp_path / "runs" / "report.md").read_text()
+    assert "gcmbc" in report_md and report_md == table + "\n"  # the first sweep's run is still reported
