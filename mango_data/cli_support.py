@@ -138,9 +138,9 @@ class _Reporter:
             sized = os.get_terminal_size(stream.fileno()).columns > 0
         except (AttributeError, ValueError, OSError):  # not a real file: let tqdm decide
             sized = True
-        # a terminal that reports no size (some containers' pseudo-terminals) would get an empty bar: assume 80
+        # a terminal that reports a 0x0 size (a fresh pseudo-terminal, some containers') gets no bar from tqdm: 80x24
         return tqdm(total=self.total, initial=initial, desc=desc, unit=f" {self.unit}", file=stream, leave=True,
-                    dynamic_ncols=sized, ncols=None if sized else 80)  # fmt: skip
+                    dynamic_ncols=sized, ncols=None if sized else 80, nrows=None if sized else 24)  # fmt: skip
 
     def _advance_bar(self, desc: str, postfix: str = "") -> None:
         if self._finished:
@@ -167,8 +167,9 @@ class _Reporter:
 
 
 class ProgressBar(_Reporter):
-    """``(done, total)`` progress of a count (rows, episodes) on stderr. A ``total`` that changes, or a ``done`` that
-    goes back, starts a new phase (the demo simulates, then converts), labelled by the next of ``label``'s names."""
+    """``(done, total)`` progress of a count (rows, episodes) on stderr. An update after the total was reached, a
+    ``total`` that changes or a ``done`` that goes back starts a new phase (the demo simulates, then converts),
+    labelled by the next of ``label``'s names."""
 
     def __init__(self, label: str | Sequence[str], unit: str = "rows", quiet: bool = False,
                  clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
@@ -182,7 +183,7 @@ class ProgressBar(_Reporter):
         return self.labels[min(max(self.phase, 0), len(self.labels) - 1)]
 
     def __call__(self, done: int, total: int) -> None:
-        new_phase = self.total is not None and (total != self.total or done < self.done)
+        new_phase = self.total is not None and (total != self.total or done < self.done or self.done >= self.total)
         if self.quiet:
             return
         if new_phase or self.total is None:

@@ -38,6 +38,11 @@ def data(*args, interval=None, **kw):
                           env=_env(interval), **kw)  # fmt: skip
 
 
+def invoke(cli, *args, interval="1e6"):
+    """``cli`` in this process (its stderr is not a terminal either), progress lines off unless ``interval``."""
+    return CliRunner().invoke(cli, [str(a) for a in args], env={INTERVAL_ENV: interval})
+
+
 def learn(*args, interval=None):
     return subprocess.run([sys.executable, "-m", "mango_learn.cli", *map(str, args)], capture_output=True, text=True,
                           env=_env(interval))  # fmt: skip
@@ -68,18 +73,23 @@ def test_fit_prints_steps_per_second_losses_and_eta_at_each_interval(antmaze_2x4
     assert "\r" not in p.stderr and "trained gcmbc to step 50" in p.stdout
 
 
-def test_fit_lines_are_at_most_one_per_interval_and_none_with_quiet(antmaze_2x4, tmp_path):
-    start = time.monotonic()
-    p = learn("fit", "gcmbc", antmaze_2x4, "--out", tmp_path / "a", "--steps", 400, "--batch-size", 16, "--hidden",
-              "16,16", interval=0.5)  # fmt: skip
-    wall = time.monotonic() - start
-    assert p.returncode == 0, p.stderr
-    assert len(_lines(p.stderr, "training:")) <= wall / 0.5  # the first after 0.5 s, then at least 0.5 s apart
-    p = _fit(antmaze_2x4, tmp_path / "b", interval=1e6)
-    assert p.returncode == 0 and _lines(p.stderr, "training:") == []
-    p = _fit(antmaze_2x4, tmp_path / "c", "--quiet", interval=0)
-    assert p.returncode == 0, p.stderr
-    assert _lines(p.stderr, "training:") == [] and "\r" not in p.stderr and "trained gcmbc to step 50" in p.stdout
+def test_fit_with_quiet_prints_no_progress(antmaze_2x4, tmp_path):
+    r = invoke(learn_cli, "fit", "gcmbc", antmaze_2x4, "--out", tmp_path / "run", "--steps", 50, "--batch-size", 16,
+               "--hidden", "16,16", "--log-every", 10, "--quiet", interval="0")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert _lines(r.stderr, "training:") == [] and "\r" not in r.stderr and "trained gcmbc to step 50" in r.stdout
+
+
+def test_lines_are_at_most_one_per_interval(antmaze_npz, tmp_path):
+    args = ["convert", antmaze_npz, "-f", "2x4", "--shard-rows", 61]  # 6 shards: 6 updates
+    for interval, name in ((0.25, "a"), (1e6, "b")):
+        start = time.monotonic()
+        p = data(*args, "--out", tmp_path / name, interval=interval)
+        wall = time.monotonic() - start
+        assert p.returncode == 0, p.stderr
+        assert len(_lines(p.stderr, "converting:")) <= wall / interval  # the first after one interval, then apart
+    assert _lines(p.stderr, "converting:") == []
+    assert len(_lines(data(*args, "--out", tmp_path / "c", interval=0).stderr, "converting:")) == 6
 
 
 def test_convert_prints_rows_once_per_shard_and_nothing_with_quiet(antmaze_npz, tmp_path):
@@ -114,11 +124,11 @@ def test_eval_prints_episodes(pointmaze_2x1, tmp_path):
     import mango_learn
 
     mango_learn.fit("gcmbc", str(pointmaze_2x1), tmp_path / "run", steps=2, batch_size=16, sets={"hidden": "16"})
-    p = learn("eval", tmp_path / "run", "--tasks", "1,2", "--episodes", 2, interval=0)
-    assert p.returncode == 0, p.stderr
-    lines = _lines(p.stderr, "evaluating:")
-    assert [line.split(" (")[0] for line in lines] == [f"evaluating: {k}/4 episodes" for k in (1, 2, 3, 4)]
-    assert "overall success" in p.stdout
+    r = invoke(learn_cli, "eval", tmp_path / "run", "--tasks", "1", "--episodes", 3, interval="0")
+    assert r.exit_code == 0, r.output
+    lines = _lines(r.stderr, "evaluating:")
+    assert [line.split(" (")[0] for line in lines] == [f"evaluating: {k}/3 episodes" for k in (1, 2, 3)]
+    assert "overall success" in r.stdout
 
 
 def test_a_terminal_gets_a_bar_not_lines(antmaze_npz, tmp_path):
@@ -193,11 +203,14 @@ def test_a_new_total_starts_a_new_phase_with_its_own_label(monkeypatch, capsys):
     for done in (50, 200):  # then converted rows: done went back, so a new phase (its rate measured afresh)
         clock.now += 1
         bar(done, 200)
+    clock.now += 1
+    bar(200, 200)  # a third phase done in one update (a dataset of one block): the total was already reached
     assert capsys.readouterr().err.splitlines() == [
         "demo: simulating: 100/200 rows (50%)",
         "demo: simulating: 200/200 rows (100%), 100.0 rows/s, ETA 0s",
         "demo: converting: 50/200 rows (25%)",
         "demo: converting: 200/200 rows (100%), 150.0 rows/s, ETA 0s",
+        "demo: converting: 200/200 rows (100%)",
     ]
 
 
@@ -302,15 +315,15 @@ def test_the_overrides_line_names_only_the_overrides_that_took_effect(antmaze_np
     src = shutil.copyfile(antmaze_npz, tmp_path / "antmaze-large-explore-v0.npz")
     convert(src, tmp_path / "explore", ConvertOptions("2x4"))
     args = ["--steps", 1, "--batch-size", 8, "--hidden", "16,16"]
-    p = learn("fit", "ihiql", tmp_path / "explore", "--out", tmp_path / "a", *args, "--set", "high_alpha=5")
-    assert p.returncode == 0, p.stderr
-    assert _lines(p.stderr, "overrides") == [
+    r = invoke(learn_cli, "fit", "ihiql", tmp_path / "explore", "--out", tmp_path / "a", *args, "--set", "high_alpha=5")
+    assert r.exit_code == 0, r.output
+    assert _lines(r.stderr, "overrides") == [
         "overrides from the dataset's recipe: sampler.actor_p_traj=0.0, sampler.actor_p_rand=1.0, agent.low_alpha=10.0"
     ]  # high_alpha: the user's 5 won; the discount: 0.99 is the default, nothing changed
     saved = json.loads((tmp_path / "a" / "config.json").read_text())
     assert saved["agent"]["high_alpha"] == 5.0 and "agent.high_alpha" not in saved["overrides"]
-    p = learn("fit", "ihiql", antmaze_2x4, "--out", tmp_path / "b", *args)  # medium navigate: every value a default
-    assert p.returncode == 0 and _lines(p.stderr, "overrides") == [] and "OGBench overrides" not in p.stderr
+    r = invoke(learn_cli, "fit", "ihiql", antmaze_2x4, "--out", tmp_path / "b", *args)  # medium navigate: defaults
+    assert r.exit_code == 0 and _lines(r.stderr, "overrides") == [] and "OGBench overrides" not in r.stderr
 
 
 def test_manipulation_recipes_apply_no_overrides():
@@ -324,13 +337,13 @@ def test_fit_resume_accepts_the_original_command_and_names_what_differs(antmaze_
     run = tmp_path / "run"
     first = ["fit", "gcmbc", antmaze_2x4, "--out", run, "--batch-size", 16, "--hidden", "16,16", "--lr", "1e-3",
              "--seed", 3, "--log-every", 5]  # fmt: skip
-    assert learn(*first, "--steps", 10, interval=1e6).returncode == 0
-    p = learn(*first, "--steps", 20, "--resume", interval=1e6)  # the same command line, a new --steps
-    assert p.returncode == 0, p.stderr
-    assert "trained gcmbc to step 20" in p.stdout
+    assert invoke(learn_cli, *first, "--steps", 10).exit_code == 0
+    r = invoke(learn_cli, *first, "--steps", 20, "--resume")  # the same command line, a new --steps
+    assert r.exit_code == 0, r.output
+    assert "trained gcmbc to step 20" in r.stdout
     changed = ["fit", "gcmbc", antmaze_2x4, "--out", run, "--batch-size", 32, "--hidden", "16,32", "--lr", "1e-3",
                "--seed", 3, "--steps", 30, "--resume"]  # fmt: skip
-    p = learn(*changed)
-    assert p.returncode == 1 and p.stderr.startswith("Error: ") and "Traceback" not in p.stderr
-    assert "batch_size" in p.stderr and "hidden" in p.stderr and "lr (" not in p.stderr and "seed" not in p.stderr
+    r = invoke(learn_cli, *changed)
+    assert r.exit_code == 1 and r.stderr.startswith("Error: ") and len(r.stderr.splitlines()) == 1
+    assert "batch_size" in r.stderr and "hidden" in r.stderr and "lr (" not in r.stderr and "seed" not in r.stderr
     assert json.loads((run / "config.json").read_text())["train"]["steps"] == 20  # refused before anything changed
