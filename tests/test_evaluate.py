@@ -148,7 +148,7 @@ def test_report_aggregates_seeds(tmp_path):
     rows = (tmp_path / "t.csv").read_text().splitlines()
     assert rows[0] == "task,algo,goal,success_mean,success_std,runs" and len(rows) == 1 + 2 * 3
     assert "antmaze-medium-navigate-2x4 (2x4),ihiql,task 1,90.00,10.00,2" in rows
-    assert Image.open(tmp_path / "bars.png").size[0] == 720
+    assert Image.open(tmp_path / "bars.png").size[0] == 800  # 8 in at 100 dpi (report.figure)
     with pytest.raises(MangoError, match="no evaluation yet"):
         report([tmp_path])
     with pytest.raises(MangoError, match=r"must end in \.md or \.csv"):
