@@ -124,7 +124,8 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
         if len(sources) != 1:
             raise MangoError(f"{', '.join(map(str, sources))}: convert one OGBench .npz file at a time")
         if not factorization:
-            raise MangoError("give --factorization (2x4, 2x4d or 4x2) or --recipe NAME")
+            raise MangoError("give --factorization (2x4, 2x4d, 4x2 for the ant; 2x1 for the point mass) or "
+                             "--recipe NAME")
         options = ConvertOptions(factorization=factorization, neighbour_depth=r.neighbour_depth, seed=r.seed,
                                  goals=goals, reward=reward, shard_rows=r.shard_rows, workers=r.workers,
                                  force=r.force, resume=r.resume, env=r.env)  # fmt: skip
