@@ -36,7 +36,7 @@ import numpy as np
 
 from mango_data import files
 from mango_data.errors import MangoError
-from mango_data.format.publish import exchange
+from mango_data.format.publish import check_output, publish
 from mango_data.format.reader import Dataset
 from mango_data.sources.robofactory import AGENT_FILE
 from mango_data.version import __version__
@@ -110,44 +110,6 @@ def check_is_export(root: Path) -> None:
         _is_export_store(p, root)
 
 
-def _check_out(out: Path, force: bool) -> None:
-    if files.exists(out) and not files.is_real_dir(out):
-        raise MangoError(f"{out}: exists and is not a directory (a file or a symbolic link); choose another --out")
-    if files.is_real_dir(out) and any(out.iterdir()):
-        if not force:
-            raise MangoError(f"{out}: already exists and is not empty; pass --force to replace it")
-        check_is_export(out)
-
-
-def _publish(tmp: Path, out: Path, force: bool) -> None:
-    """Rename ``tmp`` to ``out``; with ``force`` swap it with a previous export (atomically where the system can),
-    which is then deleted. As ``mango_data.format.publish.publish``, for this kind of output."""
-    old = None
-    if files.exists(out) and not (files.is_real_dir(out) and not any(out.iterdir())):
-        if not force:
-            raise MangoError(f"{out}: appeared while this ran (another writer finished first); it was left alone")
-        check_is_export(out)
-        if exchange(tmp, out):
-            try:
-                check_is_export(tmp)  # what was swapped out: something else may have been put there meanwhile
-            except MangoError:
-                exchange(tmp, out)
-                raise
-            files.remove_tree(tmp)
-            return
-        old = files.temporary_dir(out.parent, f".{out.name}.old-")
-        os.replace(out, old / "export")
-    try:
-        os.replace(tmp, out)
-    except OSError as exc:
-        if old is not None:
-            os.replace(old / "export", out)
-            files.remove_tree(old)
-        raise MangoError(f"{out}: another writer finished first ({exc.strerror}); it was left alone") from None
-    if old is not None:
-        files.remove_tree(old)
-
-
 class _Column:
     """One exported array, filled in row order and written a whole number of chunks at a time."""
 
@@ -207,7 +169,7 @@ def export_dp_zarr(ds: Dataset, out: str | Path, episodes: list[int] | None = No
     for e in chosen:
         keep[starts[e] : ends[e] - int(drop_final)] = True
     n_out = int(lengths.sum())
-    _check_out(out, force)
+    check_output(out, force, owned=check_is_export)
     names = [f"{task}_Agent{k}_{len(chosen)}.zarr" for k in range(len(ds.agents))]
     tmp = files.temporary_dir(out.parent, f".{out.name}.tmp-")
     try:
@@ -252,7 +214,7 @@ def export_dp_zarr(ds: Dataset, out: str | Path, episodes: list[int] | None = No
             for c in col.values():
                 c.flush()
                 assert c.at == n_out
-        _publish(tmp, out, force)
+        publish(tmp, out, force, owned=check_is_export)
     except OSError as exc:
         files.remove_tree(tmp)
         raise MangoError(f"{exc.filename or out}: cannot be written ({exc.strerror or exc}); nothing was "

@@ -19,6 +19,7 @@ import json
 import os
 import stat
 import sys
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 
 from mango_data import files
@@ -104,15 +105,16 @@ def check_replaceable(root: Path) -> None:
     check_is_dataset(root)
 
 
-def check_output(out: Path, force: bool) -> None:
-    """Refuse a non-empty ``out`` without ``force``, and with it anything but a Mango dataset (or a directory of
-    them)."""
+def check_output(out: Path, force: bool, owned: Callable[[Path], None] | None = None) -> None:
+    """Refuse a non-empty ``out`` without ``force``, and with it anything ``owned`` refuses (default
+    ``check_replaceable``: a Mango dataset or a directory of them; other outputs, such as a Diffusion Policy export,
+    pass their own check)."""
     if files.exists(out) and not files.is_real_dir(out):
         raise MangoError(f"{out}: exists and is not a directory (a file or a symbolic link); choose another --out")
     if files.is_real_dir(out) and any(out.iterdir()):
         if not force:
             raise MangoError(f"{out}: already exists and is not empty; pass --force to replace it")
-        check_replaceable(out)
+        (owned or check_replaceable)(out)
 
 
 def prepare_output(out: str | Path, force: bool) -> tuple[Path, RemoteTarget | None]:
@@ -203,21 +205,22 @@ def exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), str(b))
 
 
-def publish(tmp: Path, out: Path, replace: bool = False) -> None:
+def publish(tmp: Path, out: Path, replace: bool = False, owned: Callable[[Path], None] | None = None) -> None:
     """Rename the finished ``tmp`` to ``out``. Without ``replace`` only an absent or empty ``out`` is taken: when a
     concurrent writer finished first, this one fails and leaves that result alone. With ``replace`` only what
     ``check_replaceable`` accepts is replaced: swapped with ``tmp`` in one atomic step where the system can (so
     ``out`` is never absent), else moved aside first, and then deleted. A reader opening ``out`` gets the old
     dataset or the new one, never a mix; one that opened the old one and reads on gets a MangoError
-    (``Dataset.check_unchanged``)."""
+    (``Dataset.check_unchanged``). ``owned``: the ownership check of another kind of output (``check_output``)."""
+    owned = owned or check_replaceable
     old = None
     if files.exists(out) and not (files.is_real_dir(out) and not any(out.iterdir())):
         if not replace:
             raise MangoError(f"{out}: appeared while this ran (another writer finished first); it was left alone")
-        check_replaceable(out)
+        owned(out)
         if exchange(tmp, out):
             try:
-                check_replaceable(tmp)  # what was swapped out: something else may have been put there meanwhile
+                owned(tmp)  # what was swapped out: something else may have been put there meanwhile
             except MangoError:
                 exchange(tmp, out)  # give it back
                 raise
