@@ -12,29 +12,27 @@ not copied. See docs/format.md.
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from mango_data import files
 from mango_data.convert.images import RESIZE, resize_frames
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats
-from mango_data.format.publish import RemoteTarget, finish, prepare_output
+from mango_data.format.publish import RemoteTarget, finish
 from mango_data.format.staging import ShardEvent, Staging
 from mango_data.format.writer import (
     ArraySpec,
     Progress,
-    check_resume,
     conversion_record,
     make_manifest,
     plan_shards,
-    staged,
+    staged_output,
     write_shards,
+    writer_workers,
 )
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, entity_rewards, relabel_rows
@@ -134,22 +132,13 @@ def convert_entities(
     """Convert manipulation ``sources`` (one ManiSkill .h5, or RoboFactory's per-agent .zarr files, or an already
     read source such as a mapped MCAP log) into a multi-entity Mango dataset at ``out``; returns its manifest.
     Built in a staging directory and renamed; ``options.resume`` and ``on_shard`` as for ``convert``."""
-    if options.shard_rows < 1:
-        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
-    if options.workers is not None and options.workers < 1:
-        raise MangoError(f"--workers must be >= 1, got {options.workers}")
+    workers = writer_workers(options.shard_rows, options.workers)
     if options.image_size < 0 or options.image_size > 1024:
         raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
-    options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
-    check_resume(out, options.resume)
-    out, target = prepare_output(out, options.force)
-    try:
-        with staged(out, target, options.resume, on_shard) as staging:
-            src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
-            return _convert(src, out, options, recipe, progress, target, staging)
-    finally:
-        if target is not None:
-            files.remove_tree(out.parent)  # the upload build directory prepare_output made
+    options = replace(options, workers=workers)
+    with staged_output(out, options.force, options.resume, on_shard) as (local, target, staging):
+        src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
+        return _convert(src, local, options, recipe, progress, target, staging)
 
 
 def _agents_json(src: MultiEntitySource, image: bool) -> list[dict]:

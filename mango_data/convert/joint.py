@@ -3,29 +3,27 @@ Mango dataset (format v1/v2), written through ``mango_data.format.writer``."""
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.factorization import AgentColumns, Factorization, load_factorization
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats
-from mango_data.format.publish import RemoteTarget, finish, prepare_output
+from mango_data.format.publish import RemoteTarget, finish
 from mango_data.format.staging import ShardEvent, Staging
 from mango_data.format.writer import (
     ArraySpec,
     Progress,
-    check_resume,
     conversion_record,
     make_manifest,
     plan_shards,
-    staged,
+    staged_output,
     write_shards,
+    writer_workers,
 )
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, RewardSpec, goal_reward, relabel_rows
@@ -64,22 +62,14 @@ def convert(
     the end, so a failure leaves nothing at ``out``; with ``options.resume`` the shards an interrupted conversion
     finished there are reused once verified. ``on_shard(index, "reused" | "written")`` reports each shard.
     """
-    if options.shard_rows < 1:
-        raise MangoError(f"--shard-rows must be >= 1, got {options.shard_rows}")
-    if options.workers is not None and options.workers < 1:
-        raise MangoError(f"--workers must be >= 1, got {options.workers}")
-    options = replace(options, workers=options.workers or min(8, os.cpu_count() or 1))
+    options = replace(options, workers=writer_workers(options.shard_rows, options.workers))
     fact = load_factorization(options.factorization, options.neighbour_depth)
-    check_resume(out, options.resume)
-    out, target = prepare_output(out, options.force)
     background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
     try:
-        with staged(out, target, options.resume, on_shard) as staging:
-            return _convert(source, out, options, fact, recipe, progress, target, background, staging)
+        with staged_output(out, options.force, options.resume, on_shard) as (local, target, staging):
+            return _convert(source, local, options, fact, recipe, progress, target, background, staging)
     finally:
         background.shutdown(wait=True, cancel_futures=True)
-        if target is not None:
-            files.remove_tree(out.parent)  # the upload build directory prepare_output made
 
 
 def _convert(

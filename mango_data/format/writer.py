@@ -81,6 +81,32 @@ def staged(out: Path, target: RemoteTarget | None, resume: bool, on_shard: Shard
     staging.remove()
 
 
+def writer_workers(shard_rows: int, workers: int | None) -> int:
+    """The threads a conversion writes with (None: one per CPU, at most 8), once ``shard_rows`` and ``workers``
+    are checked."""
+    if shard_rows < 1:
+        raise MangoError(f"--shard-rows must be >= 1, got {shard_rows}")
+    if workers is not None and workers < 1:
+        raise MangoError(f"--workers must be >= 1, got {workers}")
+    return workers or min(8, os.cpu_count() or 1)
+
+
+@contextmanager
+def staged_output(out: str | Path, force: bool, resume: bool,
+                  on_shard: ShardEvent | None) -> Iterator[tuple[Path, RemoteTarget | None, Staging]]:  # fmt: skip
+    """A conversion's output, checked (``prepare_output``), and its staging directory (``staged``): yields (where to
+    build it, the remote target of a URL or None, the staging); a URL's local build directory is removed at the
+    end."""
+    check_resume(out, resume)
+    local, target = prepare_output(out, force)
+    try:
+        with staged(local, target, resume, on_shard) as staging:
+            yield local, target, staging
+    finally:
+        if target is not None:
+            files.remove_tree(local.parent)  # the upload build directory prepare_output made
+
+
 def write_error(out: Path | str, exc: OSError, kept: bool = False) -> MangoError:
     """A write that the filesystem refused, as one line naming the output (and the file, when the OS says)."""
     what = f" ({exc.filename})" if exc.filename else ""
