@@ -153,6 +153,22 @@ def read_bytes(path: str | os.PathLike, what: str, limit: int) -> bytes:
     return data
 
 
+def read_url_bytes(url: str, what: str, limit: int, named: str | None = None) -> bytes:
+    """The bytes at the fsspec URL ``url``, refused past ``limit`` bytes (at most ``limit + 1`` are read); a missing
+    back-end or an unparsable URL is ``url_error`` (naming ``named``, default ``url``); a missing object stays
+    FileNotFoundError for the caller to name."""
+    import fsspec
+
+    try:
+        with fsspec.open(url, "rb") as f:
+            data = f.read(limit + 1)
+    except (ImportError, ValueError) as exc:  # no back-end for the scheme, or a URL fsspec cannot parse
+        raise url_error(named or url, exc) from None
+    if len(data) > limit:
+        raise MangoError(f"{url}: more than the {limit:,} bytes a {what} may have")
+    return data
+
+
 def check_depth(obj: object, where: str, limit: int = MAX_DEPTH) -> None:
     """A MangoError if ``obj`` nests objects or arrays more than ``limit`` deep."""
     stack = [(obj, 1)]

@@ -24,18 +24,10 @@ def is_url(path: str) -> bool:
 def _read_manifest_bytes(root: str, where: str) -> bytes:
     """The manifest's bytes: a regular file (never a FIFO or device), at most ``files.MAX_JSON_BYTES``."""
     if is_url(root):
-        import fsspec
-
         try:
-            with fsspec.open(where, "rb") as f:
-                data = f.read(files.MAX_JSON_BYTES + 1)
+            return files.read_url_bytes(where, "manifest", files.MAX_JSON_BYTES, named=root)
         except FileNotFoundError:
             raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})") from None
-        except (ImportError, ValueError) as exc:  # no back-end for the scheme, or a URL fsspec cannot parse
-            raise files.url_error(root, exc) from None
-        if len(data) > files.MAX_JSON_BYTES:
-            raise MangoError(f"{where}: more than the {files.MAX_JSON_BYTES:,} bytes a manifest may have")
-        return data
     if not os.path.lexists(where):
         raise MangoError(f"{root}: not a Mango dataset (no {fmt.MANIFEST})")
     return files.read_bytes(where, "manifest", files.MAX_JSON_BYTES)

@@ -284,10 +284,7 @@ def check_declared_size(array: zarr.Array, shard: ShardInfo, name: str, where: s
 def _read_metadata(root: str, rel: str) -> object:
     where = join(root, rel)
     if is_url(root):
-        import fsspec
-
-        with fsspec.open(where, "rb") as f:
-            return files.parse_json(f.read(files.MAX_JSON_BYTES + 1), where)
+        return files.parse_json(files.read_url_bytes(where, "zarr metadata", files.MAX_JSON_BYTES), where)
     return files.read_json(where, "zarr metadata")
 
 
