@@ -10,6 +10,7 @@ log shows the command advancing without a bar's carriage returns. ``--quiet`` tu
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import sys
@@ -24,6 +25,58 @@ from mango_data.errors import MangoError
 INTERVAL_ENV = "MANGO_PROGRESS_INTERVAL"
 DEFAULT_INTERVAL_S = 10.0
 
+# The top-level module of each optional dependency -> (what it is, the extra that installs it)
+OPTIONAL_MODULES = {
+    "torch": ("PyTorch", "learn"),
+    "mujoco": ("MuJoCo", "sim"),
+    "ogbench": ("OGBench", "sim"),
+    "gymnasium": ("Gymnasium", "sim"),
+    "dm_control": ("dm_control", "sim"),
+    "mani_skill": ("ManiSkill", "maniskill"),
+    "sapien": ("SAPIEN", "maniskill"),
+    "pyarrow": ("pyarrow", "lerobot"),
+    "av": ("PyAV", "lerobot"),
+    "ray": ("Ray", "ray"),
+    "s3fs": ("s3fs", "s3"),
+    "gcsfs": ("gcsfs", "gcs"),
+}
+
+
+REQUIRED_BY_EXTRA = {"torch", "mujoco", "ogbench", "gymnasium", "mani_skill", "pyarrow", "av", "ray", "s3fs", "gcsfs"}
+
+
+def _first_step(extras) -> str:
+    return "pip install torch==2.13.0 first (the CPU build), then " if {"learn", "sim", "maniskill"} & set(extras) else ""
+
+
+def missing_extra(exc: ModuleNotFoundError) -> str | None:
+    """The one-line message for an optional dependency that is not installed (``None`` for any other module)."""
+    top = (exc.name or "").split(".")[0]
+    if top not in OPTIONAL_MODULES:
+        return None
+    what, extra = OPTIONAL_MODULES[top]
+    return f"this command needs {what} ({top}), which is not installed: {_first_step([extra])}pip install 'mango[{extra}]'"
+
+
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def require(*extras: str) -> None:
+    """Before a command starts: every optional package it needs (by extra) is installed, else one MangoError that
+    names all that are missing and the one pip command that installs them."""
+    missing = {extra: [what for top, (what, e) in OPTIONAL_MODULES.items() if e == extra and top in REQUIRED_BY_EXTRA
+                       and not _installed(top)] for extra in extras}  # fmt: skip
+    missing = {extra: names for extra, names in missing.items() if names}
+    if missing:
+        needs = "; ".join(f"{', '.join(names)} ({extra})" for extra, names in missing.items())
+        raise MangoError(f"this command needs {needs}, not installed: "
+                         f"{_first_step(missing)}pip install 'mango[{','.join(missing)}]'")  # fmt: skip
+
+
 quiet_option = click.option("--quiet", "-q", is_flag=True,
                             help="No progress output (bar or periodic lines); the result lines still print.")
 
@@ -36,6 +89,10 @@ class MangoGroup(click.Group):
             return super().invoke(ctx)
         except MangoError as exc:
             raise click.ClickException(str(exc)) from None
+        except ModuleNotFoundError as exc:  # an optional dependency this command needs: name the extra
+            if (message := missing_extra(exc)) is None:
+                raise
+            raise click.ClickException(message) from None
         except OSError as exc:  # the environment refused a read or a write (a full disk, a read-only directory)
             where = f"{exc.filename}: " if exc.filename else ""
             raise click.ClickException(f"{where}{exc.strerror or exc}") from None

@@ -30,7 +30,7 @@ def run_on_ray(
     try:
         import ray
     except ImportError:
-        raise MangoError("Ray is needed for this: pip install -e '.[sweep]'") from None
+        raise MangoError("Ray is needed for this: pip install 'mango[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
         env = {"MUJOCO_GL": "egl", **{k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}}

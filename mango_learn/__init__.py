@@ -11,12 +11,26 @@
   docs/python.md shows ``fit``, ``load_policy`` and the sampler in use.
 - ``expert``: the SAC ant expert (``mango_data.sim.actor`` reads its weights without this package).
 - ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line.
+
+The learner needs the ``learn`` extra (PyTorch), and evaluation the ``sim`` extra (MuJoCo, OGBench); without them
+``import mango_learn`` and ``mango-learn --help`` still work, and a command that needs one says which to install.
 """
 
-from mango_learn import agents
-from mango_learn.evaluate import evaluate
-from mango_learn.fitting import fit
-from mango_learn.policy import Policy, load_policy
 from mango_learn.version import __version__
 
 __all__ = ["Policy", "__version__", "agents", "evaluate", "fit", "load_policy"]
+
+try:
+    from mango_learn import agents
+    from mango_learn.evaluate import evaluate
+    from mango_learn.fitting import fit
+    from mango_learn.policy import Policy, load_policy
+except ModuleNotFoundError as exc:  # a data-only install: the CLI says which extra to install
+    if exc.name != "torch":
+        raise
+
+    def __getattr__(name: str):
+        if name in __all__:
+            raise ModuleNotFoundError(f"mango_learn.{name} needs PyTorch, which is not installed: "
+                                      "pip install torch==2.13.0 'mango[learn]'", name="torch")  # fmt: skip
+        raise AttributeError(f"module 'mango_learn' has no attribute {name!r}")

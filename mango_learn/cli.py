@@ -7,7 +7,7 @@ import sys
 import click
 
 from mango_data import numbers
-from mango_data.cli_support import MangoGroup, ProgressBar, TrainingBar, quiet_option
+from mango_data.cli_support import MangoGroup, ProgressBar, TrainingBar, quiet_option, require
 from mango_data.errors import MangoError
 from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
 from mango_learn.version import __version__
@@ -45,6 +45,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
     """Train ALGO on the Mango dataset DATASET into the run directory --out.
 
     ALGO: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde."""
+    require("learn", *(("sim",) if eval_every else ()))
     from mango_learn.config import parse_sets
     from mango_learn.fitting import fit as run_fit
 
@@ -79,6 +80,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
              video: str | None, quiet: bool) -> None:  # fmt: skip
     """Evaluate RUN on each task's goal in the simulator (OGBench's protocol) and print the success rates."""
+    require("learn", "sim")
     from mango_learn.evaluate import evaluate as run_eval
 
     task_ids = tuple(numbers.parse_int(t, f"--tasks {tasks!r}", 1, 1 << 20) for t in tasks.split(",") if t.strip())
@@ -116,6 +118,7 @@ def report(runs: tuple[str, ...], out: str | None, plot_path: str | None) -> Non
 def sweep(spec: str, executor: str, address: str | None, dry_run: bool) -> None:
     """Train and evaluate every task × algorithm × seed of the sweep SPEC (TOML), skipping finished runs, then
     print the report (also written to <out>/report.md)."""
+    require("learn", "sim", *(("ray",) if executor == "ray" and not dry_run else ()))
     from dataclasses import replace
 
     from mango_learn.sweep import load_spec, status
@@ -155,6 +158,7 @@ def expert() -> None:
 @quiet_option
 def expert_train(env_id, steps, out, seed, envs, sets, resume, force, quiet) -> None:  # fmt: skip
     """Train the ant expert with SAC (OGBench's main_sac.py recipe) into --out."""
+    require("learn", "sim")
     from mango_learn.config import parse_sets
     from mango_learn.expert import ExpertConfig, parse_config, train_expert
 

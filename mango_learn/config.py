@@ -80,8 +80,35 @@ def build_config(algo: str, agent_cls: type, manifest: dict, sets: dict[str, str
         cfg = _assign(cfg, key, value)
     cfg = apply_sets(cfg, sets)
     given = {q for key in sets for q in _targets(cfg, key)}
+    cfg = complete_goal_mixes(cfg, given)
     # the record (and `fit`'s announcement) keeps the overrides that changed a default and that no --set replaced
     cfg.overrides = {k: v for k, v in overrides.items() if k not in given and _value(base, k) != _value(cfg, k)}
+    return cfg
+
+
+GOAL_MIXES = (("sampler.value_p_cur", "sampler.value_p_traj", "sampler.value_p_rand"),
+              ("sampler.actor_p_traj", "sampler.actor_p_rand"))  # fmt: skip
+
+
+def complete_goal_mixes(cfg: RunConfig, given: set[str]) -> RunConfig:
+    """A goal mix of which ``--set`` gave some probabilities: the ones not given are rescaled (keeping their ratio)
+    to make the mix sum to 1, so ``--set sampler.actor_p_rand=0.5`` means a half-random actor goal whatever the
+    dataset's override was. A mix the user gave whole, or whose other probabilities are all zero, is left as it is
+    (the sampler then refuses one that does not sum to 1, naming it)."""
+    for mix in GOAL_MIXES:
+        mine = [k for k in mix if k in given]
+        rest = [k for k in mix if k not in given]
+        if not mine or not rest:
+            continue
+        left = 1.0 - sum(_value(cfg, k) for k in mine)
+        weights = [_value(cfg, k) for k in rest]
+        if left < 0 or sum(weights) <= 0:
+            if left < 0:
+                raise MangoError(f"--set {', '.join(f'{k}={_value(cfg, k)}' for k in mine)}: these goal "
+                                 "probabilities already sum to more than 1")  # fmt: skip
+            continue
+        for k, w in zip(rest, weights, strict=True):
+            cfg = _assign(cfg, k, left * w / sum(weights))
     return cfg
 
 

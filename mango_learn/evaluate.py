@@ -25,6 +25,7 @@ from mango_learn.policy import load_policy
 from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
 
 Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
+PROTOCOL_TASKS = (1, 2, 3, 4, 5)  # every OGBench env's five evaluation goals
 
 
 class ActsFromState(Protocol):
@@ -70,7 +71,7 @@ def make_env(env_id: str):
 def run_tasks(
     policy: ActsFromState,
     env_id: str,
-    tasks: tuple[int, ...] = (1, 2, 3, 4, 5),
+    tasks: tuple[int, ...] = PROTOCOL_TASKS,
     episodes: int = 50,
     seed: int = 0,
     progress: Progress | None = None,
@@ -176,7 +177,7 @@ def record_videos(policy: ActsFromState, env_id: str, tasks: tuple[int, ...], di
 def evaluate(
     run: str | Path,
     env_id: str | None = None,
-    tasks: tuple[int, ...] = (1, 2, 3, 4, 5),
+    tasks: tuple[int, ...] = PROTOCOL_TASKS,
     episodes: int = 50,
     seed: int = 0,
     out: str | Path | None = None,
@@ -192,7 +193,8 @@ def evaluate(
     video_dir = files.local_path(video, "--video") if video is not None else None
     policy = load_policy(run)
     checked = check_dataset(run, policy.config["dataset"])
-    env_id = env_id or policy.config["dataset"].get("env")
+    trained_env = policy.config["dataset"].get("env")
+    env_id = env_id or trained_env
     if not env_id or not isinstance(env_id, str):
         raise MangoError(f"{run}: its dataset names no simulator; pass --env (e.g. antmaze-medium-v0)")
     start = time.perf_counter()
@@ -208,16 +210,26 @@ def evaluate(
         "step": policy.step,
         "run": str(run),
         "checkpoint_sha256": _sha256(run / CHECKPOINT),
-        "dataset": {k: policy.config["dataset"].get(k) for k in ("name", "content_sha256", "factorization")},
+        "dataset": {k: policy.config["dataset"].get(k) for k in ("name", "content_sha256", "factorization", "env")},
         "dataset_checked": checked,
         "wall_s": round(time.perf_counter() - start, 3),
         "videos": videos,
     }
-    files.write_json_atomic(run / f"{EVAL_PREFIX}{policy.step}.json", result)  # what `mango-learn report` aggregates
+    files.write_json_atomic(run / evaluation_name(policy.step, env_id, trained_env, tasks), result)
     if out is not None:
         files.make_dirs(out.parent)
         files.write_json_atomic(out, result)
     return result
+
+
+def evaluation_name(step: int, env_id: str, trained_env: str | None, tasks: tuple[int, ...]) -> str:
+    """The run's file for this evaluation: ``eval-step-N.json`` for the run's own protocol (its dataset's simulator,
+    all five goals), which ``report`` aggregates; ``eval-step-N-ENV-tasks-1-3.json`` for any other env or goal set,
+    so that such an evaluation never replaces the run's own result."""
+    if env_id == trained_env and tuple(sorted(tasks)) == PROTOCOL_TASKS:
+        return f"{EVAL_PREFIX}{step}.json"
+    env = files.component(env_id, "--env")
+    return f"{EVAL_PREFIX}{step}-{env}-tasks-{'-'.join(str(k) for k in sorted(tasks))}.json"
 
 
 def check_dataset(run: Path, record: dict) -> bool:

@@ -59,6 +59,9 @@ def aggregate(results: list[dict]) -> dict[tuple[str, str], dict[str, Cell]]:
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in results:
         label = f"{r['dataset']['name']} ({r['dataset'].get('factorization', '?')})"
+        trained_env = r["dataset"].get("env")
+        if trained_env and r.get("env") and r["env"] != trained_env:  # evaluated on another simulator than its own
+            label += f" on {r['env']}"
         groups.setdefault((label, r["algo"]), []).append(r)
     out = {}
     for key, runs in sorted(groups.items()):

@@ -52,6 +52,7 @@ CHECKPOINTS = "checkpoints"  # checkpoints/step-<step, 8 digits>.pt: every check
 EXPERT = "expert.pt"
 RESULT = "RESULT.json"  # a sweep's final evaluation of the run
 EVAL_PREFIX = "eval-step-"  # eval-step-<step>.json: what `mango-learn eval` writes and `report` aggregates
+# (eval-step-<step>-<env>-tasks-<k-…>.json: an evaluation on another simulator or goal set, which report leaves out)
 METRICS_MAX_BYTES = 1 << 30
 
 _TMP = r"(\.{name}\.[A-Za-z0-9_]+\.tmp|{name}\.tmp)"  # write_atomic's temporaries (and those of mango-learn < 0.2)
@@ -63,7 +64,7 @@ def _names(*patterns: str) -> re.Pattern:
 
 # Everything a run writes, in one place: the top-level files and, per subdirectory, the files inside it.
 RUN_FILES = _names(re.escape(CONFIG), re.escape(METRICS), re.escape(CHECKPOINT), re.escape(EXPERT),
-                   re.escape(RESULT), rf"{EVAL_PREFIX}[0-9]+\.json")  # fmt: skip
+                   re.escape(RESULT), rf"{EVAL_PREFIX}[0-9]+(-[A-Za-z0-9._-]+)?\.json")  # fmt: skip
 RUN_DIRS = {CHECKPOINTS: _names(r"step-[0-9]+\.pt")}
 
 

@@ -6,9 +6,11 @@ import shutil
 import subprocess
 import sys
 
+import pytest
 import torch
 from click.testing import CliRunner
 
+from mango_data.errors import MangoError
 from mango_data.format.spec import manifest_content_sha256
 from mango_learn.agents import AGENTS
 from mango_learn.agents.ihiql import IHIQL
@@ -102,6 +104,25 @@ def test_ogbench_overrides_follow_the_dataset():
     omiga = dataset_overrides("gcomiga", manifest("antmaze-giant-navigate-v0"))
     assert omiga["agent.discount"] == 0.995 and "agent.high_alpha" not in omiga
     assert set(AGENTS) == {"gcmbc", "icrl", "ihiql", "hiql-ctde", "gcomiga", "gcomar", "igcivl", "gcivl-ctde"}
+
+
+def test_setting_part_of_a_goal_mix_rescales_the_rest():
+    from mango_learn.agents.icrl import ICRL
+
+    soccer = {"dataset": {"name": "antsoccer-arena-navigate-v0"}}  # navigate: actor goals 100 % future states
+    cfg = build_config("icrl", ICRL, soccer, {"sampler.actor_p_rand": "0.5"}, TrainConfig())
+    assert (cfg.sampler.actor_p_traj, cfg.sampler.actor_p_rand) == (0.5, 0.5)  # the README's example
+    explore = {"dataset": {"name": "antmaze-large-explore-v0"}}  # explore: actor goals 100 % random
+    cfg = build_config("ihiql", IHIQL, explore, {"actor_p_traj": "0.25"}, TrainConfig())
+    assert (cfg.sampler.actor_p_traj, cfg.sampler.actor_p_rand) == (0.25, 0.75)
+    cfg = build_config("ihiql", IHIQL, explore, {"value_p_rand": "0.6"}, TrainConfig())  # 0.2 : 0.5 kept
+    assert cfg.sampler.value_p_rand == 0.6 and cfg.sampler.value_p_cur == pytest.approx(0.4 * 2 / 7, abs=1e-12)
+    assert cfg.sampler.value_p_traj == pytest.approx(0.4 * 5 / 7, abs=1e-12)
+    whole = {"value_p_cur": "0.5", "value_p_traj": "0.5", "value_p_rand": "0.5"}  # given whole: not rescaled
+    with pytest.raises(MangoError, match="p_cur=0.5, p_traj=0.5, p_rand=0.5 must each lie in"):
+        build_config("ihiql", IHIQL, explore, whole, TrainConfig()).sampler.value_sampling()
+    with pytest.raises(MangoError, match="already sum to more than 1"):
+        build_config("ihiql", IHIQL, explore, {"value_p_cur": "0.7", "value_p_rand": "0.6"}, TrainConfig())
 
 
 def test_training_progress_bar_on_a_terminal(monkeypatch):
