@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -42,13 +43,18 @@ def test_export_is_foxglove_readable(manip, tmp_path):
         assert {"/state", "/action", "/goal", "/reward", "/episode", "/agent_0/obs", "/agent_1/action",
                 "/agent_1/goal", "/agent_0/image", "/images/head_camera_global"} <= set(topics)  # fmt: skip
         schemas = summary.schemas
+        images = {"/agent_0/image", "/agent_1/image", "/images/head_camera_global"}
         assert all(c.message_encoding == "json" and schemas[c.schema_id].encoding == "jsonschema"
-                   for c in topics.values())  # fmt: skip
-        assert schemas[topics["/agent_0/image"].schema_id].name == "foxglove.RawImage"
+                   for t, c in topics.items() if t not in images)  # fmt: skip
+        for t in images:  # Foxglove's own schema, from foxglove-schemas-protobuf
+            assert topics[t].message_encoding == "protobuf" and schemas[topics[t].schema_id].encoding == "protobuf"
+            assert schemas[topics[t].schema_id].name == "foxglove.RawImage"
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert json.loads(meta["mango"]["manifest"])["content_sha256"] == mango_data.open(str(manip)).content_sha256
         times = [m.log_time for _, c, m in reader.iter_messages(topics=["/state"])]
-    assert times[:3] == [0, 50_000_000, 100_000_000]  # row r at r / 20 Hz
+    t0 = int(meta["mango"]["start_time_ns"])
+    assert abs(t0 / 1e9 - time.time()) < 600  # default: now, not 1970
+    assert [t - t0 for t in times[:3]] == [0, 50_000_000, 100_000_000]  # row r at r / 20 Hz
 
 
 def test_export_import_round_trips_exactly(manip, tmp_path):
@@ -161,18 +167,18 @@ def test_unaligned_streams(tmp_path):
         read_mapped_mcap([path], mapping)
 
 
-def test_non_json_messages_are_refused_by_name(tmp_path):
+def test_unknown_encodings_are_refused_by_name(tmp_path):
     from mcap.writer import Writer
 
-    path = tmp_path / "cdr.mcap"
+    path = tmp_path / "ros1.mcap"
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
-        sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg", b"float64[] position")
-        ch = w.register_channel("/left/joint_states", "cdr", sid)
+        sid = w.register_schema("sensor_msgs/JointState", "ros1msg", b"float64[] position")
+        ch = w.register_channel("/left/joint_states", "ros1", sid)
         w.add_message(ch, log_time=1, data=b"\x00\x01\x00\x00", publish_time=1)
         w.finish()
     mapping = tmp_path / "map.toml"
     mapping.write_text(helpers.ROBOT_MAPPING.format(by="file"))
-    with pytest.raises(MangoError, match=r"channel /left/joint_states is 'cdr'-encoded"):
+    with pytest.raises(MangoError, match=r"ros1\.mcap: channel /left/joint_states is 'ros1'-encoded; Mango reads json"):
         read_mapped_mcap([path], mapping)

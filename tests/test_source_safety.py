@@ -575,11 +575,16 @@ def rewrite_export(src: Path, dst: Path, manifest=None, message=None) -> Path:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
                 channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
-            payload = json.loads(msg.data)
+            if channel.message_encoding == "json":
+                payload = json.loads(msg.data)
+            else:  # the images: foxglove.RawImage, protobuf
+                from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+                payload = RawImage.FromString(msg.data)
             if message is not None:
                 message(channel.topic, payload)
-            w.add_message(channels[channel.id], log_time=msg.log_time, data=json.dumps(payload).encode(),
-                          publish_time=msg.publish_time)  # fmt: skip
+            data = json.dumps(payload).encode() if isinstance(payload, dict) else payload.SerializeToString()
+            w.add_message(channels[channel.id], log_time=msg.log_time, data=data, publish_time=msg.publish_time)
         m = json.loads(meta["mango"]["manifest"])
         if manifest is not None:
             manifest(m)
@@ -607,7 +612,7 @@ TAMPERINGS = {
     "valid flipped": ({}, {"message": _row("/episode", 2, lambda p: p.__setitem__("valid", False))}),
     "valid not a bool": ({}, {"message": _row("/episode", 2, lambda p: p.__setitem__("valid", 3))}),
     "episodes backwards": ({}, {"message": _row("/episode", 6, lambda p: p.__setitem__("episode", 0))}),
-    "image bytes": ({}, {"message": _row("/agent_0/image", 1, lambda p: p.__setitem__("data", "!!"))}),
+    "image bytes": ({}, {"message": _row("/agent_0/image", 1, lambda p: setattr(p, "data", b"!!"))}),
     "kind": ({"manifest": lambda m: m.__setitem__("kind", "other")}, {}),
     "columns beyond": ({"manifest": lambda m: m["agents"][0]["obs_columns"].append(999)}, {}),
     "columns shuffled": ({"manifest": lambda m: m["agents"].reverse()}, {}),

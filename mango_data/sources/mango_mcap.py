@@ -5,7 +5,6 @@ make, so a tampered export is refused before anything is written. Writing them i
 
 from __future__ import annotations
 
-import base64
 import binascii
 import os
 from pathlib import Path
@@ -20,6 +19,7 @@ from mango_data.format.derived import rebuild_derived
 from mango_data.relabel import RewardSpec
 from mango_data.sources.base import check_finite
 from mango_data.sources.mcap import CHUNK_RATIO, MIN_MESSAGE_BYTES, message_counts, messages, open_reader
+from mango_data.sources.mcap_decode import frame_pixels, image_kind
 
 METADATA = "mango"  # the MCAP metadata record holding the exported manifest
 
@@ -90,9 +90,14 @@ def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], n
         if short is not None:
             raise MangoError(f"{path}: {short} has {counts.get(short, 0)} messages, the export has {n} rows "
                              "(truncated?)")  # fmt: skip
-    for topic, _, payload in messages(path, list(rows)):
+    for topic, t, payload, schema in messages(path, list(rows), images=image_topics):
         if len(rows[topic]) >= n:
             raise MangoError(f"{path}: {topic} has more messages than the export's {n} rows")
+        if topic in image_topics:  # foxglove.RawImage rgb8 (protobuf; earlier exports: JSON, base64)
+            where = f"{path}: the message on {topic} at log time {t} ns"
+            if image_kind(schema, where) != "raw" or _field(payload, "encoding") != "rgb8":
+                raise MangoError(f"{where} is not an rgb8 foxglove.RawImage")
+            payload = frame_pixels(payload, "raw", where)
         rows[topic].append(payload)
     if any(len(v) != n for v in rows.values()):
         short = next(t for t, v in rows.items() if len(v) != n)
@@ -121,9 +126,7 @@ def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], n
         arrays["data/stage_goal_index"] = _integers([m["stage_goal_index"] for m in markers], "stage_goal_index",
                                                     path)  # fmt: skip
     for topic, name in image_topics.items():
-        frames = [np.frombuffer(base64.b64decode(m["data"], validate=True), np.uint8).reshape(m["height"],
-                                                                                             m["width"], 3)
-                  for m in rows[topic]]  # fmt: skip
+        frames = rows[topic]
         if len({f.shape for f in frames}) != 1:
             raise MangoError(f"{path}: {topic} frames change size")
         arrays[name] = np.stack(frames)
@@ -132,6 +135,10 @@ def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], n
         raise MangoError(f"{path}: /episode numbers go backwards")
     ends = [*(np.flatnonzero(np.diff(episode)) + 1).tolist(), n]
     return manifest, arrays, np.asarray(ends, dtype=np.int64)
+
+
+def _field(payload: object, name: str) -> object:
+    return payload.get(name) if isinstance(payload, dict) else getattr(payload, name, None)
 
 
 def _flags(values: list, key: str, path: Path) -> np.ndarray:

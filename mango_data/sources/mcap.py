@@ -3,12 +3,14 @@
 Every file is first walked record by record (``scan_records``) so that no read or decompression is larger than the
 input allows. An MCAP that Mango exported is read back by ``mango_data.sources.mango_mcap``.
 
-An import of other logs takes a mapping (TOML, parsed as data): which topic and field make each agent's observation
-and action, the resampling rate (every stream held at its latest message on a common clock of ``rate`` Hz, from the
-moment every stream has spoken to the moment the first one stops) and the episode boundaries (``by = "file"``: one
-file per episode; ``"topic"``: a message on ``topic`` starts an episode; ``"gap"``: a silence of ``gap`` seconds on
-every topic ends one). Messages must be JSON-encoded (``message_encoding = "json"``); a field is a dotted path to a
-number or a list of numbers.
+An import of other logs takes a mapping (TOML, parsed as data; every key checked, an unknown one refused; the
+reference is docs/curation.md): which topic and field make each agent's observation and action, which image topic is
+an agent's camera (``camera``) or a global one (``[[cameras]]``), the resampling rate (every stream, cameras too,
+held at its latest message on a common clock of ``rate`` Hz, from the moment every stream has spoken to the moment
+the first one stops) and the episode boundaries (``by = "file"``: one file per episode; ``"topic"``: a message on
+``topic`` starts an episode; ``"gap"``: a silence of ``gap`` seconds on every topic ends one). Messages are decoded
+by their channel's encoding, JSON, ROS 2 CDR or protobuf (``mango_data.sources.mcap_decode``, which also reads the
+dotted field paths and the images); times are the messages' MCAP log times.
 
 ```toml
 rate = 10.0
@@ -20,14 +22,25 @@ name = "left"
 observation = [{ topic = "/left/joint_states", field = "position" },
                { topic = "/left/joint_states", field = "velocity" }]
 action = [{ topic = "/left/command", field = "data" }]
+camera = { name = "left_wrist", topic = "/left/wrist/image_raw" }
+[[cameras]]
+name = "overhead"
+topic = "/overhead/image/compressed"
 ```
+
+Memory: the file is streamed a chunk at a time, in the file's order (then sorted by log time, stably), and only
+the numbers of every mapped field are kept (one decoded message at a time); camera frames are not: only their log
+times and sizes are, and each episode's frames are read again from the file when the conversion writes them
+(``McapFrames``, through the file's index).
 """
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import os
 import struct
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +49,16 @@ import numpy as np
 from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_data.format.codecs import ChunkTooLarge, zstd_header
-from mango_data.sources.base import FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
+from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
+from mango_data.sources.mcap_decode import (
+    MAX_IMAGE_MESSAGE_BYTES,
+    MAX_MESSAGE_BYTES,
+    Decoders,
+    field_values,
+    frame_pixels,
+    frame_size,
+    image_kind,
+)
 
 FORMAT = "mcap"
 NS = 1_000_000_000
@@ -117,23 +139,46 @@ def open_reader(path: Path):
         raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
 
 
-def messages(path: Path, topics: list[str] | None = None):
-    """(topic, log_time, decoded JSON) of every message, in log-time order; corrupt data → MangoError."""
+def records(path: Path, topics: list[str] | None = None, between: tuple[int, int] | None = None,
+            in_time_order: bool = True):  # fmt: skip
+    """(schema, channel, message) of every message on ``topics`` (logged ``between`` lo and hi ns, inclusive), in
+    log-time order (ties in the file's order), or in the file's order, streamed a chunk at a time (the mcap library
+    holds a file's messages in memory to order them without an index, or to give an indexed file's in file order);
+    a damaged file → MangoError."""
     f, reader = open_reader(path)
     with f:
         try:
-            for _, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-                if channel.message_encoding != "json":
-                    raise MangoError(f"{path}: channel {channel.topic} is {channel.message_encoding!r}-encoded; "
-                                     "only JSON-encoded MCAP messages are read")  # fmt: skip
-                yield channel.topic, message.log_time, files.parse_json(
-                    message.data, f"{path}: the message on {channel.topic} at {message.log_time} ns")
+            if not in_time_order:
+                from mcap.reader import NonSeekingReader
+
+                f.seek(0)
+                reader = NonSeekingReader(f, validate_crcs=True)
+            bounds = {}
+            if between is not None:  # mcap >= 1.6 names inclusive bounds; before, an exclusive end_time
+                new = "ending_at" in inspect.signature(reader.iter_messages).parameters
+                lo, hi = between
+                bounds = {"starting_at": lo, "ending_at": hi} if new else {"start_time": lo, "end_time": hi + 1}
+            yield from reader.iter_messages(topics=topics, log_time_order=in_time_order, **bounds)
         except MangoError:
             raise
         except Exception as exc:  # mcap's own errors: truncated records, bad CRCs, bad magic
             raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): "
                              f"{type(exc).__name__}: {exc}") from None  # fmt: skip
 
+
+def messages(path: Path, topics: list[str] | None = None, images: Collection[str] = (),
+             undecoded: Collection[str] = (), in_time_order: bool = True):  # fmt: skip
+    """(topic, log_time, decoded message, schema name) of every message on ``topics`` (in order as ``records``),
+    decoded by its channel's encoding (``mcap_decode``; ``images``: camera topics, allowed larger messages;
+    ``undecoded``: topics whose times alone are wanted, given as None); undecodable or corrupt data → MangoError."""
+    decoders = Decoders(path)
+    for schema, channel, message in records(path, topics, in_time_order=in_time_order):
+        topic = channel.topic
+        payload = None
+        if topic not in undecoded:
+            limit = MAX_IMAGE_MESSAGE_BYTES if topic in images else MAX_MESSAGE_BYTES
+            payload = decoders.decode(schema, channel, message, limit)
+        yield topic, message.log_time, payload, schema.name if schema is not None else ""
 
 
 def message_counts(path: Path) -> dict[str, int] | None:
@@ -156,27 +201,58 @@ def message_counts(path: Path) -> dict[str, int] | None:
 
 
 @dataclass(frozen=True)
-class _NoFrames(FrameReader):
-    def read(self, camera: str, episode: int) -> np.ndarray:
-        raise AssertionError("a mapped MCAP import has no cameras")
+class Stream:
+    topic: str
+    field: str  # "": a camera topic's frames (their log times)
 
 
 @dataclass(frozen=True)
-class Stream:
+class MappedCamera:
+    name: str
     topic: str
-    field: str
+    agent: int | None  # None: a global camera
+
+
+KEYS = {"": {"rate", "episodes", "agents", "cameras", "env"}, "episodes": {"by", "topic", "gap"},
+        "agents": {"name", "observation", "action", "camera"}, "camera": {"name", "topic"}}  # fmt: skip
+
+
+def _known(table: dict, kind: str, where: str) -> None:
+    extra = sorted(set(table) - KEYS[kind])
+    if extra:
+        raise MangoError(f"{where}: unknown key {extra[0]!r} (known: {', '.join(sorted(KEYS[kind]))})")
+
+
+def _camera(c: object, key: str, path: Path, agent: int | None) -> MappedCamera:
+    if not isinstance(c, dict) or not isinstance(c.get("topic"), str) or "name" not in c:
+        raise MangoError(f"{path}: {key} must be {{ name = ..., topic = ... }}")
+    _known(c, "camera", f"{path}: {key}")
+    files.component(c["name"], "camera name", f"{path}: {key}.name")
+    if len(c["name"]) > MAX_MAPPING_NAME:
+        raise MangoError(f"{path}: {key}.name is longer than {MAX_MAPPING_NAME} characters")
+    return MappedCamera(c["name"], c["topic"], agent)
+
+
+def mapped_cameras(mapping: dict) -> list[MappedCamera]:
+    """The mapping's cameras (``load_mapping`` checked them): each agent's, then the global ones."""
+    return [*(MappedCamera(a["camera"]["name"], a["camera"]["topic"], k) for k, a in enumerate(mapping["agents"])
+              if "camera" in a),
+            *(MappedCamera(c["name"], c["topic"], None) for c in mapping.get("cameras", []))]  # fmt: skip
 
 
 def load_mapping(path: str | Path) -> dict:
     """The mapping TOML (a regular file, bounded in size and depth), every field checked: topics and fields are
-    strings, agent names single names, ``rate`` and ``gap`` finite and in range."""
+    strings, agent and camera names single names (camera names unique), ``rate`` and ``gap`` finite and in range,
+    no unknown key."""
     path = Path(path)
     if not files.exists(path):
         raise MangoError(f"{path}: no such mapping file")
     mapping = files.read_toml(path, "MCAP mapping")
+    _known(mapping, "", str(path))
     agents = mapping.get("agents")
     if not isinstance(agents, list) or not agents:
         raise MangoError(f"{path}: the mapping needs [[agents]] with observation and action streams")
+    cameras = []
     for i, a in enumerate(agents):
         if not isinstance(a, dict):
             raise MangoError(f"{path}: agents[{i}] is not a table")
@@ -184,16 +260,26 @@ def load_mapping(path: str | Path) -> dict:
             streams = a.get(key)
             if not isinstance(streams, list) or not streams or not all(
                     isinstance(s, dict) and isinstance(s.get("topic"), str) and isinstance(s.get("field"), str)
-                    for s in streams):  # fmt: skip
+                    and s["field"] for s in streams):  # fmt: skip
                 raise MangoError(f"{path}: agents[{i}].{key} must be a list of {{ topic = ..., field = ... }}")
+        _known(a, "agents", f"{path}: agents[{i}]")
         if "name" in a:
             files.component(a["name"], "agent name", f"{path}: agents[{i}].name")
             if len(a["name"]) > MAX_MAPPING_NAME:
                 raise MangoError(f"{path}: agents[{i}].name is longer than {MAX_MAPPING_NAME} characters")
+        if "camera" in a:
+            cameras.append(_camera(a["camera"], f"agents[{i}].camera", path, i))
+    if not isinstance(mapping.get("cameras", []), list):
+        raise MangoError(f"{path}: [[cameras]] (the global cameras) must be a list of tables")
+    cameras += [_camera(c, f"cameras[{j}]", path, None) for j, c in enumerate(mapping.get("cameras", []))]
+    names = [c.name for c in cameras]
+    if len(set(names)) != len(names):
+        raise MangoError(f"{path}: camera {next(n for n in names if names.count(n) > 1)!r} is named twice")
     numbers.real(mapping.get("rate"), f"{path}: 'rate' (Hz of the common clock)", 0.0, MAX_RATE, lo_open=True)
     episodes = mapping.get("episodes") or {}
     if not isinstance(episodes, dict):
         raise MangoError(f"{path}: [episodes] must be a table")
+    _known(episodes, "episodes", f"{path}: [episodes]")
     by = episodes.get("by", "file")
     if by not in ("file", "topic", "gap"):
         raise MangoError(f"{path}: episodes.by must be 'file', 'topic' or 'gap', got {by!r}")
@@ -208,67 +294,114 @@ def load_mapping(path: str | Path) -> dict:
     return mapping
 
 
-def _field(payload: dict, path: str, where: str) -> list[float]:
-    x = payload
-    for part in path.split("."):
-        if not isinstance(x, dict) or part not in x:
-            raise MangoError(f"{where}: no field {path!r} in a message ({', '.join(payload)})")
-        x = x[part]
-    values = x if isinstance(x, list) else [x]
-    if not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-        raise MangoError(f"{where}: field {path!r} is not a number or a list of numbers")
-    try:
-        return [float(v) for v in values]
-    except OverflowError:
-        raise MangoError(f"{where}: field {path!r} holds an integer too large for a float") from None
-
-
 def _resample(times: np.ndarray, values: np.ndarray, clock: np.ndarray) -> np.ndarray:
-    """Each clock tick's latest value at or before it (zero-order hold)."""
+    """Each clock tick's latest value at or before it (zero-order hold; of equal times, the last)."""
     idx = np.searchsorted(times, clock, side="right") - 1
     assert (idx >= 0).all()
     return values[idx]
 
 
+@dataclass(frozen=True)
+class McapFrames(FrameReader):
+    """A mapped import's camera frames, read again from the log an episode at a time (decoded, checked as when the
+    log was first read): per episode, its file and each camera's log time at each row."""
+
+    topics: dict[str, str]  # camera -> topic
+    episodes: tuple[tuple[Path, dict[str, np.ndarray]], ...]
+
+    def read(self, camera: str, episode: int) -> np.ndarray:
+        path, ticks = self.episodes[episode]
+        times, topic = ticks[camera], self.topics[camera]
+        wanted = np.unique(times)
+        keep, frames = set(wanted.tolist()), {}
+        decoders = Decoders(path)
+        for schema, channel, message in records(path, [topic], (int(wanted[0]), int(wanted[-1]))):
+            if message.log_time in keep:  # of equal times the file's last, as the clock's hold took
+                where = f"{path}: the message on {topic} at log time {message.log_time} ns"
+                payload = decoders.decode(schema, channel, message, MAX_IMAGE_MESSAGE_BYTES)
+                frames[message.log_time] = frame_pixels(payload, image_kind(schema.name if schema else "", where),
+                                                        where)  # fmt: skip
+        missing = keep - set(frames)
+        if missing or len({f.shape for f in frames.values()}) != 1:
+            raise MangoError(f"{path}: {topic} changed since it was read (a frame at log time "
+                             f"{min(missing) if missing else wanted[0]} ns is gone or resized)")  # fmt: skip
+        return np.stack([frames[t] for t in wanted.tolist()])[np.searchsorted(wanted, times)]
+
+
+def _scan(path: Path, by_topic: dict[str, list[Stream]], cameras: dict[str, MappedCamera], marker: str | None):
+    """One file's streams: (log times, values) of every numeric stream, (log times, log times) of every camera
+    topic, each camera topic's frame size, and the log times of the marker topic."""
+    topics = sorted({*by_topic, *cameras, *([marker] if marker else [])})
+    times: dict[str, list[int]] = {t: [] for t in topics}
+    values: dict[Stream, list[list[float]]] = {s: [] for group in by_topic.values() for s in group}
+    kinds: dict[str, str] = {}
+    sizes: dict[str, tuple[int, int]] = {}
+    undecoded = {marker} - set(by_topic) - set(cameras)
+    for topic, t, payload, schema in messages(path, topics, cameras, undecoded, in_time_order=False):
+        where = f"{path}: the message on {topic} at log time {t} ns"
+        times[topic].append(t)
+        for s in by_topic.get(topic, ()):
+            v = field_values(payload, s.field, where)
+            if values[s] and len(v) != len(values[s][0]):
+                raise MangoError(f"{where}: field {s.field!r} changes length between messages ({len(values[s][0])} "
+                                 f"then {len(v)})")  # fmt: skip
+            values[s].append(v)
+        if topic in cameras:
+            kind = kinds.setdefault(topic, image_kind(schema, where))
+            size = frame_size(payload, kind, where)
+            if sizes.setdefault(topic, size) != size:
+                raise MangoError(f"{where}: its frame is {size[1]}x{size[0]}, the topic's first {sizes[topic][1]}x"
+                                 f"{sizes[topic][0]}; a camera's frames keep one size")  # fmt: skip
+    missing = [t for t in topics if not times[t]]
+    if missing:
+        return missing[0], None, None, None
+    order = {t: np.argsort(np.asarray(v, np.int64), kind="stable") for t, v in times.items()}  # read in file order
+    ts = {t: np.asarray(v, np.int64)[order[t]] for t, v in times.items()}
+    series: dict[Stream, tuple[np.ndarray, np.ndarray]] = {}
+    for s, vals in values.items():
+        array = np.asarray(vals, np.float64)
+        check_finite(array, f"{s.topic} {s.field}", str(path))  # row: the message's index in the file
+        series[s] = (ts[s.topic], array[order[s.topic]])
+    for topic in cameras:  # a row's frame is named by its message's log time
+        series[Stream(topic, "")] = (ts[topic], ts[topic])
+    return None, series, sizes, (ts[marker] if marker else None)
+
+
 def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntitySource:
-    """Robot logs → a multi-entity source on the mapping's common clock."""
+    """Robot logs → a multi-entity source on the mapping's common clock (cameras: their frames, held likewise)."""
     mapping = load_mapping(mapping_path)
     rate = float(mapping["rate"])
     by = (mapping.get("episodes") or {}).get("by", "file")
     agents = mapping["agents"]
-    streams = [[Stream(s["topic"], s["field"]) for s in a[key]] for a in agents for key in ("observation", "action")]
-    topics = sorted({s.topic for group in streams for s in group} | ({mapping["episodes"]["topic"]} if by == "topic"
-                                                                     else set()))  # fmt: skip
+    cams = mapped_cameras(mapping)
+    by_topic: dict[str, list[Stream]] = {}
+    for a in agents:
+        for s in (*a["observation"], *a["action"]):
+            if Stream(s["topic"], s["field"]) not in by_topic.setdefault(s["topic"], []):
+                by_topic[s["topic"]].append(Stream(s["topic"], s["field"]))
+    cam_topics = {c.topic: c for c in cams}
+    marker = mapping["episodes"]["topic"] if by == "topic" else None
     if by != "file" and len(paths) > 1:
         raise MangoError(f"{mapping_path}: episodes.by = {by!r} reads one MCAP file; give one, or by = 'file'")
     obs_parts: list[list[np.ndarray]] = [[] for _ in agents]
     act_parts: list[list[np.ndarray]] = [[] for _ in agents]
     lengths: list[int] = []
+    frames: list[tuple[Path, dict[str, np.ndarray]]] = []
+    frame_sizes: dict[str, tuple[int, int]] = {}
     for path in paths:
-        seen: dict[str, list[tuple[int, dict]]] = {t: [] for t in topics}
-        for topic, t, payload in messages(path, topics):
-            seen[topic].append((t, payload))
-        missing = [t for t in topics if not seen[t]]
-        if missing:
-            raise MangoError(f"{path}: topic {missing[0]} named in {mapping_path} has no messages in the file")
-        series: dict[Stream, tuple[np.ndarray, np.ndarray]] = {}
-        for group in streams:
-            for s in group:
-                if s not in series:
-                    where = f"{path} {s.topic}"
-                    vals = [_field(p, s.field, where) for _, p in seen[s.topic]]
-                    if len({len(v) for v in vals}) != 1:
-                        raise MangoError(f"{where}: field {s.field!r} changes length between messages")
-                    values = np.asarray(vals, np.float64)
-                    check_finite(values, f"{s.topic} {s.field}", str(path))  # row: the message's index
-                    series[s] = (np.asarray([t for t, _ in seen[s.topic]], np.int64), values)
-        if by == "topic":
-            marks = np.asarray([t for t, _ in seen[mapping["episodes"]["topic"]]], np.int64)
-        elif by == "gap":
+        missing, series, sizes, marks = _scan(path, by_topic, cam_topics, marker)
+        if missing is not None:
+            raise MangoError(f"{path}: topic {missing} named in {mapping_path} has no messages in the file")
+        for c in cams:
+            if frame_sizes.setdefault(c.name, sizes[c.topic]) != sizes[c.topic]:
+                raise MangoError(f"{path}: camera {c.name} ({c.topic}) frames are {sizes[c.topic][1]}x"
+                                 f"{sizes[c.topic][0]}, in {paths[0]} {frame_sizes[c.name][1]}x"
+                                 f"{frame_sizes[c.name][0]}; a camera's frames keep one size")  # fmt: skip
+        if by == "gap":
             every = np.unique(np.concatenate([ts for ts, _ in series.values()]))
             gap = float(mapping["episodes"]["gap"]) * NS
             marks = np.concatenate([every[:1], every[1:][np.diff(every) > gap]])
-        else:
+        elif by == "file":
             marks = np.asarray([min(ts[0] for ts, _ in series.values())], np.int64)
         bounds = [*marks.tolist(), None]
         for lo, hi in itertools.pairwise(bounds):
@@ -299,6 +432,7 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
                                                     for s in a["observation"]], axis=1).astype(np.float32))  # fmt: skip
                 act_parts[k].append(np.concatenate([_resample(*cut[Stream(s["topic"], s["field"])], clock)
                                                     for s in a["action"]], axis=1).astype(np.float32))  # fmt: skip
+            frames.append((path, {c.name: _resample(*cut[Stream(c.topic, "")], clock) for c in cams}))
             lengths.append(len(clock))
     ends = np.cumsum(lengths).astype(np.int64)
     valid = np.ones(int(ends[-1]), dtype=bool)
@@ -318,11 +452,10 @@ def read_mapped_mcap(paths: list[Path], mapping_path: str | Path) -> MultiEntity
         valid=valid,
         success=np.zeros(int(ends[-1]), dtype=bool),
         episode_ends=ends,
-        cameras=(),
-        frames=_NoFrames(),
+        cameras=tuple(Camera(c.name, c.agent, *frame_sizes[c.name]) for c in cams),
+        frames=McapFrames({c.name: c.topic for c in cams}, tuple(frames)),
         env_id=mapping.get("env"),
         name=paths[0].stem,
         format=FORMAT,
         where=", ".join(map(str, paths)),
     )
-

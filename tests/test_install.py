@@ -1,0 +1,130 @@
+"""A data-only install: `mango-data convert / inspect / validate / curate / plot / export` without torch, MuJoCo,
+OGBench or Gymnasium, and one line naming the extra for a command that needs one.
+
+Each case runs the real CLI in a subprocess twice over: in this environment with every optional dependency made
+unimportable (a ``sitecustomize`` on PYTHONPATH), and, when ``MANGO_DATA_ONLY_PYTHON`` names one (``.ci/run``
+builds it with ``pip install -e .``, the core dependencies only), in a virtual environment where they were never
+installed."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests import helpers
+
+OPTIONAL = ("torch", "mujoco", "ogbench", "gymnasium", "dm_control", "mani_skill", "sapien", "ray", "pyarrow", "av")
+BLOCKER = f"""
+import importlib.abc, sys
+
+class _NotInstalled(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in {OPTIONAL!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+        return None
+
+sys.meta_path.insert(0, _NotInstalled())
+"""
+
+
+def interpreters() -> list[str]:
+    found = ["blocked"]
+    if os.environ.get("MANGO_DATA_ONLY_PYTHON"):
+        found.append("data-only venv")
+    elif os.environ.get("CI"):
+        pytest.fail("CI must set MANGO_DATA_ONLY_PYTHON (.ci/run builds the data-only venv)")
+    return found
+
+
+@pytest.fixture(params=interpreters())
+def data_only(request, tmp_path):
+    """Run a CLI (``mango_data.cli`` or ``mango_learn.cli``) as a data-only install would."""
+    env = {**os.environ, "MANGO_OFFLINE": "1"}
+    if request.param == "blocked":
+        site = tmp_path / "site"
+        site.mkdir()
+        (site / "sitecustomize.py").write_text(BLOCKER)
+        env["PYTHONPATH"] = os.pathsep.join([str(site), str(Path(__file__).parents[1])])
+        python = sys.executable
+    else:
+        python = os.environ["MANGO_DATA_ONLY_PYTHON"]
+
+    def run(cli: str, *args) -> subprocess.CompletedProcess:  # cli: a module to run, or "-c" and a program
+        command = [python, cli] if cli == "-c" else [python, "-m", cli]
+        return subprocess.run([*command, *map(str, args)], capture_output=True, text=True, env=env, cwd=tmp_path,
+                              timeout=300)  # fmt: skip
+
+    return run
+
+
+def ok(p: subprocess.CompletedProcess) -> str:
+    assert p.returncode == 0, p.stderr
+    assert "Traceback" not in p.stderr
+    return p.stdout
+
+
+def test_nothing_optional_is_importable(data_only):
+    """The premise of the other tests: none of the optional packages can be imported there."""
+    probe = ("import importlib\nfor m in %r:\n    try:\n        importlib.import_module(m)\n        print(m)\n"
+             "    except ModuleNotFoundError:\n        pass\n" % (OPTIONAL,))  # fmt: skip
+    assert ok(data_only("-c", probe)) == ""
+
+
+def test_data_commands_without_the_learner_or_simulators(data_only, antmaze_npz, tmp_path):
+    src = tmp_path / "am.npz"
+    src.write_bytes(antmaze_npz.read_bytes())
+    out = ok(data_only("mango_data.cli", "convert", src, "--factorization", "2x4", "--env", "antmaze-medium-v0",
+                       "--out", "ds", "--quiet"))  # fmt: skip
+    assert "ds" in out
+    info = json.loads(ok(data_only("mango_data.cli", "inspect", "ds", "--json")))
+    assert info["rows"] == 6 * 61 and [a["name"] for a in info["agents"]] == ["front", "back"]
+    assert "ok" in ok(data_only("mango_data.cli", "validate", "ds", "--deep")).lower()
+    ok(data_only("mango_data.cli", "split", "ds", "--fractions", "0.5,0.5", "--names", "a,b", "--out", "parts"))
+    ok(data_only("mango_data.cli", "merge", "parts/a", "parts/b", "--out", "ab"))
+    ok(data_only("mango_data.cli", "subsample", "ds", "--episodes", "2", "--out", "sub"))
+    ok(data_only("mango_data.cli", "filter", "ds", "--min-length", "10", "--out", "long"))
+    ok(data_only("mango_data.cli", "plot", "ds", "--out", "cov.png"))
+    assert (tmp_path / "cov.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lock = ok(data_only("mango_data.cli", "lock", "ds"))
+    (tmp_path / "mango.lock").write_text(lock)
+    ok(data_only("mango_data.cli", "verify", "ds", "--lock", "mango.lock"))
+    ok(data_only("mango_data.cli", "export", "ds", "--format", "mcap", "--out", "ds.mcap"))
+    ok(data_only("mango_data.cli", "convert", "ds.mcap", "--out", "again", "--quiet"))
+    original = json.loads((tmp_path / "ds" / "manifest.json").read_text())["content_sha256"]
+    assert json.loads((tmp_path / "again" / "manifest.json").read_text())["content_sha256"] == original
+
+
+def test_manipulation_and_robot_logs_without_the_learner(data_only, tmp_path):
+    h5 = helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", steps=[6, 5])
+    ok(data_only("mango_data.cli", "convert", h5, "--out", "lift", "--image-size", "16", "--quiet"))
+    ok(data_only("mango_data.cli", "export", "lift", "--format", "dp-zarr", "--out", "lift-dp"))
+    assert sorted(p.name for p in (tmp_path / "lift-dp").iterdir()) == ["LiftBarrier-rf_Agent0_2.zarr",
+                                                                        "LiftBarrier-rf_Agent1_2.zarr"]
+    log = helpers.robot_log_mcap(tmp_path / "robot.mcap")
+    mapping = tmp_path / "map.toml"
+    mapping.write_text(helpers.ROBOT_MAPPING.format(by="topic"))
+    ok(data_only("mango_data.cli", "convert", log, "--mapping", mapping, "--out", "robot", "--quiet"))
+    assert json.loads(ok(data_only("mango_data.cli", "inspect", "robot", "--json")))["episodes"] == 2
+
+
+@pytest.mark.parametrize(("cli", "args", "needs"), [
+    ("mango_data.cli", ["demo", "--out", "d"], "mango[sim,learn]"),
+    ("mango_data.cli", ["example", "pointmaze-medium-navigate-v0", "--out", "p.npz"], "mango[sim]"),
+    ("mango_learn.cli", ["fit", "gcmbc", "ds", "--out", "run"], "mango[learn]"),
+    ("mango_learn.cli", ["eval", "run"], "mango[learn,sim]"),
+])  # fmt: skip
+def test_a_command_that_needs_an_extra_names_it(data_only, cli, args, needs, tmp_path):
+    p = data_only(cli, *args)
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.startswith("Error: this command needs ") and needs in p.stderr and len(p.stderr.splitlines()) == 1
+    assert not (tmp_path / "d").exists() and not (tmp_path / "run").exists() and not (tmp_path / "p.npz").exists()
+
+
+def test_the_learners_help_works_without_torch(data_only):
+    assert "fit" in ok(data_only("mango_learn.cli", "--help"))
+    assert "mango-learn" in ok(data_only("mango_learn.cli", "--version"))
