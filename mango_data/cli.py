@@ -9,7 +9,8 @@ from pathlib import Path
 import click
 
 from mango_data import files, numbers
-from mango_data.cli_support import MangoGroup, ProgressBar, quiet_option
+from mango_data.cli_support import MangoGroup, ProgressBar, quiet_option, require
+from mango_data.curation.start_time import START_TIME
 from mango_data.errors import MangoError
 from mango_data.factorization import factorization_names, load_factorization
 from mango_data.sim.examples import EXAMPLES, MANISKILL_EXAMPLE
@@ -21,8 +22,9 @@ def _factorization_help() -> str:
     by_body: dict[str, list[str]] = {}
     for name in factorization_names():
         by_body.setdefault(load_factorization(name).body, []).append(name)
-    return "; ".join(f"{', '.join(n[:-1]) + ' or ' + n[-1] if len(n) > 1 else n[0]} ({body})"
-                     for body, n in by_body.items())  # fmt: skip
+    shipped = "; ".join(f"{', '.join(n[:-1]) + ' or ' + n[-1] if len(n) > 1 else n[0]} ({body})"
+                        for body, n in by_body.items())  # fmt: skip
+    return f"{shipped}; or FILE.toml:NAME, your own in the same schema"
 
 
 _FACTORIZATIONS = _factorization_help()
@@ -101,7 +103,8 @@ def cli() -> None:
 @quiet_option
 def convert(quiet: bool, **options) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
-    (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, or a --recipe's file."""
+    (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, a LeRobotDataset v3
+    directory, or a --recipe's file."""
     from mango_data.convert import ConvertRequest, convert_sources
 
     def log(outcome: dict) -> None:  # a recipe pattern's recipes, one line each as they end
@@ -203,6 +206,8 @@ def example(name: str, out: str, episodes: int | None, episode_rows: int | None,
     if name == "list":
         click.echo("\n".join(_EXAMPLE_NAMES))
         return
+    if name != MANISKILL_EXAMPLE:
+        require("sim")
     bar = ProgressBar(f"simulating {name}", "rows", quiet=quiet)
     try:
         path = make_example(name, files.local_path(out, "--out"), episodes, episode_rows, seed, force, progress=bar)
@@ -222,6 +227,7 @@ def demo(out: str, force: bool, quiet: bool) -> None:
     from mango_data.format.validate import validate as check
     from mango_data.sim.demo import run_demo
 
+    require("sim", "learn")  # the simulator, and PyTorch for the shipped ant expert
     bar = ProgressBar(("demo: simulating", "demo: converting"), "rows", quiet=quiet)
     try:
         source, dataset = run_demo(files.local_path(out, "--out"), force=force, progress=bar)
@@ -333,16 +339,24 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
 
 @cli.command()
 @click.argument("path")
-@click.option("--format", "fmt_name", type=click.Choice(["mcap", "dp-zarr"]), default="mcap", show_default=True,
-              help="mcap: one MCAP file for Foxglove; dp-zarr: RoboFactory's Diffusion Policy zarr, one per agent.")
-@click.option("--out", "-o", required=True, help="FILE.mcap to write, or (dp-zarr) the directory of per-agent zarrs.")
+@click.option("--format", "fmt_name", type=click.Choice(["mcap", "dp-zarr", "lerobot"]), default="mcap",
+              show_default=True, help="mcap: one MCAP file for Foxglove; dp-zarr: RoboFactory's Diffusion Policy "
+              "zarr, one per agent; lerobot: a LeRobotDataset v3 directory.")
+@click.option("--out", "-o", required=True, help="FILE.mcap to write, or (dp-zarr) the directory of per-agent zarrs, "
+              "or (lerobot) the LeRobot dataset directory.")
 @click.option("--episodes", help="Comma-separated episode indices [default: all].")
 @click.option("--rate", default=10.0, show_default=True, type=numbers.Real(0.0, 1e6, lo_open=True),
-              help="Control rate (Hz): row r is logged at r / rate s.")
-@click.option("--force", is_flag=True, help="Replace an existing --out (dp-zarr: only a previous dp-zarr export).")
-def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float, force: bool) -> None:
-    """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows, or as RoboFactory's
-    per-agent Diffusion Policy zarr files (--format dp-zarr)."""
+              help="Control rate (Hz): row r is logged at --start-time + r / rate s (lerobot: the fps, an integer).")
+@click.option("--start-time", type=START_TIME,
+              help="When row 0 is logged: ISO-8601 (2026-01-02T03:04:05Z; no offset: UTC) or unix seconds "
+                   "[default: now].")  # fmt: skip
+@click.option("--force", is_flag=True, help="Replace an existing --out (dp-zarr, lerobot: only a previous export of "
+              "that format).")
+def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float, start_time: int | None,
+           force: bool) -> None:  # fmt: skip
+    """Export the dataset at PATH (or some episodes of it) as an MCAP file that Foxglove shows, as RoboFactory's
+    per-agent Diffusion Policy zarr files (--format dp-zarr), or as a LeRobotDataset v3 directory (--format lerobot:
+    --rate is its fps)."""
     from mango_data.curation.export import export_mcap
     from mango_data.format.reader import open_dataset
 
@@ -352,18 +366,31 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
             chosen = [numbers.parse_int(x, "--episodes entry", 0) for x in episodes.split(",") if x.strip()]
         except MangoError as exc:
             raise MangoError(f"--episodes {episodes!r}: expected comma-separated episode indices ({exc})") from None
+    if fmt_name == "lerobot":
+        from mango_data.curation.lerobot_export import export_lerobot
+
+        require("lerobot")
+        if start_time is not None:
+            raise MangoError("--start-time applies to --format mcap only; a LeRobot dataset's frames start at 0 s")
+        result = export_lerobot(open_dataset(path), files.local_path(out, "--out"), chosen, force, fps=rate)
+        videos = f", {len(result['videos'])} video(s) ({result['codec']})" if result["videos"] else ""
+        click.echo(f"wrote {out}: {result['rows']:,} frames of {result['episodes']} episode(s) at {result['fps']} "
+                   f"fps{videos}")  # fmt: skip
+        return
     if fmt_name == "dp-zarr":
         from mango_data.curation.dp_export import export_dp_zarr
 
         if click.get_current_context().get_parameter_source("rate") != click.core.ParameterSource.DEFAULT:
             raise MangoError("--rate applies to --format mcap only; a dp-zarr export has no clock")
+        if start_time is not None:
+            raise MangoError("--start-time applies to --format mcap only; a dp-zarr export has no clock")
         result = export_dp_zarr(open_dataset(path), files.local_path(out, "--out"), chosen, force)
         dropped = ("; each episode's final observation (no action) left out, as RoboFactory's pipeline does"
                    if result["dropped_rows"] else "")  # fmt: skip
         click.echo(f"wrote {out}: {', '.join(result['files'])} ({result['rows']:,} rows of {result['episodes']} "
                    f"episode(s){dropped})")  # fmt: skip
         return
-    result = export_mcap(open_dataset(path), files.local_path(out, "--out"), chosen, rate, force)
+    result = export_mcap(open_dataset(path), files.local_path(out, "--out"), chosen, rate, force, start_time)
     click.echo(f"wrote {out}: {result['rows']:,} rows of {result['episodes']} episode(s), "
                f"{result['messages']:,} messages")  # fmt: skip
 
@@ -418,6 +445,7 @@ def collect(env: str, kind: str, episodes: int, out: str, noise: float | None, e
     from mango_data.sim.collect import collect as run_collect
     from mango_data.sim.collect import make_spec
 
+    require("sim")
     spec = make_spec(env, kind, episodes, noise, expert, seed, episode_steps, val_episodes)
     bar = ProgressBar(f"collecting {env} {kind}", "episodes", quiet=quiet)
     try:

@@ -46,7 +46,8 @@ REQUIRED_BY_EXTRA = {"torch", "mujoco", "ogbench", "gymnasium", "mani_skill", "p
 
 
 def _first_step(extras) -> str:
-    return "pip install torch==2.13.0 first (the CPU build), then " if {"learn", "sim", "maniskill"} & set(extras) else ""
+    heavy = {"learn", "sim", "maniskill"} & set(extras)  # these pull torch: the CPU build first
+    return "pip install torch==2.13.0 first (the CPU build), then " if heavy else ""
 
 
 def missing_extra(exc: ModuleNotFoundError) -> str | None:
@@ -55,7 +56,8 @@ def missing_extra(exc: ModuleNotFoundError) -> str | None:
     if top not in OPTIONAL_MODULES:
         return None
     what, extra = OPTIONAL_MODULES[top]
-    return f"this command needs {what} ({top}), which is not installed: {_first_step([extra])}pip install 'mango[{extra}]'"
+    return (f"this command needs {what} ({top}), which is not installed: "
+            f"{_first_step([extra])}pip install 'mango[{extra}]'")
 
 
 def _installed(module: str) -> bool:

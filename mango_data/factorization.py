@@ -1,7 +1,12 @@
 """Factorizations: how a robot's observation and action columns are split among agents.
 
 The facts (joint addresses, actuator order, observation layouts, MaMuJoCo partitions) live in
-``manifests/factorizations/*.toml``; this module only reads them and derives column indices.
+``manifests/factorizations/*.toml``; this module only reads them and derives column indices. A user defines their own
+in a file of the same schema and names it ``FILE.toml:NAME``; every file, shipped or not, is checked key by key
+(every actuator controlled exactly once, known joints, columns that fit each layout) with one-line errors naming the
+file and the key. A dataset made from a user file records the factorization's whole definition in its manifest
+(``params.factorization_definition``), so it is read, validated and trained on without that file
+(``factorization_from_params``).
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from dataclasses import dataclass
 from functools import cache
 from importlib import resources
 
+from mango_data import files
 from mango_data.errors import MangoError
 
 
@@ -68,6 +74,11 @@ class Factorization:
     agents: tuple[tuple[str, tuple[str, ...]], ...]  # (agent name, its joints)
     layouts: tuple[Layout, ...]
     neighbour_depth: int = 0  # add the angles of joints within this many edges of the agent's own joints
+    definition: dict | None = None  # a user file's body and this factorization, as the manifest records it
+
+    @property
+    def shipped(self) -> bool:
+        return self.definition is None
 
     def layout_for_width(self, width: int, where: str) -> Layout:
         """The layout whose width is ``width``; a MangoError naming the expected widths otherwise."""
@@ -126,47 +137,179 @@ class Factorization:
         return [j.name for j in self.joints if depth.get(j.name, 0) > 0]
 
 
+JOINT_COLUMNS = ("angle", "velocity")
+BODY_KEYS = {"body", "actuators", "joints", "edges", "layouts", "factorizations"}
+LAYOUT_KEYS = {"width", "nq", "shared", "goal_xy", "envs", "joint_columns"}
+MAX_COLUMNS = 1 << 16
+
+
 @cache
-def _body_files() -> tuple[dict, ...]:
+def _body_files() -> tuple[tuple[str, dict], ...]:
     root = resources.files("mango_data.manifests").joinpath("factorizations")
-    return tuple(
-        tomllib.loads(f.read_text()) for f in sorted(root.iterdir(), key=lambda p: p.name) if f.name.endswith(".toml")
-    )
+    return tuple((f"manifests/factorizations/{f.name}", tomllib.loads(f.read_text()))
+                 for f in sorted(root.iterdir(), key=lambda p: p.name) if f.name.endswith(".toml"))  # fmt: skip
 
 
 def factorization_names() -> list[str]:
-    return [name for body in _body_files() for name in body["factorizations"]]
+    return [name for _, body in _body_files() for name in body["factorizations"]]
+
+
+def is_file_reference(name: str) -> bool:
+    """``FILE.toml:NAME``: a factorization from the user's file."""
+    path, sep, _ = str(name).rpartition(":")
+    return bool(sep) and path.endswith(".toml")
 
 
 def load_factorization(name: str, neighbour_depth: int = 0) -> Factorization:
-    """The factorization called ``name`` (``2x4``, ``2x4d``, ``4x2``)."""
-    if neighbour_depth < 0:
-        raise MangoError(f"neighbour depth must be >= 0, got {neighbour_depth}")
-    for body in _body_files():
-        spec = body["factorizations"].get(name)
-        if spec is None:
-            continue
-        layouts = tuple(
-            Layout(
-                name=lname,
-                width=lay["width"],
-                nq=lay["nq"],
-                shared=tuple((b, lo, hi) for b, lo, hi in lay["shared"]),
-                goal_xy=tuple(lay["goal_xy"]),
-                envs=tuple(lay["envs"]),
-                joint_columns=tuple(lay.get("joint_columns", ("angle", "velocity"))),
-            )
-            for lname, lay in body["layouts"].items()
-        )
-        return Factorization(
-            name=name,
-            body=body["body"],
-            description=spec.get("description", ""),
-            joints=tuple(Joint(j["name"], j["qpos"], j["dof"]) for j in body["joints"]),
-            actuators=tuple(body["actuators"]),
-            edges=tuple((a, b) for a, b in body["edges"]),
-            agents=tuple((a["name"], tuple(a["joints"])) for a in spec["agents"]),
-            layouts=layouts,
-            neighbour_depth=neighbour_depth,
-        )
-    raise MangoError(f"unknown factorization {name!r}; known: {', '.join(factorization_names())}")
+    """The factorization called ``name``: a shipped one (``2x4``, ``2x4d``, ``4x2``, ``1x8``; ``2x1``, ``1x2``) or
+    ``FILE.toml:NAME`` from the user's file."""
+    if not isinstance(neighbour_depth, int) or isinstance(neighbour_depth, bool) or neighbour_depth < 0:
+        raise MangoError(f"neighbour depth must be an integer >= 0, got {neighbour_depth!r}")
+    if not isinstance(name, str):
+        raise MangoError(f"factorization: expected a name, got {name!r}")
+    if is_file_reference(name):
+        path, _, key = name.rpartition(":")
+        body = files.read_toml(path, "factorization file")
+        fact = build_factorization(body, key, path, neighbour_depth)
+        return _with_definition(fact, body, key)
+    for where, body in _body_files():
+        if name in body.get("factorizations", {}):
+            return build_factorization(body, name, where, neighbour_depth)
+    raise MangoError(f"unknown factorization {name!r}; known: {', '.join(factorization_names())}, "
+                     "or FILE.toml:NAME for your own (docs/factorizations.md)")  # fmt: skip
+
+
+def factorization_from_params(params: dict, where: str = "manifest") -> Factorization:
+    """The factorization a dataset was made with: the definition its manifest records (a user's), else the shipped
+    one of that name."""
+    depth = params.get("neighbour_depth", 0)
+    definition = params.get("factorization_definition")
+    if definition is None:
+        return load_factorization(params.get("factorization"), depth)
+    if not isinstance(definition, dict):
+        raise MangoError(f"{where}: params.factorization_definition is not an object")
+    name = params.get("factorization")
+    fact = build_factorization(definition, name, f"{where}: params.factorization_definition", depth)
+    return _with_definition(fact, definition, name)
+
+
+def _with_definition(fact: Factorization, body: dict, name: str) -> Factorization:
+    """``fact`` carrying the part of ``body`` that defines it, for the manifest (the other factorizations left out)."""
+    definition = {k: v for k, v in body.items() if k != "factorizations"}
+    definition["factorizations"] = {name: body["factorizations"][name]}
+    return Factorization(**{**fact.__dict__, "definition": definition})
+
+
+def build_factorization(body: object, name: str, where: str, neighbour_depth: int = 0) -> Factorization:
+    """The factorization ``name`` of a parsed factorization file ``body``, every key checked (``where`` names the
+    file in the errors)."""
+    def bad(key: str, problem: str) -> MangoError:
+        return MangoError(f"{where}: {key}: {problem}")
+
+    def table(obj, key, keys, required=()):
+        if not isinstance(obj, dict):
+            raise bad(key, f"expected a table, got {type(obj).__name__}")
+        if unknown := sorted(set(obj) - set(keys)):
+            raise bad(key, f"unknown key {unknown[0]!r}; expected {', '.join(sorted(keys))}")
+        if missing := [k for k in required if k not in obj]:
+            raise bad(f"{key}.{missing[0]}" if key else missing[0], "missing")
+        return obj
+
+    def text(obj, key):
+        if not isinstance(obj, str) or not obj.strip() or len(obj) > 256:
+            raise bad(key, f"expected a name, got {obj!r}")
+        return obj
+
+    def integer(obj, key, lo=0, hi=MAX_COLUMNS):
+        if not isinstance(obj, int) or isinstance(obj, bool) or not lo <= obj <= hi:
+            raise bad(key, f"expected an integer in [{lo}, {hi}], got {obj!r}")
+        return obj
+
+    def array(obj, key):
+        if not isinstance(obj, list):
+            raise bad(key, f"expected an array, got {type(obj).__name__}")
+        return obj
+
+    table(body, "", BODY_KEYS, ("body", "actuators", "joints", "layouts", "factorizations"))
+    facts = body["factorizations"]
+    if not isinstance(facts, dict):
+        raise bad("factorizations", f"expected a table of factorizations, got {type(facts).__name__}")
+    if not isinstance(name, str) or name not in facts:
+        raise MangoError(f"{where}: no factorization {name!r}; it defines {', '.join(sorted(facts)) or 'none'}")
+    joints = []
+    for i, j in enumerate(array(body["joints"], "joints")):
+        table(j, f"joints[{i}]", {"name", "qpos", "dof"}, ("name", "qpos", "dof"))
+        joints.append(Joint(text(j["name"], f"joints[{i}].name"), integer(j["qpos"], f"joints[{i}].qpos"),
+                            integer(j["dof"], f"joints[{i}].dof")))  # fmt: skip
+    known = [j.name for j in joints]
+    if len(set(known)) != len(known):
+        raise bad("joints", f"joint {next(n for n in known if known.count(n) > 1)!r} is defined twice")
+
+    def joint_name(obj, key):
+        if text(obj, key) not in known:
+            raise bad(key, f"unknown joint {obj!r}; known: {', '.join(known)}")
+        return obj
+
+    actuators = [joint_name(a, f"actuators[{i}]") for i, a in enumerate(array(body["actuators"], "actuators"))]
+    if not actuators or len(set(actuators)) != len(actuators):
+        raise bad("actuators", "expected each actuated joint once")
+    edges = []
+    for i, e in enumerate(array(body.get("edges", []), "edges")):
+        if not isinstance(e, list) or len(e) != 2:
+            raise bad(f"edges[{i}]", f"expected a pair of joints, got {e!r}")
+        edges.append((joint_name(e[0], f"edges[{i}][0]"), joint_name(e[1], f"edges[{i}][1]")))
+    layouts = []
+    if not isinstance(body["layouts"], dict):
+        raise bad("layouts", f"expected a table of layouts, got {type(body['layouts']).__name__}")
+    for lname, lay in body["layouts"].items():
+        key = f"layouts.{lname}"
+        table(lay, key, LAYOUT_KEYS, ("width", "nq", "shared", "goal_xy", "envs"))
+        width = integer(lay["width"], f"{key}.width", 1)
+        nq = integer(lay["nq"], f"{key}.nq", 0, width)
+        shared = []
+        for i, block in enumerate(array(lay["shared"], f"{key}.shared")):
+            if not (isinstance(block, list) and len(block) == 3):
+                raise bad(f"{key}.shared[{i}]", f"expected [name, first column, end column], got {block!r}")
+            lo = integer(block[1], f"{key}.shared[{i}][1]", 0, width)
+            shared.append((text(block[0], f"{key}.shared[{i}][0]"), lo,
+                           integer(block[2], f"{key}.shared[{i}][2]", lo + 1, width)))  # fmt: skip
+        goal_xy = tuple(integer(c, f"{key}.goal_xy[{i}]", 0, width - 1)
+                        for i, c in enumerate(array(lay["goal_xy"], f"{key}.goal_xy")))  # fmt: skip
+        envs = tuple(text(e, f"{key}.envs[{i}]") for i, e in enumerate(array(lay["envs"], f"{key}.envs")))
+        columns = tuple(array(lay.get("joint_columns", list(JOINT_COLUMNS)), f"{key}.joint_columns"))
+        if any(c not in JOINT_COLUMNS for c in columns) or len(set(columns)) != len(columns):
+            raise bad(f"{key}.joint_columns", f"expected some of {', '.join(JOINT_COLUMNS)}, got {list(columns)}")
+        for j in joints:
+            if "angle" in columns and j.qpos >= nq:
+                raise bad(f"{key}", f"joint {j.name!r}'s angle column {j.qpos} is not a qpos column (nq {nq})")
+            if "velocity" in columns and nq + j.dof >= width:
+                raise bad(f"{key}", f"joint {j.name!r}'s velocity column {nq + j.dof} is beyond width {width}")
+        layouts.append(Layout(lname, width, nq, tuple(shared), goal_xy, envs, columns))
+    if not layouts:
+        raise bad("layouts", "defines no layout")
+    spec = table(facts[name], f"factorizations.{name}", {"description", "agents"}, ("agents",))
+    description = spec.get("description", "")
+    if not isinstance(description, str):
+        raise bad(f"factorizations.{name}.description", f"expected a string, got {description!r}")
+    agents, controlled = [], []
+    for i, a in enumerate(array(spec["agents"], f"factorizations.{name}.agents")):
+        key = f"factorizations.{name}.agents[{i}]"
+        table(a, key, {"name", "joints"}, ("name", "joints"))
+        own = tuple(joint_name(j, f"{key}.joints[{k}]") for k, j in enumerate(array(a["joints"], f"{key}.joints")))
+        for j in own:
+            if j not in actuators:
+                raise bad(f"{key}.joints", f"joint {j!r} has no actuator; actuated: {', '.join(actuators)}")
+            if j in controlled:
+                raise bad(f"{key}.joints", f"actuator {j!r} is controlled by two agents; give each to one")
+            controlled.append(j)
+        agents.append((files.component(text(a["name"], f"{key}.name"), f"{key}.name", where), own))
+    if not agents:
+        raise bad(f"factorizations.{name}.agents", "defines no agent")
+    if len({n for n, _ in agents}) != len(agents):
+        raise bad(f"factorizations.{name}.agents", "two agents have the same name")
+    if missing := [a for a in actuators if a not in controlled]:
+        raise bad(f"factorizations.{name}.agents", f"no agent controls {', '.join(missing)}; every actuator must "
+                  "be controlled by exactly one agent")  # fmt: skip
+    return Factorization(name=name, body=text(body["body"], "body"), description=description, joints=tuple(joints),
+                         actuators=tuple(actuators), edges=tuple(edges), agents=tuple(agents),
+                         layouts=tuple(layouts), neighbour_depth=neighbour_depth)  # fmt: skip

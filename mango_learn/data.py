@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from mango_data.errors import MangoError
-from mango_data.factorization import load_factorization
+from mango_data.factorization import factorization_from_params
 from mango_data.format.reader import Dataset
 from mango_data.relabel import (
     GoalSampling,
@@ -269,7 +269,7 @@ class Sampler:
 def _layout_goal_xy(params: dict, width: int) -> tuple[int, ...]:
     """The goal columns (torso or ball xy) of the dataset's observation layout; () when it is not known."""
     try:
-        factorization = load_factorization(params["factorization"])
+        factorization = factorization_from_params(params)
         return factorization.layout_for_width(width, "").goal_xy
     except (MangoError, KeyError):
         return ()

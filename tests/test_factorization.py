@@ -15,7 +15,7 @@ ANTSOCCER_SHARED = [0, 1, 2, 3, 4, 5, 6, 22, 23, 24, 25, 26, 27, 15, 16, 17, 36,
 
 
 def test_known_names():
-    assert factorization_names() == ["2x4", "2x4d", "4x2", "2x1"]
+    assert factorization_names() == ["2x4", "2x4d", "4x2", "1x8", "2x1", "1x2"]
 
 
 def test_pointmaze_2x1():
@@ -106,7 +106,8 @@ def test_neighbour_depth_adds_angles_on_the_mamujoco_graph():
 
 
 def test_unknown_factorization_and_width_errors():
-    with pytest.raises(MangoError, match=r"unknown factorization '3x3'; known: 2x4, 2x4d, 4x2, 2x1"):
+    known = r"known: 2x4, 2x4d, 4x2, 1x8, 2x1, 1x2, or FILE\.toml:NAME"
+    with pytest.raises(MangoError, match=rf"unknown factorization '3x3'; {known}"):
         load_factorization("3x3")
     with pytest.raises(
         MangoError, match=r"f\.npz: observations have 30 columns.*expected 29 \(antmaze\), 42 \(antsoccer\)"
@@ -114,3 +115,16 @@ def test_unknown_factorization_and_width_errors():
         load_factorization("2x4").layout_for_width(30, "f.npz")
     with pytest.raises(MangoError, match="neighbour depth"):
         load_factorization("2x4", neighbour_depth=-1)
+
+
+def test_the_single_agent_bridges_see_everything_and_act_in_the_envs_order():
+    ant = load_factorization("1x8")
+    (whole,) = ant.agent_columns(ant.layout_for_width(29, "x"))
+    assert sorted(whole.obs_columns) == list(range(29))  # a permutation of OGBench's antmaze observation
+    assert list(whole.action_columns) == list(range(8))  # the env's own action order
+    (soccer,) = ant.agent_columns(ant.layout_for_width(42, "x"))
+    assert list(soccer.obs_columns[:22]) == ANTSOCCER_SHARED and len(soccer.obs_columns) == 38
+    point = load_factorization("1x2")
+    (both,) = point.agent_columns(point.layout_for_width(2, "x"))
+    assert list(both.obs_columns) == [0, 1] and list(both.action_columns) == [0, 1]
+    assert ant.shipped and ant.definition is None

@@ -70,8 +70,8 @@ def ok(p: subprocess.CompletedProcess) -> str:
 
 def test_nothing_optional_is_importable(data_only):
     """The premise of the other tests: none of the optional packages can be imported there."""
-    probe = ("import importlib\nfor m in %r:\n    try:\n        importlib.import_module(m)\n        print(m)\n"
-             "    except ModuleNotFoundError:\n        pass\n" % (OPTIONAL,))  # fmt: skip
+    probe = (f"import importlib\nfor m in {OPTIONAL!r}:\n    try:\n        importlib.import_module(m)\n"
+             "        print(m)\n    except ModuleNotFoundError:\n        pass\n")  # fmt: skip
     assert ok(data_only("-c", probe)) == ""
 
 

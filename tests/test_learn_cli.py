@@ -119,7 +119,7 @@ def test_setting_part_of_a_goal_mix_rescales_the_rest():
     assert cfg.sampler.value_p_rand == 0.6 and cfg.sampler.value_p_cur == pytest.approx(0.4 * 2 / 7, abs=1e-12)
     assert cfg.sampler.value_p_traj == pytest.approx(0.4 * 5 / 7, abs=1e-12)
     whole = {"value_p_cur": "0.5", "value_p_traj": "0.5", "value_p_rand": "0.5"}  # given whole: not rescaled
-    with pytest.raises(MangoError, match="p_cur=0.5, p_traj=0.5, p_rand=0.5 must each lie in"):
+    with pytest.raises(MangoError, match=r"p_cur=0\.5, p_traj=0\.5, p_rand=0\.5 must each lie in"):
         build_config("ihiql", IHIQL, explore, whole, TrainConfig()).sampler.value_sampling()
     with pytest.raises(MangoError, match="already sum to more than 1"):
         build_config("ihiql", IHIQL, explore, {"value_p_cur": "0.7", "value_p_rand": "0.6"}, TrainConfig())

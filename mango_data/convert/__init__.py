@@ -23,6 +23,8 @@ from mango_data.format.writer import Progress, write_arrays
 from mango_data.recipes import Recipe, find_source, get_recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec
 from mango_data.sources import is_manipulation_source
+from mango_data.sources.lerobot import is_lerobot_dir, load_lerobot
+from mango_data.sources.mango_lerobot import export_mark, read_mango_lerobot
 from mango_data.sources.mango_mcap import read_mango_mcap
 from mango_data.sources.mcap import read_mapped_mcap
 
@@ -102,15 +104,18 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
     def on_shard(index: int, event: str) -> None:
         done.shard_events.append(event)
 
-    if any(Path(s).suffix == ".mcap" for s in sources):
+    if any(is_lerobot_dir(s) for s in sources):
+        done.manifest = _convert_lerobot(r, sources, _entity_options(r, rec, goals, reward), rec, progress, on_shard)
+    elif any(Path(s).suffix == ".mcap" for s in sources):
         paths = [Path(s) for s in sources]
         if r.mapping is None:
             if r.env:
                 raise MangoError("--env applies to conversions; a Mango export keeps its own env")
             done.manifest = import_mango_mcap(paths, r.out, r.force, r.resume)
         else:
-            options = EntityOptions(image_size=0, seed=r.seed, goals=goals, reward=reward, shard_rows=r.shard_rows,
-                                    workers=r.workers, force=r.force, resume=r.resume, env=r.env)  # fmt: skip
+            options = EntityOptions(image_size=r.image_size if r.image_size is not None else 64, seed=r.seed,
+                                    goals=goals, reward=reward, shard_rows=r.shard_rows, workers=r.workers,
+                                    force=r.force, resume=r.resume, env=r.env)  # fmt: skip
             done.manifest = convert_entities(read_mapped_mcap(paths, r.mapping), r.out, options, progress=progress,
                                              on_shard=on_shard)  # fmt: skip
     elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
@@ -142,6 +147,25 @@ def import_mango_mcap(paths: list[Path], out: str | Path, force: bool = False, r
         raise MangoError(f"{paths[0]}: --resume applies to conversions, not to importing a Mango export")
     base, arrays, ends = read_mango_mcap(paths[0])
     return write_arrays(out, arrays, ends, base, force=force)
+
+
+def _convert_lerobot(r: ConvertRequest, sources, options: EntityOptions, rec: Recipe | None, progress,
+                     on_shard) -> dict:  # fmt: skip
+    """A LeRobot v3 directory: one Mango exported is imported (its arrays and params kept, ``write_arrays``); any
+    other is converted as one robot with its cameras (``mango_data.sources.lerobot``)."""
+    if len(sources) != 1:
+        raise MangoError(f"{', '.join(map(str, sources))}: convert one LeRobot dataset directory at a time")
+    if r.factorization not in (None, FACTORIZATION) or r.mapping:
+        raise MangoError("--factorization and --mapping do not apply to a LeRobot dataset (one agent per robot)")
+    if export_mark(sources[0]) is None:
+        return convert_entities(load_lerobot(sources[0]), r.out, options, recipe=rec, progress=progress,
+                                on_shard=on_shard)  # fmt: skip
+    given = [o for o, v in (("--env", r.env), ("--resume", r.resume), ("--image-size", r.image_size),
+                            ("--goal-stages", r.goal_stages)) if v]  # fmt: skip
+    if given:
+        raise MangoError(f"{sources[0]}: {', '.join(given)} apply to conversions; a Mango export keeps its own")
+    base, arrays, ends = read_mango_lerobot(sources[0])
+    return write_arrays(r.out, arrays, ends, base, force=r.force)
 
 
 def _entity_options(r: ConvertRequest, rec: Recipe | None, goals: GoalSampling, reward: RewardSpec) -> EntityOptions:

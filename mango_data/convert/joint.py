@@ -111,6 +111,7 @@ def _convert(
     params = {
         "factorization": fact.name,
         "neighbour_depth": fact.neighbour_depth,
+        **({} if fact.shipped else {"factorization_definition": fact.definition}),  # a user's file, recorded whole
         "layout": layout.name,
         "seed": options.seed,
         "goals": options.goals.to_json(),

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mango_data.errors import MangoError
-from mango_data.factorization import load_factorization
+from mango_data.factorization import factorization_from_params
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats, stats_match
 from mango_data.format.manifest import join
@@ -241,7 +241,7 @@ def _check_agents(d: _Deep) -> None:
         return
     params = m["params"]
     try:
-        fact = load_factorization(params["factorization"], params["neighbour_depth"])
+        fact = factorization_from_params(params, root)
         layout = fact.layout_for_width(width, root)
     except (KeyError, TypeError, MangoError) as exc:
         d.problems.append(f"{root}: manifest params name no usable factorization: {exc}")

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mango_data.errors import MangoError
-from mango_data.factorization import load_factorization
+from mango_data.factorization import factorization_from_params
 from mango_data.format import spec as fmt
 from mango_data.format.deep import check_deep
 from mango_data.format.derived import derived_stats, stats_match
@@ -176,7 +176,7 @@ def _check(ds: Dataset, report: ValidationReport) -> None:
             _check_entity_layout(root, m, full, ends, problems)
         else:
             reward = goal_reward(np.arange(n), gi, spec, full["data/state"])
-            fact = load_factorization(params["factorization"], params["neighbour_depth"])
+            fact = factorization_from_params(params, root)
             layout = fact.layout_for_width(full["data/state"].shape[1], root)
             expected_agents = [a.to_json() for a in fact.agent_columns(layout)]
             if expected_agents != m["agents"]:

@@ -13,7 +13,7 @@ import numpy as np
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_data.factorization import load_factorization
+from mango_data.factorization import factorization_from_params
 from mango_data.format import spec as fmt
 from mango_data.format.derived import rebuild_derived
 from mango_data.relabel import RewardSpec
@@ -216,7 +216,7 @@ def _check_export(path: Path, manifest: dict, arrays: dict[str, np.ndarray], end
             raise MangoError(f"{where}: the agents' columns do not tile data/state ({d}) and data/action ({a})")
     else:
         try:
-            fact = load_factorization(params.get("factorization"), params.get("neighbour_depth", 0))
+            fact = factorization_from_params(params, where)
             layout = fact.layout_for_width(d, where)
         except MangoError as exc:
             raise MangoError(f"{where}: params: {str(exc).removeprefix(where + ': ')}") from None
