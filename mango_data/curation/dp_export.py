@@ -36,7 +36,7 @@ import numpy as np
 
 from mango_data import files
 from mango_data.errors import MangoError
-from mango_data.format.publish import check_output, publish
+from mango_data.format.publish import built_export, check_output
 from mango_data.format.reader import Dataset
 from mango_data.sources.robofactory import AGENT_FILE
 from mango_data.version import __version__
@@ -171,8 +171,7 @@ def export_dp_zarr(ds: Dataset, out: str | Path, episodes: list[int] | None = No
     n_out = int(lengths.sum())
     check_output(out, force, owned=check_is_export)
     names = [f"{task}_Agent{k}_{len(chosen)}.zarr" for k in range(len(ds.agents))]
-    tmp = files.temporary_dir(out.parent, f".{out.name}.tmp-")
-    try:
+    with built_export(out, force, check_is_export) as tmp:
         columns, hashes = [], {}
         for k, (agent, name) in enumerate(zip(ds.agents, names, strict=True)):
             root = zarr.open_group(str(tmp / name), mode="w-", zarr_format=2)
@@ -214,13 +213,5 @@ def export_dp_zarr(ds: Dataset, out: str | Path, episodes: list[int] | None = No
             for c in col.values():
                 c.flush()
                 assert c.at == n_out
-        publish(tmp, out, force, owned=check_is_export)
-    except OSError as exc:
-        files.remove_tree(tmp)
-        raise MangoError(f"{exc.filename or out}: cannot be written ({exc.strerror or exc}); nothing was "
-                         "exported") from None  # fmt: skip
-    except BaseException:
-        files.remove_tree(tmp)
-        raise
     return {"path": str(out), "files": names, "rows": n_out, "episodes": len(chosen),
             "dropped_rows": len(chosen) if drop_final else 0, "task": task}  # fmt: skip

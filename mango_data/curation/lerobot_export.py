@@ -40,7 +40,7 @@ from mango_data import files, numbers
 from mango_data.curation.curate import lineage_of, select
 from mango_data.errors import MangoError
 from mango_data.format.derived import rebuild_derived
-from mango_data.format.publish import check_output, publish
+from mango_data.format.publish import built_export, check_output
 from mango_data.format.reader import Dataset, is_image
 from mango_data.sources import lerobot as layout
 from mango_data.sources.lerobot_video import av_module
@@ -366,8 +366,7 @@ def export_lerobot(ds: Dataset, out: str | Path, episodes: list[int] | None = No
     plan = _plan(ends, row_bytes)
     d = manifest.get("dataset") or {}
     task = d.get("env") or d.get("name") or manifest.get("name") or "task"
-    tmp = files.temporary_dir(out.parent, f".{out.name}.tmp-")
-    try:
+    with built_export(out, force, check_is_export) as tmp:
         schema_md = {b"huggingface": _hf_metadata(features)}
         episode_rows: dict[str, list] = {"episode_index": list(range(len(ends))), "tasks": [[task]] * len(ends),
                                          "length": lengths.tolist()}  # fmt: skip
@@ -424,14 +423,6 @@ def export_lerobot(ds: Dataset, out: str | Path, episodes: list[int] | None = No
                        "features": keys, "manifest": exported}}  # fmt: skip
         (tmp / layout.STATS).write_text(json.dumps(_jsonable(stats), indent=4) + "\n")
         (tmp / layout.INFO).write_text(json.dumps(info, indent=4) + "\n")
-        publish(tmp, out, force, owned=check_is_export)
-    except OSError as exc:
-        files.remove_tree(tmp)
-        raise MangoError(f"{exc.filename or out}: cannot be written ({exc.strerror or exc}); nothing was "
-                         "exported") from None  # fmt: skip
-    except BaseException:
-        files.remove_tree(tmp)
-        raise
     videos = [k for n_, k in keys.items() if is_image(n_)]
     return {"path": str(out), "rows": n, "episodes": len(ends), "files": len(plan), "videos": videos,
             "codec": codec[1] if videos else None, "fps": fps}  # fmt: skip
