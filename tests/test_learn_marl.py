@@ -253,3 +253,46 @@ def test_sampler_shaped_reward_uses_the_layout_goal_columns(antmaze_2x4):
     expected = torch.where(a.mask == 0, 0.0, -(d / 4.0).clamp(max=1.0))
     torch.testing.assert_close(b.reward, expected)
     assert torch.equal(a.mask, b.mask) and bool(((b.reward > -1) & (b.reward < 0)).any())
+
+
+def test_gcomar_gradients_are_in_omars_units_whatever_the_number_of_agents():
+    """OMAR trains each agent with its own loss: three identical agents trained together must each get exactly the
+    gradient one of them gets alone (an average over agents would give a third of it, and the 0.5 clip would then
+    mean 1.5 in OMAR's units). The losses without their random parts (cql_alpha 0, omar_coe 0) make it exact."""
+    from mango_learn.agents.gcomar import GCOMAR, GCOMARConfig
+    from mango_learn.data import Batch
+
+    config = GCOMARConfig(hidden=(8, 8), cql_alpha=0.0, omar_coe=0.0)
+    torch.manual_seed(0)
+    one = GCOMAR(config, AgentDims(1, 3, 2, 5, 2, torch.ones(1, 1, 2)))
+    three = GCOMAR(config, AgentDims(3, 3, 2, 5, 6, torch.ones(3, 1, 2)))
+    with torch.no_grad():  # every agent of `three` is a copy of `one`'s agent (stacked members are agent-major)
+        for (name, x1), (_, x3) in zip(one.state_dict().items(), three.state_dict().items(), strict=True):
+            if x1.ndim and x3.shape[0] == 3 * x1.shape[0]:
+                x3.copy_(x1.repeat(3, *([1] * (x1.ndim - 1))))
+            else:
+                assert torch.equal(x1, x3) or name.endswith("action_dims"), name
+    one.train(), three.train()
+    g = torch.Generator().manual_seed(1)
+    b = 7
+    local = {k: torch.randn(1, b, 3, generator=g) for k in ("obs", "next_obs", "value_goal", "actor_goal")}
+    action = torch.tanh(torch.randn(1, b, 2, generator=g))
+    common = dict(reward=-torch.ones(b), mask=torch.ones(b))
+
+    def batch(n):
+        return Batch(**{k: v.repeat(n, 1, 1) for k, v in local.items()}, action=action.repeat(n, 1, 1),
+                     joint_action=action.repeat(n, 1, 1).transpose(0, 1).reshape(b, -1), **common)  # fmt: skip
+
+    for loss_name, net_name in (("critic_loss", "critic"), ("actor_loss", "actor")):
+        grads = []
+        for agent, n in ((one, 1), (three, 3)):
+            agent.zero_grad(set_to_none=True)
+            getattr(agent, loss_name)(batch(n))[0].backward()
+            grads.append({k: p.grad for k, p in getattr(agent, net_name).named_parameters()})
+        for k, g1 in grads[0].items():
+            for slot in range(3):
+                m = g1.shape[0]
+                torch.testing.assert_close(grads[1][k][slot * m : (slot + 1) * m], g1, rtol=1e-5, atol=1e-7)
+        norms_one = clip_grad_norm_per_agent([getattr(one, net_name)], 1, config.grad_clip)
+        norms_three = clip_grad_norm_per_agent([getattr(three, net_name)], 3, config.grad_clip)
+        torch.testing.assert_close(norms_three, norms_one.expand(3))  # the clip sees each agent's own norm

@@ -23,8 +23,12 @@ Actor, after the critic step (so it sees the critic just updated), on the actor 
     L_μ  = omar_coe · E‖μ_i − ã‖² − (1 − omar_coe) · E[Q_{i,1}(o_i, μ_i, g_a)] + 10⁻³ E[μ_i²]
 
 Critic and actor each have Adam and a gradient-norm clip per agent (0.5); targets of both are soft-updated after the
-step. OMAR's ``omar_coe``/``cql_alpha`` are set per dataset in its code (HalfCheetah: random 1.0/1.0, medium-replay
-0.9/5.0, medium 0.7/1.0, expert 0.5/5.0); the defaults here are its "medium" pair.
+step. The losses are each agent's own loss summed over agents (an agent's squared errors and penalties averaged over
+its rows and its own action columns), never averaged over agents: each agent's gradient is what OMAR, which trains
+every agent with its own loss and optimizer, computes, so the 0.5 clip means what OMAR's does (an average over N
+agents would make it 0.5·N in OMAR's units). OMAR's ``omar_coe``/``cql_alpha`` are set per dataset in its code
+(HalfCheetah: random 1.0/1.0, medium-replay 0.9/5.0, medium 0.7/1.0, expert 0.5/5.0); the defaults here are its
+"medium" pair.
 """
 
 from __future__ import annotations
@@ -35,7 +39,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from mango_data.errors import MangoError
@@ -162,7 +165,7 @@ class GCOMAR(Agent):
             next_q = self.q_values(batch.next_obs, g, next_a, self.target_critic).min(1).values  # [N, B]
             y = batch.reward + c.discount * batch.mask * next_q
         q = self.q_values(batch.obs, g, batch.action)  # [N, TWIN, B]
-        td = ((q - y[:, None]) ** 2).mean(-1).sum(1).mean()
+        td = ((q - y[:, None]) ** 2).mean(-1).sum(1).sum()  # each agent's own loss, summed: OMAR's units
         n, b, da, k = *batch.action.shape, c.cql_samples
         with torch.no_grad():
             uniform = (torch.rand(n, b, k, da, generator=gen, device=q.device) * 2 - 1) * self.action_mask[:, :, None]
@@ -179,7 +182,7 @@ class GCOMAR(Agent):
             log_p = torch.cat([uniform_logp, *noisy_logp], 2)  # [N, B, 3K]
         sampled = self.q_values(batch.obs, g, actions)  # [N, TWIN, B, 3K], all scored at o
         lse = c.lse_temp * torch.logsumexp((sampled - log_p[:, None]) / c.lse_temp, dim=-1)  # [N, TWIN, B]
-        cql = (lse - q).mean(-1).sum(1).mean()
+        cql = (lse - q).mean(-1).sum(1).sum()
         loss = td + c.cql_alpha * cql
         return loss, {"critic_loss": loss, "td_loss": td, "cql_penalty": cql, "q_mean": q.mean()}
 
@@ -193,8 +196,10 @@ class GCOMAR(Agent):
                 c.cem_iters, c.cem_samples, c.cem_elites, c.cem_mu, c.cem_sigma, batch.generator,
             )  # fmt: skip
             target = torch.where((best_q > q_mu)[..., None], best, mu)
-        imitation = F.mse_loss(mu, target)
-        loss = c.omar_coe * imitation - (1 - c.omar_coe) * q_mu.mean() + 1e-3 * (mu**2).mean()
+        width = self.action_dims  # [N, 1]: each agent's mean over its own action columns (padding left out)
+        imitation = (((mu - target) ** 2).sum(-1) / width).mean(-1).sum()
+        loss = (c.omar_coe * imitation - (1 - c.omar_coe) * q_mu.mean(-1).sum()
+                + 1e-3 * ((mu**2).sum(-1) / width).mean(-1).sum())  # fmt: skip
         return loss, {"actor_loss": loss, "imitation": imitation, "q_pi": q_mu.mean(),
                       "rectified": (best_q > q_mu).float().mean()}  # fmt: skip
 
