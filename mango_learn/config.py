@@ -104,8 +104,8 @@ def complete_goal_mixes(cfg: RunConfig, given: set[str]) -> RunConfig:
         weights = [_value(cfg, k) for k in rest]
         if left < 0 or sum(weights) <= 0:
             if left < 0:
-                raise MangoError(f"--set {', '.join(f'{k}={_value(cfg, k)}' for k in mine)}: these goal "
-                                 "probabilities already sum to more than 1")  # fmt: skip
+                raise MangoError(f"{', '.join(f'{k}={_value(cfg, k)}' for k in mine)}: these goal probabilities "
+                                 "already sum to more than 1")  # fmt: skip
             continue
         for k, w in zip(rest, weights, strict=True):
             cfg = _assign(cfg, k, left * w / sum(weights))

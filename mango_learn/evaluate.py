@@ -215,21 +215,19 @@ def evaluate(
         "wall_s": round(time.perf_counter() - start, 3),
         "videos": videos,
     }
-    files.write_json_atomic(run / evaluation_name(policy.step, env_id, trained_env, tasks), result)
+    files.write_json_atomic(run / evaluation_name(policy.step, env_id, trained_env), result)
     if out is not None:
         files.make_dirs(out.parent)
         files.write_json_atomic(out, result)
     return result
 
 
-def evaluation_name(step: int, env_id: str, trained_env: str | None, tasks: tuple[int, ...]) -> str:
-    """The run's file for this evaluation: ``eval-step-N.json`` for the run's own protocol (its dataset's simulator,
-    all five goals), which ``report`` aggregates; ``eval-step-N-ENV-tasks-1-3.json`` for any other env or goal set,
-    so that such an evaluation never replaces the run's own result."""
-    if env_id == trained_env and tuple(sorted(tasks)) == PROTOCOL_TASKS:
+def evaluation_name(step: int, env_id: str, trained_env: str | None) -> str:
+    """The run's file for this evaluation: ``eval-step-N.json`` on the simulator of the run's dataset, which
+    ``report`` aggregates; ``eval-step-N-ENV.json`` on any other, so that it never replaces the run's own result."""
+    if env_id == trained_env:
         return f"{EVAL_PREFIX}{step}.json"
-    env = files.component(env_id, "--env")
-    return f"{EVAL_PREFIX}{step}-{env}-tasks-{'-'.join(str(k) for k in sorted(tasks))}.json"
+    return f"{EVAL_PREFIX}{step}-{files.component(env_id, '--env')}.json"
 
 
 def check_dataset(run: Path, record: dict) -> bool:

@@ -52,7 +52,7 @@ CHECKPOINTS = "checkpoints"  # checkpoints/step-<step, 8 digits>.pt: every check
 EXPERT = "expert.pt"
 RESULT = "RESULT.json"  # a sweep's final evaluation of the run
 EVAL_PREFIX = "eval-step-"  # eval-step-<step>.json: what `mango-learn eval` writes and `report` aggregates
-# (eval-step-<step>-<env>-tasks-<k-…>.json: an evaluation on another simulator or goal set, which report leaves out)
+# (eval-step-<step>-<env>.json: an evaluation on another simulator than the dataset's, which report leaves out)
 METRICS_MAX_BYTES = 1 << 30
 
 _TMP = r"(\.{name}\.[A-Za-z0-9_]+\.tmp|{name}\.tmp)"  # write_atomic's temporaries (and those of mango-learn < 0.2)

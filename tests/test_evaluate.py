@@ -86,7 +86,7 @@ def test_eval_cli(pointmaze_2x1, tmp_path):
     assert p.returncode == 1 and "observations have 29 columns" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_eval_on_another_env_or_goal_set_keeps_the_runs_own_result(pointmaze_2x1, tmp_path):
+def test_eval_on_another_env_keeps_the_runs_own_result(pointmaze_2x1, tmp_path):
     from mango_learn.report import report
 
     run = tmp_path / "run"
@@ -95,18 +95,15 @@ def test_eval_on_another_env_or_goal_set_keeps_the_runs_own_result(pointmaze_2x1
     assert own["dataset"]["env"] == own["env"] == "pointmaze-medium-v0"
     own_bytes = (run / "eval-step-2.json").read_bytes()
     env = {**os.environ, "MANGO_OFFLINE": "1"}
-    for extra in (["--env", "pointmaze-large-v0", "--tasks", "2"], ["--tasks", "1,3"]):
-        p = subprocess.run([sys.executable, "-m", "mango_learn.cli", "eval", str(run), "--episodes", "1", *extra],
-                           capture_output=True, text=True, env=env)  # fmt: skip
-        assert p.returncode == 0, p.stderr
-    assert (run / "eval-step-2.json").read_bytes() == own_bytes  # the run's own protocol result, untouched
-    other = json.loads((run / "eval-step-2-pointmaze-large-v0-tasks-2.json").read_text())
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", "eval", str(run), "--episodes", "1", "--env",
+                        "pointmaze-large-v0", "--tasks", "2"], capture_output=True, text=True, env=env)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert (run / "eval-step-2.json").read_bytes() == own_bytes  # the run's own result, untouched
+    other = json.loads((run / "eval-step-2-pointmaze-large-v0.json").read_text())
     assert other["env"] == "pointmaze-large-v0" and [t["task_id"] for t in other["tasks"]] == [2]
-    subset = json.loads((run / "eval-step-2-pointmaze-medium-v0-tasks-1-3.json").read_text())
-    assert [t["task_id"] for t in subset["tasks"]] == [1, 3]
     table = report([str(run)], None, None)  # the run's own result: five goals, under the dataset's name
     assert "| task 5 |" in table and " on pointmaze" not in table
-    labelled = report([str(run / "eval-step-2-pointmaze-large-v0-tasks-2.json")], None, None)
+    labelled = report([str(run / "eval-step-2-pointmaze-large-v0.json")], None, None)
     assert "on pointmaze-large-v0" in labelled and "| task 1 |" not in labelled
     mango_learn.fit("gcmbc", str(pointmaze_2x1), run, steps=2, batch_size=16, sets={"hidden": "16"}, force=True)
     assert not list(run.glob("eval-step-*.json"))  # --force replaced the run with all its evaluations

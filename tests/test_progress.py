@@ -257,7 +257,7 @@ def test_help_lists_the_example_names_and_every_factorization():
     example = _help(data_cli, "example")
     assert all(f" {name} " in example for name in [*EXAMPLES, MANISKILL_EXAMPLE])
     convert = _help(data_cli, "convert")
-    assert "2x4, 2x4d or 4x2 (ant); 2x1 (point)" in convert
+    assert "2x4, 2x4d, 4x2 or 1x8 (ant); 2x1 or 1x2 (point); or FILE.toml:NAME" in convert
     assert all(name in convert for name in factorization_names())
 
 

@@ -71,7 +71,8 @@ def test_fit_takes_typed_settings_by_name(antmaze_2x4, tmp_path):
     (dict(expectile=0.9), "fit: unknown setting 'expectile' for gcmbc; known: "),
     (dict(steps=0), "steps: must be in [1, "),
     (dict(hidden=(8,), sets={"agent.hidden": "8"}), "fit: hidden is given twice, as hidden= and in sets"),
-    (dict(value_p_cur=0.9), "goal probabilities p_cur=0.9"),  # a cross-field check, deeper down
+    (dict(value_p_cur=0.9, value_p_traj=0.5, value_p_rand=0.3), "goal probabilities p_cur=0.9"),  # a whole mix
+    (dict(value_p_cur=0.9, value_p_rand=0.3), "value_p_cur=0.9, sampler.value_p_rand=0.3: these goal probabilities"),
 ])  # fmt: skip
 def test_fit_refuses_bad_settings_naming_the_argument(kwargs, message, antmaze_2x4, tmp_path):
     with pytest.raises(MangoError) as info:

@@ -81,6 +81,14 @@ class GCOMARConfig:
     grad_clip: Positive = 0.5  # max gradient norm of each agent's critic and actor
 
 
+def draw(kind: str, shape: tuple[int, ...], generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+    """Every random number GCOMAR uses, drawn in this one place (the golden tests replay OMAR's own draws through it):
+    ``uniform`` on [-1, 1) or standard ``normal``, of ``shape``."""
+    if kind == "uniform":
+        return torch.rand(shape, generator=generator, device=device) * 2 - 1
+    return torch.randn(shape, generator=generator, device=device)
+
+
 def cem_search(
     score: Callable[[torch.Tensor], torch.Tensor],
     shape: tuple[int, int, int],
@@ -103,7 +111,7 @@ def cem_search(
     kept_a: torch.Tensor | None = None
     kept_q: torch.Tensor | None = None
     for _ in range(iters):
-        noise = torch.randn(n, b, samples, da, generator=generator, device=device)
+        noise = draw("normal", (n, b, samples, da), generator, device)
         actions = (mean[:, :, None] + std[:, :, None] * noise).clamp(-1.0, 1.0) * mask[:, :, None]
         q = score(actions)
         if kept_a is not None and kept_q is not None:
@@ -168,19 +176,20 @@ class GCOMAR(Agent):
         td = ((q - y[:, None]) ** 2).mean(-1).sum(1).sum()  # each agent's own loss, summed: OMAR's units
         n, b, da, k = *batch.action.shape, c.cql_samples
         with torch.no_grad():
-            uniform = (torch.rand(n, b, k, da, generator=gen, device=q.device) * 2 - 1) * self.action_mask[:, :, None]
+            uniform = draw("uniform", (n, b, k, da), gen, q.device) * self.action_mask[:, :, None]
             uniform_logp = (-math.log(2.0) * self.action_dims)[:, :, None].expand(n, b, k)
             noisy, noisy_logp = [], []
             for obs in (batch.obs, batch.next_obs):
-                eps = torch.randn(n, b, k, da, generator=gen, device=q.device) * c.cql_noise
+                eps = draw("normal", (n, b, k, da), gen, q.device) * c.cql_noise
                 eps = eps * self.action_mask[:, :, None]
                 mu = self.policy(self.actor, obs, g)
                 noisy.append((mu[:, :, None] + eps).clamp(-1.0, 1.0))
                 logp = -0.5 * (eps / c.cql_noise) ** 2 - math.log(c.cql_noise) - 0.5 * math.log(2 * math.pi)
                 noisy_logp.append((logp * self.action_mask[:, :, None]).sum(-1))
-            actions = torch.cat([uniform, *noisy], 2)  # [N, B, 3K, Da]
             log_p = torch.cat([uniform_logp, *noisy_logp], 2)  # [N, B, 3K]
-        sampled = self.q_values(batch.obs, g, actions)  # [N, TWIN, B, 3K], all scored at o
+        # All scored at o, each kind in its own critic call as OMAR's: in training mode the input BatchNorm then
+        # normalizes each kind's actions by their own batch statistics, not by those of the three kinds pooled.
+        sampled = torch.cat([self.q_values(batch.obs, g, a) for a in (uniform, *noisy)], -1)  # [N, TWIN, B, 3K]
         lse = c.lse_temp * torch.logsumexp((sampled - log_p[:, None]) / c.lse_temp, dim=-1)  # [N, TWIN, B]
         cql = (lse - q).mean(-1).sum(1).sum()
         loss = td + c.cql_alpha * cql
