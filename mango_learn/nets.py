@@ -86,7 +86,13 @@ class StackedMLP(nn.Module):
         return x
 
 
-ACTIVATIONS = {"gelu": F.gelu, "relu": F.relu}
+def tanh_gelu(x: torch.Tensor) -> torch.Tensor:
+    """GELU by its tanh approximation: flax's ``nn.gelu`` default, so what OGBench's networks compute."""
+    return F.gelu(x, approximate="tanh")
+
+
+# "gelu" is OGBench's (tanh-approximate); "gelu_erf", the exact one, is what the shipped SAC ant expert was trained with
+ACTIVATIONS = {"gelu": tanh_gelu, "gelu_erf": F.gelu, "relu": F.relu}
 
 
 class StackedBatchNorm(nn.Module):
@@ -194,7 +200,7 @@ class ImageEncoder(nn.Module):
         m, b, s, _, c = images.shape
         x = images.permute(1, 0, 4, 2, 3).reshape(b, m * c, s, s).float() / 255.0  # [B, M·3, S, S]
         x = F.relu(self.convs(x)).reshape(b, m, self.flat).transpose(0, 1)  # [M, B, flat]
-        return F.gelu(self.out(x))
+        return tanh_gelu(self.out(x))
 
 
 class _Residual(nn.Module):

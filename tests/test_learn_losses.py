@@ -23,7 +23,7 @@ def member_forward(mlp: StackedMLP, m: int, x: torch.Tensor) -> torch.Tensor:
     for i, layer in enumerate(mlp.layers):
         x = x @ layer.weight[m] + layer.bias[m]
         if i < mlp.activated:
-            x = F.gelu(x)
+            x = F.gelu(x, approximate="tanh")  # OGBench's (flax's default) GELU
             norm = mlp.norms[i]
             if hasattr(norm, "scale"):
                 x = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-6)
@@ -114,7 +114,7 @@ def test_icrl_critic_loss_by_hand_and_actor_leaves_the_critic_alone():
                     logit = (phi[r] * psi[c]).sum() / 2.0
                     label = 1.0 if r == c else 0.0
                     total = total + F.binary_cross_entropy_with_logits(logit, torch.tensor(label)) / (B * B)
-    torch.testing.assert_close(loss, total / N)
+    torch.testing.assert_close(loss, total / (2 * N))  # the mean over agents and ensemble members, as CRL
 
     agent.zero_grad()
     actor_loss, _ = agent.actor_loss(b)

@@ -11,8 +11,11 @@ Critic (TD3 target without policy smoothing, plus the CQL penalty):
     L_Q   = Σ_k E[(Q_{i,k}(o_i, a_i, g_i) − y)²] + cql_alpha · Σ_k E[LSE_k − Q_{i,k}(o_i, a_i, g_i)]
 
 A holds ``cql_samples`` uniform actions (p = 0.5^d), and as many noisy policy actions μ_i(o_i) + ε and μ_i(o'_i) + ε
-(ε ~ N(0, cql_noise²), p = its Gaussian density), all scored at o_i. OMAR's MaMuJoCo code subtracts the density
-p(ε) itself rather than log p(ε); this follows CQL's importance-sampled estimator and subtracts log p.
+(ε ~ N(0, cql_noise²), p = its Gaussian density), all scored at o_i, each kind in its own critic call as OMAR does
+(in training mode the input BatchNorm then normalizes each kind by its own batch statistics). OMAR's MaMuJoCo code
+subtracts the density p(ε) itself rather than log p(ε); this follows CQL's importance-sampled estimator and subtracts
+log p. Each twin critic has its own input BatchNorm (OMAR's twins share one). ``tests/test_reference_marl.py`` checks
+all of this against OMAR's own code, number for number.
 
 Actor, after the critic step (so it sees the critic just updated), on the actor goal g_a:
 

@@ -19,7 +19,9 @@ target updates of Q, V and the mixer. Acting: a_i = tanh(mean).
 
 Differences from OMIGA's code, on purpose: every agent has its own weights (the networks are stacked per agent)
 instead of one shared network with a one-hot agent id, because MangoBench's agents control different limbs with
-different observations; the goal enters every per-agent network and the mixer.
+different observations; the goal enters every per-agent network and the mixer. So each optimizer's gradient-norm
+clip measures the agents' stacked gradients, where OMIGA's measures its shared network's (the agents' gradients
+summed). ``tests/test_reference_marl.py`` checks GCOMIGA against OMIGA's own code, number for number.
 """
 
 from __future__ import annotations

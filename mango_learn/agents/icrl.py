@@ -61,7 +61,7 @@ class ICRL(Agent):
         logits = torch.bmm(phi, psi.transpose(1, 2)) / math.sqrt(self.config.latent_dim)  # [M, B, B]
         eye = torch.eye(logits.shape[-1], device=logits.device, dtype=logits.dtype).expand_as(logits)
         loss = F.binary_cross_entropy_with_logits(logits, eye, reduction="none").mean((1, 2))
-        loss = loss.reshape(self.dims.n_agents, ENSEMBLE).sum(1).mean()
+        loss = loss.mean()  # over agents and the two ensemble members, as CRL averages its members
         with torch.no_grad():
             diag = logits.diagonal(dim1=1, dim2=2)
             accuracy = (logits.argmax(-1) == torch.arange(logits.shape[-1], device=logits.device)).float().mean()

@@ -66,7 +66,7 @@ class SquashedGaussianActor(nn.Module):
 
     def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], init_scale: float) -> None:
         super().__init__()
-        self.trunk = StackedMLP(1, obs_dim, hidden, None)
+        self.trunk = StackedMLP(1, obs_dim, hidden, None, activation="gelu_erf")  # as the shipped expert was trained
         self.mean = StackedLinear(1, hidden[-1], action_dim, init_scale)
         self.log_std = StackedLinear(1, hidden[-1], action_dim, init_scale)
         self.bf16 = False
@@ -96,7 +96,7 @@ class Critics(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], critics: int) -> None:
         super().__init__()
         self.critics = critics
-        self.trunk = StackedMLP(critics, obs_dim + action_dim, hidden, None)
+        self.trunk = StackedMLP(critics, obs_dim + action_dim, hidden, None, activation="gelu_erf")
         self.out = StackedLinear(critics, hidden[-1], 1)
         self.bf16 = False
 
