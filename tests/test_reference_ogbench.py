@@ -337,10 +337,11 @@ def test_mango_gelu_is_ogbenchs() -> None:
 
 
 def test_metric_definitions_that_differ() -> None:
-    """Deviations (docs/fidelity.md): GCMBC's ``mse`` sums the action dimensions (OGBench: mean over them); IGCIVL's and
-    IHIQL's ``v_max`` / ``v_min`` are over both ensemble members (OGBench: of the members' mean); ICRL's
-    ``critic_loss`` is OGBench's ``contrastive_loss`` (the fixed deviation: it was their sum), and its ``accuracy`` averages each member's categorical accuracy (OGBench's ``categorical_accuracy``: the accuracy of the
-    members' mean logits)."""
+    """Deviations (docs/fidelity.md): GCMBC's ``mse`` sums the action dimensions (OGBench: mean over them); IGCIVL's
+    and IHIQL's ``v_max`` / ``v_min`` are over both ensemble members (OGBench: of the members' mean); ICRL's
+    ``critic_loss`` is OGBench's ``contrastive_loss`` (it was their sum: the fixed deviation), and its ``accuracy``
+    averages each member's categorical accuracy (OGBench's ``categorical_accuracy``: the accuracy of the members'
+    mean logits)."""
     agent, _, arrays, record = build("gcbc")
     with torch.no_grad():
         _, info = agent.total_loss(mango_batch(arrays, "batch"))
