@@ -6,7 +6,7 @@ offline goal-conditioned baselines, so it is not in ``AGENTS``. With twin critic
 tanh-squashed Gaussian actor π with a state-dependent std, and a learned temperature α = exp(log α):
 
     a' ~ π(·|s'),   y = r + γ m ( min_k Q'_k(s', a') − α log π(a'|s') )
-    L_Q = Σ_k E[ (Q_k(s, a) − y)² ]                      (m = 0 only when the ant fell over, not at a time limit)
+    L_Q = mean_k E[ (Q_k(s, a) − y)² ]                   (m = 0 only when the ant fell over, not at a time limit)
     L_π = E[ α log π(ã|s) − min_k Q_k(s, ã) ],  ã ~ π(·|s)  (reparameterized; the critics are held fixed)
     L_α = α · ( H − H_target ),   H = −E[log π(ã|s)] (held fixed),   H_target = −0.5 · |A|
 
@@ -53,6 +53,12 @@ class Transitions:
     next_obs: torch.Tensor
 
 
+def draw(shape: torch.Size, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+    """The standard normal noise of every action SAC samples, drawn in this one place (the golden test replays
+    OGBench's own draws through it)."""
+    return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+
+
 def _trunk(mlp: StackedMLP, x: torch.Tensor, bf16: bool) -> torch.Tensor:
     """The hidden layers, with their matmuls in bf16 when asked; the features come back as fp32."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 and x.device.type == "cpu"):
@@ -79,7 +85,7 @@ class SquashedGaussianActor(nn.Module):
         """A reparameterized action [B, A] and its log-density [B] (with the tanh change of variables,
         log(1 − tanh²u) = 2 (log 2 − u − softplus(−2u)))."""
         mean, log_std = self(obs)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        noise = draw(mean.shape, generator, mean)
         u = mean + noise * log_std.exp()
         gaussian = -0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)
         jacobian = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
