@@ -91,8 +91,10 @@ def tanh_gelu(x: torch.Tensor) -> torch.Tensor:
     return F.gelu(x, approximate="tanh")
 
 
-# "gelu" is OGBench's (tanh-approximate); "gelu_erf", the exact one, is what the shipped SAC ant expert was trained with
-ACTIVATIONS = {"gelu": tanh_gelu, "gelu_erf": F.gelu, "relu": F.relu}
+# "gelu" is the exact (erf) GELU, kept on purpose: OGBench's flax MLPs compute the tanh approximation ("gelu_tanh"),
+# which differs by at most 4.7e-4 and costs 14 % (fp32) to 23 % (bf16) more per IHIQL step in eager PyTorch on CPU
+# (docs/fidelity.md); "gelu_erf" names the exact one explicitly, as the shipped SAC ant expert was trained with it.
+ACTIVATIONS = {"gelu": F.gelu, "gelu_erf": F.gelu, "gelu_tanh": tanh_gelu, "relu": F.relu}
 
 
 class StackedBatchNorm(nn.Module):
@@ -200,7 +202,7 @@ class ImageEncoder(nn.Module):
         m, b, s, _, c = images.shape
         x = images.permute(1, 0, 4, 2, 3).reshape(b, m * c, s, s).float() / 255.0  # [B, M·3, S, S]
         x = F.relu(self.convs(x)).reshape(b, m, self.flat).transpose(0, 1)  # [M, B, flat]
-        return tanh_gelu(self.out(x))
+        return F.gelu(self.out(x))
 
 
 class _Residual(nn.Module):

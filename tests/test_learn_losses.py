@@ -23,7 +23,7 @@ def member_forward(mlp: StackedMLP, m: int, x: torch.Tensor) -> torch.Tensor:
     for i, layer in enumerate(mlp.layers):
         x = x @ layer.weight[m] + layer.bias[m]
         if i < mlp.activated:
-            x = F.gelu(x, approximate="tanh")  # OGBench's (flax's default) GELU
+            x = F.gelu(x)
             norm = mlp.norms[i]
             if hasattr(norm, "scale"):
                 x = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-6)

@@ -48,8 +48,9 @@ CASES: dict[str, tuple[type[Agent], dict[str, str]]] = {
     "crl": (ICRL, {"phi": "modules_critic/phi", "psi": "modules_critic/psi", "actor": "modules_actor"}),
 }  # fmt: skip
 
-# OGBench's flax MLP uses nn.gelu, whose default is the tanh approximation, and so does Mango's "gelu"
-# (test_mango_gelu_is_ogbenchs: an exact GELU would move these losses by up to 1.4e-3 relative).
+# OGBench's flax MLP uses nn.gelu, whose default is the tanh approximation; Mango's "gelu" is the exact (erf) one,
+# kept on purpose for speed (docs/fidelity.md). The number-for-number tests give Mango's networks OGBench's GELU;
+# test_mango_gelu_is_exact_erf pins the difference and bounds its effect.
 TANH_GELU = functools.partial(F.gelu, approximate="tanh")
 
 RTOL = 1e-5  # fp32: every loss, metric and gradient, relative to the value (a tensor: to its largest entry)
@@ -110,13 +111,13 @@ def make_agent(name: str, record: dict) -> Agent:
     return agent_cls(mango_config(agent_cls, record["config"]), dims)
 
 
-def build(name: str, gelu=None) -> tuple[Agent, dict[str, str], dict[str, np.ndarray], dict]:
-    """Mango's agent for the OGBench fixture ``name``, holding the fixture's initial parameters (``gelu``: another
-    activation for its MLPs)."""
+def build(name: str, gelu=TANH_GELU) -> tuple[Agent, dict[str, str], dict[str, np.ndarray], dict]:
+    """Mango's agent for the OGBench fixture ``name``, holding the fixture's initial parameters, its MLPs on ``gelu``
+    (OGBench's tanh GELU unless told)."""
     arrays, record = load(name)
     agent = make_agent(name, record)
     for module in agent.modules():
-        if isinstance(module, StackedMLP) and gelu is not None:
+        if isinstance(module, StackedMLP):
             module.activation = gelu
     pairs = param_pairs(agent, CASES[name][1])
     named = dict(agent.named_parameters())
@@ -312,14 +313,15 @@ def test_initialization_is_ogbench_distribution() -> None:
                 assert float(p.abs().max()) == pytest.approx(stats["max_abs"], rel=0.25), mango
 
 
-def test_mango_gelu_is_ogbenchs() -> None:
-    """Mango's GELU is OGBench's (flax ``nn.gelu``: the tanh approximation); the exact one differs by at most 4.7e-4
-    per activation, which on these networks moves the losses by up to 1.4e-3 relative (HIQL's low actor): the tests
-    above would see it. The SAC expert keeps the exact GELU it was trained with (``gelu_erf``)."""
+def test_mango_gelu_is_exact_erf() -> None:
+    """Deviation kept (docs/fidelity.md): Mango's GELU is the exact one, OGBench's (flax ``nn.gelu``) the tanh
+    approximation, which costs 14-23 % more per step in eager PyTorch. They differ by at most 4.7e-4 per
+    activation; on these networks the losses move by up to 1.4e-3 relative (HIQL's low actor), which the tests above
+    would see. The SAC expert uses the exact one too (``gelu_erf``), as it was trained."""
     from mango_learn.agents.sac import SAC, SACConfig
 
     x = torch.linspace(-6, 6, 1001)
-    assert torch.equal(ACTIVATIONS["gelu"](x), TANH_GELU(x))
+    assert ACTIVATIONS["gelu"] is F.gelu and torch.equal(ACTIVATIONS["gelu_tanh"](x), TANH_GELU(x))
     assert float((F.gelu(x) - TANH_GELU(x)).abs().max()) == pytest.approx(4.7e-4, abs=1e-5)
     moved = []
     for name in CASES:
@@ -331,7 +333,7 @@ def test_mango_gelu_is_ogbenchs() -> None:
                 theirs = float(arrays[f"info/{RENAMED.get(k, k)}"])
                 assert float(v) == pytest.approx(theirs, rel=5e-3), (name, k)
                 moved.append(abs(float(v) - theirs) / abs(theirs))
-    assert max(moved) > 10 * RTOL  # an exact GELU is visible at the tests' tolerance
+    assert max(moved) > 10 * RTOL  # visible at the tests' tolerance: they need OGBench's GELU
     sac_mlps = [m for m in SAC(SACConfig(hidden=(16, 16)), 29, 8).modules() if isinstance(m, StackedMLP)]
     assert sac_mlps and all(m.activation is ACTIVATIONS["gelu_erf"] is F.gelu for m in sac_mlps)
 
