@@ -299,18 +299,23 @@ def test_initialization_is_ogbench_distribution() -> None:
     for name, (_, modules) in CASES.items():
         record = load(name)[1]
         agent = make_agent(name, record)
-        named = dict(agent.named_parameters())
-        for mango, path in param_pairs(agent, modules).items():
-            p = named[mango].detach()
-            if mango.startswith("target_"):
-                assert torch.equal(p, named[mango.removeprefix("target_")]), mango
-                continue
-            stats = record["init_stats"][path]
-            if stats["std"] == 0:
-                assert torch.all(p == stats["mean"]), mango
-            else:  # uniform draws: 32 to 512 entries a tensor, so a 25 % band is ≥ 3 standard errors of the std
-                assert float(p.std()) == pytest.approx(stats["std"], rel=0.25), mango
-                assert float(p.abs().max()) == pytest.approx(stats["max_abs"], rel=0.25), mango
+        check_initial_distribution(dict(agent.named_parameters()), param_pairs(agent, modules), record)
+
+
+def check_initial_distribution(named: dict, pairs: dict[str, str], record: dict) -> None:
+    """Each Mango initial tensor against the statistics of its reference counterpart: constants equal, uniform draws
+    of the same std and largest |entry| within sampling error, targets starting as copies of their online nets."""
+    for mango, path in pairs.items():
+        p = named[mango].detach()
+        if mango.startswith("target_"):
+            assert torch.equal(p, named[mango.removeprefix("target_")]), mango
+            continue
+        stats = record["init_stats"][path]
+        if stats["std"] == 0:
+            assert torch.all(p == stats["mean"]), mango
+        else:  # uniform draws: 32 to 512 entries a tensor, so a 25 % band is ≥ 3 standard errors of the std
+            assert float(p.std()) == pytest.approx(stats["std"], rel=0.25), mango
+            assert float(p.abs().max()) == pytest.approx(stats["max_abs"], rel=0.25), mango
 
 
 def test_mango_gelu_is_exact_erf() -> None:

@@ -36,6 +36,7 @@ from tests.test_reference_ogbench import (
     TANH_GELU,
     assert_target_close,
     assert_tensor_close,
+    check_initial_distribution,
 )
 
 FIXTURES = Path(__file__).parent / "reference" / "sac"
@@ -234,18 +235,7 @@ def test_initialization_is_ogbench_distribution() -> None:
     torch.manual_seed(0)
     record = load()[1]
     sac = SAC(mango_config(record["config"]), record["obs_dim"], record["action_dim"])
-    named = dict(sac.named_parameters())
-    for mango, path in param_pairs().items():
-        p = named[mango].detach()
-        if mango.startswith("target_"):
-            assert torch.equal(p, named[mango.removeprefix("target_")]), mango
-            continue
-        stats = record["init_stats"][path]
-        if stats["std"] == 0:
-            assert torch.all(p == stats["mean"]), mango
-        else:  # uniform draws: 32 to 512 entries a tensor, so a 25 % band is ≥ 3 standard errors of the std
-            assert float(p.std()) == pytest.approx(stats["std"], rel=0.25), mango
-            assert float(p.abs().max()) == pytest.approx(stats["max_abs"], rel=0.25), mango
+    check_initial_distribution(dict(sac.named_parameters()), param_pairs(), record)
 
 
 def test_sac_keeps_exact_gelu(monkeypatch: pytest.MonkeyPatch) -> None:

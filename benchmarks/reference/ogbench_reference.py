@@ -202,6 +202,20 @@ def provenance(impls, commit):
     }  # fmt: skip
 
 
+def import_impls(parser: argparse.ArgumentParser, checkout: Path, agent_file: str) -> Path:
+    """The checkout's ``impls/`` put on the path (``agent_file`` must be in its agents/), with JAX on the CPU at full
+    fp32 matmul precision; a usage error if it is not an OGBench checkout."""
+    impls = checkout / "impls" if (checkout / "impls").is_dir() else checkout
+    if not (impls / "agents" / agent_file).is_file():
+        parser.error(f"--ogbench {checkout}: no impls/agents/{agent_file} there; give an OGBench checkout")
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    sys.path.insert(0, str(impls))
+    import jax
+
+    jax.config.update("jax_default_matmul_precision", "highest")  # fp32 matmuls on every backend
+    return impls
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ogbench", type=Path, required=True, help="an OGBench checkout (holding impls/)")
@@ -210,15 +224,7 @@ def main(argv=None):
     parser.add_argument("--agents", default=",".join(AGENTS), help="comma-separated subset of " + ", ".join(AGENTS))
     args = parser.parse_args(argv)
 
-    impls = args.ogbench / "impls" if (args.ogbench / "impls").is_dir() else args.ogbench
-    if not (impls / "agents" / "hiql.py").is_file():
-        parser.error(f"--ogbench {args.ogbench}: no impls/agents/hiql.py there; give an OGBench checkout")
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    sys.path.insert(0, str(impls))
-    import jax
-
-    jax.config.update("jax_default_matmul_precision", "highest")  # fp32 matmuls on every backend
-
+    impls = import_impls(parser, args.ogbench, "hiql.py")
     out = args.out / "ogbench"
     out.mkdir(parents=True, exist_ok=True)
     common = provenance(impls, args.commit)

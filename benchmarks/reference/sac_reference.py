@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -214,15 +213,7 @@ def main(argv=None):
     parser.add_argument("--commit", default=None, help="the checkout's OGBench commit (when not a git work tree)")
     args = parser.parse_args(argv)
 
-    impls = args.ogbench / "impls" if (args.ogbench / "impls").is_dir() else args.ogbench
-    if not (impls / "agents" / "sac.py").is_file():
-        parser.error(f"--ogbench {args.ogbench}: no impls/agents/sac.py there; give an OGBench checkout")
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    sys.path.insert(0, str(impls))
-    import jax
-
-    jax.config.update("jax_default_matmul_precision", "highest")  # fp32 matmuls on every backend
-
+    impls = common.import_impls(parser, args.ogbench, "sac.py")
     out = args.out / "sac"
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
