@@ -42,7 +42,8 @@ OPTIONAL_MODULES = {
 }
 
 
-REQUIRED_BY_EXTRA = {"torch", "mujoco", "ogbench", "gymnasium", "mani_skill", "pyarrow", "av", "ray", "s3fs", "gcsfs"}
+TRANSITIVE = {"dm_control", "sapien"}  # installed by ogbench / mani-skill themselves: not checked up front
+REQUIRED_BY_EXTRA = set(OPTIONAL_MODULES) - TRANSITIVE
 
 
 def _first_step(extras) -> str:

@@ -28,7 +28,6 @@ joint-control dataset (one body split into agents that share columns, and no cam
 from __future__ import annotations
 
 import hashlib
-import os
 import re
 from pathlib import Path
 
@@ -36,7 +35,7 @@ import numpy as np
 
 from mango_data import files
 from mango_data.errors import MangoError
-from mango_data.format.publish import built_export, check_output
+from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
 from mango_data.format.reader import Dataset
 from mango_data.sources.robofactory import AGENT_FILE
 from mango_data.version import __version__
@@ -48,7 +47,6 @@ ROWS_PER_CHUNK = 100  # RoboFactory's chunks: (100, ...) rows
 ARRAYS = {"data": ("head_camera", "state", "action", "tcp_action"), "meta": ("episode_ends",)}
 CHUNK_FILE = re.compile(r"^\d+(\.\d+)*$")
 ATTRS_BYTES = 1 << 20
-REFUSE = "refusing to replace it, even with --force"
 
 
 def _task(ds: Dataset) -> str:
@@ -73,22 +71,16 @@ def _check_exportable(ds: Dataset) -> None:
 
 def _is_export_store(store: Path, root: Path) -> None:
     """A MangoError unless ``store`` holds only what ``export_dp_zarr`` writes, with its mark."""
-    for dirpath, dirnames, filenames in os.walk(store, followlinks=False):
-        for name in sorted(dirnames) + sorted(filenames):
-            p = Path(dirpath) / name
-            parts = p.relative_to(store).parts
-            if p.is_symlink():
-                raise MangoError(f"{p}: is a symbolic link, which no dp-zarr export holds; {REFUSE}")
-            is_dir = files.is_real_dir(p)
-            if len(parts) == 1:
-                ok = parts[0] in ARRAYS if is_dir else parts[0] in (".zgroup", ".zattrs")
-            elif len(parts) == 2:
-                ok = parts[1] in ARRAYS.get(parts[0], ()) if is_dir else parts[1] in (".zgroup", ".zattrs")
-            else:
-                ok = (len(parts) == 3 and not is_dir and parts[1] in ARRAYS.get(parts[0], ())
-                      and (parts[2] in (".zarray", ".zattrs") or CHUNK_FILE.match(parts[2]) is not None))  # fmt: skip
-            if not ok:
-                raise MangoError(f"{p}: is not part of a Mango dp-zarr export at {root}; {REFUSE}")
+    for p, parts, is_dir in export_entries(store, "dp-zarr"):
+        if len(parts) == 1:
+            ok = parts[0] in ARRAYS if is_dir else parts[0] in (".zgroup", ".zattrs")
+        elif len(parts) == 2:
+            ok = parts[1] in ARRAYS.get(parts[0], ()) if is_dir else parts[1] in (".zgroup", ".zattrs")
+        else:
+            ok = (len(parts) == 3 and not is_dir and parts[1] in ARRAYS.get(parts[0], ())
+                  and (parts[2] in (".zarray", ".zattrs") or CHUNK_FILE.match(parts[2]) is not None))  # fmt: skip
+        if not ok:
+            raise MangoError(f"{p}: is not part of a Mango dp-zarr export at {root}; {REFUSE}")
     try:
         mark = files.read_json(store / ".zattrs", "zarr attributes", ATTRS_BYTES)
     except MangoError as exc:

@@ -40,7 +40,7 @@ from mango_data import files, numbers
 from mango_data.curation.curate import lineage_of, select
 from mango_data.errors import MangoError
 from mango_data.format.derived import rebuild_derived
-from mango_data.format.publish import built_export, check_output
+from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
 from mango_data.format.reader import Dataset, is_image
 from mango_data.sources import lerobot as layout
 from mango_data.sources.lerobot_video import av_module
@@ -53,7 +53,6 @@ CODECS = (("libsvtav1", "av1", {"g": "2", "crf": "23", "preset": "12"}), ("libx2
 PIX_FMT = "yuv420p"
 AV1_MIN_SIDE = 32
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's DEFAULT_QUANTILES
-REFUSE = "refusing to replace it, even with --force"
 META = ("info.json", "stats.json", "tasks.parquet", "episodes")
 CHUNK, FILE = re.compile(r"^chunk-\d{3,}$"), re.compile(r"^file-\d{3,}\.(parquet|mp4)$")
 
@@ -79,24 +78,19 @@ def check_is_export(root: Path) -> None:
     the export's mark in ``meta/info.json``: what ``--force`` requires before it replaces a directory."""
     if not files.is_real_dir(root):
         raise MangoError(f"{root}: is not a directory (a symbolic link?); {REFUSE}")
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
-        for name in sorted(dirnames) + sorted(filenames):
-            p = Path(dirpath) / name
-            parts = p.relative_to(root).parts
-            if p.is_symlink():
-                raise MangoError(f"{p}: is a symbolic link, which no LeRobot export holds; {REFUSE}")
-            top, depth, is_dir = parts[0], len(parts), files.is_real_dir(p)
-            if top == "meta":
-                ok = depth == 1 or (depth == 2 and (parts[1] == "episodes") == is_dir and parts[1] in META)
-                ok = ok or (parts[1:2] == ("episodes",) and _chunked(parts[2:], is_dir, ".parquet"))
-            elif top == "data":
-                ok = depth == 1 or _chunked(parts[1:], is_dir, ".parquet")
-            elif top == "videos":
-                ok = (depth <= 2 and is_dir) or _chunked(parts[2:], is_dir, ".mp4")
-            else:
-                ok = False
-            if not ok:
-                raise MangoError(f"{p}: is not part of a Mango LeRobot export at {root}; {REFUSE}")
+    for p, parts, is_dir in export_entries(root, "LeRobot"):
+        top, depth = parts[0], len(parts)
+        if top == "meta":
+            ok = depth == 1 or (depth == 2 and (parts[1] == "episodes") == is_dir and parts[1] in META)
+            ok = ok or (parts[1:2] == ("episodes",) and _chunked(parts[2:], is_dir, ".parquet"))
+        elif top == "data":
+            ok = depth == 1 or _chunked(parts[1:], is_dir, ".parquet")
+        elif top == "videos":
+            ok = (depth <= 2 and is_dir) or _chunked(parts[2:], is_dir, ".mp4")
+        else:
+            ok = False
+        if not ok:
+            raise MangoError(f"{p}: is not part of a Mango LeRobot export at {root}; {REFUSE}")
     try:
         mark = files.read_json(root / layout.INFO, "LeRobot meta/info.json", 64 << 20)
     except MangoError as exc:

@@ -240,6 +240,17 @@ def publish(tmp: Path, out: Path, replace: bool = False, owned: Callable[[Path],
         files.remove_tree(old)
 
 
+def export_entries(root: Path, kind: str) -> Iterator[tuple[Path, tuple[str, ...], bool]]:
+    """Every entry under ``root`` (sorted, links never followed) as (path, its parts below ``root``, is a directory),
+    for an export's ownership check to judge; a symbolic link is refused at once, as no ``kind`` export holds one."""
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for name in sorted(dirnames) + sorted(filenames):
+            p = Path(dirpath) / name
+            if p.is_symlink():
+                raise MangoError(f"{p}: is a symbolic link, which no {kind} export holds; {REFUSE}")
+            yield p, p.relative_to(root).parts, files.is_real_dir(p)
+
+
 @contextmanager
 def built_export(out: Path, force: bool, owned: Callable[[Path], None]) -> Iterator[Path]:
     """A staging directory beside ``out`` for an export to build in: published to ``out`` (``publish`` with the
