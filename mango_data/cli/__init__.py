@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from mango_data import files, numbers
+from mango_data.cli.collect import collect
 from mango_data.cli_support import MangoGroup, ProgressBar, quiet_option, require
 from mango_data.curation.start_time import START_TIME
 from mango_data.errors import MangoError
@@ -419,48 +420,8 @@ def verify(path: str, lock_file: str, name: str | None) -> None:
     click.echo(f"ok: {verdict.message}")
 
 
-@cli.command()
-@click.argument("env")
-@click.option("--kind", required=True, type=click.Choice(["navigate", "stitch", "explore"]),
-              help="OGBench's collection procedure.")
-@click.option("--episodes", required=True, type=numbers.COUNT,
-              help="Training episodes (OGBench: 1000 navigate, 5000 stitch).")
-@click.option("--out", "-o", required=True, help="FILE.npz")
-@click.option("--noise", type=numbers.Real(0.0, 100.0),
-              help="Action noise std [default: OGBench's: ant 0.2, explore 1.0, point 0.5].")
-@click.option("--expert", help="Ant expert weights [default: the one Mango ships].")
-@click.option("--seed", default=0, show_default=True, type=numbers.SEED)
-@click.option("--workers", default=1, show_default=True, type=numbers.Integer(1, 256),
-              help="Processes (the file does not depend on it).")
-@click.option("--episode-steps", type=numbers.Integer(2),
-              help="Rows per episode [default: navigate 1001 (giant 2001), stitch 201, explore 501].")
-@click.option("--val-episodes", type=numbers.NON_NEGATIVE,
-              help="Episodes in FILE-val.npz [default: a tenth; 0: no file].")
-@click.option("--force", is_flag=True, help="Overwrite FILE.npz and FILE-val.npz.")
-@quiet_option
-def collect(env: str, kind: str, episodes: int, out: str, noise: float | None, expert: str | None, seed: int,
-            workers: int, episode_steps: int | None, val_episodes: int | None, force: bool,
-            quiet: bool) -> None:  # fmt: skip
-    """Collect a new maze dataset in ENV (e.g. antmaze-medium-v0) by OGBench's procedure, in OGBench's file format."""
-    from mango_data.sim.collect import collect as run_collect
-    from mango_data.sim.collect import make_spec
-
-    require("sim")
-    spec = make_spec(env, kind, episodes, noise, expert, seed, episode_steps, val_episodes)
-    bar = ProgressBar(f"collecting {env} {kind}", "episodes", quiet=quiet)
-    try:
-        result = run_collect(spec, files.local_path(out, "--out"), workers, force, progress=bar)
-    finally:
-        bar.close()
-    val = f" and {result.val_out} ({spec.val_episodes} episodes)" if result.val_out else ""
-    reached = f", {result.goals_reached} goals reached" if kind == "navigate" else ""
-    click.echo(f"wrote {out} ({spec.episodes} episodes, {result.rows:,} rows{reached}, "
-               f"{result.episodes_at_goal} episodes ending at their goal){val} in {result.wall_s:.1f}s")  # fmt: skip
+cli.add_command(collect)
 
 
 def main() -> None:
     cli(prog_name="mango-data")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,3 @@
+from mango_data.cli import main
+
+main()
