@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 
 import click
@@ -76,11 +77,18 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 @click.option("--seed", type=SEED, default=0, show_default=True)
 @click.option("--out", help="Write the result here as JSON.")
 @click.option("--video", help="Also render one unscored episode per task into this directory (task-<k>.gif).")
+@click.option("--demos", help="Manipulation runs: held-out demonstrations (FILE.h5 + .json) giving seeds and goals.")
+@click.option("--workers", type=numbers.Integer(1, 256), default=1, show_default=True,
+              help="Manipulation runs: simulator processes (the result does not depend on it).")
+@click.option("--max-steps", type=COUNT,
+              help="Manipulation runs: steps per episode [default: twice its demonstration's, at most the limit].")
 @quiet_option
 def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
-             video: str | None, quiet: bool) -> None:  # fmt: skip
-    """Evaluate RUN on each task's goal in the simulator (OGBench's protocol) and print the success rates."""
-    require("learn", "sim")
+             video: str | None, demos: str | None, workers: int, max_steps: int | None,
+             quiet: bool) -> None:  # fmt: skip
+    """Evaluate RUN in the simulator and print the success rates: a locomotion run on each task's goal (OGBench's
+    protocol), a manipulation run closed loop on held-out demonstrations' goals (--demos; docs/evaluation.md)."""
+    require("learn", "maniskill" if demos else "sim")
     from mango_learn.evaluate import evaluate as run_eval
 
     task_ids = tuple(numbers.parse_int(t, f"--tasks {tasks!r}", 1, 1 << 20) for t in tasks.split(",") if t.strip())
@@ -88,12 +96,14 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
         raise MangoError(f"--tasks {tasks!r}: expected distinct comma-separated task ids, e.g. 1,2,3,4,5")
     bar = ProgressBar("evaluating", "episodes", quiet=quiet)
     try:
-        result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video)
+        result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video, demos=demos,
+                          workers=workers, max_steps=max_steps)  # fmt: skip
     finally:
         bar.close()
     for t in result["tasks"]:
+        distance = "" if math.isnan(t["final_distance"]) else f", final distance to goal {t['final_distance']:.2f}"
         click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
-                   f"mean length {t['mean_length']:.1f}, final distance to goal {t['final_distance']:.2f}")  # fmt: skip
+                   f"mean length {t['mean_length']:.1f}{distance}")  # fmt: skip
     click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
                f"{result['step']}, {result['wall_s']:.1f}s)")  # fmt: skip
 

@@ -20,6 +20,7 @@ from typing import Protocol
 import numpy as np
 
 from mango_data import files, numbers
+from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
 from mango_data.errors import MangoError
 from mango_learn.policy import load_policy
 from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
@@ -183,11 +184,16 @@ def evaluate(
     out: str | Path | None = None,
     progress: Progress | None = None,
     video: str | Path | None = None,
+    demos: str | Path | None = None,
+    workers: int = 1,
+    max_steps: int | None = None,
 ) -> dict:
     """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result.
 
     The run's dataset, when it is still there, must be the one the run was trained on, with an intact manifest (its
-    env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``."""
+    env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``.
+    A manipulation run (a multi-entity dataset) is evaluated closed loop on the held-out demonstrations ``demos``
+    (``mango_learn.evaluate_manipulation``) in ``workers`` processes; ``tasks`` and ``video`` are for locomotion."""
     run = run_dir(run, "RUN")
     out = files.local_path(out, "--out") if out is not None else None
     video_dir = files.local_path(video, "--video") if video is not None else None
@@ -198,7 +204,27 @@ def evaluate(
     if not env_id or not isinstance(env_id, str):
         raise MangoError(f"{run}: its dataset names no simulator; pass --env (e.g. antmaze-medium-v0)")
     start = time.perf_counter()
-    results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
+    extra: dict = {}
+    if policy.config["dataset"].get("factorization") == PER_ROBOT:
+        if demos is None:
+            raise MangoError(f"{run}: a manipulation run is evaluated on held-out demonstrations: pass --demos "
+                             f"FILE.h5 (e.g. mango-data collect {env_id} --episodes 20 --seed 100000 "
+                             f"--only-success)")  # fmt: skip
+        if video_dir is not None:
+            raise MangoError("--video: only for locomotion runs")
+        from mango_learn.evaluate_manipulation import run_manipulation
+
+        episodes_run = run_manipulation(policy, env_id, demos, episodes, workers, progress, max_steps)
+        results = [TaskResult(1, len(episodes_run), float(np.mean([e.success for e in episodes_run])),
+                              float(np.mean([e.length for e in episodes_run])))]  # fmt: skip
+        extra = {"protocol": "held-out demonstrations: their seeds and success frames (docs/evaluation.md)",
+                 "demos": {"path": str(Path(demos).resolve()), "sha256": _sha256(Path(demos), "--demos")},
+                 "episodes": [asdict(e) for e in episodes_run]}  # fmt: skip
+    elif demos is not None or max_steps is not None:
+        raise MangoError(f"--{'demos' if demos is not None else 'max-steps'}: only for manipulation runs (a "
+                         f"locomotion run is scored on the env's own goals, to its time limit)")  # fmt: skip
+    else:
+        results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
     videos = [str(p) for p in record_videos(policy, env_id, tasks, video_dir, seed)] if video_dir else []
     result = {
         "tasks": [asdict(r) for r in results],
@@ -214,6 +240,7 @@ def evaluate(
         "dataset_checked": checked,
         "wall_s": round(time.perf_counter() - start, 3),
         "videos": videos,
+        **extra,
     }
     files.write_json_atomic(run / evaluation_name(policy.step, env_id, trained_env), result)
     if out is not None:
@@ -243,9 +270,9 @@ def check_dataset(run: Path, record: dict) -> bool:
     return True
 
 
-def _sha256(path: Path) -> str:
+def _sha256(path: Path, what: str = "checkpoint") -> str:
     digest = hashlib.sha256()
-    with open(files.regular_file(path, "checkpoint"), "rb") as f:
+    with open(files.regular_file(path, what), "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()

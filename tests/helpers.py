@@ -239,3 +239,22 @@ def untrained_expert(path: Path, seed: int = 0) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(expert_state(sac, "online-ant-xy-v0", 0, seed, float("nan")), path)
     return path
+
+
+def require_maniskill_simulator() -> None:
+    """Call it at a test module's top level, after its imports: skip the module unless ManiSkill imports and SAPIEN
+    can render; where ``MANGO_MANISKILL`` is set (``.ci/run`` sets it once it has checked that SAPIEN renders) fail
+    instead, so CI never counts a skipped simulator test as passed."""
+    import os
+
+    import pytest
+
+    from mango_data.errors import MangoError
+    from mango_data.sim.maniskill_record import require_maniskill
+
+    try:
+        require_maniskill("the ManiSkill tests")
+    except MangoError as exc:
+        if os.environ.get("MANGO_MANISKILL"):
+            pytest.fail(f"MANGO_MANISKILL is set but ManiSkill cannot run: {exc}")
+        pytest.skip(f"ManiSkill cannot run here: {exc}", allow_module_level=True)

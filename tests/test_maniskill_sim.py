@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-pytest.importorskip("mani_skill")
-
 import mango_data
 from mango_data.cli import cli
 from mango_data.convert.entities import EntityOptions, convert_entities
 from mango_data.convert.images import resize_frames
-from mango_data.errors import MangoError
-from mango_data.sim.maniskill_example import ENV_ID, make_maniskill_example, require_maniskill
+from mango_data.sim.maniskill_example import ENV_ID, make_maniskill_example
+from tests.helpers import require_maniskill_simulator
+
+require_maniskill_simulator()
 
 pytestmark = [pytest.mark.maniskill, pytest.mark.filterwarnings("ignore::DeprecationWarning:mani_skill")]
 
@@ -30,10 +30,6 @@ CAMERA = "base_camera"  # TwoRobotStackCube-v1's only sensor camera with robot_u
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    try:
-        require_maniskill()
-    except MangoError as exc:
-        pytest.skip(f"ManiSkill cannot run here: {exc}")
     out = tmp_path_factory.mktemp("maniskill") / f"{ENV_ID}.h5"
     return make_maniskill_example(out, episodes=EPISODES, episode_rows=STEPS, seed=0)
 

@@ -11,9 +11,10 @@ RoboFactory's planner writes them.
 
 ``only_success`` keeps only the attempts that end in success, until ``episodes`` of them (RoboFactory's
 ``--only-count-success``); otherwise every attempt is kept with its ``success`` flag. Attempt k is a function of
-(env, camera size, seed + k) alone — each worker process makes one env, and every attempt starts with a seeded reset
-(tested: an attempt is the same in a used env and in a fresh one) — so the file is the same whatever the number of
-``workers``.
+(env, camera size, seed + k) alone, so the file is the same whatever the number of ``workers``: each worker process
+makes one env, and every attempt resets it with ``options={"reconfigure": True}``, which rebuilds the physics scene
+(without it, PhysX's contact state carries over from the previous episode, and a grasp 50 steps in differs by 4e-4
+rad from the same seed in a fresh env). Those reset kwargs are what the .json records, so a replay is exact.
 """
 
 from __future__ import annotations
@@ -126,7 +127,7 @@ def collect_manipulation(spec: ManipulationSpec, out: str | Path, workers: int =
     import mani_skill
 
     entries = [{"episode_id": n, "episode_seed": a.seed, "control_mode": a.control_mode,
-                "elapsed_steps": a.record.steps, "reset_kwargs": {"options": {}, "seed": a.seed},
+                "elapsed_steps": a.record.steps, "reset_kwargs": reset_kwargs(a.seed),
                 "success": a.record.success} for n, a in enumerate(kept)]  # fmt: skip
     env_info = {"env_id": spec.env, "env_kwargs": record.json_kwargs(spec.env_kwargs()),
                 "max_episode_steps": TASKS[spec.env].max_episode_steps}  # fmt: skip
@@ -139,6 +140,11 @@ def collect_manipulation(spec: ManipulationSpec, out: str | Path, workers: int =
     record.publish(out, [a.record for a in kept], entries, env_info, source, uids)
     steps = sum(a.record.steps for a in kept)
     return ManipulationResult(out, spec, attempts, successes, steps, time.perf_counter() - start)
+
+
+def reset_kwargs(seed: int) -> dict:
+    """How attempt ``seed`` is reset (and replayed): a fresh physics scene, then the seeded episode."""
+    return {"options": {"reconfigure": True}, "seed": seed}
 
 
 @dataclass
@@ -199,8 +205,7 @@ class _Recorder:
         self.uids = list(self.env.action_space.keys())
 
     def attempt(self, seed: int) -> Attempt:
-        reset_kwargs = {"options": {}, "seed": seed}
-        obs, _ = self.env.reset(**reset_kwargs)
+        obs, _ = self.env.reset(**reset_kwargs(seed))
         control_mode = {uid: str(mode) for uid, mode in self.env.unwrapped.agent.control_mode.items()}
         episode = record.EpisodeRecord(obs, self.spec.env, action_dtype=float)
         for action in self.planner(self.env):

@@ -355,3 +355,46 @@ def _load(path: Path, resolved: Path, f: h5py.File, meta: dict | None) -> MultiE
         format=FORMAT,
         where=where,
     )
+
+
+@dataclass(frozen=True)
+class EpisodeResets:
+    """How a trajectory file's episodes were started: what a replay or a closed-loop evaluation resets with."""
+
+    env_id: str
+    env_kwargs: dict  # as the .json stores them (robot_uids a list)
+    max_episode_steps: int | None
+    resets: tuple[dict, ...]  # per episode: reset_kwargs {seed, options}
+
+
+def read_resets(path: str | Path) -> EpisodeResets:
+    """The env and every episode's ``reset_kwargs`` from the ``.json`` beside the trajectory file ``path``."""
+    json_path = Path(path).with_suffix(".json")
+    meta = _read_json(json_path)
+    if meta is None:
+        raise MangoError(f"{json_path}: missing; the episodes' seeds are in the .json beside {Path(path).name}")
+    info = meta.get("env_info")
+    if not isinstance(info, dict) or not isinstance(info.get("env_id"), str):
+        raise MangoError(f"{json_path}: no env_info.env_id")
+    kwargs = info.get("env_kwargs", {})
+    if not isinstance(kwargs, dict):
+        raise MangoError(f"{json_path}: env_info.env_kwargs is not an object")
+    steps = info.get("max_episode_steps")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise MangoError(f"{json_path}: env_info.max_episode_steps is {steps!r}, not a positive integer")
+    episodes = meta.get("episodes")
+    if not isinstance(episodes, list):
+        raise MangoError(f"{json_path}: 'episodes' is not a list")
+    resets = []
+    for n, e in enumerate(episodes):
+        reset = e.get("reset_kwargs") if isinstance(e, dict) else None
+        seed = reset.get("seed") if isinstance(reset, dict) else None
+        if isinstance(seed, list) and len(seed) == 1:  # ManiSkill's RecordEpisode stores [seed]
+            seed = seed[0]
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise MangoError(f"{json_path}: episodes[{n}].reset_kwargs.seed is {seed!r}, not a seed")
+        options = reset.get("options", {}) or {}
+        if not isinstance(options, dict):
+            raise MangoError(f"{json_path}: episodes[{n}].reset_kwargs.options is not an object")
+        resets.append({"seed": seed, "options": options})
+    return EpisodeResets(info["env_id"], kwargs, steps, tuple(resets))

@@ -1,0 +1,214 @@
+"""Closed-loop episodes of a multi-arm ManiSkill task, each env in its own worker process, stepped in lockstep.
+
+A :class:`RolloutPool` holds ``workers`` envs. Each step the caller sends every active env its joint action (one dict
+``{uid: action}``), all envs step at once, and each answers with what the agents see: every arm's proprioception
+(``qpos ‖ qvel``, as :mod:`mango_data.sources.maniskill` reads it from a trajectory file) and, when the run sees
+images, each arm's own camera frame resized exactly as the converter resizes them
+(:func:`mango_data.convert.images.resize_frames`), plus the task's ``success``. Actions are clipped to the env's
+action space. With one worker the env lives in this process.
+
+The envs are made as the demonstrations' ``.json`` says (``env_kwargs``, ``robot_uids`` turned back into a tuple);
+Mango's own tasks are registered first, and an id ending in ``-rf`` imports RoboFactory (its package registers
+those), with the generating machine's ``config`` path dropped when it does not exist here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mango_data.convert.images import resize_frames
+from mango_data.errors import MangoError
+from mango_data.sim import maniskill_record as record
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    env_id: str
+    env_kwargs: dict  # as a trajectory .json stores them
+    max_episode_steps: int  # the time limit of one episode
+    uids: tuple[str, ...]  # the agents, in the run's order
+    cameras: tuple[str | None, ...]  # per agent: the camera whose frames it sees (None: none)
+    image_size: int  # S: frames are resized to S×S (0: the agents see no frames)
+
+
+@dataclass
+class AgentView:
+    """What the agents see after a reset or a step."""
+
+    proprio: tuple[np.ndarray, ...]  # per agent float32 [D_k]: qpos ‖ qvel
+    images: tuple[np.ndarray, ...] | None  # per agent uint8 [S, S, 3], or None
+    success: bool  # the task's success flag
+    done: bool  # terminated or truncated
+
+
+def env_kwargs(spec: RolloutSpec) -> dict[str, Any]:
+    kwargs = dict(spec.env_kwargs)
+    if isinstance(kwargs.get("robot_uids"), list):
+        kwargs["robot_uids"] = tuple(kwargs["robot_uids"])  # ManiSkill treats only a tuple as several robots
+    config = kwargs.get("config")
+    if isinstance(config, str) and not Path(config).is_file():
+        kwargs.pop("config")  # RoboFactory's .json names the generating machine's config file
+    return kwargs
+
+
+class EnvSlot:
+    """One env in this process."""
+
+    def __init__(self, spec: RolloutSpec) -> None:
+        import torch
+
+        torch.set_num_threads(1)  # one core per simulator
+        what = f"evaluating on {spec.env_id}"
+        record.require_maniskill(what)
+        from mango_data.sim.maniskill_collect import TASKS
+
+        if spec.env_id in TASKS and TASKS[spec.env_id].mango:
+            from mango_data.sim.maniskill_tasks import register
+
+            register()
+        if spec.env_id.endswith("-rf"):
+            try:
+                import robofactory  # noqa: F401  (registers the *-rf envs)
+            except ImportError:
+                raise MangoError(f"--env {spec.env_id}: RoboFactory's envs need its package (robofactory, from "
+                                 f"its git tree on PYTHONPATH, and its assets)") from None  # fmt: skip
+        self.spec = spec
+        self.env = record.make_env(spec.env_id, env_kwargs(spec), spec.max_episode_steps, what)
+        space = self.env.action_space
+        names = list(space.keys())
+        missing = [u for u in spec.uids if u not in names]
+        if missing:
+            raise MangoError(f"{spec.env_id}: has no agent {missing[0]} (its agents: {', '.join(names)})")
+        self.bounds = {u: (space[u].low, space[u].high) for u in spec.uids}
+
+    def reset(self, reset_kwargs: dict) -> AgentView:
+        """The episode ``reset_kwargs`` gives, in a rebuilt physics scene (``reconfigure``: no contact state carried
+        over from the previous episode, so an episode does not depend on which worker ran what before)."""
+        options = {**(reset_kwargs.get("options") or {}), "reconfigure": True}
+        obs, _ = self.env.reset(seed=reset_kwargs["seed"], options=options)
+        return self._view(obs, {}, False, False)
+
+    def step(self, action: dict[str, np.ndarray]) -> AgentView:
+        clipped = {u: np.clip(np.asarray(a, np.float32), *self.bounds[u]).astype(np.float32)
+                   for u, a in action.items()}  # fmt: skip
+        obs, _, terminated, truncated, info = self.env.step(clipped)
+        return self._view(obs, info, bool(record.to_numpy(terminated)), bool(record.to_numpy(truncated)))
+
+    def _view(self, obs: dict, info: dict, terminated: bool, truncated: bool) -> AgentView:
+        proprio = tuple(np.concatenate([record.to_numpy(obs["agent"][u]["qpos"]).astype(np.float32),
+                                        record.to_numpy(obs["agent"][u]["qvel"]).astype(np.float32)])
+                        for u in self.spec.uids)  # fmt: skip
+        images = None
+        if self.spec.image_size:
+            images = []
+            for cam in self.spec.cameras:
+                try:
+                    frame = record.to_numpy(obs["sensor_data"][cam]["rgb"])
+                except KeyError:
+                    raise MangoError(f"{self.spec.env_id}: the observation has no camera {cam!r}") from None
+                images.append(resize_frames(np.ascontiguousarray(frame, np.uint8)[None], self.spec.image_size)[0])
+            images = tuple(images)
+        success = bool(record.to_numpy(info.get("success", False)))
+        return AgentView(proprio, images, success, terminated or truncated)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _serve(conn: Any, spec: RolloutSpec) -> None:
+    """A worker process: one EnvSlot, answering ("reset", kwargs) / ("step", action) until ("close",)."""
+    try:
+        slot = EnvSlot(spec)
+    except MangoError as exc:
+        conn.send(("error", str(exc)))
+        return
+    conn.send(("ready", None))
+    try:
+        while True:
+            command, arg = conn.recv()
+            if command == "close":
+                break
+            try:
+                view = slot.reset(arg) if command == "reset" else slot.step(arg)
+            except MangoError as exc:
+                conn.send(("error", str(exc)))
+                continue
+            except Exception as exc:  # the simulator's own failure: reported, not a hung parent
+                conn.send(("error", f"{spec.env_id}: {type(exc).__name__}: {record.one_line(exc)}"))
+                continue
+            conn.send(("ok", view))
+    finally:
+        slot.close()
+
+
+class RolloutPool:
+    """``workers`` envs; ``reset``/``step`` address them by slot number and run them all at once."""
+
+    def __init__(self, spec: RolloutSpec, workers: int) -> None:
+        if workers < 1:
+            raise MangoError(f"--workers {workers}: need at least 1")
+        self.size = workers
+        self.local: EnvSlot | None = None
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        if workers == 1:
+            self.local = EnvSlot(spec)
+            return
+        ctx = mp.get_context("spawn")
+        try:
+            for _ in range(workers):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_serve, args=(child, spec), daemon=True)
+                proc.start()
+                self.conns.append(parent)
+                self.procs.append(proc)
+            for conn in self.conns:
+                self._answer(conn)
+        except BaseException:
+            self.close()
+            raise
+
+    def _answer(self, conn: Any) -> Any:
+        try:
+            status, value = conn.recv()
+        except EOFError:
+            raise MangoError("an evaluation worker process ended unexpectedly") from None
+        if status == "error":
+            raise MangoError(value)
+        return value
+
+    def run(self, commands: dict[int, tuple[str, Any]]) -> dict[int, AgentView]:
+        """Send each slot its command (("reset", reset_kwargs) or ("step", action)) and gather the views."""
+        if self.local is not None:
+            out = {}
+            for slot, (command, arg) in commands.items():
+                out[slot] = self.local.reset(arg) if command == "reset" else self.local.step(arg)
+            return out
+        for slot, command in commands.items():
+            self.conns[slot].send(command)
+        return {slot: self._answer(self.conns[slot]) for slot in commands}
+
+    def close(self) -> None:
+        if self.local is not None:
+            self.local.close()
+            self.local = None
+        for conn in self.conns:
+            with contextlib.suppress(OSError):
+                conn.send(("close", None))
+        for proc in self.procs:
+            proc.join(timeout=30)
+            if proc.is_alive():
+                proc.kill()
+        self.conns, self.procs = [], []
+
+    def __enter__(self) -> RolloutPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,192 @@
+"""The manipulation loop against the real ManiSkill3 simulator, through the CLI as users run it: ``mango-data collect``
+of a Mango two-arm task with its planner (RoboFactory's layout, success, the same bytes for any --workers, an exact
+replay), conversion, a short fit on the agents' camera images, and ``mango-learn eval --demos`` closed loop (the
+same result for any --workers, the RESULT.json schema, one-line errors). Skipped without mani_skill or Vulkan; fails
+instead where MANGO_MANISKILL is set (CI)."""
+
+import json
+
+import gymnasium
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import mango_data
+from mango_data.cli import cli as data_cli
+from mango_data.errors import MangoError
+from mango_data.sim import maniskill_collect
+from mango_data.sim.maniskill_record import to_numpy
+from mango_learn.cli import cli as learn_cli
+from tests.helpers import require_maniskill_simulator
+
+require_maniskill_simulator()
+
+pytestmark = [pytest.mark.maniskill, pytest.mark.filterwarnings("ignore::DeprecationWarning:mani_skill")]
+
+ENV = "MangoLiftBarrier-v1"
+UIDS = ["panda-0", "panda-1"]
+CAMERAS = ["head_camera_agent0", "head_camera_agent1", "head_camera_global"]
+SIZE = 32
+
+
+def _ok(cli, args):
+    r = CliRunner().invoke(cli, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    return r.output
+
+
+def _error(cli, args) -> str:
+    r = CliRunner().invoke(cli, [str(a) for a in args])
+    assert r.exit_code == 1 and "Traceback" not in r.output, r.output
+    lines = [x for x in r.output.splitlines() if x.startswith("Error:")]
+    assert len(lines) == 1, r.output
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("closed-loop")
+    common = ["--camera-size", f"{SIZE}x{SIZE}", "-q"]
+    out = _ok(data_cli, ["collect", ENV, "--episodes", 2, "--out", root / "train.h5", *common])
+    assert "2 of 2 attempts succeeded, 100 %" in out
+    _ok(data_cli, ["collect", ENV, "--episodes", 2, "--out", root / "train-w2.h5", "--workers", 2, *common])
+    _ok(data_cli, ["collect", ENV, "--episodes", 1, "--seed", 500, "--only-success", "--out", root / "held.h5",
+                   *common])  # fmt: skip
+    return root
+
+
+def test_collect_writes_robofactorys_layout_and_succeeds(demos):
+    meta = json.loads((demos / "train.json").read_text())
+    info = meta["env_info"]
+    assert info["env_id"] == ENV and info["max_episode_steps"] == 500
+    assert info["env_kwargs"] == {"robot_uids": ["panda", "panda"], "obs_mode": "rgb", "control_mode": "pd_joint_pos",
+                                  "sim_backend": "cpu", "sensor_configs": {"width": SIZE, "height": SIZE}}  # fmt: skip
+    assert meta["source_type"] == "motionplanning" and "2 of 2 attempts succeeded" in meta["source_desc"]
+    with h5py.File(demos / "train.h5") as f:
+        assert sorted(f) == ["traj_0", "traj_1"]
+        for n, e in enumerate(meta["episodes"]):
+            assert e["episode_id"] == n and e["episode_seed"] == n and e["success"] is True
+            assert e["reset_kwargs"] == {"options": {"reconfigure": True}, "seed": n}
+            assert e["control_mode"] == {uid: "pd_joint_pos" for uid in UIDS}
+            g = f[f"traj_{n}"]
+            t = e["elapsed_steps"]
+            assert 50 <= t <= 250
+            for uid in UIDS:
+                a = g[f"actions/{uid}"]
+                assert a.shape == (t, 8) and a.dtype == np.float64  # as RoboFactory's planner writes them
+                assert np.all(np.abs(a[:, 7]) <= 1)
+                assert g[f"obs/agent/{uid}/qpos"].shape == (t + 1, 9)
+            assert sorted(g["obs/sensor_data"]) == CAMERAS
+            for cam in CAMERAS:
+                rgb = g[f"obs/sensor_data/{cam}/rgb"]
+                assert rgb.shape == (t + 1, SIZE, SIZE, 3) and rgb.dtype == np.uint8 and rgb.compression == "gzip"
+            success = g["success"][...]
+            assert success[-1] and not success[0]  # the planner ends in success, and it starts unsolved
+            assert g["terminated"][...].tolist() == success.tolist()  # ManiSkill terminates on success
+
+
+def test_collect_gives_the_same_bytes_with_any_number_of_workers(demos):
+    assert (demos / "train.h5").read_bytes() == (demos / "train-w2.h5").read_bytes()
+    a, b = (json.loads((demos / f"{n}.json").read_text()) for n in ("train", "train-w2"))
+    assert a == b
+
+
+def test_replaying_a_demo_reproduces_it_exactly(demos):
+    """A fresh env made from the .json's env_kwargs, reset with an episode's reset_kwargs, stepped with its actions."""
+    from mango_data.sim.maniskill_tasks import register
+
+    register()
+    meta = json.loads((demos / "train.json").read_text())
+    kwargs = {**meta["env_info"]["env_kwargs"], "obs_mode": "state_dict"}
+    kwargs["robot_uids"] = tuple(kwargs["robot_uids"])
+    kwargs.pop("sensor_configs")
+    env = gymnasium.make(ENV, max_episode_steps=meta["env_info"]["max_episode_steps"], **kwargs)
+    try:
+        e = meta["episodes"][1]
+        with h5py.File(demos / "train.h5") as f:
+            g = f["traj_1"]
+            actions = {uid: g[f"actions/{uid}"][...] for uid in UIDS}
+            qpos = g["obs/agent/panda-1/qpos"][...]
+        obs, _ = env.reset(**e["reset_kwargs"])
+        got = [to_numpy(obs["agent"]["panda-1"]["qpos"])]
+        for t in range(e["elapsed_steps"]):
+            obs, *_ = env.step({uid: actions[uid][t].astype(np.float32) for uid in UIDS})
+            got.append(to_numpy(obs["agent"]["panda-1"]["qpos"]))
+        np.testing.assert_array_equal(np.stack(got), qpos)
+    finally:
+        env.close()
+
+
+def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
+    ds = tmp_path / "lift"
+    _ok(data_cli, ["convert", demos / "train.h5", "--out", ds, "--image-size", SIZE, "-q"])
+    m = mango_data.open(str(ds)).manifest
+    assert [a["camera"] for a in m["agents"]] == CAMERAS[:2] and m["params"]["global_cameras"] == CAMERAS[2:]
+    run = tmp_path / "run"
+    _ok(learn_cli, ["fit", "gcmbc", ds, "--out", run, "--steps", 5, "--batch-size", 16, "-q"])
+    config = json.loads((run / "config.json").read_text())
+    assert config["dataset"]["image_size"] == SIZE  # the agents see their cameras
+    results = []
+    for workers in (1, 2):
+        out = tmp_path / f"result-w{workers}.json"
+        text = _ok(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--episodes", 1, "--max-steps", 4,
+                               "--workers", workers, "--out", out, "-q"])  # fmt: skip
+        assert f"overall success 0.000 on {ENV}" in text
+        results.append(json.loads(out.read_text()))
+    r = results[0]
+    assert r["env"] == ENV and r["algo"] == "gcmbc" and r["step"] == 5 and r["episodes_per_task"] == 1
+    assert [t["task_id"] for t in r["tasks"]] == [1] and r["tasks"][0]["episodes"] == 1
+    assert r["episodes"] == [{"demo": 0, "seed": 500, "success": False, "length": 4}]
+    assert r["demos"]["path"] == str((demos / "held.h5").resolve()) and len(r["demos"]["sha256"]) == 64
+    assert r["dataset"]["content_sha256"] == m["content_sha256"] and r["overall_success"] == 0.0
+    assert (run / "eval-step-5.json").is_file()
+    assert {k: v for k, v in results[1].items() if k != "wall_s"} == {k: v for k, v in r.items() if k != "wall_s"}
+
+    assert "--demos FILE.h5" in _error(learn_cli, ["eval", run])
+    assert "only for locomotion" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--video",
+                                                        tmp_path / "v"])  # fmt: skip
+    other = tmp_path / "other"
+    other.mkdir()
+    for suffix in (".h5", ".json"):
+        data = (demos / f"held{suffix}").read_bytes()
+        (other / f"held{suffix}").write_bytes(data.replace(ENV.encode(), b"MangoPlaceFood-v1") if suffix == ".json"
+                                              else data)  # fmt: skip
+    line = _error(learn_cli, ["eval", run, "--demos", other / "held.h5", "--episodes", 1])
+    assert "recorded in MangoPlaceFood-v1, not MangoLiftBarrier-v1" in line
+    assert "fewer than --episodes 3" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--episodes", 3])
+
+
+def test_only_success_gives_up_with_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    def hold(env):  # never solves: the arms keep their reset pose for three steps
+        base = env.unwrapped
+        for _ in range(3):
+            yield {uid: np.append(to_numpy(a.robot.get_qpos())[:7], 1.0).astype(np.float32)
+                   for uid, a in zip(UIDS, base.agent.agents, strict=True)}  # fmt: skip
+
+    from mango_data.sim import maniskill_planners
+
+    monkeypatch.setitem(maniskill_planners.PLANNERS, ENV, hold)
+    spec = maniskill_collect.make_manipulation_spec(ENV, 1, seed=0, camera_size=(16, 16), only_success=True,
+                                                    max_attempts=2)  # fmt: skip
+    out = tmp_path / "none.h5"
+    with pytest.raises(MangoError, match=r"only 0 of 2 attempts succeeded \(seeds 0 to 1\).*nothing written"):
+        maniskill_collect.collect_manipulation(spec, out)
+    assert [p.name for p in tmp_path.iterdir() if p.name != "home"] == []  # home: the tests' HOME (ManiSkill's cache)
+
+
+def test_collect_refuses_bad_arguments_in_one_line(tmp_path):
+    (tmp_path / "taken.h5").write_bytes(b"x")
+    cases = [
+        (["--episodes", 1, "--out", tmp_path / "a.npz"], "must be an .h5 file"),
+        (["--episodes", 1, "--out", tmp_path / "taken.h5"], "already exists; pass --force"),
+        (["--episodes", 1, "--out", tmp_path / "a.h5", "--camera-size", "4x4"], "each side must be 8 to 4096"),
+        (["--episodes", 1, "--out", tmp_path / "a.h5", "--camera-size", "big"], "expected WIDTHxHEIGHT"),
+        (["--episodes", 3, "--out", tmp_path / "a.h5", "--only-success", "--max-attempts", 2], "at least --episodes"),
+        (["--episodes", 1, "--out", tmp_path / "a.h5", "--noise", 0.1], "--noise: not an option for the manipulation"),
+    ]
+    for args, message in cases:
+        assert message in _error(data_cli, ["collect", ENV, *args])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.h5"]
+    assert "unknown maze environment" in _error(data_cli, ["collect", "MangoNoSuch-v1", "--kind", "navigate",
+                                                            "--episodes", 1, "--out", tmp_path / "b.npz"])  # fmt: skip
