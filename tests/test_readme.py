@@ -39,6 +39,11 @@ SKIPPED = {
     r"pip install -e \"\.\[ray\]\"": "installing; .ci/run installs the ray extra",
     r"mango-learn sweep grid\.toml --address .*": "needs a Ray cluster",
     r"mango-learn sweep grid\.toml": "trains 1M-step runs; tests/test_sweep.py runs sweeps on a local Ray",
+    r"mango-data collect (MangoLiftBarrier|MangoPlaceFood|TwoRobotStackCube)-v1 .*": "ManiSkill; "
+    "tests/test_maniskill_closed_loop.py runs collect, convert, fit and eval --demos in the simulator",
+    r"mango-data convert demos/lift\.h5 .*": "converts the ManiSkill demos above (tests/test_maniskill_closed_loop.py)",
+    r"mango-learn fit gcmbc data/lift-mango .*": "trains on the ManiSkill demos above (tests/test_maniskill_closed_loop.py)",
+    r"mango-learn eval runs/lift-gcmbc .*": "ManiSkill closed loop; tests/test_maniskill_closed_loop.py runs it",
 }
 PYTHON_SKIPPED = {
     "mango_learn.fit(": "100k steps, and local_obs is the user's; docs/python.md's example is run by tests",
