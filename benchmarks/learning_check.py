@@ -1,13 +1,16 @@
 """Learning check: does the pipeline learn? Trained on a CPU budget, scored in the simulator on the five goals.
 
-Two tasks (``--task``):
+Tasks (``--task``):
 
 - ``pointmaze``: a navigate-style dataset from OGBench's PointMaze and the shortest-path waypoint oracle plus noise
   (``mango-data example pointmaze-medium-navigate-v0``), under the ``2x1`` factorization (agent 0 pushes along x,
   agent 1 along y; both see the position);
 - ``antmaze``: the benchmark's own task, antmaze-medium-navigate, collected as OGBench did (``mango-data collect
   antmaze-medium-v0 --kind navigate``, 1000 × 1001 steps, the shipped SAC expert steered by the BFS oracle, noise
-  0.2), under ``2x4`` (front legs / back legs).
+  0.2), under ``2x4`` (front legs / back legs);
+- ``lift-barrier``, ``place-food``: Mango's two-arm ManiSkill tasks, from demonstrations its planner collects, with
+  images and with ``images=false``, scored closed loop on held-out demonstrations beside random and still policies
+  (``benchmarks/manipulation_check.py``; needs the maniskill extra and Vulkan).
 
 Each algorithm is trained with the same budget (steps, batch, networks) for several seeds, evaluated during
 training and at the end, against a uniformly random policy. One JSON object goes to stdout, progress to stderr.
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> None:
     from mango_learn.evaluate import run_tasks
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", choices=list(TASKS), default="pointmaze")
+    p.add_argument("--task", choices=[*TASKS, "lift-barrier", "place-food"], default="pointmaze")
     p.add_argument("--workdir", type=Path, default=Path("/tmp/mango-learning-check"))
     p.add_argument("--episodes", type=int, help="dataset episodes of 1001 rows (pointmaze 200, antmaze 1000)")
     p.add_argument("--workers", type=int, default=2, help="collection and conversion processes")
@@ -90,12 +93,22 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--hidden", default="256,256")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=10, help="per task, during training")
-    p.add_argument("--final-episodes", type=int, default=20, help="per task, at the end")
+    p.add_argument("--final-episodes", type=int, default=20, help="per task, at the end (manipulation: held-out "
+                   "demonstrations)")
+    p.add_argument("--camera-size", type=int, default=64, help="manipulation: cameras are recorded SxS")
+    p.add_argument("--image-size", type=int, default=64, help="manipulation: the agents see SxS frames")
+    p.add_argument("--modes", default="images,state", help="manipulation: train with images, without, or both")
     args = p.parse_args(argv)
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
+    if args.task not in TASKS:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))  # run as a script: its sibling module
+        from manipulation_check import run
+
+        print(json.dumps(run(args), indent=1))
+        return
     args.workdir.mkdir(parents=True, exist_ok=True)
     env, factorization, action_dim, default_episodes = TASKS[args.task]
     episodes = args.episodes or default_episodes

@@ -5,9 +5,11 @@ RoboFactory's own recording) gives the episodes: episode e resets with the ``res
 successful demonstration and its goal is that demonstration's success frame — the first observation where the task
 reports success: each agent's proprioception (``qpos ‖ qvel``) and, for a run trained on images, its own camera's
 frame, resized by the converter's function. Each agent acts from its own camera and proprioception (decentralized
-execution), deterministic actions, clipped to the env's action space. An episode succeeds when the env's ``success``
-is true at any step (RoboFactory's protocol); it ends then, or after twice the demonstration's length (at most the
-env's time limit). Episodes run in ``workers`` processes in lockstep, one batched policy call per step.
+execution), deterministic actions, clipped to the env's action space; a run trained without images is evaluated with
+``obs_mode="state_dict"`` (the same physics and proprioception, no camera rendered). An episode succeeds when the
+env's ``success`` is true at any step (RoboFactory's protocol); it ends then, or after twice the demonstration's
+length (at most the env's time limit). Episodes run in ``workers`` processes in lockstep, one batched policy call
+per step.
 """
 
 from __future__ import annotations
@@ -93,7 +95,10 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
     if info["env_id"] != env_id:
         raise MangoError(f"{demos}: its demonstrations were recorded in {info['env_id']}, not {env_id}")
     limit = info["max_episode_steps"] or 500
-    spec = RolloutSpec(env_id, info["env_kwargs"], limit, uids, cameras, image_size)
+    kwargs = dict(info["env_kwargs"])
+    if not image_size:  # a state-only run: the same physics, without rendering the cameras it does not see
+        kwargs["obs_mode"] = "state_dict"
+    spec = RolloutSpec(env_id, kwargs, limit, uids, cameras, image_size)
     columns = [np.asarray(a["action_columns"]) for a in agents]
     results: list[EpisodeResult] = []
     with RolloutPool(spec, min(workers, episodes)) as pool:
