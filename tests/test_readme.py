@@ -42,7 +42,8 @@ SKIPPED = {
     r"mango-data collect (MangoLiftBarrier|MangoPlaceFood|TwoRobotStackCube)-v1 .*": "ManiSkill; "
     "tests/test_maniskill_closed_loop.py runs collect, convert, fit and eval --demos in the simulator",
     r"mango-data convert demos/lift\.h5 .*": "converts the ManiSkill demos above (tests/test_maniskill_closed_loop.py)",
-    r"mango-learn fit gcmbc data/lift-mango .*": "trains on the ManiSkill demos above (tests/test_maniskill_closed_loop.py)",
+    r"mango-learn fit gcmbc data/lift-mango .*": "trains on the ManiSkill demos above "
+    "(tests/test_maniskill_closed_loop.py)",
     r"mango-learn eval runs/lift-gcmbc .*": "ManiSkill closed loop; tests/test_maniskill_closed_loop.py runs it",
 }
 PYTHON_SKIPPED = {
