@@ -393,7 +393,8 @@ def read_resets(path: str | Path) -> EpisodeResets:
             seed = seed[0]
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise MangoError(f"{json_path}: episodes[{n}].reset_kwargs.seed is {seed!r}, not a seed")
-        options = reset.get("options", {}) or {}
+        options = reset.get("options")
+        options = {} if options is None else options
         if not isinstance(options, dict):
             raise MangoError(f"{json_path}: episodes[{n}].reset_kwargs.options is not an object")
         resets.append({"seed": seed, "options": options})

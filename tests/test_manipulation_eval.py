@@ -1,0 +1,93 @@
+"""The closed-loop evaluation's inputs, without the simulator: goals taken from held-out demonstrations written exactly
+in RoboFactory's layout (the success frame's proprioception and camera frames, resized by the converter's function),
+the episodes' reset kwargs and their one-line errors, and the env adapter (RoboFactory's machine-specific config path,
+robot_uids as a tuple)."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from mango_data.convert.images import resize_frames
+from mango_data.errors import MangoError
+from mango_data.sim.maniskill_rollout import RolloutSpec, env_kwargs
+from mango_data.sources.maniskill import read_resets
+from mango_learn.evaluate_manipulation import demo_goals
+from tests import helpers
+
+UIDS = ("panda-0", "panda-1")
+CAMERAS = ("head_camera_agent0", "head_camera_agent1")
+
+
+def test_goals_are_each_demo_success_frame(tmp_path):
+    path = helpers.maniskill_h5(tmp_path / "held.h5", [6, 9])  # success from step t-3 on: first at obs row t-2
+    goals, info = demo_goals(path, UIDS, CAMERAS, 8, episodes=2)
+    assert info == {"env_id": "LiftBarrier-rf", "env_kwargs": {"obs_mode": "rgb", "control_mode": "pd_joint_pos"},
+                    "max_episode_steps": 500}  # fmt: skip
+    with h5py.File(path) as f:
+        for n, (g, t) in enumerate(zip(goals, (6, 9), strict=True)):
+            first = int(np.flatnonzero(f[f"traj_{n}/success"][...])[0]) + 1  # success[s] is about observation s+1
+            assert first == t - 2 and g.length == first and g.episode == n
+            assert g.reset == {"seed": n, "options": {}}
+            for k, uid in enumerate(UIDS):
+                want = np.concatenate([f[f"traj_{n}/obs/agent/{uid}/qpos"][first],
+                                       f[f"traj_{n}/obs/agent/{uid}/qvel"][first]])  # fmt: skip
+                np.testing.assert_array_equal(g.obs[k], want)
+                frame = f[f"traj_{n}/obs/sensor_data/{CAMERAS[k]}/rgb"][first : first + 1]
+                np.testing.assert_array_equal(g.images[k], resize_frames(frame, 8)[0])
+    state_only, _ = demo_goals(path, UIDS, (None, None), 0, episodes=1)
+    assert state_only[0].images is None
+
+
+def test_demos_that_never_succeed_are_skipped_and_too_few_is_one_line(tmp_path):
+    path = helpers.maniskill_h5(tmp_path / "held.h5", [5, 5, 5])
+    with h5py.File(path, "r+") as f:
+        f["traj_0/success"][...] = False
+    goals, _ = demo_goals(path, UIDS, CAMERAS, 0, episodes=2)
+    assert [g.episode for g in goals] == [1, 2]
+    with pytest.raises(MangoError, match=r"held\.h5: has 2 successful demonstration\(s\), fewer than --episodes 3"):
+        demo_goals(path, UIDS, CAMERAS, 0, episodes=3)
+    with pytest.raises(MangoError, match=r"its agents panda-0, panda-1 are not the run's \(a, b\)"):
+        demo_goals(path, ("a", "b"), CAMERAS, 0, episodes=1)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda m: m.pop("env_info"), "no env_info.env_id"),
+    (lambda m: m["env_info"].update(env_kwargs=[1]), "env_kwargs is not an object"),
+    (lambda m: m["env_info"].update(max_episode_steps=0), "max_episode_steps is 0"),
+    (lambda m: m["episodes"][1]["reset_kwargs"].update(seed=-1), r"episodes\[1\]\.reset_kwargs\.seed is -1"),
+    (lambda m: m["episodes"][0]["reset_kwargs"].update(seed="7"), r"episodes\[0\]\.reset_kwargs\.seed is '7'"),
+    (lambda m: m["episodes"][0]["reset_kwargs"].update(options=[]), r"options is not an object"),
+    (lambda m: m.update(episodes={}), "'episodes' is not a list"),
+])  # fmt: skip
+def test_bad_reset_kwargs_are_one_line_naming_the_json(tmp_path, edit, message):
+    path = helpers.maniskill_h5(tmp_path / "held.h5", [4, 4])
+    meta = json.loads(path.with_suffix(".json").read_text())
+    edit(meta)
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(MangoError, match=message) as err:
+        read_resets(path)
+    assert str(err.value).startswith(str(path.with_suffix(".json"))) and "\n" not in str(err.value)
+
+
+def test_reset_kwargs_read_back_and_a_missing_json_is_named(tmp_path):
+    path = helpers.maniskill_h5(tmp_path / "held.h5", [4, 4])
+    meta = json.loads(path.with_suffix(".json").read_text())
+    meta["episodes"][1]["reset_kwargs"] = {"seed": [11], "options": {"reconfigure": True}}  # ManiSkill's [seed]
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    resets = read_resets(path)
+    assert resets.resets == ({"seed": 0, "options": {}}, {"seed": 11, "options": {"reconfigure": True}})
+    path.with_suffix(".json").unlink()
+    with pytest.raises(MangoError, match=r"held\.json: missing; the episodes' seeds are in the \.json beside held\.h5"):
+        read_resets(path)
+
+
+def test_env_kwargs_make_a_tuple_of_robots_and_drop_a_foreign_config(tmp_path):
+    here = tmp_path / "lift_barrier.yaml"
+    here.write_text("task_name: LiftBarrier\n")
+    spec = RolloutSpec("LiftBarrier-rf", {"robot_uids": ["panda", "panda"], "config": "/home/someone/cfg.yaml",
+                                          "obs_mode": "rgb"}, 500, UIDS, CAMERAS, 64)  # fmt: skip
+    assert env_kwargs(spec) == {"robot_uids": ("panda", "panda"), "obs_mode": "rgb"}
+    kept = RolloutSpec("LiftBarrier-rf", {"config": str(here)}, 500, UIDS, CAMERAS, 64)
+    assert env_kwargs(kept) == {"config": str(here)}
