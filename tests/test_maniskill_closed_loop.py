@@ -190,3 +190,11 @@ def test_collect_refuses_bad_arguments_in_one_line(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.h5"]
     assert "unknown maze environment" in _error(data_cli, ["collect", "MangoNoSuch-v1", "--kind", "navigate",
                                                             "--episodes", 1, "--out", tmp_path / "b.npz"])  # fmt: skip
+
+
+def test_robofactorys_envs_without_its_package_are_one_line():
+    from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec
+
+    spec = RolloutSpec("LiftBarrier-rf", {"robot_uids": ["panda", "panda"]}, 500, tuple(UIDS), (None, None), 0)
+    with pytest.raises(MangoError, match=r"--env LiftBarrier-rf: RoboFactory's envs need its package"):
+        RolloutPool(spec, 1)
