@@ -16,6 +16,12 @@ Both are scored with OGBench's protocol: the five evaluation goals, ``reset(opti
 ``mango-learn``'s evaluator (the same protocol) for Mango's. Per (framework, algorithm) several seeds; the
 OGBench-vs-Mango difference is tested with Welch's t-test (scipy) on the per-seed overall success.
 
+``--env antmaze`` does the same on the benchmark's own task: antmaze-medium-navigate collected with ``mango-data
+collect antmaze-medium-v0 --kind navigate --episodes 1000`` (the shipped SAC expert steered by the BFS oracle) and
+converted under ``1x8`` (the bridge), ``2x4`` and ``4x2``; OGBench's HIQL (hyperparameters.sh's values for
+antmaze-medium-navigate: α_high = α_low = 3, subgoal_steps 25) against Mango's IHIQL on each of the three, and
+Mango's HIQL-CTDE on ``2x4`` beside its IHIQL (the paper's ordering IHIQL > HIQL-CTDE, also Welch-tested).
+
 One JSON object goes to stdout (also ``--json``), progress to stderr; ``--png`` gets the learning curves.
 """
 
@@ -30,21 +36,60 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ENV = "pointmaze-medium-v0"
-DATASET = "pointmaze-medium-navigate-v0"
-# (framework, algorithm, factorization / agent file) → label
-RUNS = [
-    ("ogbench", "hiql", None),
-    ("mango", "ihiql", "1x2"),
-    ("mango", "ihiql", "2x1"),
-    ("ogbench", "gcbc", None),
-    ("mango", "gcmbc", "1x2"),
-]
-PAIRS = [  # (OGBench label, Mango label) compared
-    ("ogbench-gcbc", "mango-gcmbc-1x2"),
-    ("ogbench-hiql", "mango-ihiql-1x2"),
-    ("ogbench-hiql", "mango-ihiql-2x1"),
-]
+# per --env: simulator, dataset name, factorizations converted, runs, compared pairs, defaults
+ENVS = {
+    "pointmaze": {
+        "env": "pointmaze-medium-v0",
+        "dataset": "pointmaze-medium-navigate-v0",
+        "prefix": "pm",
+        "factorizations": ("1x2", "2x1"),
+        # (framework, algorithm, factorization) → label framework-algorithm[-factorization]
+        "runs": [
+            ("ogbench", "hiql", None),
+            ("mango", "ihiql", "1x2"),
+            ("mango", "ihiql", "2x1"),
+            ("ogbench", "gcbc", None),
+            ("mango", "gcmbc", "1x2"),
+        ],
+        "pairs": [  # (OGBench label, Mango label) compared
+            ("ogbench-gcbc", "mango-gcmbc-1x2"),
+            ("ogbench-hiql", "mango-ihiql-1x2"),
+            ("ogbench-hiql", "mango-ihiql-2x1"),
+        ],
+        "orderings": [],  # (label expected better, label expected worse), Mango vs Mango
+        "hiql_alpha": 3.0,  # hyperparameters.sh for pointmaze-medium-navigate-v0 (equal to the defaults)
+        "plots": {
+            "GCBC (OGBench) vs GCMBC (Mango)": ["ogbench-gcbc", "mango-gcmbc-1x2"],
+            "HIQL (OGBench) vs IHIQL (Mango)": ["ogbench-hiql", "mango-ihiql-1x2", "mango-ihiql-2x1"],
+        },
+        "defaults": {"episodes": 200, "steps": 4000, "eval_every": 2000},
+    },
+    "antmaze": {
+        "env": "antmaze-medium-v0",
+        "dataset": "antmaze-medium-navigate-v0",
+        "prefix": "ant",
+        "factorizations": ("1x8", "2x4", "4x2"),
+        "runs": [
+            ("ogbench", "hiql", None),
+            ("mango", "ihiql", "1x8"),
+            ("mango", "ihiql", "2x4"),
+            ("mango", "ihiql", "4x2"),
+            ("mango", "hiql-ctde", "2x4"),
+        ],
+        "pairs": [
+            ("ogbench-hiql", "mango-ihiql-1x8"),
+            ("ogbench-hiql", "mango-ihiql-2x4"),
+            ("ogbench-hiql", "mango-ihiql-4x2"),
+        ],
+        "orderings": [("mango-ihiql-2x4", "mango-hiql-ctde-2x4")],
+        "hiql_alpha": 3.0,  # hyperparameters.sh for antmaze-medium-navigate-v0: --agent.high_alpha=3.0 low_alpha=3.0
+        "plots": {
+            "HIQL (OGBench) vs IHIQL (Mango)": ["ogbench-hiql", *(f"mango-ihiql-{f}" for f in ("1x8", "2x4", "4x2"))],
+            "IHIQL vs HIQL-CTDE (Mango, 2x4)": ["mango-ihiql-2x4", "mango-hiql-ctde-2x4"],
+        },
+        "defaults": {"episodes": 1000, "steps": 6000, "eval_every": 3000},  # what docs/fidelity.md ran
+    },
+}
 
 
 def log(message: str) -> None:
@@ -81,10 +126,11 @@ def ogbench_worker(args: argparse.Namespace) -> None:
     config["actor_hidden_dims"] = hidden
     if "value_hidden_dims" in config:
         config["value_hidden_dims"] = hidden
-    if args.algo == "hiql":  # hyperparameters.sh for pointmaze-medium-navigate-v0 (equal to the defaults)
-        config["high_alpha"], config["low_alpha"] = 3.0, 3.0
+    spec_env = ENVS[args.env]
+    if args.algo == "hiql":  # hyperparameters.sh's values for this dataset
+        config["high_alpha"], config["low_alpha"] = spec_env["hiql_alpha"], spec_env["hiql_alpha"]
 
-    env = ogbench.make_env_and_datasets(DATASET, env_only=True)
+    env = ogbench.make_env_and_datasets(spec_env["dataset"], env_only=True)
     raw = ogbench.utils.load_dataset(args.npz, compact_dataset=True)  # as make_env_and_datasets(compact_dataset=True)
     dataset_class = {"GCDataset": GCDataset, "HGCDataset": HGCDataset}[config["dataset_class"]]
     train_dataset = dataset_class(Dataset.create(**raw), config)
@@ -152,14 +198,15 @@ def run(cmd: list[str], env: dict | None = None) -> None:
 
 
 def make_data(args: argparse.Namespace) -> tuple[Path, dict[str, Path]]:
-    npz = args.workdir / "data" / f"{DATASET}.npz"
+    spec = ENVS[args.env]
+    npz = args.workdir / "data" / f"{spec['dataset']}.npz"
     if not npz.exists():
-        run(["mango-data", "collect", ENV, "--kind", "navigate", "--episodes", str(args.episodes), "--episode-steps",
-             str(args.episode_steps), "--val-episodes", "0", "--seed", "0", "--workers", "2", "--out", str(npz),
-             "-q"])  # fmt: skip
+        run(["mango-data", "collect", spec["env"], "--kind", "navigate", "--episodes", str(args.episodes),
+             "--episode-steps", str(args.episode_steps), "--val-episodes", "0", "--seed", "0", "--workers", "2",
+             "--out", str(npz), "-q"])  # fmt: skip
     converted = {}
-    for fact in ("1x2", "2x1"):
-        out = args.workdir / "data" / f"pm-{fact}"
+    for fact in spec["factorizations"]:
+        out = args.workdir / "data" / f"{spec['prefix']}-{fact}"
         if not out.exists():
             run(["mango-data", "convert", str(npz), "--factorization", fact, "--out", str(out), "--workers", "2",
                  "-q"])  # fmt: skip
@@ -172,10 +219,19 @@ def welch(a: list[float], b: list[float]) -> dict:
     from scipy import stats
 
     a_, b_ = np.asarray(a), np.asarray(b)
+    if len(a_) < 2 or len(b_) < 2:  # no test with one seed on a side
+        return {"t": None, "p": None}
     if a_.std() == 0 and b_.std() == 0:
         return {"t": None, "p": 1.0 if a_.mean() == b_.mean() else 0.0}
     t, p = stats.ttest_ind(a_, b_, equal_var=False)
     return {"t": float(t), "p": float(p)}
+
+
+def one_sided(w: dict) -> float | None:
+    """Welch's one-sided p for "the first mean is larger" from the two-sided result."""
+    if w["t"] is None:
+        return None if w["p"] is None else w["p"]
+    return w["p"] / 2 if w["t"] > 0 else 1 - w["p"] / 2
 
 
 def plot(result: dict, png: Path) -> None:
@@ -186,10 +242,7 @@ def plot(result: dict, png: Path) -> None:
     import numpy as np
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    groups = {
-        "GCBC (OGBench) vs GCMBC (Mango)": ["ogbench-gcbc", "mango-gcmbc-1x2"],
-        "HIQL (OGBench) vs IHIQL (Mango)": ["ogbench-hiql", "mango-ihiql-1x2", "mango-ihiql-2x1"],
-    }
+    groups = ENVS[result["env_key"]]["plots"]
     for ax, (title, names) in zip(axes, groups.items(), strict=True):
         for name in [n for n in names if n in result["runs"]]:
             runs = result["runs"][name]["runs"]
@@ -204,28 +257,37 @@ def plot(result: dict, png: Path) -> None:
         ax.legend(fontsize=8)
     axes[0].set_ylabel("success % (5 goals, mean ± std over seeds)")
     b = result["budget"]
-    fig.suptitle(f"{DATASET} (mango-data collect, {result['dataset']['episodes']} episodes): equal budget, "
-                 f"batch {b['batch_size']}, MLP {b['hidden']}", fontsize=10)  # fmt: skip
+    fig.suptitle(f"{result['dataset']['name']} (mango-data collect, {result['dataset']['episodes']} episodes): "
+                 f"equal budget, {b['steps']} steps, batch {b['batch_size']}, MLP {b['hidden']}",
+                 fontsize=10)  # fmt: skip
     fig.tight_layout()
     fig.savefig(png, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--workdir", type=Path, default=Path("/tmp/mango-reference-learning"))
+    p.add_argument(
+        "--env",
+        choices=list(ENVS),
+        default="pointmaze",
+        help="pointmaze (PointMaze medium navigate; the "
+        "default) or antmaze (antmaze-medium navigate: OGBench HIQL vs IHIQL 1x8/2x4/4x2, HIQL-CTDE 2x4)",
+    )
+    p.add_argument("--workdir", type=Path, help="[default: /tmp/mango-reference-learning, antmaze: "
+                   "/tmp/mango-reference-learning-antmaze]")  # fmt: skip
     p.add_argument("--checkout", default="/tmp/ogbench-checkout", help="OGBench checkout (with impls/)")
     p.add_argument(
         "--jax-python",
         default="/tmp/ogbench-jax-venv/bin/python",
         help="Python of a venv with jax, flax, optax, distrax, ml_collections, ogbench",
     )
-    p.add_argument("--episodes", type=int, default=200, help="dataset episodes")
+    p.add_argument("--episodes", type=int, help="dataset episodes [default: pointmaze 200, antmaze 1000]")
     p.add_argument("--episode-steps", type=int, default=1001)
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--steps", type=int, help="gradient steps [default: pointmaze 4000, antmaze 6000]")
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--hidden", default="256,256", help="MLP widths, both frameworks, actor and value")
-    p.add_argument("--eval-every", type=int, default=2000)
+    p.add_argument("--eval-every", type=int, help="[default: pointmaze 2000, antmaze 3000]")
     p.add_argument("--eval-episodes", type=int, default=10, help="per goal, at each evaluation (the last = final)")
     p.add_argument("--log-every", type=int, default=250)
     p.add_argument("--parallel", type=int, default=2, help="runs side by side (one thread each)")
@@ -246,6 +308,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dataset", help=argparse.SUPPRESS)
     p.add_argument("--result", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    for key, value in ENVS[args.env]["defaults"].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.workdir is None:
+        suffix = "" if args.env == "pointmaze" else f"-{args.env}"
+        args.workdir = Path(f"/tmp/mango-reference-learning{suffix}")
     if args.ogbench_worker:
         return ogbench_worker(args)
     if args.mango_worker:
@@ -256,16 +324,17 @@ def main(argv: list[str] | None = None) -> None:
     wall = time.perf_counter()
     args.workdir.mkdir(parents=True, exist_ok=True)
     npz, converted = make_data(args)  # (with --no-train: already there)
+    spec = ENVS[args.env]
     seeds = [int(s) for s in args.seeds.split(",")]
-    common = ["--steps", str(args.steps), "--batch-size", str(args.batch_size), "--hidden", args.hidden,
-              "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
+    common = ["--env", args.env, "--steps", str(args.steps), "--batch-size", str(args.batch_size),
+              "--hidden", args.hidden, "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
               "--log-every", str(args.log_every)]  # fmt: skip
     one_thread = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MUJOCO_GL": "egl",
                   "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
                   "JAX_PLATFORMS": "cpu"}  # fmt: skip
     only = set(args.only.split(",")) if args.only else None
     jobs = []
-    for framework, algo, fact in RUNS:
+    for framework, algo, fact in spec["runs"]:
         name = label(framework, algo, fact)
         if only and name not in only:
             continue
@@ -295,9 +364,10 @@ def main(argv: list[str] | None = None) -> None:
 
     result: dict = {
         "benchmark": "reference_learning",
-        "env": ENV,
+        "env_key": args.env,
+        "env": spec["env"],
         "dataset": {
-            "name": DATASET,
+            "name": spec["dataset"],
             "episodes": args.episodes,
             "episode_steps": args.episode_steps,
             "rows": args.episodes * args.episode_steps,
@@ -323,18 +393,30 @@ def main(argv: list[str] | None = None) -> None:
         runs = [dict(seed=s, **r) for n, s, r in done if n == name]
         finals = [r["final_success"] for r in runs]
         per_task = np.array([r["final_per_task"] for r in runs])
-        result["runs"][name] = {"final_mean": float(np.mean(finals)), "final_std": float(np.std(finals, ddof=1)),
+        several = len(runs) > 1  # a standard deviation needs two seeds
+        result["runs"][name] = {"final_mean": float(np.mean(finals)),
+                                "final_std": float(np.std(finals, ddof=1)) if several else None,
                                 "per_task_mean": per_task.mean(0).tolist(),
-                                "per_task_std": per_task.std(0, ddof=1).tolist(),
+                                "per_task_std": per_task.std(0, ddof=1).tolist() if several else None,
                                 "train_s_mean": float(np.mean([r["train_s"] for r in runs])), "runs": runs}  # fmt: skip
-    for a, b in PAIRS:
+    for a, b in spec["pairs"]:
         if a in result["runs"] and b in result["runs"]:
             fa = [r["final_success"] for r in result["runs"][a]["runs"]]
             fb = [r["final_success"] for r in result["runs"][b]["runs"]]
             w = welch(fa, fb)
             result["comparisons"].append({"ogbench": a, "mango": b, "diff": float(np.mean(fb) - np.mean(fa)),
                                           "welch_t": w["t"], "p": w["p"],
-                                          "within_seed_noise": w["p"] >= 0.05})  # fmt: skip
+                                          "within_seed_noise": None if w["p"] is None else w["p"] >= 0.05})  # fmt: skip
+    result["orderings"] = []
+    for better, worse in spec["orderings"]:
+        if better in result["runs"] and worse in result["runs"]:
+            fa = [r["final_success"] for r in result["runs"][better]["runs"]]
+            fb = [r["final_success"] for r in result["runs"][worse]["runs"]]
+            w = welch(fa, fb)
+            result["orderings"].append({"expected_better": better, "expected_worse": worse,
+                                        "diff": float(np.mean(fa) - np.mean(fb)), "welch_t": w["t"], "p": w["p"],
+                                        "p_one_sided": one_sided(w), "holds": float(np.mean(fa)) > float(np.mean(fb)),
+                                        "significant": None if w["p"] is None else w["p"] < 0.05})  # fmt: skip
     present = {(n, s) for n, s, _ in done}
     result["left_out"] = [f"{n} seed {s}" for n, s, _, _ in jobs if (n, s) not in present]
     result["wall_s"] = round(time.perf_counter() - wall, 1)  # this call's (with --no-train: aggregation only)
