@@ -33,13 +33,12 @@ from mango_data.sim import maniskill_record as record
 @dataclass(frozen=True)
 class ManipulationTask:
     max_episode_steps: int  # the time limit of a demonstration
-    mango: bool  # registered by Mango (mango_data.sim.maniskill_tasks), not by ManiSkill
 
 
 TASKS = {
-    "MangoLiftBarrier-v1": ManipulationTask(500, True),  # RoboFactory's LiftBarrier-rf time limit
-    "MangoPlaceFood-v1": ManipulationTask(500, True),  # RoboFactory's PlaceFood-rf time limit
-    "TwoRobotStackCube-v1": ManipulationTask(500, False),  # ManiSkill's own is 100 steps; the planner needs more
+    "MangoLiftBarrier-v1": ManipulationTask(500),  # RoboFactory's LiftBarrier-rf time limit
+    "MangoPlaceFood-v1": ManipulationTask(500),  # RoboFactory's PlaceFood-rf time limit
+    "TwoRobotStackCube-v1": ManipulationTask(500),  # ManiSkill's own is 100 steps; the planner needs more
 }
 Progress = Callable[[int, int], None]  # (episodes kept, episodes wanted)
 
@@ -194,15 +193,10 @@ class _Recorder:
         torch.set_num_threads(1)  # one core per simulator
         from mango_data.sim.maniskill_planners import PLANNERS
 
-        if TASKS[spec.env].mango:
-            from mango_data.sim.maniskill_tasks import register
-
-            register()
         self.spec = spec
         self.planner = PLANNERS[spec.env]
         self.env = record.make_env(spec.env, spec.env_kwargs(), TASKS[spec.env].max_episode_steps,
                                    f"collecting {spec.env}")  # fmt: skip
-        self.uids = list(self.env.action_space.keys())
 
     def attempt(self, seed: int) -> Attempt:
         obs, _ = self.env.reset(**reset_kwargs(seed))

@@ -72,8 +72,13 @@ def require_maniskill(what: str) -> None:
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any], max_episode_steps: int, what: str) -> Any:
-    """``gymnasium.make`` of a ManiSkill env, with its errors as one line."""
+    """``gymnasium.make`` of a ManiSkill env (Mango's own tasks registered first), with its errors as one line."""
     import gymnasium
+
+    from mango_data.sim import maniskill_tasks
+
+    if env_id in maniskill_tasks.ENV_IDS:
+        maniskill_tasks.register()
 
     try:
         with quiet_maniskill():

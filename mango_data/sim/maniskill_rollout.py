@@ -8,8 +8,8 @@ images, each arm's own camera frame resized exactly as the converter resizes the
 action space. With one worker the env lives in this process.
 
 The envs are made as the demonstrations' ``.json`` says (``env_kwargs``, ``robot_uids`` turned back into a tuple);
-Mango's own tasks are registered first, and an id ending in ``-rf`` imports RoboFactory (its package registers
-those), with the generating machine's ``config`` path dropped when it does not exist here.
+``maniskill_record.make_env`` registers Mango's own tasks, and an id ending in ``-rf`` imports RoboFactory (its
+package registers those), with the generating machine's ``config`` path dropped when it does not exist here.
 """
 
 from __future__ import annotations
@@ -66,12 +66,6 @@ class EnvSlot:
         torch.set_num_threads(1)  # one core per simulator
         what = f"evaluating on {spec.env_id}"
         record.require_maniskill(what)
-        from mango_data.sim.maniskill_collect import TASKS
-
-        if spec.env_id in TASKS and TASKS[spec.env_id].mango:
-            from mango_data.sim.maniskill_tasks import register
-
-            register()
         if spec.env_id.endswith("-rf"):
             try:
                 import robofactory  # noqa: F401  (registers the *-rf envs)
