@@ -139,6 +139,12 @@ def test_windows_stay_inside_their_episode(antmaze_2x4):
     assert len(WindowDataset(ds, 62)) == 0 and len(WindowDataset(ds, 62, pad_after=1)) == ds.num_episodes
 
 
+def _spawn(workers: int) -> dict:
+    """Workers start by spawn: forking a pytest process that already runs torch (and, earlier in the suite, Ray or
+    ManiSkill) threads can leave a child waiting forever on a lock held by a thread that fork did not copy."""
+    return {"multiprocessing_context": "spawn"} if workers else {}
+
+
 def _rows_of(loader):
     return [int(r) for batch in loader for r in batch["row"]]
 
@@ -147,14 +153,14 @@ def test_map_style_gives_the_same_rows_with_two_workers(antmaze_2x4):
     rows = TransitionDataset(antmaze_2x4, relabel=GoalSampling(), seed=3)
     batches = {}
     for workers in (0, 2):
-        loader = DataLoader(rows, batch_size=50, shuffle=True, num_workers=workers,
+        loader = DataLoader(rows, batch_size=50, shuffle=True, num_workers=workers, **_spawn(workers),
                             generator=torch.Generator().manual_seed(0))  # fmt: skip
         seen = [(int(r), int(g), tuple(o.tolist())) for b in loader
                 for r, g, o in zip(b["row"], b["goal_row"], b["obs"][0], strict=True)]  # fmt: skip
         batches[workers] = Counter(seen)
     assert batches[0] == batches[2] and sum(batches[0].values()) == len(rows)
     windows = WindowDataset(antmaze_2x4, 4, view="joint")
-    by_workers = [sorted(tuple(r) for b in DataLoader(windows, batch_size=64, num_workers=w)
+    by_workers = [sorted(tuple(r) for b in DataLoader(windows, batch_size=64, num_workers=w, **_spawn(w))
                          for r in b["rows"].tolist()) for w in (0, 2)]  # fmt: skip
     assert by_workers[0] == by_workers[1] and len(by_workers[0]) == len(windows)
 
@@ -166,13 +172,13 @@ def test_the_stream_gives_every_row_once_per_epoch_with_workers(three_shards):
     stream = ShardStream(ds, seed=5)
     orders = {}
     for workers in (0, 2):
-        seen = _rows_of(DataLoader(stream, batch_size=32, num_workers=workers))
+        seen = _rows_of(DataLoader(stream, batch_size=32, num_workers=workers, **_spawn(workers)))
         assert len(seen) == len(valid) and sorted(seen) == valid, workers
         orders[workers] = seen
     assert _rows_of(DataLoader(stream, batch_size=32)) == orders[0]  # deterministic for the seed
     assert orders[0] != sorted(orders[0])  # shuffled
     stream.set_epoch(1)
-    epoch1 = _rows_of(DataLoader(stream, batch_size=32, num_workers=2))
+    epoch1 = _rows_of(DataLoader(stream, batch_size=32, num_workers=2, **_spawn(2)))
     assert sorted(epoch1) == valid and epoch1 != orders[2]
     in_order = ShardStream(ds, shuffle=False)
     assert _rows_of(DataLoader(in_order, batch_size=32)) == valid
