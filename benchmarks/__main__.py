@@ -6,7 +6,9 @@ manipulation, expert, verify), each figure printed beside the limit it is measur
 - ``verify``: loading what the learner reads with checksum verification vs without (+10 % allowed)
   (``benchmarks/verify_load.py``);
 - ``train`` (P2, P3): the sampler's batch time vs one plain gather of the same bytes, and gradient steps/s of every
-  algorithm vs the matmul-FLOP limit at this CPU's measured fp32/bf16 rate (``benchmarks/train_step.py``);
+  algorithm vs the matmul-FLOP limit at this CPU's measured fp32/bf16 rate (``benchmarks/train_step.py``); with
+  ``--ogbench CHECKOUT`` also each step time beside OGBench's own JAX agent's, eager and compiled, at (256, 2×256)
+  and (1024, 3×512) (``benchmarks/side_by_side.py``);
 - ``eval`` (P4): OGBench's evaluation protocol vs the simulator alone (``benchmarks/eval.py``);
 - ``manipulation`` (P5): RoboFactory-layout conversion vs h5py decoding of its frames
   (``benchmarks/convert_manipulation.py``);
@@ -66,7 +68,8 @@ def verify_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
     return out, rows
 
 
-def train_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+def train_section(work: Path, quick: bool, ogbench: Path | None = None, jax_python: str | None = None
+                  ) -> tuple[dict, list[dict]]:  # fmt: skip
     argv = ["--workdir", str(work / "train"), "--factorizations", "2x4"]
     argv += ["--episodes", "40", "--steps", "3", "--algos", "gcmbc,ihiql"] if quick else []
     out = _run("train_step", argv)
@@ -78,6 +81,16 @@ def train_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
                      r["steps_per_s"], "steps/s", r["limit_steps_per_s"],
                      f"matmul FLOPs at {out['matmul_rate'][r['precision']]['gflop_per_s']:.0f} GFLOP/s",
                      higher_is_better=True) for r in out["runs"]]  # fmt: skip
+    if ogbench is not None:  # OGBench's own JAX agents beside Mango's, in one run (benchmarks/side_by_side.py)
+        argv = ["--workdir", str(work / "train"), "--ogbench", str(ogbench)]
+        argv += ["--jax-python", jax_python] if jax_python else []
+        argv += ["--episodes", "40", "--rounds", "2", "--steps", "3", "--algos", "hiql", "--sizes", "small",
+                 "--factorizations", "1x8,2x4"] if quick else []  # fmt: skip
+        out["side_by_side"] = _run("side_by_side", argv)
+        rows += [_figure("train", f"{r['mango']} {r['factorization']} {r['precision']} {r['mode']} batch {r['batch']} "
+                         f"{'×'.join(map(str, r['hidden']))}", r["mango_ms"], "ms", r["ogbench_ms"],
+                         f"OGBench's JAX {r['ogbench'].upper()}, one agent, same size")
+                 for r in out["side_by_side"]["rows"] if r["ogbench_ms"]]  # fmt: skip
     return out, rows
 
 
@@ -123,13 +136,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--json", type=Path, help="write the JSON here [default: stdout]")
     p.add_argument("--workdir", type=Path, default=Path("/tmp/mango-benchmarks"), help="built data, cached")
     p.add_argument("--quick", action="store_true", help="smoke-sized runs (not the reference figures)")
+    p.add_argument("--ogbench", type=Path, help="train: also time OGBench's JAX agents from this checkout beside "
+                   "Mango's (benchmarks/side_by_side.py)")  # fmt: skip
+    p.add_argument("--jax-python", help="train --ogbench: a Python with jax and OGBench's agent dependencies "
+                   "[$MANGO_JAX_PYTHON, else python]")  # fmt: skip
     args = p.parse_args(argv)
     sections = SECTIONS if args.section == "all" else (args.section,)
     result: dict[str, Any] = {"benchmark": "suite", "quick": args.quick, "sections": {}, "figures": []}
     for name in sections:
         start = time.perf_counter()
         print(f"[benchmarks] {name} …", file=sys.stderr, flush=True)
-        out, rows = globals()[f"{name}_section"](args.workdir, args.quick)
+        extra = {"ogbench": args.ogbench, "jax_python": args.jax_python} if name == "train" else {}
+        out, rows = globals()[f"{name}_section"](args.workdir, args.quick, **extra)
         result["sections"][name] = {**out, "suite_wall_s": round(time.perf_counter() - start, 1)}
         result["figures"] += rows
     print(table(result["figures"]), file=sys.stderr)

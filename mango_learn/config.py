@@ -25,7 +25,7 @@ class TrainConfig:
     eval_every: NonNegativeInt = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
     eval_episodes: Count = 10  # episodes per task in those evaluations
     eval_env: str = ""  # simulator for them [default: the dataset's]
-    compile: bool = False  # torch.compile every network: fuses its elementwise work (on CUDA with CUDA graphs)
+    compile: bool = False  # one torch.compile'd graph for the whole step (mango_learn.compiled; CUDA graphs on GPU)
 
 
 @dataclass

@@ -209,7 +209,18 @@ class Sampler:
     def sample(self, batch_size: int, hierarchical: bool = False, global_views: bool = False) -> Batch:
         """A batch of ``batch_size`` valid rows with goals, rewards, (``hierarchical``) HIQL's subgoals and
         (``global_views``) the global states of every row involved."""
-        u = torch.rand(7, batch_size, generator=self.generator, device=self.device, dtype=torch.float64)
+        batch = self.batch_from(self.uniforms(batch_size), hierarchical, global_views)
+        batch.generator = self.generator
+        return batch
+
+    def uniforms(self, batch_size: int) -> torch.Tensor:
+        """The sampler's only random draw of a batch: [7, batch_size] float64 uniforms from its generator."""
+        return torch.rand(7, batch_size, generator=self.generator, device=self.device, dtype=torch.float64)
+
+    def batch_from(self, u: torch.Tensor, hierarchical: bool = False, global_views: bool = False) -> Batch:
+        """The batch the uniforms ``u`` ([7, B], from ``uniforms``) pick: tensor operations only, no randomness and
+        no Python work per row, so a compiled training step can trace it (its ``generator`` is left unset)."""
+        batch_size = u.shape[1]
         nv = self.valid_rows.numel()
         i = self.valid_rows.index_select(0, torch.clamp((u[0] * nv).long(), max=nv - 1))
         last = self.last_row.index_select(0, i)
@@ -246,7 +257,6 @@ class Sampler:
             reward=reward.float(),
             mask=1.0 - reached.float(),
             joint_action=self.global_action.index_select(0, i),
-            generator=self.generator,
         )
         if hierarchical:
             batch.low_goal = local[:, 4]

@@ -24,6 +24,7 @@ from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import run as run_files
 from mango_learn.agents.base import Agent
+from mango_learn.compiled import CompiledStep
 from mango_learn.config import RunConfig, TrainConfig, build_config
 from mango_learn.data import Sampler
 from mango_learn.run import (
@@ -80,8 +81,6 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
     torch.manual_seed(cfg.train.seed)
     sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1)
     agent = get_agent_class(algo)(cfg.agent, sampler.dims).to(device)
-    if cfg.train.compile:
-        compile_networks(agent, device)
     optimizers = {
         group: torch.optim.Adam(params, lr=cfg.agent.lr, foreach=True)
         for group, params in agent.optimizer_groups().items()
@@ -98,17 +97,6 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "image_size": sampler.dims.image_size,
     }
     return Run(out, cfg, agent, sampler, optimizers, 0, info)
-
-
-def compile_networks(agent: Agent, device: torch.device) -> None:
-    """``torch.compile`` each MLP of the agent in place (parameters and checkpoints are unchanged): GELU, LayerNorm
-    and the bias adds fuse around the matmuls; on CUDA, ``reduce-overhead`` also replays them as CUDA graphs."""
-    from mango_learn.nets import StackedMLP
-
-    mode = "reduce-overhead" if device.type == "cuda" else None
-    for module in agent.modules():
-        if isinstance(module, StackedMLP):
-            module.compile(mode=mode, dynamic=False)
 
 
 def start(
@@ -220,10 +208,14 @@ def train(run: Run, progress: Progress | None = None, evaluator: Evaluator | Non
     kind = type(agent)
     last: dict[str, float] = {}
     agent.train()
+    compiled = CompiledStep(agent, optimizers, sampler, tc.batch_size, tc.precision) if tc.compile else None
     with MetricsLog(run.path / METRICS) as log:
         while run.step < tc.steps:
-            batch = sampler.sample(tc.batch_size, kind.hierarchical, kind.global_views)
-            loss, metrics = gradient_step(agent, optimizers, batch, autocast)
+            if compiled is not None:
+                loss, metrics = compiled()
+            else:
+                batch = sampler.sample(tc.batch_size, kind.hierarchical, kind.global_views)
+                loss, metrics = gradient_step(agent, optimizers, batch, autocast)
             run.step += 1
             final = run.step == tc.steps
             if run.step % tc.log_every == 0 or final:
@@ -249,6 +241,7 @@ def gradient_step(
     with autocast:
         batch = agent.encode(batch)
     updates = agent.updates(batch)
+    groups = agent.optimizer_groups()
     total: torch.Tensor | None = None
     metrics: dict[str, torch.Tensor] = {}
     while True:
@@ -260,7 +253,7 @@ def gradient_step(
         optimizer = optimizers[group]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        agent.before_step(group)
+        agent.clip_gradients(group, [p.grad for p in groups[group] if p.grad is not None])
         optimizer.step()
         total = loss.detach() if total is None else total + loss.detach()
         metrics.update(info)

@@ -6,12 +6,15 @@ import math
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
 import mango_data
 import mango_learn
 from mango_learn.agents import AGENTS
+from mango_learn.cli import cli
+from mango_learn.compiled import CompiledStep
 from mango_learn.config import TrainConfig
-from mango_learn.train import resume, start, train
+from mango_learn.train import gradient_step, resume, save_checkpoint, start, train
 
 SMALL = {"hidden": "32,32"}
 TRAIN = dict(batch_size=32, log_every=3, checkpoint_every=4, seed=3)
@@ -123,9 +126,73 @@ def test_resume_reads_the_dataset_by_absolute_path(antmaze_2x4, tmp_path, monkey
     assert resume(tmp_path / "run", 3).step == 2
 
 
-def test_compiled_networks_train_like_eager_ones(antmaze_2x4, tmp_path):
-    """``train.compile``: the same losses and parameters as eager mode (within float rounding) for a few steps,
-    and a checkpoint that loads into an uncompiled agent."""
+COMPILABLE = sorted(name for name, cls in AGENTS.items() if cls.compilable)
+
+
+def _steps(run, n, compiled=None):
+    """``n`` gradient steps, eager or through ``compiled``; the metrics of each as floats."""
+    kind = type(run.agent)
+    out = []
+    for _ in range(n):
+        if compiled is None:
+            batch = run.sampler.sample(TRAIN["batch_size"], kind.hierarchical, kind.global_views)
+            loss, metrics = gradient_step(run.agent, run.optimizers, batch)
+        else:
+            loss, metrics = compiled()
+        out.append({"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in metrics.items()}})
+    return out
+
+
+@pytest.mark.parametrize("algo", COMPILABLE)
+def test_the_compiled_step_is_the_eager_step(algo, antmaze_2x4, tmp_path):
+    """One traced graph (fullgraph: sampling, every loss and its gradient, clipping, Adam, target updates) gives
+    the eager trainer's metrics, parameters and Adam state within rounding, over steps that move the targets.
+    ``aot_eager`` runs the traced graph with eager kernels (seconds); inductor's code is checked below."""
+    runs = [start(algo, str(antmaze_2x4), tmp_path / name, TrainConfig(steps=4, **TRAIN), SMALL)
+            for name in ("eager", "compiled")]  # fmt: skip
+    eager = _steps(runs[0], 4)
+    step = CompiledStep(runs[1].agent, runs[1].optimizers, runs[1].sampler, TRAIN["batch_size"], backend="aot_eager")
+    compiled = _steps(runs[1], 4, step)
+    assert [m.keys() for m in compiled] == [m.keys() for m in eager]
+    for e, c in zip(eager, compiled, strict=True):
+        assert c == pytest.approx(e, rel=1e-4, abs=1e-5)
+    a, b = runs[0].agent.state_dict(), runs[1].agent.state_dict()
+    for key in a:
+        torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, msg=key)
+    for group, optimizer in runs[0].optimizers.items():
+        ours = runs[1].optimizers[group].state_dict()["state"]
+        theirs = optimizer.state_dict()["state"]
+        assert ours.keys() == theirs.keys()
+        for k, state in theirs.items():
+            assert ours[k].keys() == state.keys() and float(ours[k]["step"]) == float(state["step"]) == 4.0
+            torch.testing.assert_close(ours[k]["exp_avg_sq"], state["exp_avg_sq"], rtol=1e-4, atol=1e-9)
+
+
+def test_a_compiled_run_resumes_exactly_and_continues_eagerly(antmaze_2x4, tmp_path):
+    """Checkpoints of a compiled run are an eager run's: compiled 2 + 2 steps equal 4 uninterrupted bit for bit,
+    and the same checkpoint resumes in eager mode."""
+    config = TrainConfig(steps=4, **TRAIN)
+    whole = start("ihiql", str(antmaze_2x4), tmp_path / "whole", config, SMALL)
+    _steps(whole, 4, CompiledStep(whole.agent, whole.optimizers, whole.sampler, 32, backend="aot_eager"))
+    half = start("ihiql", str(antmaze_2x4), tmp_path / "half", config, SMALL)
+    _steps(half, 2, CompiledStep(half.agent, half.optimizers, half.sampler, 32, backend="aot_eager"))
+    half.step = 2
+    save_checkpoint(half)
+    half.release()
+    again = resume(tmp_path / "half")
+    _steps(again, 2, CompiledStep(again.agent, again.optimizers, again.sampler, 32, backend="aot_eager"))
+    for key, value in whole.agent.state_dict().items():
+        assert torch.equal(again.agent.state_dict()[key], value), key
+    again.release()
+    eager = resume(tmp_path / "half")
+    _steps(eager, 2)
+    for key, value in whole.agent.state_dict().items():
+        torch.testing.assert_close(eager.agent.state_dict()[key], value, rtol=1e-4, atol=1e-6)
+
+
+def test_train_compile_runs_inductors_code_like_eager(antmaze_2x4, tmp_path):
+    """``train.compile`` through ``mango-learn fit``'s loop: inductor's C++ kernels give eager's parameters within
+    float rounding, and the checkpoint loads as a policy."""
     runs = {}
     for compiled in (False, True):
         config = TrainConfig(steps=3, compile=compiled, **TRAIN)
@@ -138,3 +205,12 @@ def test_compiled_networks_train_like_eager_ones(antmaze_2x4, tmp_path):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5)
     policy = mango_learn.load_policy(tmp_path / "True")
     assert policy.step == 3
+
+
+def test_an_algorithm_that_draws_noise_in_its_losses_is_refused_compilation(antmaze_2x4, tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(cli, ["fit", "gcomar", str(antmaze_2x4), "--out", str(tmp_path / "run"), "--steps", "2",
+                                 "--set", "hidden=32,32", "--set", "compile=true", "--batch-size", "32"])  # fmt: skip
+    assert result.exit_code != 0
+    assert "gcomar: its losses draw random numbers" in result.output and "compile=false" in result.output
+    assert "Traceback" not in result.output

@@ -11,7 +11,7 @@ import torch
 import mango_data
 from mango_data.relabel import RewardSpec, shaped_goal_reward
 from mango_learn.agents import AGENTS
-from mango_learn.agents.base import clip_grad_norm_per_agent
+from mango_learn.agents.base import clip_grad_norm, clip_grad_norm_per_agent
 from mango_learn.agents.gcomar import cem_search
 from mango_learn.agents.gcomiga import GCOMIGA, GCOMIGAConfig, Mixer
 from mango_learn.config import TrainConfig
@@ -197,7 +197,7 @@ def test_per_agent_gradient_clipping_equals_clipping_each_agent_alone():
     net = StackedMLP(3 * 2, 4, (8,), 1)  # 3 agents x 2 ensemble copies, agent-major
     net(torch.randn(6, 10, 4)).pow(2).sum().backward()
     grads = {name: p.grad.clone() for name, p in net.named_parameters()}
-    norms = clip_grad_norm_per_agent([net], 3, max_norm=0.5)
+    norms = clip_grad_norm_per_agent([p.grad for p in net.parameters()], 3, max_norm=0.5)
     for k in range(3):
         alone = {name: g.view(3, -1)[k] for name, g in grads.items()}
         norm = torch.sqrt(sum(g.pow(2).sum() for g in alone.values()))
@@ -205,6 +205,20 @@ def test_per_agent_gradient_clipping_equals_clipping_each_agent_alone():
         scale = min(1.0, 0.5 / (float(norm) + 1e-6))
         for name, p in net.named_parameters():
             torch.testing.assert_close(p.grad.view(3, -1)[k], alone[name] * scale)
+
+
+@pytest.mark.parametrize("max_norm", [0.05, 1e3])  # clipping, and none
+def test_clip_grad_norm_is_torchs(max_norm):
+    """GCOMIGA's clip on gradient tensors (what the compiled step holds) is torch.nn.utils.clip_grad_norm_."""
+    torch.manual_seed(0)
+    net = StackedMLP(3, 4, (8,), 1)
+    net(torch.randn(3, 10, 4)).pow(2).sum().backward()
+    grads = [p.grad.clone() for p in net.parameters()]
+    expected = torch.nn.utils.clip_grad_norm_(list(net.parameters()), max_norm, foreach=True)
+    norm = clip_grad_norm(grads, max_norm)
+    assert torch.equal(norm, expected)
+    for g, p in zip(grads, net.parameters(), strict=True):
+        assert torch.equal(g, p.grad)
 
 
 def test_omar_cql_penalty_pushes_down_unseen_actions(antmaze_2x4, tmp_path):
@@ -293,6 +307,7 @@ def test_gcomar_gradients_are_in_omars_units_whatever_the_number_of_agents():
             for slot in range(3):
                 m = g1.shape[0]
                 torch.testing.assert_close(grads[1][k][slot * m : (slot + 1) * m], g1, rtol=1e-5, atol=1e-7)
-        norms_one = clip_grad_norm_per_agent([getattr(one, net_name)], 1, config.grad_clip)
-        norms_three = clip_grad_norm_per_agent([getattr(three, net_name)], 3, config.grad_clip)
+        grads_of = {a: [p.grad for p in getattr(a, net_name).parameters()] for a in (one, three)}
+        norms_one = clip_grad_norm_per_agent(grads_of[one], 1, config.grad_clip)
+        norms_three = clip_grad_norm_per_agent(grads_of[three], 3, config.grad_clip)
         torch.testing.assert_close(norms_three, norms_one.expand(3))  # the clip sees each agent's own norm

@@ -5,7 +5,7 @@ references on one batch (2 agents, local observations of 3 columns with a goal o
 hidden width 16, batch 8): initial parameters, losses, gradients before and after clipping, the parameters after one
 step and, for OMAR, every random number it drew. Here the same parameters go into Mango's stacked networks, the same
 batch into a ``Batch``, and one ``mango_learn.train.gradient_step`` runs the agent's own ``updates()``,
-``before_step()`` clipping and Adam; OMAR's random numbers are replayed through ``gcomar.draw``.
+``clip_gradients()`` and Adam; OMAR's random numbers are replayed through ``gcomar.draw``.
 
 Tolerances (fp32): losses and gradients ``rtol=1e-5`` with ``atol = 1e-6 ×`` the largest entry of the tensor compared,
 since a gradient holds entries near zero whose absolute error is set by the tensor's scale, not their own; parameters
@@ -76,15 +76,16 @@ def step(agent, batch):
                   for group, params in agent.optimizer_groups().items()}  # fmt: skip
     names = {id(p): k for k, p in agent.named_parameters()}
     seen = {}
-    before_step = agent.before_step
+    clip_gradients = agent.clip_gradients
 
-    def spy(group):
-        params = agent.optimizer_groups()[group]
-        pre = {names[id(p)]: p.grad.clone() for p in params if p.grad is not None}
-        before_step(group)
-        seen[group] = (pre, {names[id(p)]: p.grad.clone() for p in params if p.grad is not None})
+    def spy(group, grads):
+        params = [p for p in agent.optimizer_groups()[group] if p.grad is not None]
+        assert [id(p.grad) for p in params] == [id(g) for g in grads]  # the trainer hands over the groups' .grad
+        pre = {names[id(p)]: p.grad.clone() for p in params}
+        clip_gradients(group, grads)
+        seen[group] = (pre, {names[id(p)]: p.grad.clone() for p in params})
 
-    agent.before_step = spy
+    agent.clip_gradients = spy
     _, metrics = gradient_step(agent, optimizers, batch)
     return metrics, seen
 

@@ -27,10 +27,12 @@ class Agent(nn.Module):
     """One algorithm for all N agents at once. Subclasses define ``Config``, one ``*_loss(batch)`` per network they
     train (each returning ``(loss, metrics)``), ``total_loss`` and ``act``.
 
-    One gradient step is the sequence ``updates(batch)`` yields: each item is minimized by its optimizer group's own
-    Adam (after ``before_step`` may clip its gradients) before the next item is computed, so a later loss sees the
-    parameters an earlier one just changed (OMAR's actor sees the critic it just updated). By default that is one
-    group, ``all``, minimizing ``total_loss``."""
+    One gradient step is the agent's ``loss_plan``: (optimizer group, loss method) pairs, each loss minimized by its
+    group's own Adam (after ``clip_gradients`` may clip its gradients) before the next one is computed, so a later
+    loss sees the parameters an earlier one just changed (OMAR's actor sees the critic it just updated). By default
+    that is one group, ``all``, minimizing ``total_loss``. The plan is data (method names), so the eager trainer
+    (``updates``) and the compiled one (``mango_learn.compiled``, which reaches a loss through ``forward``) run the
+    same losses in the same order."""
 
     Config: ClassVar[type]
     sampler_defaults: ClassVar[dict[str, Any]] = {}  # the algorithm's own goal-sampling defaults (OGBench's)
@@ -38,6 +40,7 @@ class Agent(nn.Module):
     hierarchical: ClassVar[bool] = False  # needs HIQL's subgoals and high-level targets in its batches
     global_views: ClassVar[bool] = False  # needs the global state of every row in its batches (centralized critics)
     takes_images: ClassVar[bool] = True  # can learn from camera images (through the shared per-agent encoder)
+    compilable: ClassVar[bool] = True  # its losses draw no random numbers, so one compiled graph can hold its step
 
     def __init__(self, config: Any, dims: AgentDims) -> None:
         super().__init__()
@@ -81,17 +84,30 @@ class Agent(nn.Module):
         """Deterministic local actions [N, B, Da] from local observations and goals [N, B, Do], clipped to [-1, 1]."""
         raise NotImplementedError
 
+    def loss_plan(self) -> list[tuple[str, str]]:
+        """(optimizer group, name of the loss method it minimizes), in the order they step (see the class
+        docstring). A group's metrics are logged under ``<group>/`` when the plan has more than one group."""
+        return [("all", "total_loss")]
+
+    def forward(self, loss: str, batch: Batch) -> tuple[torch.Tensor, Metrics]:
+        """The loss method named ``loss`` on the encoded ``batch`` (how the compiled step reaches a loss through
+        ``torch.func.functional_call``, so that the encoder's parameters are the ones it differentiates)."""
+        return getattr(self, loss)(self.encode(batch))
+
     def updates(self, batch: Batch) -> Iterator[Update]:
-        """The optimizer steps of one gradient step, in order (see the class docstring)."""
-        loss, metrics = self.total_loss(batch)
-        yield "all", loss, metrics
+        """The optimizer steps of one gradient step, in order, each loss computed when its turn comes."""
+        plan = self.loss_plan()
+        for group, loss_name in plan:
+            loss, info = getattr(self, loss_name)(batch)
+            yield group, loss, ({f"{group}/{k}": x for k, x in info.items()} if len(plan) > 1 else info)
 
     def optimizer_groups(self) -> dict[str, list[nn.Parameter]]:
         """The parameters each optimizer group steps (one Adam per group)."""
         return {"all": self.trainable_parameters()}
 
-    def before_step(self, group: str) -> None:
-        """Called between a group's backward pass and its optimizer step (gradient clipping)."""
+    def clip_gradients(self, group: str, grads: list[torch.Tensor]) -> None:
+        """Clip, in place, the gradients of ``group``'s parameters (in ``optimizer_groups`` order), between its
+        backward pass and its optimizer step. Tensor operations only: the compiled step traces it."""
 
     def after_step(self) -> None:
         """Called after every gradient step (target-network updates)."""
@@ -126,16 +142,25 @@ def frozen(module: nn.Module, *args: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def clip_grad_norm_per_agent(modules: list[nn.Module], n_agents: int, max_norm: float) -> torch.Tensor:
-    """``torch.nn.utils.clip_grad_norm_`` for each agent separately, as if every agent had its own networks and
-    optimizer (OMAR's independent agents). Stacked parameters hold agent k's weights in the k-th slice of the first
-    axis (agent-major, also for ensemble copies). Returns the agents' norms before clipping, [N]."""
-    grads = [p.grad.view(n_agents, -1) for m in modules for p in m.parameters() if p.grad is not None]
+def clip_grad_norm(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """``torch.nn.utils.clip_grad_norm_`` (same formula: the global 2-norm, scaled by min(1, max / (norm + 1e-6)))
+    on gradient tensors, in place. Returns the norm before clipping."""
+    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, (max_norm / (norm + 1e-6)).clamp(max=1.0))
+    return norm
+
+
+@torch.no_grad()
+def clip_grad_norm_per_agent(grads: list[torch.Tensor], n_agents: int, max_norm: float) -> torch.Tensor:
+    """``clip_grad_norm`` for each agent separately, as if every agent had its own networks and optimizer (OMAR's
+    independent agents). Stacked parameters hold agent k's weights in the k-th slice of the first axis (agent-major,
+    also for ensemble copies). Returns the agents' norms before clipping, [N]."""
     if not grads:
         return torch.zeros(n_agents)
-    norms = torch.stack([g.pow(2).sum(1) for g in grads]).sum(0).sqrt()
+    flat = [g.view(n_agents, -1) for g in grads]
+    norms = torch.stack([g.pow(2).sum(1) for g in flat]).sum(0).sqrt()
     scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for g in grads:
+    for g in flat:
         g.mul_(scale[:, None])
     return norms
 

@@ -37,7 +37,7 @@ agents would make it 0.5·N in OMAR's units). OMAR's ``omar_coe``/``cql_alpha`` 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -49,7 +49,6 @@ from mango_learn.agents.base import (
     VALUE_GOAL_MIX,
     Agent,
     Metrics,
-    Update,
     cat,
     clip_grad_norm_per_agent,
     frozen,
@@ -131,6 +130,7 @@ class GCOMAR(Agent):
     sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 256}  # OMAR's MaMuJoCo setting
+    compilable = False  # CQL's and CEM's action samples come from the sampler's generator inside the losses
 
     def __init__(self, config: GCOMARConfig, dims: AgentDims) -> None:
         if config.cem_elites > config.cem_samples:
@@ -146,9 +146,8 @@ class GCOMAR(Agent):
     def optimizer_groups(self) -> dict[str, list[nn.Parameter]]:
         return {"critic": list(self.critic.parameters()), "actor": list(self.actor.parameters())}
 
-    def before_step(self, group: str) -> None:
-        net = self.critic if group == "critic" else self.actor
-        clip_grad_norm_per_agent([net], self.dims.n_agents, self.config.grad_clip)
+    def clip_gradients(self, group: str, grads: list[torch.Tensor]) -> None:
+        clip_grad_norm_per_agent(grads, self.dims.n_agents, self.config.grad_clip)
 
     def policy(self, net: nn.Module, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """μ(o, g) ∈ [-1, 1]: [N, B, Da]."""
@@ -215,10 +214,8 @@ class GCOMAR(Agent):
         return loss, {"actor_loss": loss, "imitation": imitation, "q_pi": q_mu.mean(),
                       "rectified": (best_q > q_mu).float().mean()}  # fmt: skip
 
-    def updates(self, batch: Batch) -> Iterator[Update]:
-        for group, loss_fn in (("critic", self.critic_loss), ("actor", self.actor_loss)):
-            loss, info = loss_fn(batch)
-            yield group, loss, {f"{group}/{k}": x for k, x in info.items()}
+    def loss_plan(self) -> list[tuple[str, str]]:
+        return [("critic", "critic_loss"), ("actor", "actor_loss")]
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         """Both losses on the current parameters, summed (training steps the critic before the actor's loss)."""

@@ -26,7 +26,6 @@ summed). ``tests/test_reference_marl.py`` checks GCOMIGA against OMIGA's own cod
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -34,7 +33,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mango_learn.agents.base import VALUE_GOAL_MIX, Agent, Metrics, Update, cat, make_target, soft_update, summed
+from mango_learn.agents.base import (
+    VALUE_GOAL_MIX,
+    Agent,
+    Metrics,
+    cat,
+    clip_grad_norm,
+    make_target,
+    soft_update,
+    summed,
+)
 from mango_learn.checks import Discount, Positive, Rate, Width, Widths
 from mango_learn.data import AgentDims, Batch
 from mango_learn.nets import StackedMLP, TanhGaussianActor
@@ -91,8 +99,8 @@ class GCOMIGA(Agent):
             "v": list(self.v.parameters()),
         }
 
-    def before_step(self, group: str) -> None:
-        torch.nn.utils.clip_grad_norm_(self.optimizer_groups()[group], self.config.grad_clip, foreach=True)
+    def clip_gradients(self, group: str, grads: list[torch.Tensor]) -> None:
+        clip_grad_norm(grads, self.config.grad_clip)
 
     def z(self, batch: Batch, goal: torch.Tensor, goal_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(z [N, B] with gradient into V only, the target mixer weights w' [N, B]) for the given goals."""
@@ -133,10 +141,8 @@ class GCOMIGA(Agent):
         loss = (torch.exp(z - top) + torch.exp(-top) * w_t * v / self.config.alpha).mean()
         return loss, {"v_loss": loss, "v_mean": v.mean(), "z_max": z.max()}
 
-    def updates(self, batch: Batch) -> Iterator[Update]:
-        for group, loss_fn in (("policy", self.policy_loss), ("q", self.q_loss), ("v", self.v_loss)):
-            loss, info = loss_fn(batch)
-            yield group, loss, {f"{group}/{k}": x for k, x in info.items()}
+    def loss_plan(self) -> list[tuple[str, str]]:
+        return [("policy", "policy_loss"), ("q", "q_loss"), ("v", "v_loss")]
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         """The three losses on the current parameters, summed (they train disjoint parameters)."""

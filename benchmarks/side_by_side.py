@@ -1,0 +1,284 @@
+"""Mango's training step beside OGBench's own JAX agents, timed in one run: ``python -m benchmarks train --ogbench DIR``
+(or ``python -m benchmarks.side_by_side --ogbench DIR``).
+
+What is timed, per size (batch, hidden widths) and algorithm pair (OGBench GCBC/GCIVL/HIQL/CRL beside Mango
+GCMBC/IGCIVL/IHIQL/ICRL):
+
+- Mango: one gradient step of the loop users run, sampling included (``Sampler.sample`` + ``train.gradient_step``
+  eager, or ``mango_learn.compiled.CompiledStep``, the whole step as one compiled graph), on an antmaze-shaped Mango
+  dataset under each factorization: ``1x8`` (one agent seeing the whole ant: OGBench's problem), ``2x4``, ``4x2``.
+- OGBench: its agent's jitted ``update(batch)`` (networks from the checkout's ``impls/agents``, the widths set to the
+  size's) on a fixed batch of the same shapes (29-d observations and goals, 8-d actions), in a separate process with
+  the JAX interpreter (``--jax-python``). Its sampler is not in the time (it is numpy, outside the jitted update).
+- Both sides get the same cores (``os.sched_setaffinity`` to the first ``--threads`` CPUs) and thread count
+  (``torch.set_num_threads``; XLA's CPU client sized by the affinity). They never run at the same time: rounds
+  alternate OGBench's configurations and Mango's, and each figure is the median over ``--rounds`` rounds of the mean
+  step time of ``--steps`` steps. Compilation (XLA's and inductor's) is paid before the first round and reported.
+
+Ratios are Mango's time over OGBench's one-agent time of the same size and algorithm (< 1: Mango is faster). Without
+``--ogbench`` only Mango's figures are printed. One JSON object goes to stdout, progress to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PAIRS = {"gcbc": "gcmbc", "gcivl": "igcivl", "hiql": "ihiql", "crl": "icrl"}  # OGBench agent → Mango algorithm
+SIZES = {"small": (256, (256, 256)), "large": (1024, (512, 512, 512))}
+OBS_DIM, ACTION_DIM = 29, 8  # antmaze's observation and action widths
+
+
+def log(message: str) -> None:
+    print(f"[bench side_by_side] {message}", file=sys.stderr, flush=True)
+
+
+def pin(threads: int) -> None:
+    """This process (and what it starts) on the first ``threads`` CPUs it may use."""
+    cpus = sorted(os.sched_getaffinity(0))[:threads]
+    os.sched_setaffinity(0, cpus)
+
+
+# ----------------------------------------------------------------------------------------------- the OGBench side
+
+
+def jax_worker(args: argparse.Namespace) -> None:
+    """Line protocol on stdin/stdout: build and jit every configuration of ``--configs``, reply ``ready`` with the
+    compile times; then per ``round`` line, time each configuration and reply with its mean ms per step."""
+    pin(args.threads)
+    sys.path.insert(0, str(Path(args.ogbench) / "impls"))
+    import jax
+    import numpy as np
+    from agents import agents
+
+    def batch_of(size: int, rng: np.random.Generator) -> dict:
+        def obs() -> np.ndarray:
+            return rng.normal(size=(size, OBS_DIM)).astype(np.float32)
+
+        return {"observations": obs(), "next_observations": obs(), "value_goals": obs(), "actor_goals": obs(),
+                "low_actor_goals": obs(), "high_actor_goals": obs(), "high_actor_targets": obs(),
+                "actions": rng.uniform(-1, 1, size=(size, ACTION_DIM)).astype(np.float32),
+                "rewards": -(rng.uniform(size=size) > 0.1).astype(np.float32),
+                "masks": (rng.uniform(size=size) > 0.1).astype(np.float32)}  # fmt: skip
+
+    built = {}
+    ready = {}
+    for key in json.loads(args.configs):
+        name, size = key.split("/")
+        batch_size, hidden = SIZES[size]
+        agent_cls = agents[name]
+        config = __import__(f"agents.{name}", fromlist=["get_config"]).get_config()
+        config["batch_size"] = batch_size
+        config["actor_hidden_dims"] = hidden
+        config["value_hidden_dims"] = hidden
+        batch = jax.device_put(batch_of(batch_size, np.random.default_rng(0)))
+        agent = agent_cls.create(0, batch["observations"], batch["actions"], config)
+        start = time.perf_counter()
+        agent, info = agent.update(batch)
+        jax.block_until_ready(info)
+        ready[key] = round(time.perf_counter() - start, 2)
+        built[key] = [agent, batch]
+    print(json.dumps({"ready": ready, "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}),
+          flush=True)  # fmt: skip
+    for line in sys.stdin:
+        if line.strip() != "round":
+            break
+        out = {}
+        for key, slot in built.items():
+            agent, batch = slot
+            for _ in range(2):
+                agent, info = agent.update(batch)
+            jax.block_until_ready(info)
+            start = time.perf_counter()
+            for _ in range(args.steps):
+                agent, info = agent.update(batch)
+            jax.block_until_ready(info)
+            out[key] = (time.perf_counter() - start) / args.steps * 1e3
+            slot[0] = agent
+        print(json.dumps(out), flush=True)
+
+
+class JaxSide:
+    def __init__(self, args: argparse.Namespace, configs: list[str]) -> None:
+        env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        cmd = [args.jax_python, __file__, "--jax-worker", "--ogbench", str(args.ogbench), "--threads",
+               str(args.threads), "--steps", str(args.steps), "--configs", json.dumps(configs)]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        self.info = self._read()
+
+    def _read(self) -> dict:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            raise SystemExit(f"the OGBench worker ended (exit {self.proc.wait()}); see its stderr above")
+        return json.loads(line)
+
+    def round(self) -> dict[str, float]:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write("round\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+# ------------------------------------------------------------------------------------------------- the Mango side
+
+
+class MangoConfig:
+    """One timed Mango configuration: a run of ``algo`` on ``dataset`` at ``size``, eager or compiled."""
+
+    def __init__(self, algo: str, factorization: str, size: str, precision: str, compiled: bool, dataset: Path,
+                 scratch: Path) -> None:  # fmt: skip
+        from mango_learn.compiled import CompiledStep
+        from mango_learn.config import TrainConfig
+        from mango_learn.train import start
+
+        self.key = f"{algo}/{factorization}/{size}/{precision}/{'compiled' if compiled else 'eager'}"
+        batch_size, hidden = SIZES[size]
+        config = TrainConfig(steps=10**9, batch_size=batch_size, device="cpu", precision=precision)
+        out = scratch / self.key.replace("/", "-")
+        self.run = start(algo, str(dataset), out, config, {"hidden": ",".join(map(str, hidden))}, force=True)
+        self.precision = precision
+        self.step = (CompiledStep(self.run.agent, self.run.optimizers, self.run.sampler, batch_size, precision)
+                     if compiled else None)  # fmt: skip
+        start_time = time.perf_counter()
+        self.steps(2)
+        self.ready_s = round(time.perf_counter() - start_time, 2)
+
+    def steps(self, n: int) -> None:
+        import contextlib
+
+        import torch
+
+        from mango_learn.train import gradient_step
+
+        run, kind = self.run, type(self.run.agent)
+        if self.step is not None:
+            for _ in range(n):
+                loss, _ = self.step()
+            float(loss)
+            return
+        autocast = (torch.autocast("cpu", dtype=torch.bfloat16) if self.precision == "bf16"
+                    else contextlib.nullcontext())  # fmt: skip
+        for _ in range(n):
+            batch = run.sampler.sample(run.config.train.batch_size, kind.hierarchical, kind.global_views)
+            loss, _ = gradient_step(run.agent, run.optimizers, batch, autocast)
+        float(loss)
+
+    def time(self, n: int) -> float:
+        self.steps(1)
+        start = time.perf_counter()
+        self.steps(n)
+        return (time.perf_counter() - start) / n * 1e3
+
+
+def datasets(workdir: Path, factorizations: list[str], episodes: int) -> dict[str, Path]:
+    """Antmaze-shaped Mango datasets (benchmarks/convert.py's source: real simulated episodes, tiled), cached."""
+    from benchmarks import train_step
+
+    source = train_step.convert_benchmark().source_file(workdir, episodes, 1001)
+    return {f: train_step.mango_dataset(workdir, source, f, f"{episodes}x1001") for f in factorizations}
+
+
+# ------------------------------------------------------------------------------------------------------- the run
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.side_by_side", description=__doc__.splitlines()[0])
+    p.add_argument("--ogbench", type=Path, help="OGBench checkout (with impls/); without it, Mango's figures only")
+    p.add_argument("--jax-python", default=os.environ.get("MANGO_JAX_PYTHON", "python"),
+                   help="a Python with jax, flax, optax, distrax, ml_collections [$MANGO_JAX_PYTHON]")  # fmt: skip
+    p.add_argument("--workdir", type=Path, help="data and scratch runs, cached [default: a new temporary directory]")
+    p.add_argument("--algos", default="hiql,gcbc,gcivl,crl", help="OGBench agents (their Mango pairs are timed)")
+    p.add_argument("--factorizations", default="1x8,2x4,4x2")
+    p.add_argument("--sizes", default="small,large")
+    p.add_argument("--precisions", default="fp32,bf16", help="Mango's; bf16 is timed at the large size only")
+    p.add_argument("--modes", default="eager,compiled")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--steps", type=int, default=20, help="steps per configuration per round")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes of 1001 rows in the Mango datasets")
+    p.add_argument("--configs", help=argparse.SUPPRESS)
+    p.add_argument("--jax-worker", action="store_true", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.jax_worker:
+        return jax_worker(args)
+    pin(args.threads)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    algos, sizes = args.algos.split(","), args.sizes.split(",")
+    unknown = [a for a in algos if a not in PAIRS] + [s for s in sizes if s not in SIZES]
+    if unknown:
+        raise SystemExit(f"unknown --algos/--sizes {', '.join(unknown)}; known: {', '.join([*PAIRS, *SIZES])}")
+    workdir = args.workdir or Path(tempfile.mkdtemp(prefix="mango-bench-side-by-side-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = datasets(workdir, args.factorizations.split(","), args.episodes)
+    scratch = workdir / "runs"
+    jax_side = None
+    if args.ogbench:
+        keys = [f"{a}/{s}" for a in algos for s in sizes]
+        log(f"OGBench: building and jitting {len(keys)} configurations")
+        jax_side = JaxSide(args, keys)
+        log(f"OGBench ready: {jax_side.info}")
+    mango = []
+    for algo in algos:
+        for size in sizes:
+            for factorization in data:
+                for precision in args.precisions.split(","):
+                    if precision == "bf16" and size != "large":
+                        continue
+                    for mode in args.modes.split(","):
+                        config = MangoConfig(PAIRS[algo], factorization, size, precision, mode == "compiled",
+                                             data[factorization], scratch)  # fmt: skip
+                        log(f"Mango {config.key} ready in {config.ready_s} s")
+                        mango.append(config)
+    times: dict[str, list[float]] = {}
+    for r in range(args.rounds):
+        if jax_side is not None:
+            for key, ms in jax_side.round().items():
+                times.setdefault(f"ogbench/{key}", []).append(ms)
+        for config in mango:
+            times.setdefault(f"mango/{config.key}", []).append(config.time(args.steps))
+        log(f"round {r + 1}/{args.rounds} done")
+    if jax_side is not None:
+        jax_side.close()
+    for config in mango:
+        config.run.release()
+    median = {key: round(statistics.median(v), 3) for key, v in times.items()}
+    rows = []
+    for config in mango:
+        algo, factorization, size, precision, mode = config.key.split("/")
+        ogbench_algo = next(a for a, m in PAIRS.items() if m == algo)
+        reference = median.get(f"ogbench/{ogbench_algo}/{size}")
+        ms = median[f"mango/{config.key}"]
+        rows.append({"ogbench": ogbench_algo, "mango": algo, "factorization": factorization, "size": size,
+                     "batch": SIZES[size][0], "hidden": SIZES[size][1], "precision": precision, "mode": mode,
+                     "mango_ms": ms, "ogbench_ms": reference, "ready_s": config.ready_s,
+                     "ratio": round(ms / reference, 3) if reference else None})  # fmt: skip
+        log(f"{config.key}: {ms:.2f} ms" + (f" vs OGBench {reference:.2f} ms: {ms / reference:.2f}×" if reference
+                                            else ""))  # fmt: skip
+    print(json.dumps({"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
+                      "steps_per_round": args.steps, "torch": torch.__version__,
+                      "ogbench": jax_side.info if jax_side else None, "rows": rows,
+                      "all_rounds_ms": {k: [round(x, 3) for x in v] for k, v in times.items()}}, indent=1))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,152 @@
+"""The whole training step as one compiled graph (``train.compile``).
+
+Eager PyTorch pays Python and dispatch costs on each of the few hundred small kernels of a step; XLA (OGBench's JAX
+agents) compiles the update once. ``CompiledStep`` does the same with ``torch.compile(fullgraph=True)`` of a
+functional step: from the sampler's uniforms to the gathered batch (``Sampler.batch_from``), every loss of the
+agent's ``loss_plan`` with its gradient (``torch.func.grad`` of ``functional_call``), gradient clipping
+(``Agent.clip_gradients``), Adam on the group's parameters and the target updates (``Agent.after_step``). Only the
+uniforms are drawn outside the graph, from the sampler's generator, so a compiled run draws the same batches as an
+eager one and its checkpoint (the generator's state) resumes exactly.
+
+Adam's state lives in the trainer's ``torch.optim.Adam`` objects (``exp_avg``, ``exp_avg_sq``, ``step`` per
+parameter), stepped in place with PyTorch's own foreach formula; checkpoints are the same as an eager run's, and a
+run may be resumed with or without compilation. The bias corrections are computed in float64 from the step tensor
+where eager Adam computes them in Python floats: the two agree to rounding, not bit for bit.
+
+On CPU, inductor generates C++/OpenMP kernels; on CUDA, ``mode="reduce-overhead"`` replays the step as a CUDA graph.
+Compiling takes tens of seconds, paid once per process and cached across runs by inductor's FX graph cache.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch.func import functional_call, grad
+
+from mango_data.errors import MangoError
+from mango_learn.agents.base import Agent, Metrics
+from mango_learn.data import Sampler
+
+
+@dataclass
+class AdamGroup:
+    """One optimizer group's parameters and their Adam state, as lists in the group's parameter order."""
+
+    names: list[str]  # the parameters' names in the agent's state_dict
+    params: list[torch.Tensor]
+    exp_avg: list[torch.Tensor]
+    exp_avg_sq: list[torch.Tensor]
+    steps: list[torch.Tensor]  # every parameter's step count (all equal; the first drives the bias corrections)
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+
+
+def adam_group(agent: Agent, group: str, optimizer: torch.optim.Optimizer) -> AdamGroup:
+    """The state of ``optimizer`` (a plain Adam over ``agent.optimizer_groups()[group]``), created as
+    ``torch.optim.Adam`` creates it when it has none yet."""
+    params = agent.optimizer_groups()[group]
+    [settings] = optimizer.param_groups
+    if not isinstance(optimizer, torch.optim.Adam) or settings["params"] != params:
+        raise MangoError(f"compile: optimizer group {group!r} is not a plain Adam over the agent's parameters")
+    unsupported = {k: settings[k] for k in ("weight_decay", "amsgrad", "maximize", "capturable") if settings[k]}
+    if unsupported or isinstance(settings["lr"], torch.Tensor):
+        raise MangoError(f"compile: optimizer group {group!r} uses Adam settings the compiled step does not "
+                         f"implement ({unsupported or 'a tensor learning rate'})")  # fmt: skip
+    for p in params:
+        state = optimizer.state[p]
+        if not state:
+            state["step"] = torch.tensor(0.0, dtype=torch.float32)
+            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+    names = {id(p): name for name, p in agent.named_parameters()}
+    state = [optimizer.state[p] for p in params]
+    beta1, beta2 = settings["betas"]
+    return AdamGroup([names[id(p)] for p in params], list(params), [s["exp_avg"] for s in state],
+                     [s["exp_avg_sq"] for s in state], [s["step"] for s in state], float(settings["lr"]),
+                     float(beta1), float(beta2), float(settings["eps"]))  # fmt: skip
+
+
+@torch.no_grad()
+def adam_step(group: AdamGroup, grads: list[torch.Tensor]) -> None:
+    """``torch.optim.Adam``'s foreach update (no weight decay, no amsgrad), in place."""
+    torch._foreach_add_(group.steps, 1.0)
+    torch._foreach_lerp_(group.exp_avg, grads, 1.0 - group.beta1)
+    torch._foreach_mul_(group.exp_avg_sq, group.beta2)
+    torch._foreach_addcmul_(group.exp_avg_sq, grads, grads, 1.0 - group.beta2)
+    t = group.steps[0].double()
+    bias1 = 1.0 - group.beta1**t
+    bias2_sqrt = (1.0 - group.beta2**t).sqrt()
+    denom = torch._foreach_sqrt(group.exp_avg_sq)
+    torch._foreach_div_(denom, bias2_sqrt.float())
+    torch._foreach_add_(denom, group.eps)
+    update = torch._foreach_div(group.exp_avg, denom)
+    torch._foreach_mul_(update, (-group.lr / bias1).float())
+    torch._foreach_add_(group.params, update)
+
+
+class CompiledStep:
+    """``step()``: one gradient step of ``agent`` on a fresh batch, compiled on its first call. Returns the summed
+    loss and the metrics, as ``train.gradient_step`` does."""
+
+    def __init__(self, agent: Agent, optimizers: dict[str, torch.optim.Optimizer], sampler: Sampler,
+                 batch_size: int, precision: str = "fp32", backend: str = "inductor") -> None:  # fmt: skip
+        kind = type(agent)
+        if not kind.compilable:
+            raise MangoError(f"{kind.__name__.lower()}: its losses draw random numbers, so its step cannot be one "
+                             "compiled graph; train it with --set compile=false")  # fmt: skip
+        self.agent, self.sampler, self.batch_size = agent, sampler, batch_size
+        self.hierarchical, self.global_views = kind.hierarchical, kind.global_views
+        self.plan = agent.loss_plan()
+        self.groups = {group: adam_group(agent, group, optimizers[group]) for group, _ in self.plan}
+        self.device_type = sampler.device.type
+        self.bf16 = precision == "bf16"
+        # backend "aot_eager" traces the same graph (forward and backward) but runs it with eager kernels: the
+        # tests check every algorithm's graph that way in seconds, and inductor's code for a few.
+        mode = "reduce-overhead" if self.device_type == "cuda" and backend == "inductor" else None
+        self._compiled = torch.compile(self._step, fullgraph=True, dynamic=False, mode=mode, backend=backend)
+        self.compile_seconds: float | None = None  # the first call's time (tracing, compiling or cache loading)
+
+    def _autocast(self) -> Any:
+        if self.bf16:
+            return torch.autocast(device_type=self.device_type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _step(self, uniforms: torch.Tensor) -> tuple[torch.Tensor, Metrics]:
+        agent = self.agent
+        batch = self.sampler.batch_from(uniforms, self.hierarchical, self.global_views)
+        total = torch.zeros((), device=uniforms.device)
+        metrics: Metrics = {}
+        for group, loss_name in self.plan:
+            adam = self.groups[group]
+
+            def loss_of(params: dict[str, torch.Tensor], loss_name: str = loss_name) -> tuple[torch.Tensor, Any]:
+                with self._autocast():
+                    loss, info = functional_call(agent, params, (loss_name, batch), strict=False)
+                return loss, (loss.detach(), {k: v.detach() for k, v in info.items()})
+
+            grads, (loss, info) = grad(loss_of, has_aux=True)(dict(zip(adam.names, adam.params, strict=True)))
+            gradients = [grads[name] for name in adam.names]
+            agent.clip_gradients(group, gradients)
+            adam_step(adam, gradients)
+            total = total + loss
+            metrics.update({f"{group}/{k}": v for k, v in info.items()} if len(self.plan) > 1 else info)
+        agent.after_step()
+        return total, metrics
+
+    def __call__(self) -> tuple[torch.Tensor, Metrics]:
+        uniforms = self.sampler.uniforms(self.batch_size)
+        # no_grad outside: the step's outputs need no backward of their own (torch.func.grad inside still
+        # differentiates its losses), so AOTAutograd compiles a forward-only graph and saves no activations.
+        with torch.no_grad():
+            if self.compile_seconds is not None:
+                return self._compiled(uniforms)
+            start = time.perf_counter()
+            out = self._compiled(uniforms)
+        self.compile_seconds = time.perf_counter() - start
+        return out
