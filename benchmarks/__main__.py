@@ -84,7 +84,7 @@ def train_section(work: Path, quick: bool, ogbench: Path | None = None, jax_pyth
     if ogbench is not None:  # OGBench's own JAX agents beside Mango's, in one run (benchmarks/side_by_side.py)
         argv = ["--workdir", str(work / "train"), "--ogbench", str(ogbench)]
         argv += ["--jax-python", jax_python] if jax_python else []
-        argv += ["--episodes", "40", "--rounds", "2", "--steps", "3", "--algos", "hiql", "--sizes", "small",
+        argv += ["--episodes", "40", "--rounds", "2", "--seconds", "0.1", "--algos", "hiql", "--sizes", "small",
                  "--factorizations", "1x8,2x4"] if quick else []  # fmt: skip
         out["side_by_side"] = _run("side_by_side", argv)
         rows += [_figure("train", f"{r['mango']} {r['factorization']} {r['precision']} {r['mode']} batch {r['batch']} "

@@ -12,8 +12,9 @@ GCMBC/IGCIVL/IHIQL/ICRL):
   the JAX interpreter (``--jax-python``). Its sampler is not in the time (it is numpy, outside the jitted update).
 - Both sides get the same cores (``os.sched_setaffinity`` to the first ``--threads`` CPUs) and thread count
   (``torch.set_num_threads``; XLA's CPU client sized by the affinity). They never run at the same time: rounds
-  alternate OGBench's configurations and Mango's, and each figure is the median over ``--rounds`` rounds of the mean
-  step time of ``--steps`` steps. Compilation (XLA's and inductor's) is paid before the first round and reported.
+  alternate OGBench's configurations and Mango's, the JAX process is stopped (SIGSTOP) while Mango is timed, and
+  each figure is the median over ``--rounds`` rounds of the mean step time of about ``--seconds`` of steps (at least
+  3). Compilation (XLA's and inductor's) is paid before the first round and reported (``ready_s``).
 
 Ratios are Mango's time over OGBench's one-agent time of the same size and algorithm (< 1: Mango is faster). Without
 ``--ogbench`` only Mango's figures are printed. One JSON object goes to stdout, progress to stderr.
@@ -23,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -84,7 +87,11 @@ def jax_worker(args: argparse.Namespace) -> None:
         agent, info = agent.update(batch)
         jax.block_until_ready(info)
         ready[key] = round(time.perf_counter() - start, 2)
-        built[key] = [agent, batch]
+        start = time.perf_counter()
+        agent, info = agent.update(batch)
+        jax.block_until_ready(info)
+        steps = max(3, math.ceil(args.seconds / (time.perf_counter() - start)))
+        built[key] = [agent, batch, steps]
     print(json.dumps({"ready": ready, "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}),
           flush=True)  # fmt: skip
     for line in sys.stdin:
@@ -92,15 +99,14 @@ def jax_worker(args: argparse.Namespace) -> None:
             break
         out = {}
         for key, slot in built.items():
-            agent, batch = slot
-            for _ in range(2):
-                agent, info = agent.update(batch)
+            agent, batch, steps = slot
+            agent, info = agent.update(batch)
             jax.block_until_ready(info)
             start = time.perf_counter()
-            for _ in range(args.steps):
+            for _ in range(steps):
                 agent, info = agent.update(batch)
             jax.block_until_ready(info)
-            out[key] = (time.perf_counter() - start) / args.steps * 1e3
+            out[key] = (time.perf_counter() - start) / steps * 1e3
             slot[0] = agent
         print(json.dumps(out), flush=True)
 
@@ -109,7 +115,7 @@ class JaxSide:
     def __init__(self, args: argparse.Namespace, configs: list[str]) -> None:
         env = {**os.environ, "JAX_PLATFORMS": "cpu"}
         cmd = [args.jax_python, __file__, "--jax-worker", "--ogbench", str(args.ogbench), "--threads",
-               str(args.threads), "--steps", str(args.steps), "--configs", json.dumps(configs)]  # fmt: skip
+               str(args.threads), "--seconds", str(args.seconds), "--configs", json.dumps(configs)]  # fmt: skip
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         self.info = self._read()
 
@@ -120,14 +126,22 @@ class JaxSide:
             raise SystemExit(f"the OGBench worker ended (exit {self.proc.wait()}); see its stderr above")
         return json.loads(line)
 
+        self.proc.send_signal(signal.SIGSTOP)
+
     def round(self) -> dict[str, float]:
+        """One timed round; between rounds the worker is stopped (SIGSTOP): XLA's idle thread pool would
+        otherwise keep spinning on the cores while Mango is timed (measured: Mango's steps 1.8x slower)."""
         assert self.proc.stdin is not None
+        self.proc.send_signal(signal.SIGCONT)
         self.proc.stdin.write("round\n")
         self.proc.stdin.flush()
-        return self._read()
+        out = self._read()
+        self.proc.send_signal(signal.SIGSTOP)
+        return out
 
     def close(self) -> None:
         assert self.proc.stdin is not None
+        self.proc.send_signal(signal.SIGCONT)
         self.proc.stdin.close()
         self.proc.wait()
 
@@ -139,7 +153,7 @@ class MangoConfig:
     """One timed Mango configuration: a run of ``algo`` on ``dataset`` at ``size``, eager or compiled."""
 
     def __init__(self, algo: str, factorization: str, size: str, precision: str, compiled: bool, dataset: Path,
-                 scratch: Path) -> None:  # fmt: skip
+                 scratch: Path, samplers: dict, seconds: float) -> None:  # fmt: skip
         from mango_learn.compiled import CompiledStep
         from mango_learn.config import TrainConfig
         from mango_learn.train import start
@@ -149,12 +163,16 @@ class MangoConfig:
         config = TrainConfig(steps=10**9, batch_size=batch_size, device="cpu", precision=precision)
         out = scratch / self.key.replace("/", "-")
         self.run = start(algo, str(dataset), out, config, {"hidden": ",".join(map(str, hidden))}, force=True)
+        # Configurations of one algorithm on one dataset share one sampler (its tables are ~0.3 GB at 1M rows).
+        shared = (str(dataset), json.dumps(self.run.config.sampler.to_json(), sort_keys=True))
+        self.run.sampler = samplers.setdefault(shared, self.run.sampler)
         self.precision = precision
         self.step = (CompiledStep(self.run.agent, self.run.optimizers, self.run.sampler, batch_size, precision)
                      if compiled else None)  # fmt: skip
         start_time = time.perf_counter()
-        self.steps(2)
-        self.ready_s = round(time.perf_counter() - start_time, 2)
+        self.steps(1)
+        self.ready_s = round(time.perf_counter() - start_time, 2)  # compilation (or inductor's cache) included
+        self.n = max(3, math.ceil(seconds / (self.time(1) / 1e3)))  # steps per round
 
     def steps(self, n: int) -> None:
         import contextlib
@@ -177,10 +195,17 @@ class MangoConfig:
         float(loss)
 
     def time(self, n: int) -> float:
+        """Mean ms per step of ``n`` steps, after one untimed step."""
         self.steps(1)
         start = time.perf_counter()
         self.steps(n)
         return (time.perf_counter() - start) / n * 1e3
+
+
+def cpu_name() -> str:
+    from benchmarks import train_step
+
+    return train_step.cpu_name()
 
 
 def datasets(workdir: Path, factorizations: list[str], episodes: int) -> dict[str, Path]:
@@ -207,7 +232,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--modes", default="eager,compiled")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--rounds", type=int, default=5)
-    p.add_argument("--steps", type=int, default=20, help="steps per configuration per round")
+    p.add_argument("--seconds", type=float, default=0.6, help="time per configuration per round (at least 3 steps)")
     p.add_argument("--episodes", type=int, default=1000, help="episodes of 1001 rows in the Mango datasets")
     p.add_argument("--configs", help=argparse.SUPPRESS)
     p.add_argument("--jax-worker", action="store_true", help=argparse.SUPPRESS)
@@ -231,14 +256,16 @@ def main(argv: list[str] | None = None) -> None:
     workdir.mkdir(parents=True, exist_ok=True)
     data = datasets(workdir, args.factorizations.split(","), args.episodes)
     scratch = workdir / "runs"
-    jax_side = None
-    if args.ogbench:
-        keys = [f"{a}/{s}" for a in algos for s in sizes]
-        log(f"OGBench: building and jitting {len(keys)} configurations")
-        jax_side = JaxSide(args, keys)
-        log(f"OGBench ready: {jax_side.info}")
-    mango = []
-    for algo in algos:
+    times: dict[str, list[float]] = {}
+    ready: dict[str, float] = {}
+    ogbench_info = []
+    for algo in algos:  # one algorithm at a time: its configurations alive together, rounds interleaved
+        jax_side = None
+        if args.ogbench:
+            jax_side = JaxSide(args, [f"{algo}/{size}" for size in sizes])
+            log(f"OGBench {algo} ready: {jax_side.info}")
+            ogbench_info.append(jax_side.info)
+        mango, samplers = [], {}
         for size in sizes:
             for factorization in data:
                 for precision in args.precisions.split(","):
@@ -246,37 +273,38 @@ def main(argv: list[str] | None = None) -> None:
                         continue
                     for mode in args.modes.split(","):
                         config = MangoConfig(PAIRS[algo], factorization, size, precision, mode == "compiled",
-                                             data[factorization], scratch)  # fmt: skip
-                        log(f"Mango {config.key} ready in {config.ready_s} s")
+                                             data[factorization], scratch, samplers, args.seconds)  # fmt: skip
+                        log(f"Mango {config.key} ready in {config.ready_s} s ({config.n} steps per round)")
                         mango.append(config)
-    times: dict[str, list[float]] = {}
-    for r in range(args.rounds):
+                        ready[config.key] = config.ready_s
+        for r in range(args.rounds):
+            if jax_side is not None:
+                for key, ms in jax_side.round().items():
+                    times.setdefault(f"ogbench/{key}", []).append(ms)
+            for config in mango:
+                times.setdefault(f"mango/{config.key}", []).append(config.time(config.n))
+            log(f"{algo}: round {r + 1}/{args.rounds} done")
         if jax_side is not None:
-            for key, ms in jax_side.round().items():
-                times.setdefault(f"ogbench/{key}", []).append(ms)
+            jax_side.close()
         for config in mango:
-            times.setdefault(f"mango/{config.key}", []).append(config.time(args.steps))
-        log(f"round {r + 1}/{args.rounds} done")
-    if jax_side is not None:
-        jax_side.close()
-    for config in mango:
-        config.run.release()
+            config.run.release()
+        del mango, samplers
     median = {key: round(statistics.median(v), 3) for key, v in times.items()}
     rows = []
-    for config in mango:
-        algo, factorization, size, precision, mode = config.key.split("/")
+    for key in (k.removeprefix("mango/") for k in times if k.startswith("mango/")):
+        algo, factorization, size, precision, mode = key.split("/")
         ogbench_algo = next(a for a, m in PAIRS.items() if m == algo)
         reference = median.get(f"ogbench/{ogbench_algo}/{size}")
-        ms = median[f"mango/{config.key}"]
+        ms = median[f"mango/{key}"]
         rows.append({"ogbench": ogbench_algo, "mango": algo, "factorization": factorization, "size": size,
                      "batch": SIZES[size][0], "hidden": SIZES[size][1], "precision": precision, "mode": mode,
-                     "mango_ms": ms, "ogbench_ms": reference, "ready_s": config.ready_s,
+                     "mango_ms": ms, "ogbench_ms": reference, "ready_s": ready[key],
                      "ratio": round(ms / reference, 3) if reference else None})  # fmt: skip
-        log(f"{config.key}: {ms:.2f} ms" + (f" vs OGBench {reference:.2f} ms: {ms / reference:.2f}×" if reference
+        log(f"{key}: {ms:.2f} ms" + (f" vs OGBench {reference:.2f} ms: {ms / reference:.2f}×" if reference
                                             else ""))  # fmt: skip
     print(json.dumps({"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
-                      "steps_per_round": args.steps, "torch": torch.__version__,
-                      "ogbench": jax_side.info if jax_side else None, "rows": rows,
+                      "seconds_per_round": args.seconds, "torch": torch.__version__, "cpu": cpu_name(),
+                      "ogbench": ogbench_info or None, "rows": rows,
                       "all_rounds_ms": {k: [round(x, 3) for x in v] for k, v in times.items()}}, indent=1))  # fmt: skip
 
 

@@ -112,7 +112,12 @@ def check_value(what: str, value: Any, hint: Any, text: bool = False) -> Any:
             raise MangoError(f"{what}: expected a string, got {value!r}")
         return value
     if origin is Literal:
-        if value not in typing.get_args(base):
+        choices = typing.get_args(base)
+        if isinstance(value, bool) and "true" in choices and "false" in choices:
+            value = "true" if value else "false"  # a bool for a true/false/auto choice (and runs that stored one)
+        elif text and str(value).lower() in _BOOLS and "true" in choices:
+            value = "true" if _BOOLS[str(value).lower()] else "false"
+        if value not in choices:
             raise MangoError(f"{what}: expected {expected(hint)}, got {value!r}")
         return value
     if origin is tuple:

@@ -29,6 +29,7 @@ from torch.func import functional_call, grad
 
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics
+from mango_learn.config import COMPILE_MIN_STEPS
 from mango_learn.data import Sampler
 
 
@@ -90,6 +91,18 @@ def adam_step(group: AdamGroup, grads: list[torch.Tensor]) -> None:
     torch._foreach_add_(group.params, update)
 
 
+def resolve_compile(setting: str, agent_cls: type[Agent], steps: int) -> str:
+    """``train.compile`` as a run records it: "true" or "false" ("auto": true when ``agent_cls`` is compilable and
+    the run has at least ``COMPILE_MIN_STEPS`` steps). "true" for an algorithm whose losses draw random numbers is
+    refused."""
+    if setting == "true" and not agent_cls.compilable:
+        raise MangoError(f"{agent_cls.__name__.lower()}: its losses draw random numbers, so its step cannot be one "
+                         "compiled graph; train it with --set compile=false (or auto)")  # fmt: skip
+    if setting == "auto":
+        return "true" if agent_cls.compilable and steps >= COMPILE_MIN_STEPS else "false"
+    return setting
+
+
 class CompiledStep:
     """``step()``: one gradient step of ``agent`` on a fresh batch, compiled on its first call. Returns the summed
     loss and the metrics, as ``train.gradient_step`` does."""
@@ -97,9 +110,7 @@ class CompiledStep:
     def __init__(self, agent: Agent, optimizers: dict[str, torch.optim.Optimizer], sampler: Sampler,
                  batch_size: int, precision: str = "fp32", backend: str = "inductor") -> None:  # fmt: skip
         kind = type(agent)
-        if not kind.compilable:
-            raise MangoError(f"{kind.__name__.lower()}: its losses draw random numbers, so its step cannot be one "
-                             "compiled graph; train it with --set compile=false")  # fmt: skip
+        resolve_compile("true", kind, 0)  # refuses an algorithm that draws random numbers in its losses
         self.agent, self.sampler, self.batch_size = agent, sampler, batch_size
         self.hierarchical, self.global_views = kind.hierarchical, kind.global_views
         self.plan = agent.loss_plan()

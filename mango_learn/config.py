@@ -12,6 +12,8 @@ from mango_learn import checks
 from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.data import SamplerConfig
 
+COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's cache, a minute cold) doesn't pay
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -25,7 +27,13 @@ class TrainConfig:
     eval_every: NonNegativeInt = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
     eval_episodes: Count = 10  # episodes per task in those evaluations
     eval_env: str = ""  # simulator for them [default: the dataset's]
-    compile: bool = False  # one torch.compile'd graph for the whole step (mango_learn.compiled; CUDA graphs on GPU)
+    # The whole step as one torch.compile'd graph (mango_learn.compiled): "auto" compiles when the algorithm allows it
+    # and the run has at least COMPILE_MIN_STEPS steps (resolved to "true" or "false" when the run starts).
+    compile: Literal["auto", "true", "false"] = "auto"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.compile, bool):  # compile=True / False from Python, or a run that recorded a bool
+            object.__setattr__(self, "compile", "true" if self.compile else "false")
 
 
 @dataclass

@@ -58,7 +58,7 @@ def fit(
     eval_every: int | None = None,
     eval_episodes: int | None = None,
     eval_env: str | None = None,
-    compile: bool | None = None,
+    compile: bool | str | None = None,
     resume: bool = False,
     force: bool = False,
     sets: Mapping[str, Any] | None = None,

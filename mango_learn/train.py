@@ -24,7 +24,7 @@ from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import run as run_files
 from mango_learn.agents.base import Agent
-from mango_learn.compiled import CompiledStep
+from mango_learn.compiled import CompiledStep, resolve_compile
 from mango_learn.config import RunConfig, TrainConfig, build_config
 from mango_learn.data import Sampler
 from mango_learn.run import (
@@ -129,6 +129,7 @@ def start(
             replace_paths = run_files.run_entries(out)  # refuses anything that is not a run's own file
         ds = open_dataset(dataset)
         cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
+        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, agent_cls, cfg.train.steps))
         run = _build(algo, ds, cfg, out)
         if replace_paths:
             run_files.clear_run(run_files.run_entries(out))  # listed again: what is there now, checked again
@@ -208,7 +209,7 @@ def train(run: Run, progress: Progress | None = None, evaluator: Evaluator | Non
     kind = type(agent)
     last: dict[str, float] = {}
     agent.train()
-    compiled = CompiledStep(agent, optimizers, sampler, tc.batch_size, tc.precision) if tc.compile else None
+    compiled = CompiledStep(agent, optimizers, sampler, tc.batch_size, tc.precision) if tc.compile == "true" else None
     with MetricsLog(run.path / METRICS) as log:
         while run.step < tc.steps:
             if compiled is not None:
@@ -284,6 +285,7 @@ def describe(run: Run) -> str:
     overrides = ", ".join(f"{k}={v}" for k, v in c.overrides.items())
     return (
         f"{c.algo} on {run.dataset['name']} ({run.sampler.dims.n_agents} agents, {run.sampler.n_rows:,} rows) "
-        f"on {run.sampler.device}, {c.train.precision}, step {run.step} → {c.train.steps:,}, "
-        f"batch {c.train.batch_size}" + (f"\noverrides from the dataset's recipe: {overrides}" if overrides else "")
+        f"on {run.sampler.device}, {c.train.precision}{', compiled step' if c.train.compile == 'true' else ''}, "
+        f"step {run.step} → {c.train.steps:,}, batch {c.train.batch_size}"
+        + (f"\noverrides from the dataset's recipe: {overrides}" if overrides else "")
     )

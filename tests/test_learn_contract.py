@@ -214,3 +214,20 @@ def test_an_algorithm_that_draws_noise_in_its_losses_is_refused_compilation(antm
     assert result.exit_code != 0
     assert "gcomar: its losses draw random numbers" in result.output and "compile=false" in result.output
     assert "Traceback" not in result.output
+
+
+@pytest.mark.parametrize(("algo", "steps", "setting", "recorded"), [
+    ("ihiql", 5_000, "auto", "true"),  # long enough to pay for compiling
+    ("ihiql", 4_999, "auto", "false"),
+    ("gcomar", 1_000_000, "auto", "false"),  # draws noise in its losses: always eager
+    ("igcivl", 10, "true", "true"),
+    ("igcivl", 1_000_000, "false", "false"),
+])  # fmt: skip
+def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, recorded, antmaze_2x4, tmp_path):
+    """What ``train.compile`` did is in config.json, so a resumed run keeps it (whatever --steps it gets)."""
+    run = start(algo, str(antmaze_2x4), tmp_path / "run", TrainConfig(steps=steps, compile=setting, **TRAIN), SMALL)
+    run.release()
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["compile"] == recorded
+    again = resume(tmp_path / "run", steps + 1)
+    again.release()
+    assert again.config.train.compile == recorded

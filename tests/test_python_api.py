@@ -67,7 +67,7 @@ def test_fit_takes_typed_settings_by_name(antmaze_2x4, tmp_path):
     (dict(lr=-1), "lr: must be > 0, got -1.0"),
     (dict(precision="fp64"), "precision: expected fp32 or bf16, got 'fp64'"),
     (dict(value_p_cur=2.0), "value_p_cur: must be in [0, 1], got 2.0"),
-    (dict(compile="yes"), "compile: expected true or false, got 'yes'"),
+    (dict(compile="yes"), "compile: expected auto or true or false, got 'yes'"),
     (dict(expectile=0.9), "fit: unknown setting 'expectile' for gcmbc; known: "),
     (dict(steps=0), "steps: must be in [1, "),
     (dict(hidden=(8,), sets={"agent.hidden": "8"}), "fit: hidden is given twice, as hidden= and in sets"),
