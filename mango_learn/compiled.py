@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+import types
 from dataclasses import dataclass
 from typing import Any
 
@@ -103,6 +104,16 @@ def resolve_compile(setting: str, agent_cls: type[Agent], steps: int) -> str:
     return setting
 
 
+def _own_code(method: Any) -> Any:
+    """``method`` bound to a copy of its function with a code object of its own. Dynamo keeps compiled graphs, and
+    its limit of 8 recompilations, per code object: every CompiledStep (one per run; a benchmark or a sweep holds
+    many in one process) gets its own, instead of all of them sharing ``CompiledStep._step``'s."""
+    function = method.__func__
+    code = function.__code__.replace(co_name=f"{function.__name__}_{id(method.__self__):x}")
+    copy = types.FunctionType(code, function.__globals__, code.co_name, function.__defaults__, function.__closure__)
+    return types.MethodType(copy, method.__self__)
+
+
 class CompiledStep:
     """``step()``: one gradient step of ``agent`` on a fresh batch, compiled on its first call. Returns the summed
     loss and the metrics, as ``train.gradient_step`` does."""
@@ -120,7 +131,8 @@ class CompiledStep:
         # backend "aot_eager" traces the same graph (forward and backward) but runs it with eager kernels: the
         # tests check every algorithm's graph that way in seconds, and inductor's code for a few.
         mode = "reduce-overhead" if self.device_type == "cuda" and backend == "inductor" else None
-        self._compiled = torch.compile(self._step, fullgraph=True, dynamic=False, mode=mode, backend=backend)
+        self._compiled = torch.compile(_own_code(self._step), fullgraph=True, dynamic=False, mode=mode,
+                                       backend=backend)  # fmt: skip
         self.compile_seconds: float | None = None  # the first call's time (tracing, compiling or cache loading)
 
     def _autocast(self) -> Any:

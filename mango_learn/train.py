@@ -213,7 +213,10 @@ def train(run: Run, progress: Progress | None = None, evaluator: Evaluator | Non
     with MetricsLog(run.path / METRICS) as log:
         while run.step < tc.steps:
             if compiled is not None:
+                first = compiled.compile_seconds is None
                 loss, metrics = compiled()
+                if first:  # what compiling cost (or loading inductor's cache), once per process
+                    log.write({"step": run.step + 1, "compile_s": round(compiled.compile_seconds or 0.0, 2)})
             else:
                 batch = sampler.sample(tc.batch_size, kind.hierarchical, kind.global_views)
                 loss, metrics = gradient_step(agent, optimizers, batch, autocast)

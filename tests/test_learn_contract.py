@@ -168,6 +168,18 @@ def test_the_compiled_step_is_the_eager_step(algo, antmaze_2x4, tmp_path):
             torch.testing.assert_close(ours[k]["exp_avg_sq"], state["exp_avg_sq"], rtol=1e-4, atol=1e-9)
 
 
+def test_many_compiled_steps_live_in_one_process(antmaze_2x4, tmp_path):
+    """Dynamo allows 8 compilations per code object; each CompiledStep has its own, so a sweep or a benchmark can
+    hold more runs than that in one process (and each keeps its own graph)."""
+    steps = []
+    for k in range(10):
+        run = start("gcmbc", str(antmaze_2x4), tmp_path / str(k), TrainConfig(steps=2, **TRAIN), SMALL)
+        steps.append(CompiledStep(run.agent, run.optimizers, run.sampler, 32, backend="aot_eager"))
+        steps[-1]()
+        run.release()
+    assert all(math.isfinite(float(step()[0])) for step in steps)  # every one still runs (sharing: 9th fails)
+
+
 def test_a_compiled_run_resumes_exactly_and_continues_eagerly(antmaze_2x4, tmp_path):
     """Checkpoints of a compiled run are an eager run's: compiled 2 + 2 steps equal 4 uninterrupted bit for bit,
     and the same checkpoint resumes in eager mode."""
@@ -205,6 +217,9 @@ def test_train_compile_runs_inductors_code_like_eager(antmaze_2x4, tmp_path):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5)
     policy = mango_learn.load_policy(tmp_path / "True")
     assert policy.step == 3
+    lines = [json.loads(x) for x in (tmp_path / "True" / "metrics.jsonl").read_text().splitlines()]
+    assert lines[0]["step"] == 1 and lines[0]["compile_s"] > 0  # what compiling cost is on record
+    assert [x["step"] for x in lines[1:]] == [3]
 
 
 def test_an_algorithm_that_draws_noise_in_its_losses_is_refused_compilation(antmaze_2x4, tmp_path):
