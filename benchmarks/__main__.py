@@ -74,7 +74,7 @@ def train_section(work: Path, quick: bool, ogbench: Path | None = None, jax_pyth
     argv += ["--episodes", "40", "--steps", "3", "--algos", "gcmbc,ihiql"] if quick else []
     out = _run("train_step", argv)
     rows = [_figure("sampler", f"sampler batch {out['batch_size']}, {s['factorization']}"
-                    f"{' hierarchical' if s['hierarchical'] else ''}", s["ms_per_batch"], "ms",
+                    f"{' hierarchical' if s['hierarchical'] else ''} {s.get('mode', 'eager')}", s["ms_per_batch"], "ms",
                     s["gather_limit_ms"], "one index_select of the same bytes (memory)")
             for s in out["sampler"]]
     rows += [_figure("train", f"{r['algo']} {r['factorization']} {r['precision']} batch {out['batch_size']}",

@@ -8,7 +8,9 @@ the CPU on the same batch and parameters, then gradient steps/s on the GPU with 
   the updated parameters (TF32 off). GCOMAR draws its CQL/CEM noise from the device's generator, so only its
   deterministic parts can agree: its losses are compared with a loose tolerance.
 - Speed: ``mango_learn.train`` itself (sampling on the GPU, the loss, backward, Adam, targets) at batch 1024 with
-  OGBench's 3×512 networks, fp32 and bf16, and for IHIQL also with ``compile`` (torch.compile + CUDA graphs).
+  OGBench's 3×512 networks, fp32 and bf16, eager, and for IHIQL and GCMBC with ``compile``: the whole step as one
+  graph (``mango_learn.compiled``, CUDA graphs); every compilable algorithm's compiled step is first checked against
+  eager steps on the device.
 
 One JSON object on stdout (or ``--out``); progress on stderr.
 """
@@ -87,6 +89,31 @@ def correctness(algo: str, data: Path, workdir: Path, device: torch.device) -> d
             "max_rel_diff_params_after_step": param_diff, "tolerance": tolerance, "ok": bool(ok)}  # fmt: skip
 
 
+def compiled_check(algo: str, data: Path, workdir: Path, device: torch.device) -> dict[str, Any]:
+    """Three compiled steps (``mango_learn.compiled``: one graph, CUDA graphs on the GPU) against three eager ones
+    from the same seed on the device: the largest relative difference of the parameters."""
+    from mango_learn.compiled import CompiledStep
+    from mango_learn.config import TrainConfig
+    from mango_learn.train import gradient_step, start
+
+    config = TrainConfig(steps=3, batch_size=64, device=device.type, compile="false", seed=1)
+    runs = [start(algo, str(data), workdir / f"compiled-{algo}-{k}", config, {"hidden": "64,64"}, force=True)
+            for k in range(2)]  # fmt: skip
+    kind = type(runs[0].agent)
+    for _ in range(3):
+        gradient_step(runs[0].agent, runs[0].optimizers, runs[0].sampler.sample(64, kind.hierarchical,
+                                                                                 kind.global_views))  # fmt: skip
+    step = CompiledStep(runs[1].agent, runs[1].optimizers, runs[1].sampler, 64)
+    for _ in range(3):
+        step()
+    eager, compiled = runs[0].agent.state_dict(), runs[1].agent.state_dict()
+    diff = max(float(((compiled[k] - eager[k]).abs() / (eager[k].abs() + 1e-3)).max()) for k in eager)
+    for run in runs:
+        run.release()
+    return {"algo": algo, "compiled_vs_eager_max_rel_diff": diff, "compile_s": round(step.compile_seconds or 0, 1),
+            "ok": diff < 1e-3}  # fmt: skip
+
+
 def speed(algo: str, data: Path, workdir: Path, device: torch.device, precision: str, compiled: bool,
           steps: int) -> dict[str, Any]:  # fmt: skip
     from mango_learn.config import TrainConfig
@@ -134,8 +161,13 @@ def main(argv: list[str] | None = None) -> None:
     for algo in algos:
         for precision in ("fp32", "bf16"):
             result["speed"].append(speed(algo, data, args.workdir, device, precision, False, args.steps))
-    if "ihiql" in algos:
-        result["speed"].append(speed("ihiql", data, args.workdir, device, "bf16", True, args.steps))
+    compilable = [a for a in algos if AGENTS[a].compilable]
+    for algo in compilable:  # the compiled paths: every one against eager steps on the device
+        result["checks"].append(compiled_check(algo, data, args.workdir, device))
+        log(json.dumps(result["checks"][-1]))
+    for algo in [a for a in ("ihiql", "gcmbc") if a in compilable]:  # and the speed of two (compiling takes time)
+        for precision in ("fp32", "bf16"):
+            result["speed"].append(speed(algo, data, args.workdir, device, precision, True, args.steps))
     ihiql = [s["steps_per_s"] for s in result["speed"] if s["algo"] == "ihiql"]
     result["goal"] = {"ihiql_2x4_steps_per_s": 1000, "best_ihiql": max(ihiql) if ihiql else None}
     result["all_checks_ok"] = all(c["ok"] for c in result["checks"])

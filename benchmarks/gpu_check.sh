@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # GPU check, for a GPU machine, from the repository root, in under 8 minutes: install what is missing, compare every
 # algorithm's losses and one gradient step on the GPU with the CPU, then time gradient steps/s on the GPU
-# (fp32, bf16, and IHIQL compiled). Writes gpu_check.json into $OUT (or the current directory) and prints it.
+# (fp32 and bf16, eager; compiled steps checked against eager for every compilable algorithm, timed for IHIQL and
+# GCMBC). Writes gpu_check.json into $OUT (or the current directory) and prints it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl

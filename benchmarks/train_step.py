@@ -24,7 +24,8 @@ What is measured:
   a check;
   ``flops_per_step_3x_all`` is the cruder 3x-forward-of-everything count. ``ratio_to_limit = measured / limit``.
 - The sampler: batches/s and ms per batch of ``Sampler.sample(1024, hierarchical=...)`` (IHIQL's sampler config),
-  2000 timed calls after 50 warm-up calls, on each dataset, with and without HIQL's subgoals.
+  2000 timed calls after 50 warm-up calls, on each dataset, with and without HIQL's subgoals; eager, and compiled
+  (``Sampler.batch_from`` under ``torch.compile``: the batch as the compiled step builds it).
 
 ``reference`` holds OGBench's numbers on this CPU and the goals. One JSON object goes to stdout; progress goes to
 stderr.
@@ -343,26 +344,34 @@ def time_sampler(dataset: Path, factorization: str, device: torch.device) -> lis
     sampler = Sampler(ds, config, device, seed=0)
     results = []
     for hierarchical in (True, False):
-        for _ in range(SAMPLER_WARMUP):
-            sampler.sample(BATCH, hierarchical)
-        synchronize(device)
-        start = time.perf_counter()
-        for _ in range(SAMPLER_CALLS):
-            sampler.sample(BATCH, hierarchical)
-        synchronize(device)
-        seconds = time.perf_counter() - start
+        # Eager (Sampler.sample, what the eager trainer calls) and compiled (Sampler.batch_from under torch.compile:
+        # how the compiled step builds its batch, fused into one graph; here on its own, so its outputs are kept).
+        compiled = torch.compile(sampler.batch_from, fullgraph=True, dynamic=False)
+        draws = {"eager": lambda h=hierarchical: sampler.sample(BATCH, h),
+                 "compiled": lambda h=hierarchical, c=compiled: c(sampler.uniforms(BATCH), h)}  # fmt: skip
         limit_s = gather_limit(batch_bytes(sampler.sample(BATCH, hierarchical)), sampler.n_rows, device)
-        results.append({
-            "factorization": factorization,
-            "n_agents": sampler.dims.n_agents,
-            "rows": sampler.n_rows,
-            "hierarchical": hierarchical,
-            "calls": SAMPLER_CALLS,
-            "batches_per_s": round(SAMPLER_CALLS / seconds, 1),
-            "ms_per_batch": round(1e3 * seconds / SAMPLER_CALLS, 4),
-            "gather_limit_ms": round(1e3 * limit_s, 4),
-        })  # fmt: skip
-        log(f"sampler {factorization} hierarchical={hierarchical}: {results[-1]['ms_per_batch']:.3f} ms/batch")
+        for mode, draw in draws.items():
+            for _ in range(SAMPLER_WARMUP):
+                draw()
+            synchronize(device)
+            start = time.perf_counter()
+            for _ in range(SAMPLER_CALLS):
+                draw()
+            synchronize(device)
+            seconds = time.perf_counter() - start
+            results.append({
+                "factorization": factorization,
+                "n_agents": sampler.dims.n_agents,
+                "rows": sampler.n_rows,
+                "hierarchical": hierarchical,
+                "mode": mode,
+                "calls": SAMPLER_CALLS,
+                "batches_per_s": round(SAMPLER_CALLS / seconds, 1),
+                "ms_per_batch": round(1e3 * seconds / SAMPLER_CALLS, 4),
+                "gather_limit_ms": round(1e3 * limit_s, 4),
+            })  # fmt: skip
+            log(f"sampler {factorization} {mode} hierarchical={hierarchical}: "
+                f"{results[-1]['ms_per_batch']:.3f} ms/batch (gather limit {1e3 * limit_s:.3f} ms)")  # fmt: skip
     return results
 
 
@@ -442,7 +451,7 @@ def main(argv: list[str] | None = None) -> None:
                     f"(limit {row['limit_steps_per_s']:.2f}, ratio {row['ratio_to_limit']:.3f})")  # fmt: skip
 
     ihiql_2x4 = {r["precision"]: r["steps_per_s"] for r in runs if (r["algo"], r["factorization"]) == ("ihiql", "2x4")}
-    hier_ms = {r["factorization"]: r["ms_per_batch"] for r in sampler if r["hierarchical"]}
+    hier_ms = {f"{r['factorization']} {r['mode']}": r["ms_per_batch"] for r in sampler if r["hierarchical"]}
     result = {
         "benchmark": "train_step",
         "source": str(source),
