@@ -101,6 +101,8 @@ def eval_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
     rows = [_figure("eval", f"evaluate {len(out['tasks'])} goals × {out['episodes_per_task']} episodes "
                     f"({out['env_steps']:,} steps)", out["eval_s"], "s", out["sim_s"],
                     "the simulator alone, same steps (random actions)")]  # fmt: skip
+    rows += [_figure("eval", f"the same, simulators in {p['workers']} worker processes", p["eval_s"], "s",
+                     out["sim_s"], "the simulator alone on one core, same steps") for p in out.get("parallel", [])]
     return out, rows
 
 

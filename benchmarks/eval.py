@@ -17,6 +17,9 @@ What is measured:
   ``run_tasks`` uses) and make exactly as many ``env.step`` calls as the evaluation made, with fixed random actions
   drawn in advance (uniform in [-1, 1]); no policy. ``ratio = eval_s / sim_s``; the goal is ``ratio <= 1.3``.
   ``make_s``, ``reset_s`` and ``step_s`` split ``sim_s``.
+- ``parallel``: the same evaluation again with its simulators split over ``--workers`` processes
+  (``run_tasks(..., workers=N)``), its wall time and ratio to the one-core ``sim_s``, and whether its result equals
+  the one-process result (it must).
 - The reference (``sequential``): OGBench's own kind of loop, one env and one episode at a time, one policy call per
   step with a batch of one (``policy.act_from_state(state[None], goal[None])``), on ``--sequential-episodes`` episodes
   per task, against the same number of pure ``env.step`` calls on that one env (random actions, the same resets).
@@ -131,7 +134,7 @@ def pure_simulator(env_id: str, tasks: tuple[int, ...], episodes: int, steps_per
                    seed: int) -> SimTiming:  # fmt: skip
     """``episodes`` env instances stepped ``steps_per_task[i]`` times in all on task ``tasks[i]``, fixed random
     actions, no policy; the time spent making, resetting and stepping them."""
-    from mango_learn.evaluate import make_env
+    from mango_learn.env_pool import make_env, numpy_seed
 
     start = time.perf_counter()
     envs = [make_env(env_id) for _ in range(episodes)]
@@ -146,9 +149,9 @@ def pure_simulator(env_id: str, tasks: tuple[int, ...], episodes: int, steps_per
     global_state = np.random.get_state()
     try:
         for k, quota in zip(tasks, per_env, strict=True):
-            np.random.seed(seed * 1000 + k)
             start = time.perf_counter()
             for e, env in enumerate(envs):
+                np.random.seed(numpy_seed(seed, k, e))
                 env.reset(seed=reset_seed(seed, k, e), options={"task_id": k})
             reset_s += time.perf_counter() - start
             resets += episodes
@@ -182,7 +185,7 @@ class Sequential:
 def sequential(policy, env_id: str, tasks: tuple[int, ...], episodes: int, seed: int) -> Sequential:
     """OGBench's kind of loop (one env, one episode at a time, a batch of one per policy call), then the same resets
     and as many random-action steps on the same env, without the policy."""
-    from mango_learn.evaluate import make_env
+    from mango_learn.env_pool import make_env
 
     env = make_env(env_id)
     timed = TimedPolicy(policy)
@@ -243,6 +246,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--sequential-episodes", type=int, default=2, help="episodes per task of the sequential reference (default 2)"
     )
+    parser.add_argument("--workers", type=lambda t: [int(x) for x in t.split(",") if x], default=[2],
+                        help="also evaluate with the simulators in this many worker processes (comma list; "
+                        "default 2; '' for none)")  # fmt: skip
     parser.add_argument(
         "--torch-threads", type=int, default=0, help="torch.set_num_threads before anything runs (default 0: torch's)"
     )
@@ -263,7 +269,8 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     from mango_learn import load_policy
-    from mango_learn.evaluate import make_env, run_tasks
+    from mango_learn.env_pool import make_env
+    from mango_learn.evaluate import run_tasks
 
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
@@ -292,6 +299,13 @@ def main(argv: list[str] | None = None) -> None:
     eval_start = time.perf_counter()
     results = run_tasks(timed, args.env, args.tasks, args.episodes, SEED, progress)
     eval_s = time.perf_counter() - eval_start
+    parallel = []  # the same evaluation with the simulators in worker processes (mango_learn.env_pool)
+    for workers in args.workers:
+        start = time.perf_counter()
+        same = run_tasks(policy, args.env, args.tasks, args.episodes, SEED, workers=workers)
+        parallel.append({"workers": workers, "eval_s": round(time.perf_counter() - start, 3),
+                         "same_result": same == results})  # fmt: skip
+        log(f"evaluation with {workers} simulator workers: {parallel[-1]['eval_s']:.1f}s")
     steps_per_task = [round(r.episodes * r.mean_length) for r in results]
     env_steps = sum(steps_per_task)
     log(f"evaluation: {eval_s:.1f}s for {env_steps} env steps ({timed.calls} policy calls, {timed.seconds:.1f}s)")
@@ -348,6 +362,7 @@ def main(argv: list[str] | None = None) -> None:
             "step_only_steps_per_s": round(sim.steps / sim.step_s),
         },
         "ratio": round(ratio, 4),
+        "parallel": [{**p, "ratio": round(p["eval_s"] / sim.seconds, 4)} for p in parallel],
         "sequential": None
         if seq is None
         else {

@@ -79,7 +79,7 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 @click.option("--video", help="Also render one unscored episode per task into this directory (task-<k>.gif).")
 @click.option("--demos", help="Manipulation runs: held-out demonstrations (FILE.h5 + .json) giving seeds and goals.")
 @click.option("--workers", type=numbers.Integer(1, 256), default=1, show_default=True,
-              help="Manipulation runs: simulator processes (the result does not depend on it).")
+              help="Simulator processes the episodes are split over (the result does not depend on it).")
 @click.option("--max-steps", type=COUNT,
               help="Manipulation runs: steps per episode [default: twice its demonstration's, at most the limit].")
 @quiet_option

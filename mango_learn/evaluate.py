@@ -3,7 +3,9 @@
 For each task k of the env (1..5): ``reset(options=dict(task_id=k))``, goal = ``info['goal']``; every agent acts from
 its own projection of the observation and of the goal (decentralized execution), deterministic actions clipped to
 [-1, 1], until the env terminates (goal reached) or truncates (1000 steps); the score is ``info['success']`` at the
-last step. All episodes of a task step together: one batched policy call per step for all episodes and agents.
+last step. All episodes of a task step together: one batched policy call per step for all episodes and agents,
+their simulators in ``workers`` processes (``mango_learn.env_pool``). Each episode's reset is seeded on its own
+(env seed and numpy's global generator), so the result is the same for any number of workers.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from mango_data import files, numbers
 from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
 from mango_data.errors import MangoError
+from mango_learn.env_pool import EpisodeEnvs
 from mango_learn.policy import load_policy
 from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
 
@@ -58,17 +61,6 @@ def goal_columns(width: int) -> tuple[int, ...]:
     return (0, 1)
 
 
-def make_env(env_id: str):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import gymnasium
-    import ogbench  # noqa: F401  (registers the environments)
-
-    try:
-        return gymnasium.make(env_id)
-    except gymnasium.error.Error as exc:
-        raise MangoError(f"--env {env_id}: not an environment OGBench provides ({exc})") from None
-
-
 def run_tasks(
     policy: ActsFromState,
     env_id: str,
@@ -76,34 +68,28 @@ def run_tasks(
     episodes: int = 50,
     seed: int = 0,
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> list[TaskResult]:
-    """Evaluate ``policy`` on ``tasks`` of ``env_id``, ``episodes`` episodes each."""
+    """Evaluate ``policy`` on ``tasks`` of ``env_id``, ``episodes`` episodes each, the simulators split over
+    ``workers`` processes (the same result for any number: ``mango_learn.env_pool``)."""
     episodes = numbers.count(episodes, "--episodes")
     seed = numbers.seed(seed, "--seed")
+    workers = numbers.count(workers, "--workers")
     tasks = tuple(numbers.integer(k, "--tasks", 1) for k in tasks)
     if not tasks:
         raise MangoError("--tasks: give at least one task id")
-    envs = [make_env(env_id) for _ in range(episodes)]
-    width = envs[0].observation_space.shape[0]
-    if width != policy.state_dim:
-        raise MangoError(f"{env_id}: observations have {width} columns, but the run's factorization was built for "
-                         f"{policy.state_dim}; pass --env with an environment of that layout")  # fmt: skip
-    n_tasks = envs[0].unwrapped.num_tasks
-    bad = [k for k in tasks if not 1 <= k <= n_tasks]
-    if bad:
-        raise MangoError(f"{env_id}: no task {bad[0]}; tasks are 1..{n_tasks}")
     results, done_episodes = [], 0
-    cols = list(goal_columns(width))
-    global_state = np.random.get_state()  # OGBench's mazes draw their start/goal noise from numpy's global generator
-    try:
+    with EpisodeEnvs(env_id, episodes, workers) as envs:
+        width = envs.width
+        if width != policy.state_dim:
+            raise MangoError(f"{env_id}: observations have {width} columns, but the run's factorization was built "
+                             f"for {policy.state_dim}; pass --env with an environment of that layout")  # fmt: skip
+        bad = [k for k in tasks if not 1 <= k <= envs.num_tasks]
+        if bad:
+            raise MangoError(f"{env_id}: no task {bad[0]}; tasks are 1..{envs.num_tasks}")
+        cols = list(goal_columns(width))
         for k in tasks:
-            np.random.seed(seed * 1000 + k)
-            obs, goals = [], []
-            for e, env in enumerate(envs):
-                ob, info = env.reset(seed=seed * 100_000 + k * 1000 + e, options={"task_id": k})
-                obs.append(ob)
-                goals.append(info["goal"])
-            state, goal = np.asarray(obs, np.float32), np.asarray(goals, np.float32)
+            state, goal = envs.reset(k, seed)
             active = np.ones(episodes, dtype=bool)
             success = np.zeros(episodes, dtype=bool)
             length = np.zeros(episodes, dtype=np.int64)
@@ -112,24 +98,20 @@ def run_tasks(
             while active.any():
                 idx = np.flatnonzero(active)
                 actions = np.clip(policy.act_from_state(state[idx], goal[idx]), -1.0, 1.0)
-                for j, e in enumerate(idx):
-                    ob, _, terminated, truncated, info = envs[e].step(actions[j])
-                    state[e] = ob
-                    length[e] += 1
-                    distance[e] = float(np.linalg.norm(ob[cols] - goal[e, cols]))
-                    closest[e] = min(closest[e], distance[e])
-                    if terminated or truncated:
-                        active[e] = False
-                        success[e] = bool(info["success"])
-                        done_episodes += 1
-                        if progress is not None:
-                            progress(done_episodes, episodes * len(tasks))
+                stepped = envs.step(idx, actions)
+                state[idx] = stepped.obs
+                length[idx] += 1
+                distance[idx] = np.linalg.norm(stepped.obs[:, cols] - goal[idx][:, cols], axis=1)
+                closest[idx] = np.minimum(closest[idx], distance[idx])
+                ended = stepped.terminated | stepped.truncated
+                success[idx[ended]] = stepped.success[ended]
+                active[idx[ended]] = False
+                for _ in range(int(ended.sum())):
+                    done_episodes += 1
+                    if progress is not None:
+                        progress(done_episodes, episodes * len(tasks))
             results.append(TaskResult(k, episodes, float(success.mean()), float(length.mean()),
                                       float(distance.mean()), float(closest.mean())))  # fmt: skip
-    finally:
-        np.random.set_state(global_state)
-        for env in envs:
-            env.close()
     return results
 
 
@@ -193,7 +175,8 @@ def evaluate(
     The run's dataset, when it is still there, must be the one the run was trained on, with an intact manifest (its
     env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``.
     A manipulation run (a multi-entity dataset) is evaluated closed loop on the held-out demonstrations ``demos``
-    (``mango_learn.evaluate_manipulation``) in ``workers`` processes; ``tasks`` and ``video`` are for locomotion."""
+    (``mango_learn.evaluate_manipulation``); ``tasks`` and ``video`` are for locomotion. Either way the simulators
+    run in ``workers`` processes."""
     run = run_dir(run, "RUN")
     out = files.local_path(out, "--out") if out is not None else None
     video_dir = files.local_path(video, "--video") if video is not None else None
@@ -224,7 +207,7 @@ def evaluate(
         raise MangoError(f"--{'demos' if demos is not None else 'max-steps'}: only for manipulation runs (a "
                          f"locomotion run is scored on the env's own goals, to its time limit)")  # fmt: skip
     else:
-        results = run_tasks(policy, env_id, tasks, episodes, seed, progress)
+        results = run_tasks(policy, env_id, tasks, episodes, seed, progress, workers)
     videos = [str(p) for p in record_videos(policy, env_id, tasks, video_dir, seed)] if video_dir else []
     result = {
         "tasks": [asdict(r) for r in results],

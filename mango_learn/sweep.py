@@ -292,7 +292,7 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
 def _check_evaluable(run: RunSpec) -> None:
     """A MangoError unless ``run``'s dataset names a simulator that ``evaluate`` can make."""
     import mango_data
-    from mango_learn.evaluate import make_env
+    from mango_learn.env_pool import make_env
 
     env_id = (mango_data.open(run.dataset).manifest.get("dataset") or {}).get("env")
     if not env_id:

@@ -11,7 +11,8 @@ import pytest
 import mango_learn
 from mango_data.errors import MangoError
 from mango_data.sim.examples import oracle_action
-from mango_learn.evaluate import make_env, run_tasks
+from mango_learn.env_pool import EpisodeEnvs, make_env
+from mango_learn.evaluate import run_tasks
 
 
 class Oracle:
@@ -50,6 +51,25 @@ def test_evaluation_is_seeded():
     a = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4,), episodes=2, seed=3)
     b = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4,), episodes=2, seed=3)
     assert a == b
+
+
+def test_the_episodes_do_not_depend_on_the_number_of_workers():
+    """Each episode's reset is seeded on its own, so splitting the simulators over processes changes nothing: the
+    same starts and goals, the same steps, the same scores."""
+    views = {}
+    for workers in (1, 2):
+        with EpisodeEnvs("pointmaze-medium-v0", 3, workers) as envs:
+            obs, goals = envs.reset(4, seed=3)
+            stepped = envs.step(np.array([0, 2]), np.array([[1.0, 0.0], [0.0, -1.0]], np.float32))
+            views[workers] = (obs, goals, stepped.obs)
+    for a, b in zip(views[1], views[2], strict=True):
+        np.testing.assert_array_equal(a, b)
+    obs = views[1][0]
+    assert not np.array_equal(obs[0], obs[1])  # the start noise differs between episodes
+    one = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4, 5), episodes=3, seed=3)
+    two = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4, 5), episodes=3, seed=3,
+                    workers=2)  # fmt: skip
+    assert one == two and all(r.success == 1.0 for r in one)
 
 
 def test_layout_and_task_errors():

@@ -1,0 +1,190 @@
+"""The simulators of an evaluation's episodes, split over worker processes and stepped in lockstep.
+
+``EpisodeEnvs(env_id, episodes, workers)`` holds one OGBench env per episode; episode ``e`` lives in worker
+``e * workers // episodes`` (contiguous chunks). Each call sends every worker its share at once and waits for all,
+so the simulators of different workers step in parallel while the caller makes one batched policy call per step.
+With one worker the envs live in this process.
+
+Every episode's reset is seeded on its own: the env's ``seed`` and, because OGBench's mazes draw their start and goal
+noise from numpy's global generator, ``np.random.seed`` with a value derived from (seed, task, episode) right before
+that episode's reset. The episodes are then the same whatever the number of workers (tested).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mango_data.errors import MangoError
+
+
+def make_env(env_id: str):
+    """OGBench's env ``env_id`` (a one-line MangoError when OGBench has none of that name)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the environments)
+
+    try:
+        return gymnasium.make(env_id)
+    except gymnasium.error.Error as exc:
+        raise MangoError(f"--env {env_id}: not an environment OGBench provides ({exc})") from None
+
+
+def numpy_seed(seed: int, task_id: int, episode: int) -> int:
+    """The global-generator seed of one episode's reset."""
+    return int(np.random.SeedSequence([seed, task_id, episode]).generate_state(1)[0])
+
+
+@dataclass
+class Stepped:
+    """What a step of some episodes returned, in the order they were given."""
+
+    obs: np.ndarray  # float32 [K, D]
+    terminated: np.ndarray  # bool [K]
+    truncated: np.ndarray  # bool [K]
+    success: np.ndarray  # bool [K]: info["success"]
+
+
+class _Envs:
+    """The envs of some episodes, in one process (a worker's, or the caller's with one worker)."""
+
+    def __init__(self, env_id: str, episodes: list[int]) -> None:
+        self.envs = {e: make_env(env_id) for e in episodes}
+
+    def info(self) -> tuple[int, int]:
+        env = next(iter(self.envs.values()))
+        return int(env.observation_space.shape[0]), int(env.unwrapped.num_tasks)
+
+    def reset(self, task_id: int, seeds: list[tuple[int, int, int]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        out = []
+        saved = np.random.get_state()
+        try:
+            for e, env_seed, global_seed in seeds:
+                np.random.seed(global_seed)
+                ob, info = self.envs[e].reset(seed=env_seed, options={"task_id": task_id})
+                out.append((np.asarray(ob, np.float32), np.asarray(info["goal"], np.float32)))
+        finally:
+            np.random.set_state(saved)
+        return out
+
+    def step(self, actions: list[tuple[int, np.ndarray]]) -> list[tuple[np.ndarray, bool, bool, bool]]:
+        out = []
+        for e, action in actions:
+            ob, _, terminated, truncated, info = self.envs[e].step(action)
+            out.append((np.asarray(ob, np.float32), bool(terminated), bool(truncated), bool(info["success"])))
+        return out
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+def _serve(conn: Any, env_id: str, episodes: list[int]) -> None:
+    """A worker: answers ``(method, args)`` messages with ``("ok", result)`` or ``("error", message)``."""
+    try:
+        envs = _Envs(env_id, episodes)
+    except Exception as exc:  # reported to the caller, which raises it as a MangoError
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ok", None))
+    while True:
+        method, args = conn.recv()
+        if method == "close":
+            envs.close()
+            conn.send(("ok", None))
+            return
+        try:
+            conn.send(("ok", getattr(envs, method)(*args)))
+        except Exception as exc:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class EpisodeEnvs:
+    def __init__(self, env_id: str, episodes: int, workers: int = 1) -> None:
+        workers = max(1, min(workers, episodes))
+        self.env_id, self.episodes = env_id, episodes
+        self.owner = [e * workers // episodes for e in range(episodes)]  # episode → worker
+        chunks = [[e for e in range(episodes) if self.owner[e] == w] for w in range(workers)]
+        self.local: _Envs | None = None
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        if workers == 1:
+            self.local = _Envs(env_id, chunks[0])
+        else:
+            ctx = mp.get_context("spawn")  # never fork a process that may run torch threads
+            try:
+                for chunk in chunks:
+                    parent, child = ctx.Pipe()
+                    proc = ctx.Process(target=_serve, args=(child, env_id, chunk), daemon=True)
+                    proc.start()
+                    child.close()
+                    self.conns.append(parent)
+                    self.procs.append(proc)
+                for conn in self.conns:
+                    self._answer(conn)
+            except BaseException:
+                self.close()
+                raise
+        self.width, self.num_tasks = self._call({0: ("info", ())})[0]
+
+    def _answer(self, conn: Any) -> Any:
+        try:
+            status, value = conn.recv()
+        except EOFError:
+            raise MangoError(f"{self.env_id}: an evaluation worker exited unexpectedly") from None
+        if status == "error":
+            raise MangoError(f"{self.env_id}: an evaluation worker failed: {value}")
+        return value
+
+    def _call(self, calls: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
+        """``{worker: (method, args)}`` sent to all at once, then every answer collected."""
+        if self.local is not None:
+            return {w: getattr(self.local, m)(*a) for w, (m, a) in calls.items()}
+        for w, message in calls.items():
+            self.conns[w].send(message)
+        return {w: self._answer(self.conns[w]) for w in calls}
+
+    def reset(self, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every episode reset for ``task_id``: (observations, goals), float32 [E, D] each."""
+        shares: dict[int, list[tuple[int, int, int]]] = {}
+        for e in range(self.episodes):
+            shares.setdefault(self.owner[e], []).append((e, seed * 100_000 + task_id * 1000 + e,
+                                                         numpy_seed(seed, task_id, e)))  # fmt: skip
+        answers = self._call({w: ("reset", (task_id, share)) for w, share in shares.items()})
+        pairs = [pair for w in sorted(answers) for pair in answers[w]]  # chunks are contiguous, in order
+        return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+    def step(self, episodes: np.ndarray, actions: np.ndarray) -> Stepped:
+        """Step ``episodes`` (ascending indices) with their ``actions`` [K, A]."""
+        shares: dict[int, list[tuple[int, np.ndarray]]] = {}
+        for e, action in zip(episodes.tolist(), actions, strict=True):
+            shares.setdefault(self.owner[e], []).append((e, action))
+        answers = self._call({w: ("step", (share,)) for w, share in shares.items()})
+        out = [x for w in sorted(answers) for x in answers[w]]
+        return Stepped(np.stack([x[0] for x in out]), np.array([x[1] for x in out]), np.array([x[2] for x in out]),
+                       np.array([x[3] for x in out]))  # fmt: skip
+
+    def close(self) -> None:
+        if self.local is not None:
+            self.local.close()
+            self.local = None
+        for conn, proc in zip(self.conns, self.procs, strict=True):
+            try:
+                conn.send(("close", ()))
+                conn.recv()
+            except (OSError, EOFError):
+                pass
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+        self.conns, self.procs = [], []
+
+    def __enter__(self) -> EpisodeEnvs:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
