@@ -30,7 +30,7 @@ from torch.func import functional_call, grad
 
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics
-from mango_learn.config import COMPILE_MIN_STEPS
+from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
 from mango_learn.data import Sampler
 
 
@@ -92,15 +92,17 @@ def adam_step(group: AdamGroup, grads: list[torch.Tensor]) -> None:
     torch._foreach_add_(group.params, update)
 
 
-def resolve_compile(setting: str, agent_cls: type[Agent], steps: int) -> str:
-    """``train.compile`` as a run records it: "true" or "false" ("auto": true when ``agent_cls`` is compilable and
-    the run has at least ``COMPILE_MIN_STEPS`` steps). "true" for an algorithm whose losses draw random numbers is
-    refused."""
+def resolve_compile(setting: str, agent_cls: type[Agent], steps: int, widest: int = 0) -> str:
+    """``train.compile`` as a run records it: "true" or "false". "auto" is true when ``agent_cls`` is compilable,
+    the run has at least ``COMPILE_MIN_STEPS`` steps and its widest hidden layer (``widest``) is at most
+    ``COMPILE_MAX_WIDTH``: there the compiled step is 10–40 % faster on the CPU; at OGBench's 3×512 it is within
+    ±10 % of eager (docs/performance.md). "true" for an algorithm whose losses draw random numbers is refused."""
     if setting == "true" and not agent_cls.compilable:
         raise MangoError(f"{agent_cls.__name__.lower()}: its losses draw random numbers, so its step cannot be one "
                          "compiled graph; train it with --set compile=false (or auto)")  # fmt: skip
     if setting == "auto":
-        return "true" if agent_cls.compilable and steps >= COMPILE_MIN_STEPS else "false"
+        pays = agent_cls.compilable and steps >= COMPILE_MIN_STEPS and widest <= COMPILE_MAX_WIDTH
+        return "true" if pays else "false"
     return setting
 
 

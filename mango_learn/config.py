@@ -13,6 +13,7 @@ from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.data import SamplerConfig
 
 COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's cache, a minute cold) doesn't pay
+COMPILE_MAX_WIDTH = 511  # auto compiles networks up to this wide: wider, compiled and eager steps are within ±10 %
 
 
 @dataclass(frozen=True)
@@ -27,8 +28,9 @@ class TrainConfig:
     eval_every: NonNegativeInt = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
     eval_episodes: Count = 10  # episodes per task in those evaluations
     eval_env: str = ""  # simulator for them [default: the dataset's]
-    # The whole step as one torch.compile'd graph (mango_learn.compiled): "auto" compiles when the algorithm allows it
-    # and the run has at least COMPILE_MIN_STEPS steps (resolved to "true" or "false" when the run starts).
+    # The whole step as one torch.compile'd graph (mango_learn.compiled): "auto" compiles when the algorithm allows
+    # it, the run has at least COMPILE_MIN_STEPS steps and its networks are at most COMPILE_MAX_WIDTH wide (where
+    # benchmarks/side_by_side.py measures the gain); resolved to "true" or "false" when the run starts.
     compile: Literal["auto", "true", "false"] = "auto"
 
     def __post_init__(self) -> None:

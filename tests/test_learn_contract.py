@@ -231,16 +231,19 @@ def test_an_algorithm_that_draws_noise_in_its_losses_is_refused_compilation(antm
     assert "Traceback" not in result.output
 
 
-@pytest.mark.parametrize(("algo", "steps", "setting", "recorded"), [
-    ("ihiql", 5_000, "auto", "true"),  # long enough to pay for compiling
-    ("ihiql", 4_999, "auto", "false"),
-    ("gcomar", 1_000_000, "auto", "false"),  # draws noise in its losses: always eager
-    ("igcivl", 10, "true", "true"),
-    ("igcivl", 1_000_000, "false", "false"),
+@pytest.mark.parametrize(("algo", "steps", "setting", "hidden", "recorded"), [
+    ("ihiql", 5_000, "auto", "32,32", "true"),  # long enough to pay for compiling
+    ("ihiql", 4_999, "auto", "32,32", "false"),
+    ("ihiql", 5_000, "auto", "511,511", "true"),
+    ("ihiql", 1_000_000, "auto", "512,512,512", "false"),  # OGBench's networks: no gain measured
+    ("gcomar", 1_000_000, "auto", "32,32", "false"),  # draws noise in its losses: always eager
+    ("igcivl", 10, "true", "512", "true"),
+    ("igcivl", 1_000_000, "false", "32,32", "false"),
 ])  # fmt: skip
-def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, recorded, antmaze_2x4, tmp_path):
+def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, hidden, recorded, antmaze_2x4, tmp_path):
     """What ``train.compile`` did is in config.json, so a resumed run keeps it (whatever --steps it gets)."""
-    run = start(algo, str(antmaze_2x4), tmp_path / "run", TrainConfig(steps=steps, compile=setting, **TRAIN), SMALL)
+    config = TrainConfig(steps=steps, compile=setting, **TRAIN)
+    run = start(algo, str(antmaze_2x4), tmp_path / "run", config, {"hidden": hidden})
     run.release()
     assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["compile"] == recorded
     again = resume(tmp_path / "run", steps + 1)
