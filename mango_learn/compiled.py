@@ -95,8 +95,8 @@ def adam_step(group: AdamGroup, grads: list[torch.Tensor]) -> None:
 def resolve_compile(setting: str, agent_cls: type[Agent], steps: int, widest: int = 0) -> str:
     """``train.compile`` as a run records it: "true" or "false". "auto" is true when ``agent_cls`` is compilable,
     the run has at least ``COMPILE_MIN_STEPS`` steps and its widest hidden layer (``widest``) is at most
-    ``COMPILE_MAX_WIDTH``: there the compiled step is 10–40 % faster on the CPU; at OGBench's 3×512 it is within
-    ±10 % of eager (docs/performance.md). "true" for an algorithm whose losses draw random numbers is refused."""
+    ``COMPILE_MAX_WIDTH``: there the compiled step is 5–48 % faster on the CPU; at OGBench's 3×512 it is within
+    ±11 % of eager (docs/performance.md). "true" for an algorithm whose losses draw random numbers is refused."""
     if setting == "true" and not agent_cls.compilable:
         raise MangoError(f"{agent_cls.__name__.lower()}: its losses draw random numbers, so its step cannot be one "
                          "compiled graph; train it with --set compile=false (or auto)")  # fmt: skip

@@ -13,7 +13,7 @@ from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.data import SamplerConfig
 
 COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's cache, a minute cold) doesn't pay
-COMPILE_MAX_WIDTH = 511  # auto compiles networks up to this wide: wider, compiled and eager steps are within ±10 %
+COMPILE_MAX_WIDTH = 511  # auto compiles networks up to this wide: wider, compiled and eager steps are within ±11 %
 
 
 @dataclass(frozen=True)

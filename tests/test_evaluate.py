@@ -100,7 +100,15 @@ def test_eval_cli(pointmaze_2x1, tmp_path):
     p = subprocess.run([sys.executable, "-m", "mango_learn.cli", *args], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr
     assert "task 3: success" in p.stdout and "overall success" in p.stdout
-    assert json.loads((tmp_path / "r.json").read_text())["tasks"][0]["task_id"] == 3
+    first = json.loads((tmp_path / "r.json").read_text())
+    assert first["tasks"][0]["task_id"] == 3
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", *args[:-1], str(tmp_path / "r2.json"), "--workers",
+                        "2"], capture_output=True, text=True, env=env)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert json.loads((tmp_path / "r2.json").read_text())["tasks"] == first["tasks"]  # simulators in 2 processes
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", *args, "--workers", "0"], capture_output=True,
+                       text=True, env=env)  # fmt: skip
+    assert p.returncode == 2 and "--workers" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run([sys.executable, "-m", "mango_learn.cli", "eval", str(tmp_path / "run"), "--env",
                         "antmaze-medium-v0", "--episodes", "1"], capture_output=True, text=True, env=env)  # fmt: skip
     assert p.returncode == 1 and "observations have 29 columns" in p.stderr and "Traceback" not in p.stderr
