@@ -1,9 +1,10 @@
 """The simulators of an evaluation's episodes, split over worker processes and stepped in lockstep.
 
-``EpisodeEnvs(env_id, episodes, workers)`` holds one OGBench env per episode; episode ``e`` lives in worker
-``e * workers // episodes`` (contiguous chunks). Each call sends every worker its share at once and waits for all,
-so the simulators of different workers step in parallel while the caller makes one batched policy call per step.
-With one worker the envs live in this process.
+``EpisodeEnvs(env_id, episodes, workers)`` holds one OGBench env per episode; episode ``e`` belongs to worker
+``e * workers // episodes`` (contiguous chunks). Worker 0 is the calling process itself and workers 1… are spawned
+processes: each step sends every process its share at once, steps worker 0's share here meanwhile, then collects
+the answers, so ``workers`` simulators run at once on ``workers`` cores and the caller makes one batched policy call
+per step. With one worker everything stays in this process.
 
 Every episode's reset is seeded on its own: the env's ``seed`` and, because OGBench's mazes draw their start and goal
 noise from numpy's global generator, ``np.random.seed`` with a value derived from (seed, task, episode) right before
@@ -110,25 +111,23 @@ class EpisodeEnvs:
         self.owner = [e * workers // episodes for e in range(episodes)]  # episode → worker
         chunks = [[e for e in range(episodes) if self.owner[e] == w] for w in range(workers)]
         self.local: _Envs | None = None
-        self.conns: list[Any] = []
+        self.conns: list[Any] = []  # worker w >= 1 answers on conns[w - 1]; worker 0 is this process
         self.procs: list[Any] = []
-        if workers == 1:
-            self.local = _Envs(env_id, chunks[0])
-        else:
-            ctx = mp.get_context("spawn")  # never fork a process that may run torch threads
-            try:
-                for chunk in chunks:
-                    parent, child = ctx.Pipe()
-                    proc = ctx.Process(target=_serve, args=(child, env_id, chunk), daemon=True)
-                    proc.start()
-                    child.close()
-                    self.conns.append(parent)
-                    self.procs.append(proc)
-                for conn in self.conns:
-                    self._answer(conn)
-            except BaseException:
-                self.close()
-                raise
+        ctx = mp.get_context("spawn")  # never fork a process that may run torch threads
+        try:
+            for chunk in chunks[1:]:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_serve, args=(child, env_id, chunk), daemon=True)
+                proc.start()
+                child.close()
+                self.conns.append(parent)
+                self.procs.append(proc)
+            self.local = _Envs(env_id, chunks[0])  # built while the workers start
+            for conn in self.conns:
+                self._answer(conn)
+        except BaseException:
+            self.close()
+            raise
         self.width, self.num_tasks = self._call({0: ("info", ())})[0]
 
     def _answer(self, conn: Any) -> Any:
@@ -141,12 +140,14 @@ class EpisodeEnvs:
         return value
 
     def _call(self, calls: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
-        """``{worker: (method, args)}`` sent to all at once, then every answer collected."""
-        if self.local is not None:
-            return {w: getattr(self.local, m)(*a) for w, (m, a) in calls.items()}
+        """``{worker: (method, args)}``: sent to the worker processes first, then worker 0's share done here while
+        they work, then their answers collected."""
+        assert self.local is not None, "closed"
         for w, message in calls.items():
-            self.conns[w].send(message)
-        return {w: self._answer(self.conns[w]) for w in calls}
+            if w:
+                self.conns[w - 1].send(message)
+        answers = {0: getattr(self.local, calls[0][0])(*calls[0][1])} if 0 in calls else {}
+        return {**answers, **{w: self._answer(self.conns[w - 1]) for w in calls if w}}
 
     def reset(self, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """Every episode reset for ``task_id``: (observations, goals), float32 [E, D] each."""
