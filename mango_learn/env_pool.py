@@ -6,9 +6,11 @@ processes: each step sends every process its share at once, steps worker 0's sha
 the answers, so ``workers`` simulators run at once on ``workers`` cores and the caller makes one batched policy call
 per step. With one worker everything stays in this process.
 
-Every episode's reset is seeded on its own: the env's ``seed`` and, because OGBench's mazes draw their start and goal
-noise from numpy's global generator, ``np.random.seed`` with a value derived from (seed, task, episode) right before
-that episode's reset. The episodes are then the same whatever the number of workers (tested).
+Every episode's reset is seeded on its own: the env's ``seed``, its action space's (OGBench's reset steps the robot
+with a few sampled actions before it reads the goal observation) and, because OGBench's mazes draw their start and
+goal noise from numpy's global generator, ``np.random.seed`` with a value derived from (seed, task, episode) right
+before that episode's reset. The episodes are then the same whatever the number of workers, and from run to run
+(tested).
 """
 
 from __future__ import annotations
@@ -66,6 +68,9 @@ class _Envs:
         try:
             for e, env_seed, global_seed in seeds:
                 np.random.seed(global_seed)
+                # OGBench's reset takes a few action_space.sample() steps before it reads the goal observation (the
+                # ant's joint angles in it come from them); unseeded, that space draws from fresh OS entropy.
+                self.envs[e].action_space.seed(env_seed)
                 ob, info = self.envs[e].reset(seed=env_seed, options={"task_id": task_id})
                 out.append((np.asarray(ob, np.float32), np.asarray(info["goal"], np.float32)))
         finally:

@@ -130,6 +130,7 @@ def record_videos(policy: ActsFromState, env_id: str, tasks: tuple[int, ...], di
     try:
         for k in tasks:
             np.random.seed(seed * 1000 + k)
+            env.action_space.seed(seed * 100_000 + k * 1000 + 999)  # its goal observation's random steps
             ob, info = env.reset(seed=seed * 100_000 + k * 1000 + 999, options={"task_id": k})
             goal = np.asarray(info["goal"], np.float32)[None]
             frames, done, t = [], False, 0

@@ -66,6 +66,11 @@ def test_the_episodes_do_not_depend_on_the_number_of_workers():
         np.testing.assert_array_equal(a, b)
     obs = views[1][0]
     assert not np.array_equal(obs[0], obs[1])  # the start noise differs between episodes
+    goals = []  # the ant's goal observation holds joint angles from random steps OGBench's reset takes
+    for workers in (1, 2):
+        with EpisodeEnvs("antmaze-medium-v0", 2, workers) as envs:
+            goals.append(envs.reset(2, seed=1)[1])
+    np.testing.assert_array_equal(goals[0], goals[1])
     one = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4, 5), episodes=3, seed=3)
     two = run_tasks(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", tasks=(4, 5), episodes=3, seed=3,
                     workers=2)  # fmt: skip
