@@ -9,8 +9,9 @@ per step. With one worker everything stays in this process.
 Every episode's reset is seeded on its own: the env's ``seed``, its action space's (OGBench's reset steps the robot
 with a few sampled actions before it reads the goal observation) and, because OGBench's mazes draw their start and
 goal noise from numpy's global generator, ``np.random.seed`` with a value derived from (seed, task, episode) right
-before that episode's reset. The episodes are then the same whatever the number of workers, and from run to run
-(tested).
+before that episode's reset; each episode then keeps that generator's stream as its own through its steps (the
+teleport mazes draw teleporter exits from it in ``step``). The episodes are the same whatever the number of
+workers, and from run to run (tested).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ class _Envs:
 
     def __init__(self, env_id: str, episodes: list[int]) -> None:
         self.envs = {e: make_env(env_id) for e in episodes}
+        self.streams: dict[int, tuple] = {}  # each episode's own state of numpy's global generator
 
     def info(self) -> tuple[int, int]:
         env = next(iter(self.envs.values()))
@@ -72,16 +74,25 @@ class _Envs:
                 # ant's joint angles in it come from them); unseeded, that space draws from fresh OS entropy.
                 self.envs[e].action_space.seed(env_seed)
                 ob, info = self.envs[e].reset(seed=env_seed, options={"task_id": task_id})
+                self.streams[e] = np.random.get_state()
                 out.append((np.asarray(ob, np.float32), np.asarray(info["goal"], np.float32)))
         finally:
             np.random.set_state(saved)
         return out
 
     def step(self, actions: list[tuple[int, np.ndarray]]) -> list[tuple[np.ndarray, bool, bool, bool]]:
+        """Each env steps with numpy's global generator set to its episode's own stream (the teleport mazes draw
+        where a teleporter sends the ant from it during ``step``), so no episode's draws depend on another's."""
         out = []
-        for e, action in actions:
-            ob, _, terminated, truncated, info = self.envs[e].step(action)
-            out.append((np.asarray(ob, np.float32), bool(terminated), bool(truncated), bool(info["success"])))
+        saved = np.random.get_state()
+        try:
+            for e, action in actions:
+                np.random.set_state(self.streams[e])
+                ob, _, terminated, truncated, info = self.envs[e].step(action)
+                self.streams[e] = np.random.get_state()
+                out.append((np.asarray(ob, np.float32), bool(terminated), bool(truncated), bool(info["success"])))
+        finally:
+            np.random.set_state(saved)
         return out
 
     def close(self) -> None:
