@@ -23,6 +23,7 @@ Ratios are Mango's time over OGBench's one-agent time of the same size and algor
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -175,8 +176,6 @@ class MangoConfig:
         self.n = max(3, math.ceil(seconds / (self.time(1) / 1e3)))  # steps per round
 
     def steps(self, n: int) -> None:
-        import contextlib
-
         import torch
 
         from mango_learn.train import gradient_step

@@ -113,10 +113,11 @@ def check_value(what: str, value: Any, hint: Any, text: bool = False) -> Any:
         return value
     if origin is Literal:
         choices = typing.get_args(base)
-        if isinstance(value, bool) and "true" in choices and "false" in choices:
-            value = "true" if value else "false"  # a bool for a true/false/auto choice (and runs that stored one)
-        elif text and str(value).lower() in _BOOLS and "true" in choices:
-            value = "true" if _BOOLS[str(value).lower()] else "false"
+        if "true" in choices and "false" in choices:  # a true/false/auto choice: a bool (as runs stored it) or 1/0
+            if isinstance(value, bool):
+                value = "true" if value else "false"
+            elif text and str(value).lower() in _BOOLS:
+                value = "true" if _BOOLS[str(value).lower()] else "false"
         if value not in choices:
             raise MangoError(f"{what}: expected {expected(hint)}, got {value!r}")
         return value

@@ -29,7 +29,7 @@ import torch
 from torch.func import functional_call, grad
 
 from mango_data.errors import MangoError
-from mango_learn.agents.base import Agent, Metrics
+from mango_learn.agents.base import Agent, Metrics, group_metrics
 from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
 from mango_learn.data import Sampler
 
@@ -160,7 +160,7 @@ class CompiledStep:
             agent.clip_gradients(group, gradients)
             adam_step(adam, gradients)
             total = total + loss
-            metrics.update({f"{group}/{k}": v for k, v in info.items()} if len(self.plan) > 1 else info)
+            metrics.update(group_metrics(self.plan, group, info))
         agent.after_step()
         return total, metrics
 

@@ -246,7 +246,6 @@ def gradient_step(
     with autocast:
         batch = agent.encode(batch)
     updates = agent.updates(batch)
-    groups = agent.optimizer_groups()
     total: torch.Tensor | None = None
     metrics: dict[str, torch.Tensor] = {}
     while True:
@@ -258,7 +257,7 @@ def gradient_step(
         optimizer = optimizers[group]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        agent.clip_gradients(group, [p.grad for p in groups[group] if p.grad is not None])
+        agent.clip_gradients(group, [p.grad for g in optimizer.param_groups for p in g["params"] if p.grad is not None])
         optimizer.step()
         total = loss.detach() if total is None else total + loss.detach()
         metrics.update(info)

@@ -99,7 +99,7 @@ class Agent(nn.Module):
         plan = self.loss_plan()
         for group, loss_name in plan:
             loss, info = getattr(self, loss_name)(batch)
-            yield group, loss, ({f"{group}/{k}": x for k, x in info.items()} if len(plan) > 1 else info)
+            yield group, loss, group_metrics(plan, group, info)
 
     def optimizer_groups(self) -> dict[str, list[nn.Parameter]]:
         """The parameters each optimizer group steps (one Adam per group)."""
@@ -114,6 +114,11 @@ class Agent(nn.Module):
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for name, p in self.named_parameters() if not name.startswith("target_")]
+
+
+def group_metrics(plan: list[tuple[str, str]], group: str, info: Metrics) -> Metrics:
+    """A loss's metrics as the trainer logs them: under ``<group>/`` when the plan has more than one group."""
+    return {f"{group}/{k}": v for k, v in info.items()} if len(plan) > 1 else info
 
 
 def summed(updates: Iterator[Update]) -> tuple[torch.Tensor, Metrics]:
