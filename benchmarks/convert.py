@@ -12,9 +12,9 @@ What is measured:
   raw (``np.save``, no fsync) to a temporary directory. No converter can read the source and write its bytes faster
   than this by much, so ``ratio_to_limit = wall_s / limit_s`` says how close the converter is to the floor.
 - The conversion: ``mango-data convert FILE --factorization 2x4 --out OUT --force --workers W`` as a child process,
-  for W = 1 and 2. For each: wall seconds, rows/s, the child's own peak RSS (``ru_maxrss`` from ``os.wait4``), the
-  peak RSS over the source file's bytes and over the decoded bytes of the arrays the converter reads (observations,
-  actions, terminals), and the output's size.
+  for W = 1 and 2. For each: wall seconds, rows/s, the child's own peak RSS (``VmHWM``, read by the child as it
+  exits), the peak RSS over the source file's bytes and over the decoded bytes of the arrays the converter reads
+  (observations, actions, terminals), and the output's size.
 
 With ``--repeat N`` the limit and the conversions are measured in N interleaved rounds; times are medians, peak RSS
 the largest. ``limit_with_output_s`` is a second floor: decompressing the source plus writing the converter's own
@@ -144,15 +144,6 @@ def measure_output_write(dataset: Path, scratch: Path) -> tuple[float, int]:
     return seconds, sum(a.nbytes for a in arrays.values())
 
 
-def mango_data_command() -> list[str]:
-    """The ``mango-data`` script of this interpreter's environment (else the one on PATH)."""
-    beside = Path(sys.executable).with_name("mango-data")
-    found = str(beside) if beside.exists() else shutil.which("mango-data")
-    if found is None:
-        sys.exit("mango-data is not installed (pip install -e .)")
-    return [found]
-
-
 def disk_usage(root: Path) -> tuple[int, int]:
     """(apparent bytes, allocated bytes) of every file under ``root``."""
     apparent = allocated = 0
@@ -170,23 +161,41 @@ class ChildRun:
     peak_rss_bytes: int
 
 
+# The child's own peak RSS. Neither ``os.wait4``'s ``ru_maxrss`` nor the child's ``getrusage`` will do: Linux keeps
+# the high-water mark of the memory a process had before ``exec`` (here: this benchmark's, with the source it just
+# loaded), so a small child reports the parent's size. ``VmHWM`` in ``/proc/self/status`` is the peak of the
+# process's memory since its ``exec``, read by the child itself as it exits.
+LAUNCHER = """
+import atexit, sys
+report = sys.argv.pop(1)
+def peak():
+    with open("/proc/self/status") as status, open(report, "w") as out:
+        out.write(next(line.split()[1] for line in status if line.startswith("VmHWM:")))
+atexit.register(peak)
+from mango_data.cli import main
+sys.argv[0] = "mango-data"
+main()
+"""
+
+
 def run_child(argv: list[str], log_path: Path) -> ChildRun:
-    """Run ``argv``; return its wall time and its own peak RSS (from ``os.wait4``, not this process's children)."""
+    """Run ``mango-data argv`` in a fresh interpreter; return its wall time and its own peak RSS (``VmHWM``)."""
+    report = log_path.with_suffix(".peak")
+    report.unlink(missing_ok=True)
+    command = [sys.executable, "-c", LAUNCHER, str(report), *argv]
     with open(log_path, "wb") as out:
         start = time.perf_counter()
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
-        _, status, usage = os.wait4(proc.pid, 0)
+        proc = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
         seconds = time.perf_counter() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here; tell Popen so it does not wait again
     if proc.returncode != 0:
         sys.stderr.write(log_path.read_text(errors="replace"))
-        sys.exit(f"{' '.join(argv)} failed with status {proc.returncode}")
-    return ChildRun(seconds, usage.ru_maxrss * 1024)  # ru_maxrss is in KiB on Linux
+        sys.exit(f"mango-data {' '.join(argv)} failed with status {proc.returncode}")
+    return ChildRun(seconds, int(report.read_text()) * 1024)  # VmHWM is in kB
 
 
 def convert_argv(source: Path, out: Path, workers: int) -> list[str]:
-    return [*mango_data_command(), "convert", str(source), "--factorization", FACTORIZATION, "--out", str(out),
-            "--force", "--workers", str(workers)]  # fmt: skip
+    return ["convert", str(source), "--factorization", FACTORIZATION, "--out", str(out), "--force",
+            "--workers", str(workers)]  # fmt: skip
 
 
 def median(values: list[float]) -> float:

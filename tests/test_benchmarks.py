@@ -27,3 +27,16 @@ def test_table_lines_up_value_limit_and_ratio():
     lines = text.splitlines()
     assert lines[0].split()[:4] == ["figure", "value", "limit", "ratio"]
     assert "4.00×" in lines[1] and "the floor" in lines[1] and "0.50×" in lines[2]
+
+
+def test_convert_benchmark_measures_the_childs_own_peak_memory(tmp_path):
+    """A child exec'd from a large process reports that process's size as its ru_maxrss (Linux keeps the
+    pre-exec high-water mark); the benchmark reads the child's own VmHWM instead."""
+    import numpy as np
+
+    from benchmarks.convert import run_child
+
+    held = np.ones(600 << 20, dtype=np.uint8)  # this process: 600 MiB more resident
+    run = run_child(["--version"], tmp_path / "version.log")
+    assert "mango-data, version" in (tmp_path / "version.log").read_text()
+    assert 10 << 20 < run.peak_rss_bytes < 300 << 20 < held.nbytes

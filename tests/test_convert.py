@@ -412,3 +412,45 @@ def test_publish_never_replaces_what_appeared_meanwhile(tmp_path):
     with pytest.raises(MangoError, match=r"out: not a Mango dataset \(no manifest.json\); refusing to replace it"):
         publish(tmp, other, replace=True)
     assert (other / "theirs.txt").read_text() == "keep me" and (tmp / "manifest.json").exists()
+
+
+def _flip_in_member(path: Path, member: str, at: int) -> None:
+    """Flip one byte ``at`` bytes into ``member``'s data in the archive (its directory entry stays as it was)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(member)
+    raw = bytearray(path.read_bytes())
+    lengths = raw[info.header_offset + 26 : info.header_offset + 30]  # the local header's name and extra lengths
+    start = info.header_offset + 30 + int.from_bytes(lengths[:2], "little") + int.from_bytes(lengths[2:], "little")
+    raw[start + at] ^= 0x40
+    path.write_bytes(bytes(raw))
+
+
+def test_a_flipped_byte_in_a_stored_member_fails_its_crc(antmaze_npz, tmp_path):
+    """np.savez (not _compressed) stores members raw: only the zip's CRC-32 notices a changed value."""
+    src = load_arrays(antmaze_npz)
+    path = tmp_path / "stored.npz"
+    np.savez(path, observations=src["observations"], actions=src["actions"], terminals=src["terminals"])
+    _flip_in_member(path, "observations.npy", 4000)
+    out = tmp_path / "out" / "ds"
+    with pytest.raises(MangoError, match=r"stored.npz: 'observations' fails its CRC-32 check") as err:
+        _convert(path, out)
+    assert "\n" not in str(err.value)
+    _assert_nothing_written(out)
+
+
+def test_inflate_gives_numpys_arrays_stored_or_deflated(antmaze_npz, tmp_path, monkeypatch):
+    """The reader's own inflate (ISA-L, else zlib) gives exactly what np.load gives, for both zip methods."""
+    from mango_data.sources import ogbench
+
+    src = load_arrays(antmaze_npz)
+    stored = tmp_path / "stored.npz"
+    np.savez(stored, **src)
+    for path in (antmaze_npz, stored):
+        for lib in (ogbench.inflate_lib, __import__("zlib")):
+            monkeypatch.setattr(ogbench, "inflate_lib", lib)
+            got = ogbench.load_npz(path)
+            assert np.array_equal(got.observations, src["observations"].astype(np.float32))
+            assert np.array_equal(got.actions, src["actions"].astype(np.float32))
+            assert np.array_equal(got.episode_ends, np.flatnonzero(src["terminals"]) + 1)

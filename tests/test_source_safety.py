@@ -453,7 +453,7 @@ def test_bounded_codec_writes_what_zarr_writes(small_dataset):
 
     meta = json.loads((small_dataset / "shards" / "shard-00000.zarr" / "data" / "state" / "zarr.json").read_text())
     inner = meta["codecs"][0]["configuration"]["codecs"]
-    assert {"name": "zstd", "configuration": {"level": 1, "checksum": True}} in inner
+    assert {"name": "zstd", "configuration": {"level": -1, "checksum": True}} in inner
     assert zarr.config.get("codecs.zstd") == "mango_data.format.codecs.BoundedZstdCodec"
     assert BoundedZstdCodec(level=1, checksum=True).to_dict() == {"name": "zstd",
                                                                   "configuration": {"level": 1, "checksum": True}}

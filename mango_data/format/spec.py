@@ -2,7 +2,8 @@
 
 A dataset is a directory (or fsspec URL) holding ``manifest.json`` and ``shards/shard-00000.zarr``, ... Every shard is
 a zarr v3 group of whole episodes. Arrays are time-first and chunked along time only; each zarr shard file holds
-``BLOCK_ROWS`` rows in inner chunks of about ``TARGET_CHUNK_BYTES``, compressed with zstd (with its frame checksum).
+``BLOCK_ROWS`` rows in inner chunks of about ``TARGET_CHUNK_BYTES``, compressed with zstd (fast level -1, with its
+frame checksum).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ SHARD_DIR = "shards"
 DEFAULT_SHARD_ROWS = 1_000_000
 TARGET_CHUNK_BYTES = 2 << 20
 BLOCK_ROWS = 1 << 16  # rows per zarr shard file (and per write) in every array
-ZSTD_LEVEL = 1
+ZSTD_LEVEL = -1  # zstd's fast mode: float states barely compress at any level; see docs/format.md
 
 EPISODE_ENDS = "meta/episode_ends"
 SHARD_PATH_RE = re.compile(r"^shards/shard-\d{5,}\.zarr$")

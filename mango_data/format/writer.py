@@ -244,9 +244,9 @@ def write_shards(
 
     All arrays advance together in blocks of ``block_rows`` rows (one zarr shard file each): ``make_block(lo, hi)``
     builds what the arrays' ``rows`` read (e.g. the goal rows, gathered once per block). Two stages overlap: this
-    thread builds and hashes block i+1 (in row order, so hashes do not depend on ``workers``) while ``workers``
-    threads hand block i to zarr, which compresses its chunks in its own threads. At most two blocks are in
-    memory.
+    thread builds block i+1 while ``workers`` threads hash block i's arrays and hand them to zarr, which
+    compresses their chunks in its own threads. Block i+1's tasks start once block i's are done, so every array
+    is hashed in row order and hashes do not depend on ``workers``. At most two blocks are in memory.
 
     With ``staging`` (``root`` is ``staging.dataset``), a shard an interrupted run finished is reused when it verifies
     (``_reuse``), and each shard written gets its completion record."""
@@ -255,7 +255,9 @@ def write_shards(
     logical = {name: hashlib.sha256() for name in arrays}
     ends_hash = hashlib.sha256(np.ascontiguousarray(episode_ends, dtype=np.int64).data)
 
-    def store(z: zarr.Array, local_lo: int, data: np.ndarray) -> None:
+    def store(shard_hash, logical_hash, z: zarr.Array, local_lo: int, data: np.ndarray) -> None:
+        shard_hash.update(data.data)  # hashlib lets go of the GIL: the arrays hash in parallel, each in row order
+        logical_hash.update(data.data)
         z[local_lo : local_lo + data.shape[0]] = data
 
     entries = []
@@ -293,12 +295,12 @@ def write_shards(
                 datas = {
                     name: np.ascontiguousarray(spec.rows(block), dtype=spec.dtype) for name, spec in arrays.items()
                 }
-                for name, data in datas.items():
-                    hashes[name].update(data.data)
-                    logical[name].update(data.data)
-                for f in in_flight:
+                for f in in_flight:  # block i-1 is hashed and stored before block i's tasks start: row order
                     f.result()
-                in_flight = [pool.submit(store, zs[name], local_lo, data) for name, data in datas.items()]
+                in_flight = [
+                    pool.submit(store, hashes[name], logical[name], zs[name], local_lo, data)
+                    for name, data in datas.items()
+                ]
                 done += hi - lo
                 if progress is not None:
                     progress(done, n)

@@ -8,6 +8,7 @@ file (the "compact" view of ``ogbench.utils.load_dataset``), so episodes keep al
 
 from __future__ import annotations
 
+import struct
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -21,13 +22,21 @@ from numpy.lib import format as npy
 from mango_data.errors import MangoError
 from mango_data.sources.base import JointControlSource, SourceFile, check_finite, file_identity, open_regular
 
+try:  # ISA-L's inflate, about 1.5x zlib's on simulator floats; the same bytes out
+    from isal import isal_zlib as inflate_lib
+except ImportError:  # pragma: no cover - isal is a dependency; zlib is the fallback where no wheel exists
+    inflate_lib = zlib
+
 REQUIRED_KEYS = ("observations", "actions", "terminals")
 ROW_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")  # every array with one entry per row
 FORMAT = "ogbench-npz"
 DEFLATE_RATIO = 1032  # deflate's ceiling: a 258-byte match per ~2 bits of code, so at most ~1032 bytes out per byte in
 MEMBER_SLACK = 1024  # bytes a tiny member may exceed the ratio by (headers, the last block)
 BLOCK_BYTES = 16 << 20  # how much of a member is decompressed at a time
-NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, NotImplementedError)
+RAW_BYTES = 1 << 20  # how much compressed input is read at a time
+LOCAL_HEADER = struct.Struct("<4s22xHH")  # a zip local file header: signature, ..., name length, extra length
+NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, inflate_lib.error, EOFError, OSError, ValueError, KeyError,
+              NotImplementedError)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -117,40 +126,111 @@ def _declared(zf: zipfile.ZipFile, archive_bytes: int, where: str) -> dict[str, 
     return members
 
 
-def _load(zf: zipfile.ZipFile, m: Member, where: str, as_float32: bool) -> np.ndarray:
+class _MemberData:
+    """The uncompressed bytes of one stored or deflated member, read front to back straight from the archive file
+    and inflated with ``inflate_lib``; ``finish`` checks that nothing follows and that the CRC-32 is the zip's."""
+
+    def __init__(self, raw, info: zipfile.ZipInfo, key: str, where: str) -> None:
+        self.key, self.where, self.info = key, where, info
+        raw.seek(info.header_offset)
+        header = raw.read(LOCAL_HEADER.size)
+        if len(header) != LOCAL_HEADER.size or header[:4] != b"PK\x03\x04":
+            raise MangoError(f"{where}: '{key}' has no local zip header where the directory says (corrupt archive?)")
+        name_bytes, extra_bytes = LOCAL_HEADER.unpack(header)[1:]
+        raw.seek(info.header_offset + LOCAL_HEADER.size + name_bytes + extra_bytes)
+        self._raw = raw
+        self._compressed_left = info.compress_size
+        self._inflate = inflate_lib.decompressobj(-15) if info.compress_type == zipfile.ZIP_DEFLATED else None
+        self._input = b""  # compressed bytes read but not yet inflated
+        self._crc = 0
+        self._done = 0  # uncompressed bytes handed out
+
+    def _more_input(self) -> bytes:
+        data = self._raw.read(min(RAW_BYTES, self._compressed_left))
+        self._compressed_left -= len(data)
+        return data
+
+    def read(self, size: int) -> bytes:
+        """Exactly ``size`` more bytes (a MangoError if the member ends first)."""
+        parts, need = [], size
+        while need > 0:
+            if self._inflate is None:
+                if not self._input and self._compressed_left:
+                    self._input = self._more_input()
+                out, self._input = self._input[:need], self._input[need:]
+            else:
+                if not self._input and self._compressed_left:
+                    self._input = self._more_input()
+                if not self._input and self._inflate.eof:
+                    out = b""
+                else:
+                    out = self._inflate.decompress(self._input, need)
+                    self._input = self._inflate.unconsumed_tail
+                    if not out and not self._input and not self._compressed_left:
+                        out = self._inflate.flush()
+                        if not out:
+                            break
+            if not out:
+                break
+            self._crc = inflate_lib.crc32(out, self._crc)
+            parts.append(out)
+            need -= len(out)
+        data = parts[0] if len(parts) == 1 else b"".join(parts)
+        if len(data) != size:
+            raise MangoError(f"{self.where}: '{self.key}' ends early (truncated?)")
+        self._done += size
+        return data
+
+    def skip_to(self, offset: int) -> None:
+        """Read and discard up to uncompressed offset ``offset`` (the start of the array data)."""
+        if offset > self._done:
+            self.read(offset - self._done)
+
+    def finish(self) -> None:
+        """A MangoError if the member holds more bytes than were read, or its CRC-32 is not the directory's."""
+        extra = False
+        if self._inflate is None:
+            extra = bool(self._input or self._compressed_left)
+        else:
+            while (self._input or self._compressed_left) and not self._inflate.eof and not extra:
+                if not self._input:
+                    self._input = self._more_input()
+                extra = bool(self._inflate.decompress(self._input, 1))
+                self._input = self._inflate.unconsumed_tail
+        if extra or self._done != self.info.file_size:
+            raise MangoError(f"{self.where}: '{self.key}' holds more bytes than its header declares")
+        if self._inflate is not None and not self._inflate.eof:
+            raise MangoError(f"{self.where}: '{self.key}' ends early (truncated?)")
+        if self._crc != self.info.CRC:
+            raise MangoError(f"{self.where}: '{self.key}' fails its CRC-32 check (corrupt archive)")
+
+
+def _load(raw, m: Member, where: str, as_float32: bool) -> np.ndarray:
     """Member ``m``'s array, decompressed a block of rows at a time into its final array (float32 for
     observations and actions, cast block by block), each block checked for NaN, inf and (wider floats) values
-    beyond float32 before it is kept: memory is the result, never the source's width or a second copy."""
+    beyond float32 before it is kept: memory is the result, never the source's width or a second copy. ``raw``:
+    the archive file."""
     out = np.empty(m.shape, dtype=np.float32 if as_float32 else m.dtype)
     row_bytes = m.dtype.itemsize
     for d in m.shape[1:]:
         row_bytes *= d
-    with zf.open(m.info) as fp:
-        npy.read_magic(fp)
-        fp.seek(m.info.file_size - row_bytes * m.rows)  # the data start (headers were checked to end there)
-        if m.fortran and len(m.shape) > 1:
-            data = np.frombuffer(_exactly(fp, row_bytes * m.rows, m.key, where), m.dtype).reshape(m.shape[::-1]).T
-            check_finite(data, m.key, where)
-            out[...] = data
-        else:
-            step = max(1, BLOCK_BYTES // max(1, row_bytes))
-            for lo in range(0, m.rows, step):
-                hi = min(m.rows, lo + step)
-                block = np.frombuffer(_exactly(fp, row_bytes * (hi - lo), m.key, where), m.dtype)
-                block = block.reshape((hi - lo, *m.shape[1:]))
-                if as_float32:
-                    check_finite(block, m.key, where, offset=lo)
-                out[lo:hi] = block
-        if fp.read(1):
-            raise MangoError(f"{where}: '{m.key}' holds more bytes than its header declares")
+    fp = _MemberData(raw, m.info, m.key, where)
+    fp.skip_to(m.info.file_size - row_bytes * m.rows)  # the data start (headers were checked to end there)
+    if m.fortran and len(m.shape) > 1:
+        data = np.frombuffer(fp.read(row_bytes * m.rows), m.dtype).reshape(m.shape[::-1]).T
+        check_finite(data, m.key, where)
+        out[...] = data
+    else:
+        step = max(1, BLOCK_BYTES // max(1, row_bytes))
+        for lo in range(0, m.rows, step):
+            hi = min(m.rows, lo + step)
+            block = np.frombuffer(fp.read(row_bytes * (hi - lo)), m.dtype)
+            block = block.reshape((hi - lo, *m.shape[1:]))
+            if as_float32:
+                check_finite(block, m.key, where, offset=lo)
+            out[lo:hi] = block
+    fp.finish()
     return out
-
-
-def _exactly(fp, size: int, key: str, where: str) -> bytes:
-    data = fp.read(size)
-    if len(data) != size:
-        raise MangoError(f"{where}: '{key}' ends early (truncated?)")
-    return data
 
 
 def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None) -> JointControlSource:
@@ -167,11 +247,11 @@ def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None
                 raw.seek(0)
                 with zipfile.ZipFile(raw) as zf:
                     members = _declared(zf, archive_bytes, where)
-                    episode_ends = _episode_ends(_load(zf, members["terminals"], where, False), where)
+                    episode_ends = _episode_ends(_load(raw, members["terminals"], where, False), where)
                     if on_episodes is not None:
                         on_episodes(episode_ends)
-                    observations = _load(zf, members["observations"], where, True)
-                    actions = _load(zf, members["actions"], where, True)
+                    observations = _load(raw, members["observations"], where, True)
+                    actions = _load(raw, members["actions"], where, True)
         except MangoError:
             identity.cancel()
             raise
