@@ -117,9 +117,15 @@ def manipulation_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
 
 
 def expert_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
-    out = _run("expert_train", ["--updates", "30" if quick else "300"])
-    rows = [_figure("expert", f"SAC update batch {out['batch_size']} {p}", r["update_ms"], "ms", r["flop_limit_ms"],
-                    f"matmul FLOPs at {r['matmul_gflops_per_s']:.0f} GFLOP/s") for p, r in out["precision"].items()]
+    out = _run("expert_train", ["--updates", "30", "--rounds", "1", "--no-compiled"] if quick else ["--updates", "300"])
+    rows = []
+    for p, r in out["precision"].items():
+        limit = f"matmul FLOPs at {r['matmul_gflops_per_s']:.0f} GFLOP/s"
+        rows.append(_figure("expert", f"SAC update batch {out['batch_size']} {p}", r["update_ms"], "ms",
+                            r["flop_limit_ms"], limit))  # fmt: skip
+        if "compiled_update_ms" in r:
+            rows.append(_figure("expert", f"SAC update batch {out['batch_size']} {p}, compiled",
+                                r["compiled_update_ms"], "ms", r["flop_limit_ms"], limit))  # fmt: skip
     return out, rows
 
 

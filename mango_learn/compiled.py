@@ -10,8 +10,9 @@ eager one and its checkpoint (the generator's state) resumes exactly.
 
 Adam's state lives in the trainer's ``torch.optim.Adam`` objects (``exp_avg``, ``exp_avg_sq``, ``step`` per
 parameter), stepped in place with PyTorch's own foreach formula; checkpoints are the same as an eager run's, and a
-run may be resumed with or without compilation. The bias corrections are computed in float64 from the step tensor
-where eager Adam computes them in Python floats: the two agree to rounding, not bit for bit.
+run may be resumed with or without compilation. The bias corrections are computed as eager Adam computes them, in
+Python floats, outside the graph (``adam_scalars``); the fused kernels still round differently from eager's, so the
+two agree to rounding, not bit for bit.
 
 On CPU, inductor generates C++/OpenMP kernels; on CUDA, ``mode="reduce-overhead"`` replays the step as a CUDA graph.
 Compiling takes tens of seconds, paid once per process and cached across runs by inductor's FX graph cache.
@@ -20,6 +21,7 @@ Compiling takes tens of seconds, paid once per process and cached across runs by
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 import types
 from dataclasses import dataclass
@@ -30,6 +32,7 @@ from torch.func import functional_call, grad
 
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics, group_metrics
+from mango_learn.agents.sac import ActionNoise, Transitions
 from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
 from mango_learn.data import Sampler
 
@@ -50,15 +53,20 @@ class AdamGroup:
 
 
 def adam_group(agent: Agent, group: str, optimizer: torch.optim.Optimizer) -> AdamGroup:
-    """The state of ``optimizer`` (a plain Adam over ``agent.optimizer_groups()[group]``), created as
+    """The state of ``optimizer`` (a plain Adam over ``agent.optimizer_groups()[group]``)."""
+    return adam_state(agent, agent.optimizer_groups()[group], optimizer, f"optimizer group {group!r}")
+
+
+def adam_state(module: torch.nn.Module, params: list[torch.Tensor], optimizer: torch.optim.Optimizer,
+               what: str) -> AdamGroup:  # fmt: skip
+    """The state of ``optimizer``, a plain Adam over ``params`` (parameters of ``module``), created as
     ``torch.optim.Adam`` creates it when it has none yet."""
-    params = agent.optimizer_groups()[group]
     [settings] = optimizer.param_groups
     if not isinstance(optimizer, torch.optim.Adam) or settings["params"] != params:
-        raise MangoError(f"compile: optimizer group {group!r} is not a plain Adam over the agent's parameters")
+        raise MangoError(f"compile: {what} is not a plain Adam over the parameters it trains")
     unsupported = {k: settings[k] for k in ("weight_decay", "amsgrad", "maximize", "capturable") if settings[k]}
     if unsupported or isinstance(settings["lr"], torch.Tensor):
-        raise MangoError(f"compile: optimizer group {group!r} uses Adam settings the compiled step does not "
+        raise MangoError(f"compile: {what} uses Adam settings the compiled step does not "
                          f"implement ({unsupported or 'a tensor learning rate'})")  # fmt: skip
     for p in params:
         state = optimizer.state[p]
@@ -66,7 +74,7 @@ def adam_group(agent: Agent, group: str, optimizer: torch.optim.Optimizer) -> Ad
             state["step"] = torch.tensor(0.0, dtype=torch.float32)
             state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-    names = {id(p): name for name, p in agent.named_parameters()}
+    names = {id(p): name for name, p in module.named_parameters()}
     state = [optimizer.state[p] for p in params]
     beta1, beta2 = settings["betas"]
     return AdamGroup([names[id(p)] for p in params], list(params), [s["exp_avg"] for s in state],
@@ -74,21 +82,29 @@ def adam_group(agent: Agent, group: str, optimizer: torch.optim.Optimizer) -> Ad
                      float(beta1), float(beta2), float(settings["eps"]))  # fmt: skip
 
 
+def adam_scalars(group: AdamGroup) -> torch.Tensor:
+    """[−lr / (1 − β₁ᵗ), √(1 − β₂ᵗ)] for the group's coming step t, computed as ``torch.optim.Adam`` computes
+    them (Python floats) and handed to the graph as a float32 tensor on the parameters' device. Outside the graph
+    because inductor inlines a scalar into every vector loop of the update that uses it: computed inside, each
+    16-element iteration of every parameter's update paid two ``pow`` in float64 (about 1 ms of a 5 ms SAC step)."""
+    t = float(group.steps[0]) + 1.0
+    values = [-group.lr / (1.0 - group.beta1**t), math.sqrt(1.0 - group.beta2**t)]
+    return torch.tensor(values, dtype=torch.float32, device=group.params[0].device)
+
+
 @torch.no_grad()
-def adam_step(group: AdamGroup, grads: list[torch.Tensor]) -> None:
-    """``torch.optim.Adam``'s foreach update (no weight decay, no amsgrad), in place."""
+def adam_step(group: AdamGroup, grads: list[torch.Tensor], scalars: torch.Tensor) -> None:
+    """``torch.optim.Adam``'s foreach update (no weight decay, no amsgrad), in place; ``scalars`` from
+    ``adam_scalars``."""
     torch._foreach_add_(group.steps, 1.0)
     torch._foreach_lerp_(group.exp_avg, grads, 1.0 - group.beta1)
     torch._foreach_mul_(group.exp_avg_sq, group.beta2)
     torch._foreach_addcmul_(group.exp_avg_sq, grads, grads, 1.0 - group.beta2)
-    t = group.steps[0].double()
-    bias1 = 1.0 - group.beta1**t
-    bias2_sqrt = (1.0 - group.beta2**t).sqrt()
     denom = torch._foreach_sqrt(group.exp_avg_sq)
-    torch._foreach_div_(denom, bias2_sqrt.float())
+    torch._foreach_div_(denom, scalars[1])
     torch._foreach_add_(denom, group.eps)
     update = torch._foreach_div(group.exp_avg, denom)
-    torch._foreach_mul_(update, (-group.lr / bias1).float())
+    torch._foreach_mul_(update, scalars[0])
     torch._foreach_add_(group.params, update)
 
 
@@ -142,7 +158,7 @@ class CompiledStep:
             return torch.autocast(device_type=self.device_type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _step(self, uniforms: torch.Tensor) -> tuple[torch.Tensor, Metrics]:
+    def _step(self, uniforms: torch.Tensor, scalars: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Metrics]:
         agent = self.agent
         batch = self.sampler.batch_from(uniforms, self.hierarchical, self.global_views)
         total = torch.zeros((), device=uniforms.device)
@@ -158,7 +174,7 @@ class CompiledStep:
             grads, (loss, info) = grad(loss_of, has_aux=True)(dict(zip(adam.names, adam.params, strict=True)))
             gradients = [grads[name] for name in adam.names]
             agent.clip_gradients(group, gradients)
-            adam_step(adam, gradients)
+            adam_step(adam, gradients, scalars[group])
             total = total + loss
             metrics.update(group_metrics(self.plan, group, info))
         agent.after_step()
@@ -166,12 +182,60 @@ class CompiledStep:
 
     def __call__(self) -> tuple[torch.Tensor, Metrics]:
         uniforms = self.sampler.uniforms(self.batch_size)
+        scalars = {group: adam_scalars(adam) for group, adam in self.groups.items()}
         # no_grad outside: the step's outputs need no backward of their own (torch.func.grad inside still
         # differentiates its losses), so AOTAutograd compiles a forward-only graph and saves no activations.
         with torch.no_grad():
             if self.compile_seconds is not None:
-                return self._compiled(uniforms)
+                return self._compiled(uniforms, scalars)
             start = time.perf_counter()
-            out = self._compiled(uniforms)
+            out = self._compiled(uniforms, scalars)
+        self.compile_seconds = time.perf_counter() - start
+        return out
+
+
+class CompiledSACUpdate:
+    """``update()``: one SAC update of the expert (``mango_learn.expert``) on a fresh replay batch, compiled on its
+    first call; returns the summed loss and the metrics, as the eager update's ``total_loss``.
+
+    The batch's indices and the two actions' noise are drawn outside the graph, from the run's generator and in the
+    eager update's order (``torch.randint`` of ``Replay.sample``, then ``SAC.draw_noise``), so a compiled run draws
+    the same numbers as an eager one; the graph gathers the batch from the replay tensors (fixed-size, filled in
+    place), differentiates ``total_loss`` with ``torch.func.grad``, steps Adam on the optimizer's own state and moves
+    the target critics."""
+
+    def __init__(self, sac: torch.nn.Module, optimizer: torch.optim.Optimizer, replay: Any, batch_size: int,
+                 generator: torch.Generator, backend: str = "inductor") -> None:  # fmt: skip
+        self.sac, self.replay, self.batch_size, self.generator = sac, replay, batch_size, generator
+        self.adam = adam_state(sac, sac.trainable_parameters(), optimizer, "the expert's optimizer")
+        self._compiled = torch.compile(_own_code(self._update), fullgraph=True, dynamic=False, backend=backend)
+        self.compile_seconds: float | None = None
+
+    def _update(self, stored: tuple[torch.Tensor, ...], index: torch.Tensor, noise_next: torch.Tensor,
+                noise: torch.Tensor, scalars: torch.Tensor) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
+        sac, adam = self.sac, self.adam
+        batch = Transitions(*(t[index] for t in stored))
+        draws = ActionNoise(noise_next, noise)
+
+        def loss_of(params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Any]:
+            loss, info = functional_call(sac, params, (batch, draws), strict=False)
+            return loss, (loss.detach(), {k: v.detach() for k, v in info.items()})
+
+        grads, (loss, info) = grad(loss_of, has_aux=True)(dict(zip(adam.names, adam.params, strict=True)))
+        adam_step(adam, [grads[name] for name in adam.names], scalars)
+        sac.after_step()
+        return loss, info
+
+    def __call__(self) -> tuple[torch.Tensor, Metrics]:
+        r = self.replay
+        index = torch.randint(r.size, (self.batch_size,), generator=self.generator)
+        noise = self.sac.draw_noise(self.batch_size, self.generator, r.obs)
+        stored = (r.obs, r.action, r.reward, r.mask, r.next_obs)
+        args = (stored, index, noise.next_action, noise.action, adam_scalars(self.adam))
+        with torch.no_grad():
+            if self.compile_seconds is not None:
+                return self._compiled(*args)
+            start = time.perf_counter()
+            out = self._compiled(*args)
         self.compile_seconds = time.perf_counter() - start
         return out

@@ -24,9 +24,9 @@ import contextlib
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -38,13 +38,15 @@ from mango_learn import checks
 from mango_learn import run as run_files
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
 from mango_learn.checks import Count, NonNegativeInt, Seed
-from mango_learn.config import parse_value
+from mango_learn.compiled import CompiledSACUpdate
+from mango_learn.config import COMPILE_MIN_STEPS, parse_value
 from mango_learn.run import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
 from mango_learn.version import __version__
 
 ENV = "online-ant-xy-v0"
 DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
 DT = 0.1  # seconds per environment step (frame_skip 5 × timestep 0.02)
+COMPILE_BACKEND = "inductor"  # torch.compile's backend for compile=true (the tests trace with "aot_eager")
 
 Progress = Callable[[int, int, dict[str, float]], None]
 
@@ -62,6 +64,14 @@ class ExpertConfig:
     eval_episodes: Count = 5  # 1000-step episodes per evaluation
     log_every: Count = 1000  # write training metrics every this many steps
     threads: Count = 1  # torch intra-op threads (the updates are small; one thread leaves a core to the simulator)
+    # The update as one torch.compile'd graph (mango_learn.compiled.CompiledSACUpdate): "auto" compiles runs of at
+    # least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a resume
+    # keeps the mode.
+    compile: Literal["auto", "true", "false"] = "auto"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.compile, bool):  # compile=True / False from Python
+            object.__setattr__(self, "compile", "true" if self.compile else "false")
 
 
 class DirectionalAnt:
@@ -208,6 +218,8 @@ def train_expert(
 
 
 def _new(out: Path, config: ExpertConfig, sac_config: SACConfig) -> ExpertRun:
+    if config.compile == "auto":
+        config = replace(config, compile="true" if config.steps >= COMPILE_MIN_STEPS else "false")
     torch.manual_seed(config.seed)
     sac = SAC(sac_config, obs_dim=29, action_dim=8)
     write_json(out / CONFIG, {**run_files.marker("expert"), "expert": asdict(config), "sac": asdict(sac_config),
@@ -228,11 +240,14 @@ def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
         raise MangoError(f"{out}: no expert run to resume ({missing} is missing)")
     saved = run_files.read_config(out)
     where = str(out / CONFIG)
-    config = checks.build(ExpertConfig, saved.get("expert"), f"{where}: expert")
+    recorded = saved.get("expert")
+    if isinstance(recorded, dict) and "compile" not in recorded:  # a run from before compile=: it ran eagerly
+        recorded = {**recorded, "compile": "false"}
+    config = checks.build(ExpertConfig, recorded, f"{where}: expert")
     sac_config = checks.build(SACConfig, saved.get("sac"), f"{where}: sac")
     state = run_files.load_checkpoint(out / CHECKPOINT, "cpu", ("step", "sac", "optimizer", "generator", "replay"))
     if override is not None and override.steps != config.steps:
-        config = ExpertConfig(**{**asdict(config), "steps": override.steps})
+        config = replace(config, steps=override.steps)
         write_json(out / CONFIG, {**saved, **run_files.marker("expert"), "expert": asdict(config)})
     sac = SAC(sac_config, obs_dim=29, action_dim=8)
     run = _assemble(out, config, sac)
@@ -259,6 +274,9 @@ def _train(run: ExpertRun, progress: Progress | None) -> None:
     last: dict[str, float] = {}
     returns: list[float] = []
     episode_return = np.zeros(c.envs)
+    compiled = None
+    if c.compile == "true":
+        compiled = CompiledSACUpdate(sac, run.optimizer, run.replay, c.batch_size, run.generator, COMPILE_BACKEND)
     start = time.perf_counter()
     with run_files.MetricsLog(run.path / METRICS) as log:
         while run.step < c.steps:
@@ -288,11 +306,18 @@ def _train(run: ExpertRun, progress: Progress | None) -> None:
             for _ in range(n):
                 run.step += 1
                 if run.replay.size >= c.seed_steps:
-                    loss, metrics = sac.total_loss(run.replay.sample(c.batch_size, run.generator), run.generator)
-                    run.optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    run.optimizer.step()
-                    sac.after_step()
+                    if compiled is not None:
+                        first = compiled.compile_seconds is None
+                        loss, metrics = compiled()
+                        if first:
+                            log.write({"step": run.step, "compile_s": round(compiled.compile_seconds or 0.0, 2)})
+                            start += compiled.compile_seconds or 0.0  # steps_per_s leaves the compile out
+                    else:
+                        loss, metrics = sac.total_loss(run.replay.sample(c.batch_size, run.generator), run.generator)
+                        run.optimizer.zero_grad(set_to_none=True)
+                        loss.backward()
+                        run.optimizer.step()
+                        sac.after_step()
                     if run.step % c.log_every == 0:
                         last = {k: float(v) for k, v in metrics.items()}
                         if returns:

@@ -153,3 +153,68 @@ def test_shipped_expert_walks_in_the_commanded_direction():
     scores = evaluate_expert(sac, episodes=1, seed=123)
     assert scores["eval/fell"] == 0.0
     assert scores["eval/speed"] > 0.5 * expert.info["eval_speed"] > 0
+
+
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+def test_compiled_update_agrees_with_the_eager_one(backend):
+    """The compiled SAC update (traced, and compiled by inductor) draws the same indices and noise as the eager
+    update and lands on the same parameters, Adam state and metrics, to rounding."""
+    import copy
+
+    from mango_learn.compiled import CompiledSACUpdate
+    from mango_learn.expert import Replay
+
+    rng = np.random.default_rng(0)
+    replay = Replay(1000, 29, 8)
+    replay.add(rng.standard_normal((600, 29)).astype(np.float32), rng.uniform(-1, 1, (600, 8)).astype(np.float32),
+               rng.standard_normal(600).astype(np.float32), (rng.random(600) > 0.1).astype(np.float32),
+               rng.standard_normal((600, 29)).astype(np.float32))  # fmt: skip
+    torch.manual_seed(0)
+    eager = SAC(SACConfig(precision="fp32"), 29, 8)
+    traced = copy.deepcopy(eager)
+    eager_opt = torch.optim.Adam(eager.trainable_parameters(), lr=eager.config.lr, foreach=True)
+    traced_opt = torch.optim.Adam(traced.trainable_parameters(), lr=traced.config.lr, foreach=True)
+    g_eager, g_traced = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    update = CompiledSACUpdate(traced, traced_opt, replay, 64, g_traced, backend=backend)
+    for _ in range(4):
+        loss, metrics = eager.total_loss(replay.sample(64, g_eager), g_eager)
+        eager_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        eager_opt.step()
+        eager.after_step()
+        traced_loss, traced_metrics = update()
+        assert torch.allclose(traced_loss, loss.detach(), rtol=1e-5)
+        assert set(traced_metrics) == set(metrics)
+        for k in metrics:
+            assert torch.allclose(traced_metrics[k], metrics[k], rtol=1e-4, atol=1e-6), k
+    assert torch.equal(g_eager.get_state(), g_traced.get_state())  # the same draws, in the same order
+    for (name, a), b in zip(eager.state_dict().items(), traced.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-7), name
+    for p, q in zip(eager.trainable_parameters(), traced.trainable_parameters(), strict=True):
+        for key in ("step", "exp_avg", "exp_avg_sq"):  # an entry far below its tensor's largest agrees to ~1e-6 of it
+            a, b = eager_opt.state[p][key], traced_opt.state[q][key]
+            assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * float(a.abs().max())), key
+    assert update.compile_seconds is not None
+
+
+def test_compiled_expert_training_resumes_exactly_and_records_its_mode(tmp_path, monkeypatch):
+    from mango_learn import expert as expert_module
+
+    monkeypatch.setattr(expert_module, "COMPILE_BACKEND", "aot_eager")
+    whole = train_expert(tmp_path / "whole", _tiny(compile="true"))
+    train_expert(tmp_path / "part", _tiny(steps=200, compile="true"))
+    resumed = train_expert(tmp_path / "part", _tiny(steps=300), resume=True)
+    for key, value in whole.sac.state_dict().items():
+        assert torch.equal(value, resumed.sac.state_dict()[key]), key
+    config = json.loads((tmp_path / "part" / "config.json").read_text())
+    assert config["expert"]["compile"] == "true"
+    lines = [json.loads(x) for x in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines if "compile_s" in x] == [100]  # the first update: the replay holds 100 seed rows
+    # auto: a short run stays eager, a long one compiles; a run recorded before compile= resumes eagerly
+    train_expert(tmp_path / "auto", _tiny(steps=120))
+    assert json.loads((tmp_path / "auto" / "config.json").read_text())["expert"]["compile"] == "false"
+    saved = json.loads((tmp_path / "auto" / "config.json").read_text())
+    del saved["expert"]["compile"]
+    (tmp_path / "auto" / "config.json").write_text(json.dumps(saved))
+    again = train_expert(tmp_path / "auto", _tiny(steps=140), resume=True)
+    assert again.config.compile == "false" and again.step == 140

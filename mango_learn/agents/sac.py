@@ -53,6 +53,14 @@ class Transitions:
     next_obs: torch.Tensor
 
 
+@dataclass
+class ActionNoise:
+    """The standard normal draws of one update's two sampled actions, [B, A] each."""
+
+    next_action: torch.Tensor  # for a' ~ π(·|s') in the critic's target (drawn first)
+    action: torch.Tensor  # for ã ~ π(·|s) in the actor's loss
+
+
 def draw(shape: torch.Size, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
     """The standard normal noise of every action SAC samples, drawn in this one place (the golden test replays
     OGBench's own draws through it)."""
@@ -75,6 +83,7 @@ class SquashedGaussianActor(nn.Module):
         self.trunk = StackedMLP(1, obs_dim, hidden, None, activation="gelu_erf")  # as the shipped expert was trained
         self.mean = StackedLinear(1, hidden[-1], action_dim, init_scale)
         self.log_std = StackedLinear(1, hidden[-1], action_dim, init_scale)
+        self.action_dim = action_dim
         self.bf16 = False
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,10 +91,13 @@ class SquashedGaussianActor(nn.Module):
         return self.mean(h)[0], self.log_std(h)[0].clamp(*self.LOG_STD)
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterized action [B, A] and its log-density [B] (with the tanh change of variables,
-        log(1 − tanh²u) = 2 (log 2 − u − softplus(−2u)))."""
+        """A reparameterized action [B, A] and its log-density [B], its noise drawn from ``generator``."""
+        return self.squash(obs, draw(torch.Size((obs.shape[0], self.action_dim)), generator, obs))
+
+    def squash(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The reparameterized action of standard normal ``noise`` [B, A] and its log-density [B] (with the tanh
+        change of variables, log(1 − tanh²u) = 2 (log 2 − u − softplus(−2u)))."""
         mean, log_std = self(obs)
-        noise = draw(mean.shape, generator, mean)
         u = mean + noise * log_std.exp()
         gaussian = -0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)
         jacobian = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
@@ -127,10 +139,20 @@ class SAC(nn.Module):
         self.log_alpha = nn.Parameter(torch.zeros(()))
         self.target_entropy = -config.target_entropy_multiplier * action_dim
 
-    def critic_loss(self, batch: Transitions, generator: torch.Generator | None) -> tuple[torch.Tensor, Metrics]:
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None, like: torch.Tensor) -> ActionNoise:
+        """One update's noise, in the order the losses use it: the next action's, then the action's."""
+        shape = torch.Size((batch_size, self.action_dim))
+        return ActionNoise(draw(shape, generator, like), draw(shape, generator, like))
+
+    def critic_loss(self, batch: Transitions, generator: torch.Generator | None,
+                    noise: torch.Tensor | None = None) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
+        """``noise``: the next action's draws (from ``generator`` when None)."""
         c = self.config
         with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(batch.next_obs, generator)
+            if noise is None:
+                next_action, next_log_prob = self.actor.sample(batch.next_obs, generator)
+            else:
+                next_action, next_log_prob = self.actor.squash(batch.next_obs, noise)
             next_q = self.target_critic(batch.next_obs, next_action).min(0).values
             alpha = self.log_alpha.exp()
             target = batch.reward + c.discount * batch.mask * (next_q - alpha * next_log_prob)
@@ -138,8 +160,13 @@ class SAC(nn.Module):
         loss = (q - target).pow(2).mean()
         return loss, {"critic_loss": loss.detach(), "q_mean": q.detach().mean()}
 
-    def actor_loss(self, batch: Transitions, generator: torch.Generator | None) -> tuple[torch.Tensor, Metrics]:
-        action, log_prob = self.actor.sample(batch.obs, generator)
+    def actor_loss(self, batch: Transitions, generator: torch.Generator | None,
+                   noise: torch.Tensor | None = None) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
+        """``noise``: the action's draws (from ``generator`` when None)."""
+        if noise is None:
+            action, log_prob = self.actor.sample(batch.obs, generator)
+        else:
+            action, log_prob = self.actor.squash(batch.obs, noise)
         q = frozen(self.critic, batch.obs, action).min(0).values
         alpha = self.log_alpha.exp()
         loss = (alpha.detach() * log_prob - q).mean()
@@ -151,11 +178,19 @@ class SAC(nn.Module):
         loss = alpha * (entropy - self.target_entropy)
         return loss, {"alpha_loss": loss.detach(), "alpha": alpha.detach()}
 
-    def total_loss(self, batch: Transitions, generator: torch.Generator | None) -> tuple[torch.Tensor, Metrics]:
-        critic, critic_info = self.critic_loss(batch, generator)
-        actor, actor_info = self.actor_loss(batch, generator)
+    def total_loss(self, batch: Transitions, generator: torch.Generator | None,
+                   noise: ActionNoise | None = None) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
+        """The three losses, summed; ``noise`` drawn from ``generator`` when None (the same draws either way)."""
+        if noise is None:
+            noise = self.draw_noise(batch.obs.shape[0], generator, batch.obs)
+        critic, critic_info = self.critic_loss(batch, None, noise.next_action)
+        actor, actor_info = self.actor_loss(batch, None, noise.action)
         alpha, alpha_info = self.alpha_loss(actor_info["entropy"])
         return critic + actor + alpha, {**critic_info, **actor_info, **alpha_info}
+
+    def forward(self, batch: Transitions, noise: ActionNoise) -> tuple[torch.Tensor, Metrics]:
+        """``total_loss`` of given noise: what the compiled update differentiates (``functional_call``)."""
+        return self.total_loss(batch, None, noise)
 
     def after_step(self) -> None:
         soft_update(self.target_critic, self.critic, self.config.tau)
