@@ -9,7 +9,7 @@ the CPU on the same batch and parameters, then gradient steps/s on the GPU with 
   deterministic parts can agree: its losses are compared with a loose tolerance.
 - Speed: ``mango_learn.train`` itself (sampling on the GPU, the loss, backward, Adam, targets) at batch 1024 with
   OGBench's 3×512 networks, fp32 and bf16, eager, and for IHIQL and GCMBC with ``compile``: the whole step as one
-  graph (``mango_learn.compiled``, CUDA graphs); every compilable algorithm's compiled step is first checked against
+  graph (``mango_learn.compiled``, CUDA graphs); every algorithm's compiled step is first checked against
   eager steps on the device.
 
 One JSON object on stdout (or ``--out``); progress on stderr.
@@ -161,11 +161,10 @@ def main(argv: list[str] | None = None) -> None:
     for algo in algos:
         for precision in ("fp32", "bf16"):
             result["speed"].append(speed(algo, data, args.workdir, device, precision, False, args.steps))
-    compilable = [a for a in algos if AGENTS[a].compilable]
-    for algo in compilable:  # the compiled paths: every one against eager steps on the device
+    for algo in algos:  # the compiled paths: every one against eager steps on the device
         result["checks"].append(compiled_check(algo, data, args.workdir, device))
         log(json.dumps(result["checks"][-1]))
-    for algo in [a for a in ("ihiql", "gcmbc") if a in compilable]:  # and the speed of two (compiling takes time)
+    for algo in [a for a in ("ihiql", "gcmbc") if a in algos]:  # and the speed of two (compiling takes time)
         for precision in ("fp32", "bf16"):
             result["speed"].append(speed(algo, data, args.workdir, device, precision, True, args.steps))
     ihiql = [s["steps_per_s"] for s in result["speed"] if s["algo"] == "ihiql"]

@@ -34,7 +34,7 @@ from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics, group_metrics
 from mango_learn.agents.sac import ActionNoise, Transitions
 from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
-from mango_learn.data import Sampler
+from mango_learn.data import Drawn, Sampler
 
 
 @dataclass
@@ -108,17 +108,13 @@ def adam_step(group: AdamGroup, grads: list[torch.Tensor], scalars: torch.Tensor
     torch._foreach_add_(group.params, update)
 
 
-def resolve_compile(setting: str, agent_cls: type[Agent], steps: int, widest: int = 0) -> str:
-    """``train.compile`` as a run records it: "true" or "false". "auto" is true when ``agent_cls`` is compilable,
-    the run has at least ``COMPILE_MIN_STEPS`` steps and its widest hidden layer (``widest``) is at most
-    ``COMPILE_MAX_WIDTH``: there the compiled step is 5–48 % faster on the CPU; at OGBench's 3×512 it is within
-    ±11 % of eager (docs/performance.md). "true" for an algorithm whose losses draw random numbers is refused."""
-    if setting == "true" and not agent_cls.compilable:
-        raise MangoError(f"{agent_cls.__name__.lower()}: its losses draw random numbers, so its step cannot be one "
-                         "compiled graph; train it with --set compile=false (or auto)")  # fmt: skip
+def resolve_compile(setting: str, steps: int, widest: int = 0) -> str:
+    """``train.compile`` as a run records it: "true" or "false". "auto" is true when the run has at least
+    ``COMPILE_MIN_STEPS`` steps and its widest hidden layer (``widest``) is at most ``COMPILE_MAX_WIDTH``: there the
+    compiled step is 5–48 % faster on the CPU; at OGBench's 3×512 it is within ±11 % of eager
+    (docs/performance.md)."""
     if setting == "auto":
-        pays = agent_cls.compilable and steps >= COMPILE_MIN_STEPS and widest <= COMPILE_MAX_WIDTH
-        return "true" if pays else "false"
+        return "true" if steps >= COMPILE_MIN_STEPS and widest <= COMPILE_MAX_WIDTH else "false"
     return setting
 
 
@@ -139,7 +135,6 @@ class CompiledStep:
     def __init__(self, agent: Agent, optimizers: dict[str, torch.optim.Optimizer], sampler: Sampler,
                  batch_size: int, precision: str = "fp32", backend: str = "inductor") -> None:  # fmt: skip
         kind = type(agent)
-        resolve_compile("true", kind, 0)  # refuses an algorithm that draws random numbers in its losses
         self.agent, self.sampler, self.batch_size = agent, sampler, batch_size
         self.hierarchical, self.global_views = kind.hierarchical, kind.global_views
         self.plan = agent.loss_plan()
@@ -158,20 +153,27 @@ class CompiledStep:
             return torch.autocast(device_type=self.device_type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _step(self, uniforms: torch.Tensor, scalars: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Metrics]:
+    def _step(self, uniforms: torch.Tensor, noise: list[torch.Tensor],
+              scalars: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
         agent = self.agent
         batch = self.sampler.batch_from(uniforms, self.hierarchical, self.global_views)
+        if noise:
+            batch.generator = Drawn(noise)
         total = torch.zeros((), device=uniforms.device)
         metrics: Metrics = {}
         for group, loss_name in self.plan:
             adam = self.groups[group]
 
-            def loss_of(params: dict[str, torch.Tensor], loss_name: str = loss_name) -> tuple[torch.Tensor, Any]:
+            def loss_of(params: dict[str, torch.Tensor], buffers: dict[str, torch.Tensor],
+                        loss_name: str = loss_name) -> tuple[torch.Tensor, Any]:  # fmt: skip
                 with self._autocast():
-                    loss, info = functional_call(agent, params, (loss_name, batch), strict=False)
+                    loss, info = functional_call(agent, {**params, **buffers}, (loss_name, batch), strict=False)
                 return loss, (loss.detach(), {k: v.detach() for k, v in info.items()})
 
-            grads, (loss, info) = grad(loss_of, has_aux=True)(dict(zip(adam.names, adam.params, strict=True)))
+            # The buffers go in as an argument (not differentiated): BatchNorm updates its running statistics in
+            # place, which torch.func.grad allows on its inputs, not on tensors it captures.
+            params = dict(zip(adam.names, adam.params, strict=True))
+            grads, (loss, info) = grad(loss_of, has_aux=True)(params, dict(agent.named_buffers()))
             gradients = [grads[name] for name in adam.names]
             agent.clip_gradients(group, gradients)
             adam_step(adam, gradients, scalars[group])
@@ -182,14 +184,15 @@ class CompiledStep:
 
     def __call__(self) -> tuple[torch.Tensor, Metrics]:
         uniforms = self.sampler.uniforms(self.batch_size)
+        noise = self.agent.draw_noise(self.batch_size, self.sampler.generator)  # after the batch's, as eager draws
         scalars = {group: adam_scalars(adam) for group, adam in self.groups.items()}
         # no_grad outside: the step's outputs need no backward of their own (torch.func.grad inside still
         # differentiates its losses), so AOTAutograd compiles a forward-only graph and saves no activations.
         with torch.no_grad():
             if self.compile_seconds is not None:
-                return self._compiled(uniforms, scalars)
+                return self._compiled(uniforms, noise, scalars)
             start = time.perf_counter()
-            out = self._compiled(uniforms, scalars)
+            out = self._compiled(uniforms, noise, scalars)
         self.compile_seconds = time.perf_counter() - start
         return out
 

@@ -60,6 +60,21 @@ class SamplerConfig:
         return asdict(self)
 
 
+class Drawn:
+    """Random numbers drawn in advance (``Agent.draw_noise``), handed out in the order a step's losses ask for them:
+    what a compiled step gives its losses in place of a generator, which cannot live in a graph."""
+
+    def __init__(self, tensors: list[torch.Tensor]) -> None:
+        self.tensors = list(tensors)
+        self.used = 0
+
+    def take(self, shape: tuple[int, ...]) -> torch.Tensor:
+        tensor = self.tensors[self.used]
+        assert tuple(tensor.shape) == tuple(shape), (tensor.shape, shape)  # draw_noise lists the losses' draws
+        self.used += 1
+        return tensor
+
+
 @dataclass
 class BatchImages:
     """Each agent's camera image at the batch's rows: uint8 [N, B, S, S, 3] each."""
@@ -84,7 +99,9 @@ class Batch:
     reward: torch.Tensor  # [B] goal reward of the value goal
     mask: torch.Tensor  # [B] 0 where the value goal is reached, else 1
     joint_action: torch.Tensor  # [B, A] in actuator order
-    generator: torch.Generator | None = None  # the sampler's (checkpointed) generator, for losses that draw noise
+    # The sampler's (checkpointed) generator, for losses that draw noise; in a compiled step, the noise itself,
+    # drawn in advance from that generator (``Drawn``).
+    generator: torch.Generator | Drawn | None = None
     images: BatchImages | None = None  # the agents' camera images (multi-entity datasets with images)
     low_goal: torch.Tensor | None = None  # [N, B, Do] HIQL: the state subgoal_steps ahead (capped at episode end)
     high_target: torch.Tensor | None = None  # [N, B, Do] HIQL: the high actor's target (toward the actor goal)

@@ -130,7 +130,7 @@ def start(
         ds = open_dataset(dataset)
         cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
         widest = max(getattr(cfg.agent, "hidden", ()) or (0,))
-        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, agent_cls, cfg.train.steps, widest))
+        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, cfg.train.steps, widest))
         run = _build(algo, ds, cfg, out)
         if replace_paths:
             run_files.clear_run(run_files.run_entries(out))  # listed again: what is there now, checked again

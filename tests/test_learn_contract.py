@@ -6,12 +6,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from click.testing import CliRunner
 
 import mango_data
 import mango_learn
 from mango_learn.agents import AGENTS
-from mango_learn.cli import cli
 from mango_learn.compiled import CompiledStep
 from mango_learn.config import TrainConfig
 from mango_learn.train import gradient_step, resume, save_checkpoint, start, train
@@ -126,7 +124,7 @@ def test_resume_reads_the_dataset_by_absolute_path(antmaze_2x4, tmp_path, monkey
     assert resume(tmp_path / "run", 3).step == 2
 
 
-COMPILABLE = sorted(name for name, cls in AGENTS.items() if cls.compilable)
+COMPILABLE = sorted(AGENTS)  # every algorithm's step is one graph (GCOMAR's noise drawn outside it)
 
 
 def _steps(run, n, compiled=None):
@@ -222,21 +220,12 @@ def test_train_compile_runs_inductors_code_like_eager(antmaze_2x4, tmp_path):
     assert [x["step"] for x in lines[1:]] == [3]
 
 
-def test_an_algorithm_that_draws_noise_in_its_losses_is_refused_compilation(antmaze_2x4, tmp_path):
-    runner = CliRunner()
-    result = runner.invoke(cli, ["fit", "gcomar", str(antmaze_2x4), "--out", str(tmp_path / "run"), "--steps", "2",
-                                 "--set", "hidden=32,32", "--set", "compile=true", "--batch-size", "32"])  # fmt: skip
-    assert result.exit_code != 0
-    assert "gcomar: its losses draw random numbers" in result.output and "compile=false" in result.output
-    assert "Traceback" not in result.output
-
-
 @pytest.mark.parametrize(("algo", "steps", "setting", "hidden", "recorded"), [
     ("ihiql", 5_000, "auto", "32,32", "true"),  # long enough to pay for compiling
     ("ihiql", 4_999, "auto", "32,32", "false"),
     ("ihiql", 5_000, "auto", "511,511", "true"),
     ("ihiql", 1_000_000, "auto", "512,512,512", "false"),  # OGBench's networks: no gain measured
-    ("gcomar", 1_000_000, "auto", "32,32", "false"),  # draws noise in its losses: always eager
+    ("gcomar", 5_000, "auto", "32,32", "true"),  # its losses' noise is drawn outside the graph
     ("igcivl", 10, "true", "512", "true"),
     ("igcivl", 1_000_000, "false", "32,32", "false"),
 ])  # fmt: skip

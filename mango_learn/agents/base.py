@@ -40,7 +40,6 @@ class Agent(nn.Module):
     hierarchical: ClassVar[bool] = False  # needs HIQL's subgoals and high-level targets in its batches
     global_views: ClassVar[bool] = False  # needs the global state of every row in its batches (centralized critics)
     takes_images: ClassVar[bool] = True  # can learn from camera images (through the shared per-agent encoder)
-    compilable: ClassVar[bool] = True  # its losses draw no random numbers, so one compiled graph can hold its step
 
     def __init__(self, config: Any, dims: AgentDims) -> None:
         super().__init__()
@@ -100,6 +99,12 @@ class Agent(nn.Module):
         for group, loss_name in plan:
             loss, info = getattr(self, loss_name)(batch)
             yield group, loss, group_metrics(plan, group, info)
+
+    def draw_noise(self, batch_size: int, generator: torch.Generator) -> list[torch.Tensor]:
+        """Every random number one step's losses draw from the batch's generator, drawn from ``generator`` in the
+        order they use them (none by default). The compiled step draws them so, outside its graph, and gives the
+        losses a ``Drawn`` of them as the batch's generator: the same numbers as an eager step."""
+        return []
 
     def optimizer_groups(self) -> dict[str, list[nn.Parameter]]:
         """The parameters each optimizer group steps (one Adam per group)."""

@@ -57,7 +57,7 @@ from mango_learn.agents.base import (
     summed,
 )
 from mango_learn.checks import Count, Discount, Finite, NonNegative, Positive, Probability, Rate, Widths
-from mango_learn.data import AgentDims, Batch
+from mango_learn.data import AgentDims, Batch, Drawn
 from mango_learn.nets import StackedMLP, repeat_members
 
 TWIN = 2
@@ -83,9 +83,13 @@ class GCOMARConfig:
     grad_clip: Positive = 0.5  # max gradient norm of each agent's critic and actor
 
 
-def draw(kind: str, shape: tuple[int, ...], generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+def draw(kind: str, shape: tuple[int, ...], generator: torch.Generator | Drawn | None,
+         device: torch.device) -> torch.Tensor:  # fmt: skip
     """Every random number GCOMAR uses, drawn in this one place (the golden tests replay OMAR's own draws through it):
-    ``uniform`` on [-1, 1) or standard ``normal``, of ``shape``."""
+    ``uniform`` on [-1, 1) or standard ``normal``, of ``shape``; from ``generator``, or the next of the numbers a
+    compiled step drew in advance (``Drawn``, made by ``GCOMAR.draw_noise`` through this function)."""
+    if isinstance(generator, Drawn):
+        return generator.take(shape)
     if kind == "uniform":
         return torch.rand(shape, generator=generator, device=device) * 2 - 1
     return torch.randn(shape, generator=generator, device=device)
@@ -100,7 +104,7 @@ def cem_search(
     elites: int,
     mu: float,
     sigma: float,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | Drawn | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """OMAR's zeroth-order search: the best action (and its score) per row, found by a cross-entropy method.
 
@@ -130,7 +134,6 @@ class GCOMAR(Agent):
     sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
     train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 256}  # OMAR's MaMuJoCo setting
-    compilable = False  # CQL's and CEM's action samples come from the sampler's generator inside the losses
 
     def __init__(self, config: GCOMARConfig, dims: AgentDims) -> None:
         if config.cem_elites > config.cem_samples:
@@ -216,6 +219,14 @@ class GCOMAR(Agent):
 
     def loss_plan(self) -> list[tuple[str, str]]:
         return [("critic", "critic_loss"), ("actor", "actor_loss")]
+
+    def draw_noise(self, batch_size: int, generator: torch.Generator) -> list[torch.Tensor]:
+        """A step's draws in the losses' order: the critic's CQL samples (uniform actions, then the noise of the
+        actions at o and at o'), then the actor's CEM rounds."""
+        c, n, da, device = self.config, self.dims.n_agents, self.dims.action_dim, self.action_mask.device
+        cql, cem = (n, batch_size, c.cql_samples, da), (n, batch_size, c.cem_samples, da)
+        plan = [("uniform", cql), ("normal", cql), ("normal", cql)] + [("normal", cem)] * c.cem_iters
+        return [draw(kind, shape, generator, device) for kind, shape in plan]
 
     def total_loss(self, batch: Batch) -> tuple[torch.Tensor, Metrics]:
         """Both losses on the current parameters, summed (training steps the critic before the actor's loss)."""
