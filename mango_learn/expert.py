@@ -63,7 +63,7 @@ class ExpertConfig:
     eval_every: Count = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
     eval_episodes: Count = 5  # 1000-step episodes per evaluation
     log_every: Count = 1000  # write training metrics every this many steps
-    threads: Count = 1  # torch intra-op threads (the updates are small; one thread leaves a core to the simulator)
+    threads: Count = 1  # torch intra-op threads (1 leaves a core to other work; 2 make the compiled update 1.2x faster)
     # The update as one torch.compile'd graph (mango_learn.compiled.CompiledSACUpdate): "auto" compiles runs of at
     # least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a resume
     # keeps the mode.
