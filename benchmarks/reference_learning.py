@@ -75,17 +75,21 @@ ENVS = {
             ("mango", "ihiql", "2x4"),
             ("mango", "ihiql", "4x2"),
             ("mango", "hiql-ctde", "2x4"),
+            ("ogbench", "gcivl", None),
+            ("mango", "igcivl", "1x8"),
         ],
         "pairs": [
             ("ogbench-hiql", "mango-ihiql-1x8"),
             ("ogbench-hiql", "mango-ihiql-2x4"),
             ("ogbench-hiql", "mango-ihiql-4x2"),
+            ("ogbench-gcivl", "mango-igcivl-1x8"),
         ],
         "orderings": [("mango-ihiql-2x4", "mango-hiql-ctde-2x4")],
         "hiql_alpha": 3.0,  # hyperparameters.sh for antmaze-medium-navigate-v0: --agent.high_alpha=3.0 low_alpha=3.0
         "plots": {
             "HIQL (OGBench) vs IHIQL (Mango)": ["ogbench-hiql", *(f"mango-ihiql-{f}" for f in ("1x8", "2x4", "4x2"))],
             "IHIQL vs HIQL-CTDE (Mango, 2x4)": ["mango-ihiql-2x4", "mango-hiql-ctde-2x4"],
+            "GCIVL (OGBench) vs IGCIVL (Mango)": ["ogbench-gcivl", "mango-igcivl-1x8"],
         },
         "defaults": {"episodes": 1000, "steps": 6000, "eval_every": 3000},  # what docs/fidelity.md ran
     },
@@ -241,8 +245,8 @@ def plot(result: dict, png: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     groups = ENVS[result["env_key"]]["plots"]
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4), sharey=True)
     for ax, (title, names) in zip(axes, groups.items(), strict=True):
         for name in [n for n in names if n in result["runs"]]:
             runs = result["runs"][name]["runs"]
