@@ -32,7 +32,7 @@ from torch.func import functional_call, grad
 
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics, group_metrics
-from mango_learn.agents.sac import ActionNoise, Transitions
+from mango_learn.agents.sac import ActionNoise
 from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
 from mango_learn.data import Drawn, Sampler
 
@@ -186,15 +186,7 @@ class CompiledStep:
         uniforms = self.sampler.uniforms(self.batch_size)
         noise = self.agent.draw_noise(self.batch_size, self.sampler.generator)  # after the batch's, as eager draws
         scalars = {group: adam_scalars(adam) for group, adam in self.groups.items()}
-        # no_grad outside: the step's outputs need no backward of their own (torch.func.grad inside still
-        # differentiates its losses), so AOTAutograd compiles a forward-only graph and saves no activations.
-        with torch.no_grad():
-            if self.compile_seconds is not None:
-                return self._compiled(uniforms, noise, scalars)
-            start = time.perf_counter()
-            out = self._compiled(uniforms, noise, scalars)
-        self.compile_seconds = time.perf_counter() - start
-        return out
+        return _timed_call(self, uniforms, noise, scalars)
 
 
 class CompiledSACUpdate:
@@ -202,10 +194,10 @@ class CompiledSACUpdate:
     first call; returns the summed loss and the metrics, as the eager update's ``total_loss``.
 
     The batch's indices and the two actions' noise are drawn outside the graph, from the run's generator and in the
-    eager update's order (``torch.randint`` of ``Replay.sample``, then ``SAC.draw_noise``), so a compiled run draws
-    the same numbers as an eager one; the graph gathers the batch from the replay tensors (fixed-size, filled in
-    place), differentiates ``total_loss`` with ``torch.func.grad``, steps Adam on the optimizer's own state and moves
-    the target critics."""
+    eager update's order (``Replay.indices``, as ``Replay.sample`` draws them, then ``SAC.draw_noise``), so a
+    compiled run draws the same numbers as an eager one; the graph gathers the batch from the replay tensors
+    (``Replay.gather``; fixed-size, filled in place), differentiates ``total_loss`` with ``torch.func.grad``, steps
+    Adam on the optimizer's own state and moves the target critics."""
 
     def __init__(self, sac: torch.nn.Module, optimizer: torch.optim.Optimizer, replay: Any, batch_size: int,
                  generator: torch.Generator, backend: str = "inductor") -> None:  # fmt: skip
@@ -217,7 +209,7 @@ class CompiledSACUpdate:
     def _update(self, stored: tuple[torch.Tensor, ...], index: torch.Tensor, noise_next: torch.Tensor,
                 noise: torch.Tensor, scalars: torch.Tensor) -> tuple[torch.Tensor, Metrics]:  # fmt: skip
         sac, adam = self.sac, self.adam
-        batch = Transitions(*(t[index] for t in stored))
+        batch = self.replay.gather(stored, index)
         draws = ActionNoise(noise_next, noise)
 
         def loss_of(params: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Any]:
@@ -230,15 +222,20 @@ class CompiledSACUpdate:
         return loss, info
 
     def __call__(self) -> tuple[torch.Tensor, Metrics]:
-        r = self.replay
-        index = torch.randint(r.size, (self.batch_size,), generator=self.generator)
-        noise = self.sac.draw_noise(self.batch_size, self.generator, r.obs)
-        stored = (r.obs, r.action, r.reward, r.mask, r.next_obs)
-        args = (stored, index, noise.next_action, noise.action, adam_scalars(self.adam))
-        with torch.no_grad():
-            if self.compile_seconds is not None:
-                return self._compiled(*args)
-            start = time.perf_counter()
-            out = self._compiled(*args)
-        self.compile_seconds = time.perf_counter() - start
-        return out
+        stored = self.replay.tensors()
+        index = self.replay.indices(self.batch_size, self.generator)
+        noise = self.sac.draw_noise(self.batch_size, self.generator, stored[0])
+        return _timed_call(self, stored, index, noise.next_action, noise.action, adam_scalars(self.adam))
+
+
+def _timed_call(step: CompiledStep | CompiledSACUpdate, *args: Any) -> tuple[torch.Tensor, Metrics]:
+    """``step._compiled(*args)``, its first call's time (tracing, compiling or cache loading) kept in
+    ``step.compile_seconds``. Under no_grad: the outputs need no backward of their own (torch.func.grad inside
+    still differentiates the losses), so AOTAutograd compiles a forward-only graph and saves no activations."""
+    with torch.no_grad():
+        if step.compile_seconds is not None:
+            return step._compiled(*args)
+        start = time.perf_counter()
+        out = step._compiled(*args)
+    step.compile_seconds = time.perf_counter() - start
+    return out

@@ -16,6 +16,15 @@ COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's
 COMPILE_MAX_WIDTH = 511  # auto compiles networks up to this wide: wider, compiled and eager steps are within ±11 %
 
 
+CompileSetting = Literal["auto", "true", "false"]  # train.compile and the expert's compile
+
+
+def compile_setting(value: Any) -> Any:
+    """A compile setting with a bool (compile=True / False from Python, or a run that recorded one) as "true" /
+    "false"; anything else as it is (the config checks validate it)."""
+    return ("true" if value else "false") if isinstance(value, bool) else value
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     steps: Count = 1_000_000  # gradient steps
@@ -28,14 +37,13 @@ class TrainConfig:
     eval_every: NonNegativeInt = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
     eval_episodes: Count = 10  # episodes per task in those evaluations
     eval_env: str = ""  # simulator for them [default: the dataset's]
-    # The whole step as one torch.compile'd graph (mango_learn.compiled): "auto" compiles when the algorithm allows
-    # it, the run has at least COMPILE_MIN_STEPS steps and its networks are at most COMPILE_MAX_WIDTH wide (where
-    # benchmarks/side_by_side.py measures the gain); resolved to "true" or "false" when the run starts.
-    compile: Literal["auto", "true", "false"] = "auto"
+    # The whole step as one torch.compile'd graph (mango_learn.compiled): "auto" compiles when the run has at least
+    # COMPILE_MIN_STEPS steps and its networks are at most COMPILE_MAX_WIDTH wide (where benchmarks/side_by_side.py
+    # measures the gain); resolved to "true" or "false" when the run starts.
+    compile: CompileSetting = "auto"
 
     def __post_init__(self) -> None:
-        if isinstance(self.compile, bool):  # compile=True / False from Python, or a run that recorded a bool
-            object.__setattr__(self, "compile", "true" if self.compile else "false")
+        object.__setattr__(self, "compile", compile_setting(self.compile))
 
 
 @dataclass

@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ from mango_learn import run as run_files
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
 from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.compiled import CompiledSACUpdate
-from mango_learn.config import COMPILE_MIN_STEPS, parse_value
+from mango_learn.config import COMPILE_MIN_STEPS, CompileSetting, compile_setting, parse_value
 from mango_learn.run import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
 from mango_learn.version import __version__
 
@@ -67,11 +67,10 @@ class ExpertConfig:
     # The update as one torch.compile'd graph (mango_learn.compiled.CompiledSACUpdate): "auto" compiles runs of at
     # least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a resume
     # keeps the mode.
-    compile: Literal["auto", "true", "false"] = "auto"
+    compile: CompileSetting = "auto"
 
     def __post_init__(self) -> None:
-        if isinstance(self.compile, bool):  # compile=True / False from Python
-            object.__setattr__(self, "compile", "true" if self.compile else "false")
+        object.__setattr__(self, "compile", compile_setting(self.compile))
 
 
 class DirectionalAnt:
@@ -136,9 +135,21 @@ class Replay:
         self.next_obs[s] = torch.from_numpy(next_obs)
         self.size += n
 
+    def indices(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """A batch's rows, uniform over the filled ones: the replay's only random draw."""
+        return torch.randint(self.size, (batch_size,), generator=generator)
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        """The stored tensors, whole (capacity rows), in ``Transitions``' field order."""
+        return self.obs, self.action, self.reward, self.mask, self.next_obs
+
+    @staticmethod
+    def gather(stored: tuple[torch.Tensor, ...], index: torch.Tensor) -> Transitions:
+        """The rows ``index`` of ``tensors()`` (``stored``; also inside the compiled update's graph)."""
+        return Transitions(*(t[index] for t in stored))
+
     def sample(self, batch_size: int, generator: torch.Generator) -> Transitions:
-        idx = torch.randint(self.size, (batch_size,), generator=generator)
-        return Transitions(self.obs[idx], self.action[idx], self.reward[idx], self.mask[idx], self.next_obs[idx])
+        return self.gather(self.tensors(), self.indices(batch_size, generator))
 
     def state(self) -> dict[str, torch.Tensor]:
         n = self.size

@@ -454,3 +454,17 @@ def test_inflate_gives_numpys_arrays_stored_or_deflated(antmaze_npz, tmp_path, m
             assert np.array_equal(got.observations, src["observations"].astype(np.float32))
             assert np.array_equal(got.actions, src["actions"].astype(np.float32))
             assert np.array_equal(got.episode_ends, np.flatnonzero(src["terminals"]) + 1)
+
+
+def test_inflate_reads_the_archive_in_tiny_pieces(antmaze_npz, monkeypatch):
+    """Reading the compressed bytes a few at a time (so many inflate calls take input and give nothing back yet) is
+    not mistaken for a truncated member, with either inflater."""
+    from mango_data.sources import ogbench
+
+    src = load_arrays(antmaze_npz)
+    monkeypatch.setattr(ogbench, "RAW_BYTES", 5)
+    for lib in (ogbench.inflate_lib, __import__("zlib")):
+        monkeypatch.setattr(ogbench, "inflate_lib", lib)
+        got = ogbench.load_npz(antmaze_npz)
+        assert np.array_equal(got.observations, src["observations"].astype(np.float32))
+        assert np.array_equal(got.episode_ends, np.flatnonzero(src["terminals"]) + 1)

@@ -154,22 +154,20 @@ class _MemberData:
         """Exactly ``size`` more bytes (a MangoError if the member ends first)."""
         parts, need = [], size
         while need > 0:
+            if not self._input and self._compressed_left:
+                self._input = self._more_input()
             if self._inflate is None:
-                if not self._input and self._compressed_left:
-                    self._input = self._more_input()
                 out, self._input = self._input[:need], self._input[need:]
+            elif self._inflate.eof:
+                out = b""
             else:
-                if not self._input and self._compressed_left:
-                    self._input = self._more_input()
-                if not self._input and self._inflate.eof:
-                    out = b""
-                else:
-                    out = self._inflate.decompress(self._input, need)
-                    self._input = self._inflate.unconsumed_tail
-                    if not out and not self._input and not self._compressed_left:
-                        out = self._inflate.flush()
-                        if not out:
-                            break
+                given = len(self._input)
+                out = self._inflate.decompress(self._input, need)
+                self._input = self._inflate.unconsumed_tail
+                if not out and not self._input and not self._compressed_left:
+                    out = self._inflate.flush()
+                elif not out and len(self._input) < given:
+                    continue  # input taken in (a block header, say) with no output yet: not the member's end
             if not out:
                 break
             self._crc = inflate_lib.crc32(out, self._crc)
