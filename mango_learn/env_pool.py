@@ -1,10 +1,11 @@
 """The simulators of an evaluation's episodes, split over worker processes and stepped in lockstep.
 
 ``EpisodeEnvs(env_id, episodes, workers)`` holds one OGBench env per episode; episode ``e`` belongs to worker
-``e * workers // episodes`` (contiguous chunks). Worker 0 is the calling process itself and workers 1… are spawned
-processes: each step sends every process its share at once, steps worker 0's share here meanwhile, then collects
-the answers, so ``workers`` simulators run at once on ``workers`` cores and the caller makes one batched policy call
-per step. With one worker everything stays in this process.
+``e * workers // episodes`` (contiguous chunks). The workers are a ``mango_data.sim.lockstep.Lockstep``: worker 0 is
+the calling process itself and workers 1… are spawned processes; each step sends every process its share at once,
+steps worker 0's share here meanwhile, then collects the answers, so ``workers`` simulators run at once on
+``workers`` cores and the caller makes one batched policy call per step. With one worker everything stays in this
+process.
 
 Every episode's reset is seeded on its own: the env's ``seed``, its action space's (OGBench's reset steps the robot
 with a few sampled actions before it reads the goal observation) and, because OGBench's mazes draw their start and
@@ -16,14 +17,13 @@ workers, and from run to run (tested).
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from mango_data.errors import MangoError
+from mango_data.sim.lockstep import Lockstep
 
 
 def make_env(env_id: str):
@@ -100,70 +100,14 @@ class _Envs:
             env.close()
 
 
-def _serve(conn: Any, env_id: str, episodes: list[int]) -> None:
-    """A worker: answers ``(method, args)`` messages with ``("ok", result)`` or ``("error", message)``."""
-    try:
-        envs = _Envs(env_id, episodes)
-    except Exception as exc:  # reported to the caller, which raises it as a MangoError
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
-    conn.send(("ok", None))
-    while True:
-        method, args = conn.recv()
-        if method == "close":
-            envs.close()
-            conn.send(("ok", None))
-            return
-        try:
-            conn.send(("ok", getattr(envs, method)(*args)))
-        except Exception as exc:
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
-
-
 class EpisodeEnvs:
     def __init__(self, env_id: str, episodes: int, workers: int = 1) -> None:
         workers = max(1, min(workers, episodes))
         self.env_id, self.episodes = env_id, episodes
         self.owner = [e * workers // episodes for e in range(episodes)]  # episode → worker
         chunks = [[e for e in range(episodes) if self.owner[e] == w] for w in range(workers)]
-        self.local: _Envs | None = None
-        self.conns: list[Any] = []  # worker w >= 1 answers on conns[w - 1]; worker 0 is this process
-        self.procs: list[Any] = []
-        ctx = mp.get_context("spawn")  # never fork a process that may run torch threads
-        try:
-            for chunk in chunks[1:]:
-                parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_serve, args=(child, env_id, chunk), daemon=True)
-                proc.start()
-                child.close()
-                self.conns.append(parent)
-                self.procs.append(proc)
-            self.local = _Envs(env_id, chunks[0])  # built while the workers start
-            for conn in self.conns:
-                self._answer(conn)
-        except BaseException:
-            self.close()
-            raise
-        self.width, self.num_tasks = self._call({0: ("info", ())})[0]
-
-    def _answer(self, conn: Any) -> Any:
-        try:
-            status, value = conn.recv()
-        except EOFError:
-            raise MangoError(f"{self.env_id}: an evaluation worker exited unexpectedly") from None
-        if status == "error":
-            raise MangoError(f"{self.env_id}: an evaluation worker failed: {value}")
-        return value
-
-    def _call(self, calls: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
-        """``{worker: (method, args)}``: sent to the worker processes first, then worker 0's share done here while
-        they work, then their answers collected."""
-        assert self.local is not None, "closed"
-        for w, message in calls.items():
-            if w:
-                self.conns[w - 1].send(message)
-        answers = {0: getattr(self.local, calls[0][0])(*calls[0][1])} if 0 in calls else {}
-        return {**answers, **{w: self._answer(self.conns[w - 1]) for w in calls if w}}
+        self.group = Lockstep(_Envs, [(env_id, chunk) for chunk in chunks], env_id)
+        self.width, self.num_tasks = self.group.call({0: ("info", ())})[0]
 
     def reset(self, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """Every episode reset for ``task_id``: (observations, goals), float32 [E, D] each."""
@@ -171,7 +115,7 @@ class EpisodeEnvs:
         for e in range(self.episodes):
             shares.setdefault(self.owner[e], []).append((e, seed * 100_000 + task_id * 1000 + e,
                                                          numpy_seed(seed, task_id, e)))  # fmt: skip
-        answers = self._call({w: ("reset", (task_id, share)) for w, share in shares.items()})
+        answers = self.group.call({w: ("reset", (task_id, share)) for w, share in shares.items()})
         pairs = [pair for w in sorted(answers) for pair in answers[w]]  # chunks are contiguous, in order
         return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
 
@@ -180,25 +124,13 @@ class EpisodeEnvs:
         shares: dict[int, list[tuple[int, np.ndarray]]] = {}
         for e, action in zip(episodes.tolist(), actions, strict=True):
             shares.setdefault(self.owner[e], []).append((e, action))
-        answers = self._call({w: ("step", (share,)) for w, share in shares.items()})
+        answers = self.group.call({w: ("step", (share,)) for w, share in shares.items()})
         out = [x for w in sorted(answers) for x in answers[w]]
         return Stepped(np.stack([x[0] for x in out]), np.array([x[1] for x in out]), np.array([x[2] for x in out]),
                        np.array([x[3] for x in out]))  # fmt: skip
 
     def close(self) -> None:
-        if self.local is not None:
-            self.local.close()
-            self.local = None
-        for conn, proc in zip(self.conns, self.procs, strict=True):
-            try:
-                conn.send(("close", ()))
-                conn.recv()
-            except (OSError, EOFError):
-                pass
-            proc.join(timeout=10)
-            if proc.is_alive():
-                proc.kill()
-        self.conns, self.procs = [], []
+        self.group.close()
 
     def __enter__(self) -> EpisodeEnvs:
         return self

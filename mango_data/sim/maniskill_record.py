@@ -28,16 +28,12 @@ from typing import Any
 import numpy as np
 
 from mango_data import files
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 
 NEEDS = ("needs the maniskill extra: pip install -e '.[maniskill]' and a Vulkan driver, e.g. Mesa 25 from "
          "bookworm-backports (apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
 IMAGE_KEYS = ("rgb", "depth", "segmentation")  # sensor_data arrays written with gzip, as ManiSkill does
 GZIP_LEVEL = 5
-
-
-def one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 @contextmanager

@@ -5,7 +5,8 @@ A :class:`RolloutPool` holds ``workers`` envs. Each step the caller sends every 
 (``qpos ‖ qvel``, as :mod:`mango_data.sources.maniskill` reads it from a trajectory file) and, when the run sees
 images, each arm's own camera frame resized exactly as the converter resizes them
 (:func:`mango_data.convert.images.resize_frames`), plus the task's ``success``. Actions are clipped to the env's
-action space. With one worker the env lives in this process.
+action space. Slot 0's env lives in this process, the others' in spawned workers
+(:mod:`mango_data.sim.lockstep`); with one worker everything stays here.
 
 The envs are made as the demonstrations' ``.json`` says (``env_kwargs``, ``robot_uids`` turned back into a tuple);
 ``maniskill_record.make_env`` registers Mango's own tasks, and an id ending in ``-rf`` imports RoboFactory (its
@@ -14,7 +15,6 @@ package registers those), with the generating machine's ``config`` path dropped 
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +25,7 @@ import numpy as np
 from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
 from mango_data.sim import maniskill_record as record
+from mango_data.sim.lockstep import Lockstep
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,8 @@ class EnvSlot:
     def __init__(self, spec: RolloutSpec) -> None:
         import torch
 
-        torch.set_num_threads(1)  # one core per simulator
+        if mp.parent_process() is not None:
+            torch.set_num_threads(1)  # a worker process: one core per simulator (the caller's threads are its own)
         what = f"evaluating on {spec.env_id}"
         record.require_maniskill(what)
         if spec.env_id.endswith("-rf"):
@@ -115,91 +117,22 @@ class EnvSlot:
         self.env.close()
 
 
-def _serve(conn: Any, spec: RolloutSpec) -> None:
-    """A worker process: one EnvSlot, answering ("reset", kwargs) / ("step", action) until ("close",)."""
-    try:
-        slot = EnvSlot(spec)
-    except MangoError as exc:
-        conn.send(("error", str(exc)))
-        return
-    conn.send(("ready", None))
-    try:
-        while True:
-            command, arg = conn.recv()
-            if command == "close":
-                break
-            try:
-                view = slot.reset(arg) if command == "reset" else slot.step(arg)
-            except MangoError as exc:
-                conn.send(("error", str(exc)))
-                continue
-            except Exception as exc:  # the simulator's own failure: reported, not a hung parent
-                conn.send(("error", f"{spec.env_id}: {type(exc).__name__}: {record.one_line(exc)}"))
-                continue
-            conn.send(("ok", view))
-    finally:
-        slot.close()
-
-
 class RolloutPool:
-    """``workers`` envs; ``reset``/``step`` address them by slot number and run them all at once."""
+    """``workers`` envs, one per worker of a :class:`~mango_data.sim.lockstep.Lockstep` (slot 0 in this process);
+    ``run`` addresses them by slot number and steps them all at once."""
 
     def __init__(self, spec: RolloutSpec, workers: int) -> None:
         if workers < 1:
             raise MangoError(f"--workers {workers}: need at least 1")
         self.size = workers
-        self.local: EnvSlot | None = None
-        self.conns: list[Any] = []
-        self.procs: list[Any] = []
-        if workers == 1:
-            self.local = EnvSlot(spec)
-            return
-        ctx = mp.get_context("spawn")
-        try:
-            for _ in range(workers):
-                parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_serve, args=(child, spec), daemon=True)
-                proc.start()
-                self.conns.append(parent)
-                self.procs.append(proc)
-            for conn in self.conns:
-                self._answer(conn)
-        except BaseException:
-            self.close()
-            raise
-
-    def _answer(self, conn: Any) -> Any:
-        try:
-            status, value = conn.recv()
-        except EOFError:
-            raise MangoError("an evaluation worker process ended unexpectedly") from None
-        if status == "error":
-            raise MangoError(value)
-        return value
+        self.group = Lockstep(EnvSlot, [(spec,)] * workers, spec.env_id)
 
     def run(self, commands: dict[int, tuple[str, Any]]) -> dict[int, AgentView]:
         """Send each slot its command (("reset", reset_kwargs) or ("step", action)) and gather the views."""
-        if self.local is not None:
-            out = {}
-            for slot, (command, arg) in commands.items():
-                out[slot] = self.local.reset(arg) if command == "reset" else self.local.step(arg)
-            return out
-        for slot, command in commands.items():
-            self.conns[slot].send(command)
-        return {slot: self._answer(self.conns[slot]) for slot in commands}
+        return self.group.call({slot: (command, (arg,)) for slot, (command, arg) in commands.items()})
 
     def close(self) -> None:
-        if self.local is not None:
-            self.local.close()
-            self.local = None
-        for conn in self.conns:
-            with contextlib.suppress(OSError):
-                conn.send(("close", None))
-        for proc in self.procs:
-            proc.join(timeout=30)
-            if proc.is_alive():
-                proc.kill()
-        self.conns, self.procs = [], []
+        self.group.close()
 
     def __enter__(self) -> RolloutPool:
         return self
