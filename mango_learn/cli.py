@@ -82,9 +82,13 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
               help="Simulator processes the episodes are split over (the result does not depend on it).")
 @click.option("--max-steps", type=COUNT,
               help="Manipulation runs: steps per episode [default: twice its demonstration's, at most the limit].")
+@click.option("--goal-stages", metavar="SPEC",
+              help="Manipulation runs: feed each demonstration's goal stages one after another (the paper's "
+                   "multi-goal evaluation), spelled as for convert: 'success' (five equal steps to its success "
+                   "frame), 'success:0.5,1', '0.2,0.4,0.6,0.8,1' [default: its success frame alone].")
 @quiet_option
 def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
-             video: str | None, demos: str | None, workers: int, max_steps: int | None,
+             video: str | None, demos: str | None, workers: int, max_steps: int | None, goal_stages: str | None,
              quiet: bool) -> None:  # fmt: skip
     """Evaluate RUN in the simulator and print the success rates: a locomotion run on each task's goal (OGBench's
     protocol), a manipulation run closed loop on held-out demonstrations' goals (--demos; docs/evaluation.md)."""
@@ -97,13 +101,16 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     bar = ProgressBar("evaluating", "episodes", quiet=quiet)
     try:
         result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video, demos=demos,
-                          workers=workers, max_steps=max_steps)  # fmt: skip
+                          workers=workers, max_steps=max_steps, goal_stages=goal_stages)  # fmt: skip
     finally:
         bar.close()
     for t in result["tasks"]:
         distance = "" if math.isnan(t["final_distance"]) else f", final distance to goal {t['final_distance']:.2f}"
         click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
                    f"mean length {t['mean_length']:.1f}{distance}")  # fmt: skip
+    if result.get("goal_stages"):
+        click.echo(f"goal stages reached {result['goals_reached']:.3f} (fraction of the "
+                   f"{len(result['goal_stages']['fractions'])} per episode, pursued one after another)")  # fmt: skip
     click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
                f"{result['step']}, {result['wall_s']:.1f}s)")  # fmt: skip
 

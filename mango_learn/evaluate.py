@@ -24,6 +24,7 @@ import numpy as np
 from mango_data import files, numbers
 from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
 from mango_data.errors import MangoError
+from mango_data.relabel import GoalStages
 from mango_learn.env_pool import EpisodeEnvs
 from mango_learn.policy import load_policy
 from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
@@ -170,14 +171,16 @@ def evaluate(
     demos: str | Path | None = None,
     workers: int = 1,
     max_steps: int | None = None,
+    goal_stages: str | None = None,
 ) -> dict:
     """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result.
 
     The run's dataset, when it is still there, must be the one the run was trained on, with an intact manifest (its
     env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``.
     A manipulation run (a multi-entity dataset) is evaluated closed loop on the held-out demonstrations ``demos``
-    (``mango_learn.evaluate_manipulation``); ``tasks`` and ``video`` are for locomotion. Either way the simulators
-    run in ``workers`` processes."""
+    (``mango_learn.evaluate_manipulation``), on their success frames or, with ``goal_stages``, on their goal stages
+    one after another; ``tasks`` and ``video`` are for locomotion. Either way the simulators run in ``workers``
+    processes."""
     run = run_dir(run, "RUN")
     out = files.local_path(out, "--out") if out is not None else None
     video_dir = files.local_path(video, "--video") if video is not None else None
@@ -198,15 +201,20 @@ def evaluate(
             raise MangoError("--video: only for locomotion runs")
         from mango_learn.evaluate_manipulation import run_manipulation
 
-        episodes_run = run_manipulation(policy, env_id, demos, episodes, workers, progress, max_steps)
+        stages = GoalStages.parse(goal_stages) if goal_stages is not None else None
+        episodes_run = run_manipulation(policy, env_id, demos, episodes, workers, progress, max_steps, stages)
         results = [TaskResult(1, len(episodes_run), float(np.mean([e.success for e in episodes_run])),
                               float(np.mean([e.length for e in episodes_run])))]  # fmt: skip
-        extra = {"protocol": "held-out demonstrations: their seeds and success frames (docs/evaluation.md)",
+        goals = "their goal stages, one after another" if stages else "their success frames"
+        extra = {"protocol": f"held-out demonstrations: their seeds and {goals} (docs/evaluation.md)",
+                 "goal_stages": stages.to_json() if stages else None,
+                 "goals_reached": float(np.mean([e.goals_reached / e.goals for e in episodes_run])),
                  "demos": {"path": str(Path(demos).resolve()), "sha256": _sha256(Path(demos), "--demos")},
                  "episodes": [asdict(e) for e in episodes_run]}  # fmt: skip
-    elif demos is not None or max_steps is not None:
-        raise MangoError(f"--{'demos' if demos is not None else 'max-steps'}: only for manipulation runs (a "
-                         f"locomotion run is scored on the env's own goals, to its time limit)")  # fmt: skip
+    elif demos is not None or max_steps is not None or goal_stages is not None:
+        flag = "demos" if demos is not None else "max-steps" if max_steps is not None else "goal-stages"
+        raise MangoError(f"--{flag}: only for manipulation runs (a locomotion run is scored on the env's own "
+                         f"goals, to its time limit)")  # fmt: skip
     else:
         results = run_tasks(policy, env_id, tasks, episodes, seed, progress, workers)
     videos = [str(p) for p in record_videos(policy, env_id, tasks, video_dir, seed)] if video_dir else []

@@ -10,6 +10,14 @@ execution), deterministic actions, clipped to the env's action space; a run trai
 env's ``success`` is true at any step (RoboFactory's protocol); it ends then, or after twice the demonstration's
 length (at most the env's time limit). Episodes run in ``workers`` processes in lockstep, one batched policy call
 per step.
+
+With ``goal_stages`` (the paper's multi-goal evaluation: five sequential goals per task) the goals are that
+demonstration's goal stages instead (``mango_data.relabel.GoalStages``, the converter's definition: by default its
+frames at 20, 40, …, 100 % of the way to its success frame), fed one after another: the agents pursue stage k until
+every arm's joint positions are within ``STAGE_TOLERANCE`` of stage k's (the goal is reached) or they have pursued
+it ``HORIZON_FACTOR`` times as long as the demonstration took from stage k − 1 to stage k (it is given up), then
+stage k + 1; the last stage until the episode ends. The score is the env's ``success`` either way; each episode also
+reports how many of its goals were reached.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import numpy as np
 from mango_data import files, numbers
 from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
+from mango_data.relabel import GoalStages
 from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec
 from mango_data.sources.maniskill import load_h5, read_resets
 
@@ -30,12 +39,23 @@ Progress = Callable[[int, int], None]
 HORIZON_FACTOR = 2  # an episode may take this many times its demonstration's length
 
 
+STAGE_TOLERANCE = 0.1  # a goal stage is reached when every joint position is this close (rad; m for the fingers)
+
+
+@dataclass(frozen=True)
+class GoalFrame:
+    """One goal: a frame of a demonstration."""
+
+    step: int  # its offset in the demonstration (0: the observation after the reset)
+    obs: tuple[np.ndarray, ...]  # per agent float32 [D_k]: qpos ‖ qvel there
+    images: tuple[np.ndarray, ...] | None  # per agent uint8 [S, S, 3] there (None: the run sees no images)
+
+
 @dataclass(frozen=True)
 class DemoGoal:
     episode: int  # the demonstration's index in the file
     reset: dict  # its reset_kwargs
-    obs: tuple[np.ndarray, ...]  # per agent float32 [D_k] at the success frame
-    images: tuple[np.ndarray, ...] | None  # per agent uint8 [S, S, 3] at the success frame
+    frames: tuple[GoalFrame, ...]  # its goals, pursued one after another: the success frame alone, or its stages
     length: int  # the demonstration's steps up to its success frame
 
 
@@ -45,45 +65,82 @@ class EpisodeResult:
     seed: int
     success: bool
     length: int
+    goals: int  # how many goals it was given one after another (1: the success frame)
+    goals_reached: int  # how many of them the arms' joint positions came within STAGE_TOLERANCE of
 
 
 def demo_goals(demos: Path, uids: tuple[str, ...], cameras: tuple[str | None, ...], image_size: int,
-               episodes: int) -> tuple[list[DemoGoal], dict]:  # fmt: skip
-    """The first ``episodes`` successful demonstrations of ``demos`` as goals, and the file's env_info."""
+               episodes: int, stages: GoalStages | None = None) -> tuple[list[DemoGoal], dict]:  # fmt: skip
+    """The first ``episodes`` successful demonstrations of ``demos`` as goals (their success frames, or their
+    ``stages``), and the file's env_info with each agent's joint-position columns (``qpos``)."""
     source = load_h5(demos)
     resets = read_resets(demos)
     if tuple(source.agent_names) != uids:
         raise MangoError(f"{demos}: its agents {', '.join(source.agent_names)} are not the run's ({', '.join(uids)})")
     starts = np.concatenate([[0], source.episode_ends[:-1]])
+    stage_rows = stages.rows(source.episode_ends, source.success) if stages is not None else None
     goals = []
     for e, (lo, hi) in enumerate(zip(starts, source.episode_ends, strict=True)):
         hits = np.flatnonzero(source.success[lo:hi])
         if not len(hits):
             continue
-        row = int(lo + hits[0])
-        images = None
+        rows = [int(lo + hits[0])] if stage_rows is None else [int(r) for r in stage_rows[lo]]
+        images: list = [None] * len(rows)
         if image_size:
-            images = tuple(resize_frames(source.frames.read(cam, e)[row - lo : row - lo + 1], image_size)[0]
-                           for cam in cameras)  # fmt: skip
-        goals.append(DemoGoal(e, resets.resets[e], tuple(o[row] for o in source.obs), images, int(hits[0])))
+            offsets = np.asarray(rows) - lo
+            per_camera = [resize_frames(source.frames.read(cam, e)[offsets], image_size) for cam in cameras]
+            images = [tuple(frames[j] for frames in per_camera) for j in range(len(rows))]
+        frames = tuple(GoalFrame(row - int(lo), tuple(o[row] for o in source.obs), images[j])
+                       for j, row in enumerate(rows))  # fmt: skip
+        goals.append(DemoGoal(e, resets.resets[e], frames, int(hits[0])))
         if len(goals) == episodes:
             break
     if len(goals) < episodes:
         raise MangoError(f"{demos}: has {len(goals)} successful demonstration(s), fewer than --episodes {episodes}")
-    info = {"env_id": resets.env_id, "env_kwargs": resets.env_kwargs, "max_episode_steps": resets.max_episode_steps}
+    qpos = tuple(np.array([i for i, name in enumerate(names) if "/qpos_" in name]) for names in source.obs_names)
+    info = {"env_id": resets.env_id, "env_kwargs": resets.env_kwargs, "max_episode_steps": resets.max_episode_steps,
+            "qpos": qpos}  # fmt: skip
     return goals, info
 
 
+class GoalClock:
+    """Which of an episode's goals its agents pursue (see the module's docstring), and which they have reached."""
+
+    def __init__(self, goal: DemoGoal, qpos: tuple[np.ndarray, ...]) -> None:
+        self.frames, self.qpos = goal.frames, qpos
+        self.stage = 0  # the goal pursued now
+        self.since = 0  # the step at which it became the goal
+        self.reached: set[int] = set()
+
+    @property
+    def goal(self) -> GoalFrame:
+        return self.frames[self.stage]
+
+    def update(self, proprio: tuple[np.ndarray, ...], step: int) -> None:
+        """After step ``step`` (1, 2, …): the arms' joint positions ``proprio`` against the current goal."""
+        near = all(float(np.max(np.abs(p[c] - g[c]), initial=0.0)) <= STAGE_TOLERANCE
+                   for p, g, c in zip(proprio, self.goal.obs, self.qpos, strict=True))  # fmt: skip
+        if near:
+            self.reached.add(self.stage)
+        if self.stage + 1 < len(self.frames):
+            took = self.goal.step - (self.frames[self.stage - 1].step if self.stage else 0)
+            if near or step - self.since >= HORIZON_FACTOR * max(took, 1):
+                self.stage, self.since = self.stage + 1, step
+
+
 def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20, workers: int = 1,
-                     progress: Progress | None = None,
-                     max_steps: int | None = None) -> list[EpisodeResult]:  # fmt: skip
+                     progress: Progress | None = None, max_steps: int | None = None,
+                     goal_stages: str | GoalStages | None = None) -> list[EpisodeResult]:  # fmt: skip
     """Evaluate ``policy`` (a ``mango_learn.policy.Policy`` of a manipulation run) on ``episodes`` held-out
     demonstrations of ``demos`` in ``env_id``; ``max_steps`` caps every episode (default: twice its
-    demonstration's length, at most the env's time limit)."""
+    demonstration's length, at most the env's time limit); ``goal_stages`` (``--goal-stages``' spelling, e.g.
+    ``success``) feeds each demonstration's goal stages one after another instead of its success frame."""
     episodes = numbers.count(episodes, "--episodes")
     workers = numbers.integer(workers, "--workers", 1, 256)
     if max_steps is not None:
         max_steps = numbers.count(max_steps, "--max-steps")
+    if isinstance(goal_stages, str):
+        goal_stages = GoalStages.parse(goal_stages)
     demos = files.regular_file(files.local_path(demos, "--demos"), "--demos")
     agents = policy.config["dataset"]["agents"]
     uids = tuple(a["name"] for a in agents)
@@ -91,7 +148,7 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
     cameras = tuple(a.get("camera") for a in agents)
     if image_size and not all(cameras):
         raise MangoError("the run sees camera images, but its dataset names no camera for some agent")
-    goals, info = demo_goals(demos, uids, cameras, image_size, episodes)
+    goals, info = demo_goals(demos, uids, cameras, image_size, episodes, goal_stages)
     if info["env_id"] != env_id:
         raise MangoError(f"{demos}: its demonstrations were recorded in {info['env_id']}, not {env_id}")
     limit = info["max_episode_steps"] or 500
@@ -100,23 +157,23 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
         kwargs["obs_mode"] = "state_dict"
     spec = RolloutSpec(env_id, kwargs, limit, uids, cameras, image_size)
     columns = [np.asarray(a["action_columns"]) for a in agents]
+    agent_ids = range(len(uids))
     results: list[EpisodeResult] = []
     with RolloutPool(spec, min(workers, episodes)) as pool:
         for start in range(0, episodes, pool.size):
             wave = goals[start : start + pool.size]
             views = pool.run({s: ("reset", g.reset) for s, g in enumerate(wave)})
+            clocks = [GoalClock(g, info["qpos"]) for g in wave]
             steps = [0] * len(wave)
-            success = [False] * len(wave)
             horizon = [min(limit, max_steps or HORIZON_FACTOR * max(g.length, 1)) for g in wave]
             active = list(range(len(wave)))
             while active:
-                obs = [np.stack([views[s].proprio[k] for s in active]) for k in range(len(uids))]
-                goal = [np.stack([wave[s].obs[k] for s in active]) for k in range(len(uids))]
+                obs = [np.stack([views[s].proprio[k] for s in active]) for k in agent_ids]
+                goal = [np.stack([clocks[s].goal.obs[k] for s in active]) for k in agent_ids]
                 images = goal_images = None
                 if image_size:
-                    images = np.stack([np.stack([views[s].images[k] for s in active]) for k in range(len(uids))])
-                    goal_images = np.stack([np.stack([wave[s].images[k] for s in active])
-                                            for k in range(len(uids))])  # fmt: skip
+                    images = np.stack([np.stack([views[s].images[k] for s in active]) for k in agent_ids])
+                    goal_images = np.stack([np.stack([clocks[s].goal.images[k] for s in active]) for k in agent_ids])
                 joint = policy.act(obs, goal, images, goal_images)
                 commands = {s: ("step", {u: joint[j, columns[k]] for k, u in enumerate(uids)})
                             for j, s in enumerate(active)}  # fmt: skip
@@ -124,12 +181,12 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
                 still = []
                 for s in active:
                     steps[s] += 1
-                    if views[s].success:
-                        success[s] = True
-                    elif not views[s].done and steps[s] < horizon[s]:
+                    clocks[s].update(views[s].proprio, steps[s])
+                    if not views[s].success and not views[s].done and steps[s] < horizon[s]:
                         still.append(s)
                         continue
-                    results.append(EpisodeResult(wave[s].episode, int(wave[s].reset["seed"]), success[s], steps[s]))
+                    results.append(EpisodeResult(wave[s].episode, int(wave[s].reset["seed"]), views[s].success,
+                                                 steps[s], len(wave[s].frames), len(clocks[s].reached)))  # fmt: skip
                     if progress is not None:
                         progress(len(results), episodes)
                 active = still

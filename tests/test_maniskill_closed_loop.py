@@ -5,6 +5,7 @@ same result for any --workers, the RESULT.json schema, one-line errors). Skipped
 instead where MANGO_MANISKILL is set (CI)."""
 
 import json
+from types import SimpleNamespace
 
 import gymnasium
 import h5py
@@ -137,11 +138,23 @@ def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
     r = results[0]
     assert r["env"] == ENV and r["algo"] == "gcmbc" and r["step"] == 5 and r["episodes_per_task"] == 1
     assert [t["task_id"] for t in r["tasks"]] == [1] and r["tasks"][0]["episodes"] == 1
-    assert r["episodes"] == [{"demo": 0, "seed": 500, "success": False, "length": 4}]
+    assert r["episodes"] == [{"demo": 0, "seed": 500, "success": False, "length": 4, "goals": 1,
+                              "goals_reached": 0}]  # fmt: skip
+    assert r["goal_stages"] is None and r["goals_reached"] == 0.0
     assert r["demos"]["path"] == str((demos / "held.h5").resolve()) and len(r["demos"]["sha256"]) == 64
     assert r["dataset"]["content_sha256"] == m["content_sha256"] and r["overall_success"] == 0.0
     assert (run / "eval-step-5.json").is_file()
     assert {k: v for k, v in results[1].items() if k != "wall_s"} == {k: v for k, v in r.items() if k != "wall_s"}
+
+    staged = tmp_path / "staged.json"
+    text = _ok(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--episodes", 1, "--max-steps", 4,
+                           "--goal-stages", "success", "--out", staged, "-q"])  # fmt: skip
+    assert "goal stages reached 0.000 (fraction of the 5 per episode" in text
+    s = json.loads(staged.read_text())
+    assert s["goal_stages"] == {"anchor": "success", "fractions": [0.2, 0.4, 0.6, 0.8, 1.0]}
+    assert s["episodes"][0]["goals"] == 5 and "goal stages, one after another" in s["protocol"]
+    assert "fractions must increase" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5",
+                                                           "--goal-stages", "0.5,0.2"])  # fmt: skip
 
     assert "--demos FILE.h5" in _error(learn_cli, ["eval", run])
     assert "only for locomotion" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--video",
@@ -155,6 +168,47 @@ def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
     line = _error(learn_cli, ["eval", run, "--demos", other / "held.h5", "--episodes", 1])
     assert "recorded in MangoPlaceFood-v1, not MangoLiftBarrier-v1" in line
     assert "fewer than --episodes 3" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--episodes", 3])
+
+
+class GoalSeeker:
+    """A policy for ``run_manipulation`` that commands each arm to its goal's joint positions (``pd_joint_pos``:
+    the action is the joint targets; the gripper open or closed as the goal's fingers are) and records its goals."""
+
+    def __init__(self) -> None:
+        self.agents = [{"name": u, "action_columns": list(range(8 * k, 8 * k + 8))} for k, u in enumerate(UIDS)]
+        self.config = {"dataset": {"agents": self.agents}}
+        self.layout = SimpleNamespace(dims=SimpleNamespace(image_size=0))
+        self.given: list[np.ndarray] = []  # per call: the goals of the first episode, agents side by side
+
+    def act(self, obs, goal, obs_images=None, goal_images=None) -> np.ndarray:
+        self.given.append(np.concatenate([g[0] for g in goal]))
+        joint = np.zeros((len(obs[0]), 16), np.float32)
+        for k, a in enumerate(self.agents):
+            gripper = np.where(goal[k][:, 7:8] > 0.035, 1.0, -1.0)
+            joint[:, a["action_columns"]] = np.concatenate([goal[k][:, :7], gripper], axis=1)
+        return joint
+
+
+def test_goal_stages_are_fed_one_after_another_and_reached(demos):
+    """A policy that drives the arms to its goal's joint positions reaches each of the five stages in turn: it is
+    given stage 1's goal, then stage 2's, …, in the demonstration's order, each until the arms got there."""
+    from mango_data.relabel import GoalStages
+    from mango_learn.evaluate_manipulation import demo_goals, run_manipulation
+
+    held = demos / "held.h5"
+    (goal,), _ = demo_goals(held, tuple(UIDS), (None, None), 0, 1, GoalStages())
+    stage_goals = [np.concatenate(f.obs) for f in goal.frames]
+    for workers in (1, 2):
+        seeker = GoalSeeker()
+        (result,) = run_manipulation(seeker, ENV, held, episodes=1, workers=workers, goal_stages="success")
+        assert (result.goals, result.goals_reached) == (5, 5)
+        runs = [g for i, g in enumerate(seeker.given) if i == 0 or not np.array_equal(g, seeker.given[i - 1])]
+        assert len(runs) == 5 and all(np.array_equal(a, b) for a, b in zip(runs, stage_goals, strict=True))
+        assert len(seeker.given) == result.length
+    single = GoalSeeker()
+    (result,) = run_manipulation(single, ENV, held, episodes=1)
+    assert (result.goals, result.goals_reached) == (1, 1)  # the success frame alone, reached
+    assert all(np.array_equal(g, stage_goals[-1]) for g in single.given)
 
 
 def test_only_success_gives_up_with_one_line_and_writes_nothing(tmp_path, monkeypatch):
