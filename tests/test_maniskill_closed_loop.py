@@ -170,6 +170,27 @@ def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
     assert "fewer than --episodes 3" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5", "--episodes", 3])
 
 
+@pytest.mark.parametrize(("env", "image_size"), [("MangoPlaceFood-v1", SIZE), ("TwoRobotStackCube-v1", 0)])
+def test_the_other_tasks_close_the_loop_from_the_command_line(env, image_size, tmp_path):
+    """collect → convert → fit → eval (with and without goal stages) for the other two tasks. TwoRobotStackCube-v1
+    (ManiSkill's own) has one global camera and none per arm, so its runs see proprioception only."""
+    # one demonstration (the planners' succeed) both to train on and, here only, as the held-out goal: the test is
+    # of the loop, not of generalization
+    _ok(data_cli, ["collect", env, "--episodes", 1, "--only-success", "--out", tmp_path / "train.h5", "--camera-size",
+                   f"{SIZE}x{SIZE}", "-q"])  # fmt: skip
+    _ok(data_cli, ["convert", tmp_path / "train.h5", "--out", tmp_path / "ds", "--image-size", SIZE, "-q"])
+    _ok(learn_cli, ["fit", "gcmbc", tmp_path / "ds", "--out", tmp_path / "run", "--steps", 3, "--batch-size", 8, "-q"])
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["dataset"]["image_size"] == image_size
+    for stages in ([], ["--goal-stages", "success"]):
+        out = tmp_path / f"result{len(stages)}.json"
+        text = _ok(learn_cli, ["eval", tmp_path / "run", "--demos", tmp_path / "train.h5", "--episodes", 1,
+                               "--max-steps", 3, "--out", out, "-q", *stages])  # fmt: skip
+        assert f"overall success 0.000 on {env}" in text
+        result = json.loads(out.read_text())
+        assert result["env"] == env and result["episodes"][0]["length"] == 3
+        assert result["episodes"][0]["goals"] == (5 if stages else 1)
+
+
 class GoalSeeker:
     """A policy for ``run_manipulation`` that commands each arm to its goal's joint positions (``pd_joint_pos``:
     the action is the joint targets; the gripper open or closed as the goal's fingers are) and records its goals."""
