@@ -9,6 +9,8 @@ manipulation, expert, verify), each figure printed beside the limit it is measur
   algorithm vs the matmul-FLOP limit at this CPU's measured fp32/bf16 rate (``benchmarks/train_step.py``); with
   ``--ogbench CHECKOUT`` also each step time beside OGBench's own JAX agent's, eager and compiled, at (256, 2×256)
   and (1024, 3×512) (``benchmarks/side_by_side.py``);
+- ``images``: the image encoder's forward + backward on a manipulation batch, per agent and as one grouped
+  convolution, fp32 and bf16, vs its FLOP limit (``benchmarks/image_encoder.py``);
 - ``eval`` (P4): OGBench's evaluation protocol vs the simulator alone (``benchmarks/eval.py``);
 - ``manipulation`` (P5): RoboFactory-layout conversion vs h5py decoding of its frames
   (``benchmarks/convert_manipulation.py``);
@@ -31,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("convert", "verify", "train", "eval", "manipulation", "expert")
+SECTIONS = ("convert", "verify", "train", "images", "eval", "manipulation", "expert")
 
 
 def _run(module: str, argv: list[str]) -> dict[str, Any]:
@@ -103,6 +105,16 @@ def eval_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
                     "the simulator alone, same steps (random actions)")]  # fmt: skip
     rows += [_figure("eval", f"the same, simulators in {p['workers']} worker processes", p["eval_s"], "s",
                      out["sim_s"], "the simulator alone on one core, same steps") for p in out.get("parallel", [])]
+    return out, rows
+
+
+def images_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    quick_argv = ["--images", "32", "--size", "32", "--rounds", "1", "--rate-seconds", "0.05"]
+    out = _run("image_encoder", quick_argv if quick else [])
+    rows = [_figure("images", f"image encoder fwd+bwd {out['members']}×{out['images_per_member']} "
+                    f"{out['size']}² {r['precision']} {r['mode'].replace('_', '-')}", r["seconds_median"], "s",
+                    r["flop_limit_s"], f"conv FLOPs at {r['matmul_gflops']:.0f} GFLOP/s")
+            for r in out["results"]]  # fmt: skip
     return out, rows
 
 

@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--camera-size", type=int, default=64, help="manipulation: cameras are recorded SxS")
     p.add_argument("--image-size", type=int, default=64, help="manipulation: the agents see SxS frames")
     p.add_argument("--modes", default="images,state", help="manipulation: train with images, without, or both")
+    p.add_argument("--goal-stages", default="success", help="manipulation: also score every run on the held-out "
+                   "demonstrations' goal stages one after another (the paper's multi-goal evaluation); '' for none")
     args = p.parse_args(argv)
     if args.threads:
         import torch

@@ -122,9 +122,22 @@ def run(args) -> dict:
                 runs.append({"seed": seed, "train_s": round(train_s, 1),
                              "eval_s": round(time.perf_counter() - start, 1),
                              "success": final["overall_success"],
-                             "mean_length": final["tasks"][0]["mean_length"]})  # fmt: skip
+                             "mean_length": final["tasks"][0]["mean_length"],
+                             "goals_reached": final["goals_reached"]})  # fmt: skip
                 log(f"{algo} {mode} seed {seed}: success {final['overall_success']:.3f} (train {train_s:.0f}s)")
+                if args.goal_stages:  # the same run on the same demonstrations, their goal stages one after another
+                    staged = mango_learn.evaluate(out, demos=held, episodes=args.final_episodes, workers=args.workers,
+                                                  goal_stages=args.goal_stages)  # fmt: skip
+                    runs[-1]["multi_goal"] = {"goal_stages": args.goal_stages, "success": staged["overall_success"],
+                                              "goals_reached": staged["goals_reached"],
+                                              "mean_length": staged["tasks"][0]["mean_length"]}  # fmt: skip
+                    log(f"  with its goal stages: success {staged['overall_success']:.3f}, stages reached "
+                        f"{staged['goals_reached']:.3f}")  # fmt: skip
             rates = [r["success"] for r in runs]
             result["algos"][f"{algo}-{mode}"] = {"success_mean": float(np.mean(rates)),
                                                  "success_std": float(np.std(rates)), "runs": runs}  # fmt: skip
+            if args.goal_stages:
+                multi = [r["multi_goal"]["success"] for r in runs]
+                result["algos"][f"{algo}-{mode}"].update(multi_goal_success_mean=float(np.mean(multi)),
+                                                         multi_goal_success_std=float(np.std(multi)))  # fmt: skip
     return result

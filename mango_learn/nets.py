@@ -178,8 +178,13 @@ IMAGE_FEATURES = 512  # width of an encoded camera image
 class ImageEncoder(nn.Module):
     """A per-agent IMPALA-small encoder (OGBench's ``impala_small``: stacks of 16, 32, 32 channels, each a 3×3 conv,
     a 3×3 max-pool of stride 2 and one residual block; then ReLU, flatten and a 512-wide GELU layer), with every
-    agent's weights stacked: the N agents' images are N channel groups of one grouped convolution. uint8
-    [M, B, S, S, 3] → [M, B, features]."""
+    agent's weights stacked: each convolution's parameters are one grouped ``Conv2d``'s, agent k's the k-th group.
+    uint8 [M, B, S, S, 3] → [M, B, features].
+
+    The forward pass runs agent k's images through its own group alone, one plain convolution per agent
+    (``GroupedConv2d.member``): on a CPU, oneDNN's plain 3×3 kernels are about 2× faster than its grouped ones in
+    fp32 and 3–4× in bf16 (``benchmarks/image_encoder.py``), for the same parameters and the same numbers to rounding
+    (tested against the grouped convolution)."""
 
     STACKS = (16, 32, 32)
 
@@ -190,26 +195,55 @@ class ImageEncoder(nn.Module):
         channels = 3
         side = size
         for width in self.STACKS:
-            layers.append(nn.Conv2d(members * channels, members * width, 3, padding=1, groups=members))
+            layers.append(GroupedConv2d(members, channels, width))
             layers.append(nn.MaxPool2d(3, stride=2, padding=1))
-            layers.append(_Residual(members * width, members))
+            layers.append(_Residual(members, width))
             channels, side = width, (side + 1) // 2
-        self.convs = nn.Sequential(*layers)
+        self.convs = nn.Sequential(*layers)  # grouped as a whole (forward_grouped); forward walks it per agent
         self.flat = channels * side * side
         self.out = StackedLinear(members, self.flat, features)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 1, 4, 2, 3).float() / 255.0  # [M, B, 3, S, S]
+        flat = torch.stack([self.member(k, x[k]) for k in range(self.members)])  # [M, B, flat]
+        return F.gelu(self.out(flat))
+
+    def member(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Agent ``k``'s float images [B, 3, S, S] → its flattened conv features [B, flat]."""
+        for layer in self.convs:
+            x = layer(x) if isinstance(layer, nn.MaxPool2d) else layer.member(k, x)
+        return F.relu(x).flatten(1)
+
+    def forward_grouped(self, images: torch.Tensor) -> torch.Tensor:
+        """The same function with one grouped convolution per layer over every agent's channels at once: the
+        reference the per-agent forward is tested and timed against."""
         m, b, s, _, c = images.shape
         x = images.permute(1, 0, 4, 2, 3).reshape(b, m * c, s, s).float() / 255.0  # [B, M·3, S, S]
         x = F.relu(self.convs(x)).reshape(b, m, self.flat).transpose(0, 1)  # [M, B, flat]
         return F.gelu(self.out(x))
 
 
-class _Residual(nn.Module):
-    def __init__(self, channels: int, groups: int) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1, groups=groups)
-        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, groups=groups)
+class GroupedConv2d(nn.Conv2d):
+    """``members`` 3×3 convolutions (padding 1) held as one grouped ``Conv2d``'s parameters (the layout checkpoints
+    store), applied one member at a time."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def __init__(self, members: int, fan_in: int, fan_out: int) -> None:
+        super().__init__(members * fan_in, members * fan_out, 3, padding=1, groups=members)
+        self.fan_out = fan_out
+
+    def member(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        rows = slice(k * self.fan_out, (k + 1) * self.fan_out)
+        return F.conv2d(x, self.weight[rows], self.bias[rows], padding=1)
+
+
+class _Residual(nn.Module):
+    def __init__(self, members: int, channels: int) -> None:
+        super().__init__()
+        self.conv1 = GroupedConv2d(members, channels, channels)
+        self.conv2 = GroupedConv2d(members, channels, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # every member at once (grouped)
         return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+    def member(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2.member(k, F.relu(self.conv1.member(k, F.relu(x))))

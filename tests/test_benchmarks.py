@@ -21,6 +21,18 @@ def test_expert_section_reports_each_figure_beside_its_limit(tmp_path, capsys):
     assert "SAC update batch 256 bf16" in capsys.readouterr().err
 
 
+def test_images_section_times_both_encoder_passes_beside_the_flop_limit(tmp_path):
+    out = tmp_path / "suite.json"
+    main(["images", "--quick", "--json", str(out), "--workdir", str(tmp_path)])
+    result = json.loads(out.read_text())
+    section = result["sections"]["images"]
+    assert section["flops_per_pass"] > 0 and set(section["per_agent_speedup_over_grouped"]) == {"fp32", "bf16"}
+    assert [r["what"] for r in result["figures"]] == [f"image encoder fwd+bwd 2×32 32² {p} {m}"
+                                                      for p in ("fp32", "bf16") for m in ("per-agent", "grouped")]
+    for r in result["figures"]:
+        assert r["limit"] > 0 and r["value"] > r["limit"] and r["unit"] == "s"
+
+
 def test_table_lines_up_value_limit_and_ratio():
     text = table([_figure("x", "a figure", 2.0, "s", 0.5, "the floor"),
                   _figure("x", "a rate", 3.0, "steps/s", 6.0, "FLOPs", higher_is_better=True)])  # fmt: skip
