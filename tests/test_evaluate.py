@@ -117,6 +117,10 @@ def test_eval_cli(pointmaze_2x1, tmp_path):
     p = subprocess.run([sys.executable, "-m", "mango_learn.cli", "eval", str(tmp_path / "run"), "--env",
                         "antmaze-medium-v0", "--episodes", "1"], capture_output=True, text=True, env=env)  # fmt: skip
     assert p.returncode == 1 and "observations have 29 columns" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", *args, "--goal-stages", "success"],
+                       capture_output=True, text=True, env=env)  # fmt: skip
+    assert p.returncode == 1 and "--goal-stages: only for manipulation runs" in p.stderr
+    assert "Traceback" not in p.stderr
 
 
 def test_eval_on_another_env_keeps_the_runs_own_result(pointmaze_2x1, tmp_path):
