@@ -255,9 +255,9 @@ def write_shards(
     logical = {name: hashlib.sha256() for name in arrays}
     ends_hash = hashlib.sha256(np.ascontiguousarray(episode_ends, dtype=np.int64).data)
 
-    def store(shard_hash, logical_hash, z: zarr.Array, local_lo: int, data: np.ndarray) -> None:
-        shard_hash.update(data.data)  # hashlib lets go of the GIL: the arrays hash in parallel, each in row order
-        logical_hash.update(data.data)
+    def store(hashes: tuple, z: zarr.Array, local_lo: int, data: np.ndarray) -> None:
+        for h in hashes:  # hashlib lets go of the GIL: the arrays hash in parallel, each in row order
+            h.update(data.data)
         z[local_lo : local_lo + data.shape[0]] = data
 
     entries = []
@@ -286,7 +286,11 @@ def write_shards(
             )
             group.create_array(fmt.EPISODE_ENDS, data=local_ends, compressors=fmt.compressors())
             zs = {name: _create(group, name, spec, shard.rows, block_rows) for name, spec in arrays.items()}
-            hashes = {name: hashlib.sha256() for name in arrays}
+            # The first shard's checksum and the whole array's hash are one stream of the same bytes until that shard
+            # ends, so they are hashed once (the shard's digest is a copy of the running hash at its end); a later
+            # shard's checksum starts afresh and its bytes are hashed twice.
+            first = shard.row_offset == 0
+            hashes = {name: None if first else hashlib.sha256() for name in arrays}
             in_flight: list = []
             for local_lo in range(0, shard.rows, block_rows):
                 lo = shard.row_offset + local_lo
@@ -298,7 +302,8 @@ def write_shards(
                 for f in in_flight:  # block i-1 is hashed and stored before block i's tasks start: row order
                     f.result()
                 in_flight = [
-                    pool.submit(store, hashes[name], logical[name], zs[name], local_lo, data)
+                    pool.submit(store, (logical[name],) if first else (hashes[name], logical[name]), zs[name],
+                                local_lo, data)
                     for name, data in datas.items()
                 ]
                 done += hi - lo
@@ -306,6 +311,8 @@ def write_shards(
                     progress(done, n)
             for f in in_flight:
                 f.result()
+            if first:
+                hashes = {name: logical[name].copy() for name in arrays}
             zarr.consolidate_metadata(str(root / path))
             shard_arrays = {
                 fmt.EPISODE_ENDS: {
