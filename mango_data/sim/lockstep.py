@@ -124,9 +124,14 @@ class Lockstep:
         return answers
 
     def close(self) -> None:
-        if self.local is not None:
-            local, self.local = self.local, None
-            local.close()
+        try:
+            if self.local is not None:
+                local, self.local = self.local, None
+                local.close()
+        finally:
+            self._close_workers()
+
+    def _close_workers(self) -> None:
         for conn in self.conns:
             try:
                 conn.send(("close", ()))
