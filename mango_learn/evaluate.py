@@ -234,19 +234,21 @@ def evaluate(
         "videos": videos,
         **extra,
     }
-    files.write_json_atomic(run / evaluation_name(policy.step, env_id, trained_env), result)
+    files.write_json_atomic(run / evaluation_name(policy.step, env_id, trained_env, goal_stages is not None), result)
     if out is not None:
         files.make_dirs(out.parent)
         files.write_json_atomic(out, result)
     return result
 
 
-def evaluation_name(step: int, env_id: str, trained_env: str | None) -> str:
+def evaluation_name(step: int, env_id: str, trained_env: str | None, staged: bool = False) -> str:
     """The run's file for this evaluation: ``eval-step-N.json`` on the simulator of the run's dataset, which
-    ``report`` aggregates; ``eval-step-N-ENV.json`` on any other, so that it never replaces the run's own result."""
-    if env_id == trained_env:
-        return f"{EVAL_PREFIX}{step}.json"
-    return f"{EVAL_PREFIX}{step}-{files.component(env_id, '--env')}.json"
+    ``report`` aggregates; ``eval-step-N-ENV.json`` on any other, and ``…-goal-stages.json`` for a manipulation
+    run's evaluation on sequential goals, so that neither ever replaces the run's own result."""
+    name = f"{EVAL_PREFIX}{step}"
+    if env_id != trained_env:
+        name += f"-{files.component(env_id, '--env')}"
+    return f"{name}-goal-stages.json" if staged else f"{name}.json"
 
 
 def check_dataset(run: Path, record: dict) -> bool:

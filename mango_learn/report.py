@@ -62,6 +62,8 @@ def aggregate(results: list[dict]) -> dict[tuple[str, str], dict[str, Cell]]:
         trained_env = r["dataset"].get("env")
         if trained_env and r.get("env") and r["env"] != trained_env:  # evaluated on another simulator than its own
             label += f" on {r['env']}"
+        if r.get("goal_stages"):  # a manipulation run scored on its demonstrations' goal stages one after another
+            label += ", goal stages"
         groups.setdefault((label, r["algo"]), []).append(r)
     out = {}
     for key, runs in sorted(groups.items()):

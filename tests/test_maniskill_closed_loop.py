@@ -153,6 +153,8 @@ def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
     s = json.loads(staged.read_text())
     assert s["goal_stages"] == {"anchor": "success", "fractions": [0.2, 0.4, 0.6, 0.8, 1.0]}
     assert s["episodes"][0]["goals"] == 5 and "goal stages, one after another" in s["protocol"]
+    assert json.loads((run / "eval-step-5-goal-stages.json").read_text()) == s  # beside the run's own result
+    assert json.loads((run / "eval-step-5.json").read_text())["goal_stages"] is None
     assert "fractions must increase" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5",
                                                            "--goal-stages", "0.5,0.2"])  # fmt: skip
 
