@@ -130,17 +130,15 @@ class GoalClock:
 
 def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20, workers: int = 1,
                      progress: Progress | None = None, max_steps: int | None = None,
-                     goal_stages: str | GoalStages | None = None) -> list[EpisodeResult]:  # fmt: skip
+                     goal_stages: GoalStages | None = None) -> list[EpisodeResult]:  # fmt: skip
     """Evaluate ``policy`` (a ``mango_learn.policy.Policy`` of a manipulation run) on ``episodes`` held-out
     demonstrations of ``demos`` in ``env_id``; ``max_steps`` caps every episode (default: twice its
-    demonstration's length, at most the env's time limit); ``goal_stages`` (``--goal-stages``' spelling, e.g.
-    ``success``) feeds each demonstration's goal stages one after another instead of its success frame."""
+    demonstration's length, at most the env's time limit); ``goal_stages`` feeds each demonstration's goal stages
+    one after another instead of its success frame."""
     episodes = numbers.count(episodes, "--episodes")
     workers = numbers.integer(workers, "--workers", 1, 256)
     if max_steps is not None:
         max_steps = numbers.count(max_steps, "--max-steps")
-    if isinstance(goal_stages, str):
-        goal_stages = GoalStages.parse(goal_stages)
     demos = files.regular_file(files.local_path(demos, "--demos"), "--demos")
     agents = policy.config["dataset"]["agents"]
     uids = tuple(a["name"] for a in agents)

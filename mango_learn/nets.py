@@ -182,9 +182,9 @@ class ImageEncoder(nn.Module):
     uint8 [M, B, S, S, 3] → [M, B, features].
 
     The forward pass runs agent k's images through its own group alone, one plain convolution per agent
-    (``GroupedConv2d.member``): on a CPU, oneDNN's plain 3×3 kernels are about 2× faster than its grouped ones in
-    fp32 and 3–4× in bf16 (``benchmarks/image_encoder.py``), for the same parameters and the same numbers to rounding
-    (tested against the grouped convolution)."""
+    (``GroupedConv2d.member``): on a CPU, oneDNN's plain 3×3 kernels make a whole forward + backward pass 2.0×
+    faster than its grouped ones in fp32 and 2.7× in bf16 (``benchmarks/image_encoder.py``), for the same parameters
+    and the same numbers to rounding (tested against the grouped convolution)."""
 
     STACKS = (16, 32, 32)
 

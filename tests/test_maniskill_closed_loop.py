@@ -223,7 +223,7 @@ def test_goal_stages_are_fed_one_after_another_and_reached(demos):
     stage_goals = [np.concatenate(f.obs) for f in goal.frames]
     for workers in (1, 2):
         seeker = GoalSeeker()
-        (result,) = run_manipulation(seeker, ENV, held, episodes=1, workers=workers, goal_stages="success")
+        (result,) = run_manipulation(seeker, ENV, held, episodes=1, workers=workers, goal_stages=GoalStages())
         assert (result.goals, result.goals_reached) == (5, 5)
         runs = [g for i, g in enumerate(seeker.given) if i == 0 or not np.array_equal(g, seeker.given[i - 1])]
         assert len(runs) == 5 and all(np.array_equal(a, b) for a, b in zip(runs, stage_goals, strict=True))

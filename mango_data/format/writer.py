@@ -287,10 +287,10 @@ def write_shards(
             group.create_array(fmt.EPISODE_ENDS, data=local_ends, compressors=fmt.compressors())
             zs = {name: _create(group, name, spec, shard.rows, block_rows) for name, spec in arrays.items()}
             # The first shard's checksum and the whole array's hash are one stream of the same bytes until that shard
-            # ends, so they are hashed once (the shard's digest is a copy of the running hash at its end); a later
-            # shard's checksum starts afresh and its bytes are hashed twice.
+            # ends, so they are hashed once (the shard's digest is the running hash's at its end); a later shard's
+            # checksum starts afresh and its bytes are hashed twice.
             first = shard.row_offset == 0
-            hashes = {name: None if first else hashlib.sha256() for name in arrays}
+            streams = {name: (logical[name],) if first else (hashlib.sha256(), logical[name]) for name in arrays}
             in_flight: list = []
             for local_lo in range(0, shard.rows, block_rows):
                 lo = shard.row_offset + local_lo
@@ -302,17 +302,13 @@ def write_shards(
                 for f in in_flight:  # block i-1 is hashed and stored before block i's tasks start: row order
                     f.result()
                 in_flight = [
-                    pool.submit(store, (logical[name],) if first else (hashes[name], logical[name]), zs[name],
-                                local_lo, data)
-                    for name, data in datas.items()
+                    pool.submit(store, streams[name], zs[name], local_lo, data) for name, data in datas.items()
                 ]
                 done += hi - lo
                 if progress is not None:
                     progress(done, n)
             for f in in_flight:
                 f.result()
-            if first:
-                hashes = {name: logical[name].copy() for name in arrays}
             zarr.consolidate_metadata(str(root / path))
             shard_arrays = {
                 fmt.EPISODE_ENDS: {
@@ -325,7 +321,7 @@ def write_shards(
                 shard_arrays[name] = {
                     "shape": [shard.rows, *spec.tail],
                     "dtype": spec.dtype.name,
-                    "sha256": hashes[name].hexdigest(),
+                    "sha256": streams[name][0].hexdigest(),  # read before the next shard moves it on
                 }
             entries.append(
                 {

@@ -124,8 +124,11 @@ class RolloutPool:
     def __init__(self, spec: RolloutSpec, workers: int) -> None:
         if workers < 1:
             raise MangoError(f"--workers {workers}: need at least 1")
-        self.size = workers
         self.group = Lockstep(EnvSlot, [(spec,)] * workers, spec.env_id)
+
+    @property
+    def size(self) -> int:
+        return self.group.size
 
     def run(self, commands: dict[int, tuple[str, Any]]) -> dict[int, AgentView]:
         """Send each slot its command (("reset", reset_kwargs) or ("step", action)) and gather the views."""
