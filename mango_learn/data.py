@@ -47,6 +47,7 @@ class SamplerConfig:
     subgoal_steps: Count = 25  # HIQL: the low-level subgoal lies this many rows ahead
     goals: Literal["relabel", "stored"] = "relabel"  # stored: train on the goals materialized in the shards
     images: bool = True  # multi-entity datasets: give the agents their camera images (when the dataset has them)
+    global_images: bool = True  # with images: centralized critics also see the dataset's global cameras
     reward: Literal["sparse", "shaped"] = "sparse"  # shaped: mango_data.relabel.shaped_goal_reward (experiments)
     shaped_radius: Positive = 10.0  # shaped reward: the xy distance at which it reaches the miss value
 
@@ -77,7 +78,9 @@ class Drawn:
 
 @dataclass
 class BatchImages:
-    """Each agent's camera image at the batch's rows: uint8 [N, B, S, S, 3] each."""
+    """Camera images at the batch's rows, uint8 [M, B, S, S, 3] each: M = N agents' own cameras (``Batch.images``),
+    or M global cameras at the rows of the global views (``Batch.global_images``: ``obs`` is the state's image,
+    ``value_goal`` the value goal state's, and so on)."""
 
     obs: torch.Tensor
     next_obs: torch.Tensor
@@ -112,6 +115,8 @@ class Batch:
     actor_goal_state: torch.Tensor | None = None
     low_goal_state: torch.Tensor | None = None
     high_target_state: torch.Tensor | None = None
+    # The global cameras at the global views' rows (centralized critics of image datasets; ``global_views`` only).
+    global_images: BatchImages | None = None
 
 
 @dataclass(frozen=True)
@@ -126,11 +131,18 @@ class AgentDims:
     action_mask: torch.Tensor  # [N, 1, Da], 1 on each agent's real action columns
     image_size: int = 0  # S of each agent's camera images [S, S, 3]; 0: no images
     image_features: int = 0  # width of an encoded image (ImageEncoder), appended to the observation
+    global_cameras: int = 0  # global cameras a centralized critic sees, each encoded and appended to the state
 
     @property
     def input_dim(self) -> int:
         """What an agent's networks see of one observation (or goal): its columns, plus its image's features."""
         return self.obs_dim + self.image_features
+
+    @property
+    def state_input_dim(self) -> int:
+        """What a centralized critic sees of one global state (or goal): its columns, plus every global camera's
+        features."""
+        return self.state_dim + self.global_cameras * self.image_features
 
 
 @dataclass(frozen=True)
@@ -143,8 +155,10 @@ class AgentLayout:
 
     @staticmethod
     def of(agents: list[dict], state_dim: int, joint_action_dim: int, device: torch.device,
-           image_size: int = 0) -> AgentLayout:  # fmt: skip
-        """From a manifest's ``agents`` entries (``image_size``: the agents see their camera images too)."""
+           image_size: int = 0, global_cameras: int = 0) -> AgentLayout:  # fmt: skip
+        """From a manifest's ``agents`` entries (``image_size``: the agents see their camera images too;
+        ``global_cameras``: a centralized critic sees that many global cameras, at the same size)."""
+        assert image_size or not global_cameras
         do = max(len(a["obs_columns"]) for a in agents)
         da = max(len(a["action_columns"]) for a in agents)
         obs = [list(a["obs_columns"]) + [state_dim] * (do - len(a["obs_columns"])) for a in agents]
@@ -153,7 +167,7 @@ class AgentLayout:
                              for a in agents])  # fmt: skip
         features = IMAGE_FEATURES if image_size else 0
         dims = AgentDims(len(agents), do, da, state_dim, joint_action_dim, mask[:, None, :].to(device), image_size,
-                         features)  # fmt: skip
+                         features, global_cameras)  # fmt: skip
         return AgentLayout(torch.tensor(obs, device=device), torch.tensor(act, device=device), dims)
 
     def local(self, state: torch.Tensor) -> torch.Tensor:
@@ -169,9 +183,11 @@ class AgentLayout:
 
 
 class Sampler:
-    """Draws batches from a Mango dataset held on ``device``."""
+    """Draws batches from a Mango dataset held on ``device``. ``global_views``: batches for a centralized critic,
+    which on an image dataset also sees its global cameras (loaded only then)."""
 
-    def __init__(self, dataset: Dataset, config: SamplerConfig, device: torch.device, seed: int) -> None:
+    def __init__(self, dataset: Dataset, config: SamplerConfig, device: torch.device, seed: int,
+                 global_views: bool = False) -> None:  # fmt: skip
         kind = dataset.manifest.get("kind")
         if kind not in ("joint-control", "multi-entity"):
             raise MangoError(f"{dataset.root}: a {kind!r} dataset; the learner reads joint-control and "
@@ -210,9 +226,18 @@ class Sampler:
         cameras = [a.get("camera") for a in dataset.manifest["agents"]]
         image_size = int(params.get("image_size") or 0) if config.images and all(cameras) else 0
         if image_size:
-            frames = [dataset.array(f"data/agents/{k}/image") for k in range(len(cameras))]
-            self.image_table = torch.from_numpy(np.stack(frames, axis=1)).to(device)
-        self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device, image_size)
+            names = [f"data/agents/{k}/image" for k in range(len(cameras))]
+            self.image_table = _camera_table(dataset, names, n, image_size).to(device)
+        # The global cameras (in the manifest's order) a centralized critic sees; [T, G, S, S, 3] uint8.
+        self.global_cameras: list[str] = []
+        self.global_image_table: torch.Tensor | None = None
+        if image_size and global_views and config.global_images:
+            self.global_cameras = list(params.get("global_cameras") or [])
+        if self.global_cameras:
+            names = [f"data/images/{c}" for c in self.global_cameras]
+            self.global_image_table = _camera_table(dataset, names, n, image_size).to(device)
+        self.layout = AgentLayout.of(dataset.manifest["agents"], d, action.shape[1], device, image_size,
+                                     len(self.global_cameras))  # fmt: skip
         self.obs_index, self.act_index, self.dims = self.layout.obs_index, self.layout.act_index, self.layout.dims
         # Every agent's columns laid out once, [T, N * Do] and [T, N * Da] (padding reads an appended zero column): a
         # batch is then row gathers only (index_select), never a column gather.
@@ -290,7 +315,26 @@ class Sampler:
             batch.state, batch.next_state, batch.value_goal_state, batch.actor_goal_state = states[:4]
             if hierarchical:
                 batch.low_goal_state, batch.high_target_state = states[4], states[5]
+            if self.global_image_table is not None:
+                g, s = self.global_image_table.shape[1], self.dims.image_size
+                frames = self.global_image_table.index_select(0, everything).view(r, b, g, s, s, 3)
+                frames = frames.permute(2, 0, 1, 3, 4, 5)  # [G, R, B, S, S, 3]
+                batch.global_images = BatchImages(frames[:, 0], frames[:, 1], frames[:, 2], frames[:, 3])
+                if hierarchical:
+                    batch.global_images.low_goal, batch.global_images.high_target = frames[:, 4], frames[:, 5]
         return batch
+
+
+def _camera_table(dataset: Dataset, names: list[str], rows: int, size: int) -> torch.Tensor:
+    """The image arrays ``names``, each uint8 [rows, size, size, 3], stacked: [rows, len(names), size, size, 3]."""
+    frames = []
+    for name in names:
+        frame = dataset.array(name)
+        if frame.shape != (rows, size, size, 3) or frame.dtype != np.uint8:
+            raise MangoError(f"{dataset.root}: {name} is {frame.dtype} {list(frame.shape)}, expected uint8 "
+                             f"{[rows, size, size, 3]} (params.image_size {size})")  # fmt: skip
+        frames.append(frame)
+    return torch.from_numpy(np.stack(frames, axis=1))
 
 
 def _layout_goal_xy(params: dict, width: int) -> tuple[int, ...]:

@@ -32,7 +32,7 @@ from mango_data import files, numbers
 from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
-from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec
+from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec, checked_env_kwargs
 from mango_data.sources.maniskill import load_h5, read_resets
 
 Progress = Callable[[int, int], None]
@@ -150,7 +150,7 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
     if info["env_id"] != env_id:
         raise MangoError(f"{demos}: its demonstrations were recorded in {info['env_id']}, not {env_id}")
     limit = info["max_episode_steps"] or 500
-    kwargs = dict(info["env_kwargs"])
+    kwargs = checked_env_kwargs(env_id, info["env_kwargs"], str(demos.with_suffix(".json")))
     if not image_size:  # a state-only run: the same physics, without rendering the cameras it does not see
         kwargs["obs_mode"] = "state_dict"
     spec = RolloutSpec(env_id, kwargs, limit, uids, cameras, image_size)

@@ -102,8 +102,10 @@ def load_policy(run: str | Path, device: str | torch.device = "cpu", checkpoint:
     config = read_config(run)
     algo, cfg, record = saved_config(run, config)
     path = Path(checkpoint) if checkpoint else run / CHECKPOINT
-    layout = AgentLayout.of(*_layout_record(record, str(run / CONFIG)), dev, _image_size(record, run))
     agent_cls = get_agent_class(algo)
+    image_size = _image_size(record, run)
+    global_cameras = _global_cameras(record, run, image_size, agent_cls.global_views)
+    layout = AgentLayout.of(*_layout_record(record, str(run / CONFIG)), dev, image_size, global_cameras)
     agent = agent_cls(cfg.agent, layout.dims).to(dev)
     state = load_checkpoint(path, dev, ("step", "agent"))
     try:
@@ -152,3 +154,14 @@ def _layout_record(record: dict, where: str) -> tuple[list[dict], int, int]:
 
 def _image_size(record: dict, run: Path) -> int:
     return numbers.integer(record.get("image_size", 0) or 0, f"{run / CONFIG}: dataset.image_size", 0, 1 << 12)
+
+
+def _global_cameras(record: dict, run: Path, image_size: int, centralized: bool) -> int:
+    """How many global cameras the run's centralized critic saw (none in runs made before they could)."""
+    cameras = record.get("global_cameras", [])
+    if not (isinstance(cameras, list) and all(isinstance(c, str) and c for c in cameras)):
+        raise MangoError(f"{run / CONFIG}: dataset.global_cameras is not a list of camera names")
+    if cameras and not (image_size and centralized):
+        raise MangoError(f"{run / CONFIG}: dataset.global_cameras is set, but only a centralized critic of an image "
+                         "run sees global cameras")  # fmt: skip
+    return len(cameras)

@@ -309,8 +309,11 @@ def saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
     if not (isinstance(dataset, dict) and isinstance(dataset.get("path"), str)
             and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
         raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
+    sampler = saved.get("sampler")
+    if isinstance(sampler, dict) and "global_images" not in sampler:
+        sampler = {**sampler, "global_images": False}  # a run made before centralized critics saw global cameras
     cfg = RunConfig(algo, checks.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
-                    checks.build(SamplerConfig, saved.get("sampler"), f"{where}: sampler"),
+                    checks.build(SamplerConfig, sampler, f"{where}: sampler"),
                     checks.build(TrainConfig, saved.get("train"), f"{where}: train"),
                     saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
     return algo, cfg, dataset

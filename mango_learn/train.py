@@ -79,8 +79,9 @@ def resolve_device(name: str) -> torch.device:
 def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
     device = resolve_device(cfg.train.device)
     torch.manual_seed(cfg.train.seed)
-    sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1)
-    agent = get_agent_class(algo)(cfg.agent, sampler.dims).to(device)
+    agent_cls = get_agent_class(algo)
+    sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1, global_views=agent_cls.global_views)
+    agent = agent_cls(cfg.agent, sampler.dims).to(device)
     optimizers = {
         group: torch.optim.Adam(params, lr=cfg.agent.lr, foreach=True)
         for group, params in agent.optimizer_groups().items()
@@ -95,6 +96,7 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "state_dim": sampler.dims.state_dim,
         "joint_action_dim": sampler.dims.joint_action_dim,
         "image_size": sampler.dims.image_size,
+        "global_cameras": sampler.global_cameras,
     }
     return Run(out, cfg, agent, sampler, optimizers, 0, info)
 

@@ -332,3 +332,104 @@ def test_an_image_policy_asks_for_images(manipulation_ds, tmp_path):
     ds = mango_data.open(str(manipulation_ds))
     with pytest.raises(MangoError, match="give obs_image and goal_image"):
         policy.act_from_state(ds.array("data/state")[:2], ds.array("data/goal")[:2])
+
+
+def _rows_of(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The dataset row of each of ``rows`` (each a row of ``table``, whose rows are distinct)."""
+    match = (rows[:, None, :] == table[None, :, :]).all(-1)
+    assert (match.sum(1) == 1).all()
+    return match.argmax(1)
+
+
+def test_a_centralized_critics_batch_carries_the_global_camera_at_its_global_views(manipulation_ds):
+    import torch
+
+    from mango_learn.data import Sampler, SamplerConfig
+
+    ds = mango_data.open(str(manipulation_ds))
+    state, camera = ds.array("data/state"), ds.array("data/images/head_camera_global")
+    sampler = Sampler(ds, SamplerConfig(), torch.device("cpu"), seed=0, global_views=True)
+    assert sampler.global_cameras == ["head_camera_global"] and sampler.dims.global_cameras == 1
+    assert sampler.dims.state_input_dim == sampler.dims.state_dim + sampler.dims.image_features
+    batch = sampler.sample(32, hierarchical=True, global_views=True)
+    g = batch.global_images
+    views = {"state": g.obs, "next_state": g.next_obs, "value_goal_state": g.value_goal,
+             "actor_goal_state": g.actor_goal, "low_goal_state": g.low_goal, "high_target_state": g.high_target}
+    for name, images in views.items():
+        assert images.shape == (1, 32, 16, 16, 3) and images.dtype == torch.uint8
+        rows = _rows_of(state, getattr(batch, name).numpy())
+        np.testing.assert_array_equal(images[0].numpy(), camera[rows], err_msg=name)
+    # Decentralized batches, and --set global_images=false, carry no global camera (and it is not even loaded).
+    assert Sampler(ds, SamplerConfig(), torch.device("cpu"), seed=0).global_image_table is None
+    off = Sampler(ds, SamplerConfig(global_images=False), torch.device("cpu"), seed=0, global_views=True)
+    assert off.sample(8, True, True).global_images is None and off.dims.global_cameras == 0
+    no_images = Sampler(ds, SamplerConfig(images=False), torch.device("cpu"), seed=0, global_views=True)
+    assert no_images.global_cameras == [] and no_images.dims.state_input_dim == no_images.dims.state_dim
+
+
+@pytest.mark.parametrize("algo", ["hiql-ctde", "gcivl-ctde"])
+def test_centralized_critics_learn_from_the_global_camera(algo, manipulation_ds, tmp_path):
+    import mango_learn
+
+    kw = dict(sets=SMALL, batch_size=16, seed=3)
+    run = mango_learn.fit(algo, str(manipulation_ds), tmp_path / "a", steps=3, **kw)
+    assert run.agent.global_encoder is not None and run.agent.global_encoder.members == 1
+    record = json.loads((tmp_path / "a" / "config.json").read_text())["dataset"]
+    assert record["global_cameras"] == ["head_camera_global"]
+    # The value sees the global camera: the same batch with other global frames gives other values, and the
+    # value loss trains the global encoder.
+    batch = run.sampler.sample(16, run.agent.hierarchical, True)
+    value = run.agent.value_loss(run.agent.encode(batch))[1]["v_mean"]
+    flipped = run.agent.value_loss(run.agent.encode(_with_flipped_global(batch)))[1]["v_mean"]
+    assert value != flipped
+    loss, _ = run.agent.value_loss(run.agent.encode(batch))
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in run.agent.global_encoder.parameters())
+    # Acting does not: the policy loads (the critic's encoder with it) and acts from the agents' own cameras.
+    policy = mango_learn.load_policy(tmp_path / "a")
+    assert policy.agent.global_encoder is not None
+    ds = mango_data.open(str(manipulation_ds))
+    obs = [ds.array(f"data/agents/{k}/obs")[:4] for k in range(2)]
+    images = np.stack([ds.array(f"data/agents/{k}/image")[:4] for k in range(2)])
+    assert policy.act(obs, obs, images, images).shape == (4, 16)
+    # Off with --set global_images=false, as before the critic could see it.
+    off = mango_learn.fit(algo, str(manipulation_ds), tmp_path / "b", steps=2,
+                          **{**kw, "sets": {**SMALL, "global_images": "false"}})  # fmt: skip
+    assert any(k.startswith("global_encoder.") for k in run.agent.state_dict())
+    assert off.agent.global_encoder is None and not any(k.startswith("global_encoder.") for k in off.agent.state_dict())
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["dataset"]["global_cameras"] == []
+
+
+def _with_flipped_global(batch):
+    from dataclasses import replace
+
+    g = batch.global_images
+    flipped = replace(g, **{k: v.flip(-2) for k, v in vars(g).items() if v is not None})
+    return replace(batch, global_images=flipped)
+
+
+def test_a_run_from_before_global_cameras_resumes_without_them(manipulation_ds, tmp_path):
+    import mango_learn
+
+    run = tmp_path / "run"
+    mango_learn.fit("gcivl-ctde", str(manipulation_ds), run, steps=2, batch_size=8, checkpoint_every=2,
+                    sets={**SMALL, "global_images": "false"})  # fmt: skip
+    config = json.loads((run / "config.json").read_text())
+    del config["sampler"]["global_images"], config["dataset"]["global_cameras"]  # as such a run's config was
+    (run / "config.json").write_text(json.dumps(config))
+    resumed = mango_learn.fit("gcivl-ctde", "", run, steps=4, resume_run=True)
+    assert resumed.step == 4 and resumed.agent.global_encoder is None
+    assert mango_learn.load_policy(run).agent.global_encoder is None
+
+
+def test_global_cameras_in_a_decentralized_runs_config_are_refused(manipulation_ds, tmp_path):
+    import mango_learn
+
+    run = tmp_path / "run"
+    mango_learn.fit("ihiql", str(manipulation_ds), run, steps=1, batch_size=8, sets=SMALL)
+    config = json.loads((run / "config.json").read_text())
+    assert config["dataset"]["global_cameras"] == []
+    config["dataset"]["global_cameras"] = ["head_camera_global"]
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(MangoError, match="only a centralized critic of an image run sees global cameras"):
+        mango_learn.load_policy(run)

@@ -1,9 +1,10 @@
 """The closed-loop evaluation's inputs, without the simulator: goals taken from held-out demonstrations written exactly
 in RoboFactory's layout (the success frame's proprioception and camera frames, resized by the converter's function),
-the episodes' reset kwargs and their one-line errors, and the env adapter (RoboFactory's machine-specific config path,
-robot_uids as a tuple)."""
+the episodes' reset kwargs and their one-line errors, and the env arguments a .json may pass (modes and camera sizes,
+never a path: RoboFactory's machine-specific config path becomes its scene's name)."""
 
 import json
+import re
 
 import h5py
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
-from mango_data.sim.maniskill_rollout import RolloutSpec, env_kwargs
+from mango_data.sim.maniskill_rollout import checked_env_kwargs
 from mango_data.sources.maniskill import read_resets
 from mango_learn.evaluate_manipulation import STAGE_TOLERANCE, DemoGoal, GoalClock, GoalFrame, demo_goals
 from tests import helpers
@@ -130,11 +131,35 @@ def test_reset_kwargs_read_back_and_a_missing_json_is_named(tmp_path):
         read_resets(path)
 
 
-def test_env_kwargs_make_a_tuple_of_robots_and_drop_a_foreign_config(tmp_path):
-    here = tmp_path / "lift_barrier.yaml"
-    here.write_text("task_name: LiftBarrier\n")
-    spec = RolloutSpec("LiftBarrier-rf", {"robot_uids": ["panda", "panda"], "config": "/home/someone/cfg.yaml",
-                                          "obs_mode": "rgb"}, 500, UIDS, CAMERAS, 64)  # fmt: skip
-    assert env_kwargs(spec) == {"robot_uids": ("panda", "panda"), "obs_mode": "rgb"}
-    kept = RolloutSpec("LiftBarrier-rf", {"config": str(here)}, 500, UIDS, CAMERAS, 64)
-    assert env_kwargs(kept) == {"config": str(here)}
+def test_env_kwargs_from_a_json_pass_modes_and_sizes_never_a_path():
+    where = "/d/held.json"
+    # What RoboFactory's planner records (planner/run.py), with the generating machine's config path.
+    recorded = {"config": "/home/someone/RoboFactory/robofactory/configs/robocasa/lift_barrier.yaml",
+                "obs_mode": "rgb", "control_mode": "pd_joint_pos", "render_mode": "rgb_array", "reward_mode": "dense",
+                "sensor_configs": {"shader_pack": "default"}, "human_render_camera_configs": {"shader_pack": "default"},
+                "viewer_camera_configs": {"shader_pack": "default"}, "sim_backend": "cpu"}  # fmt: skip
+    kwargs = checked_env_kwargs("LiftBarrier-rf", recorded, where)
+    assert "config" not in kwargs and kwargs["scene"] == "robocasa"  # RoboFactory reads its own robocasa config
+    assert {k: v for k, v in kwargs.items() if k != "scene"} == {k: v for k, v in recorded.items() if k != "config"}
+    assert checked_env_kwargs("LiftBarrier-rf", {"config": "${CONFIG_DIR}/table/lift_barrier.yaml"}, where) == {
+        "scene": "table"}  # fmt: skip
+    assert checked_env_kwargs("LiftBarrier-rf", {"config": "lift_barrier.yaml"}, where) == {}  # its default scene
+    assert checked_env_kwargs("MangoLiftBarrier-v1", {"config": "/x/table/a.yaml"}, where) == {}  # Mango's: no scene
+    mango = {"robot_uids": ["panda", "panda"], "obs_mode": "rgb", "sensor_configs": {"width": 32, "height": 32}}
+    assert checked_env_kwargs("MangoLiftBarrier-v1", mango, where) == {**mango, "robot_uids": ("panda", "panda")}
+    for bad, message in [
+        ({"shader_dir": "/etc"}, "env_kwargs.shader_dir is not an argument Mango passes to the env"),
+        ({"obs_mode": "../rgb"}, "env_kwargs.obs_mode '../rgb' must be a single name"),
+        ({"scene": "/abs/scene"}, "env_kwargs.scene '/abs/scene' must be a single name"),
+        ({"sensor_configs": {"shader_dir": "/x"}}, "sensor_configs.shader_dir is not a camera setting"),
+        ({"sensor_configs": {"shader_pack": "../../x"}}, "sensor_configs.shader_pack '../../x' must be a single"),
+        ({"sensor_configs": {"width": float("nan")}}, "sensor_configs.width is nan, not a positive number"),
+        ({"sensor_configs": [1]}, "sensor_configs is not an object"),
+        ({"robot_uids": "panda"}, "robot_uids is not a list of robot names"),
+        ({"robot_init_qpos_noise": "0.02"}, "robot_init_qpos_noise is '0.02', not a number"),
+        ({"num_envs": 4}, "num_envs is 4; closed-loop evaluation runs one env per worker"),
+    ]:
+        with pytest.raises(MangoError, match=re.escape(f"{where}: ") + ".*" + re.escape(message)):
+            checked_env_kwargs("LiftBarrier-rf", bad, where)
+
+

@@ -272,6 +272,6 @@ def test_collect_refuses_bad_arguments_in_one_line(tmp_path):
 def test_robofactorys_envs_without_its_package_are_one_line():
     from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec
 
-    spec = RolloutSpec("LiftBarrier-rf", {"robot_uids": ["panda", "panda"]}, 500, tuple(UIDS), (None, None), 0)
+    spec = RolloutSpec("LiftBarrier-rf", {"robot_uids": ("panda", "panda")}, 500, tuple(UIDS), (None, None), 0)
     with pytest.raises(MangoError, match=r"--env LiftBarrier-rf: RoboFactory's envs need its package"):
         RolloutPool(spec, 1)

@@ -8,13 +8,17 @@ images, each arm's own camera frame resized exactly as the converter resizes the
 action space. Slot 0's env lives in this process, the others' in spawned workers
 (:mod:`mango_data.sim.lockstep`); with one worker everything stays here.
 
-The envs are made as the demonstrations' ``.json`` says (``env_kwargs``, ``robot_uids`` turned back into a tuple);
-``maniskill_record.make_env`` registers Mango's own tasks, and an id ending in ``-rf`` imports RoboFactory (its
-package registers those), with the generating machine's ``config`` path dropped when it does not exist here.
+The envs are made as the demonstrations' ``.json`` says (``env_kwargs``, checked by ``checked_env_kwargs``: ManiSkill's
+mode and camera-size arguments only, ``robot_uids`` turned back into a tuple); ``maniskill_record.make_env`` registers
+Mango's own tasks, and an id ending in ``-rf`` imports RoboFactory (its package registers those). RoboFactory's
+``.json`` records ``config``, a path to a scene file on the generating machine; it is never passed on (nothing read
+from a file may make the simulator read a file), only its scene's name (``table`` of ``…/table/lift_barrier.yaml``),
+from which RoboFactory reads its own installed config.
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mango_data import files
 from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
 from mango_data.sim import maniskill_record as record
@@ -31,7 +36,7 @@ from mango_data.sim.lockstep import Lockstep
 @dataclass(frozen=True)
 class RolloutSpec:
     env_id: str
-    env_kwargs: dict  # as a trajectory .json stores them
+    env_kwargs: dict  # what gym.make is given (``checked_env_kwargs`` of a trajectory .json's)
     max_episode_steps: int  # the time limit of one episode
     uids: tuple[str, ...]  # the agents, in the run's order
     cameras: tuple[str | None, ...]  # per agent: the camera whose frames it sees (None: none)
@@ -48,14 +53,59 @@ class AgentView:
     done: bool  # terminated or truncated
 
 
-def env_kwargs(spec: RolloutSpec) -> dict[str, Any]:
-    kwargs = dict(spec.env_kwargs)
-    if isinstance(kwargs.get("robot_uids"), list):
-        kwargs["robot_uids"] = tuple(kwargs["robot_uids"])  # ManiSkill treats only a tuple as several robots
-    config = kwargs.get("config")
-    if isinstance(config, str) and not Path(config).is_file():
-        kwargs.pop("config")  # RoboFactory's .json names the generating machine's config file
-    return kwargs
+# What a demonstrations' .json may pass to gym.make: ManiSkill's BaseEnv mode selectors and switches (a plain name, a
+# number or a flag each), RoboFactory's ``scene`` name and robot noise, and the cameras' sizes. Paths (RoboFactory's
+# ``config``, shader directories) and anything else are not: a file must not make the simulator read elsewhere.
+NAME_KWARGS = ("obs_mode", "control_mode", "reward_mode", "render_mode", "sim_backend", "render_backend", "scene")
+VALUE_KWARGS = ("robot_init_qpos_noise", "enable_shadow", "reconfiguration_freq", "parallel_in_single_scene",
+                "num_envs")  # fmt: skip
+CAMERA_KWARGS = ("sensor_configs", "human_render_camera_configs", "viewer_camera_configs")
+CAMERA_KEYS = ("width", "height", "fov", "near", "far", "shader_pack")
+
+
+def checked_env_kwargs(env_id: str, kwargs: dict, where: str) -> dict[str, Any]:
+    """The ``env_kwargs`` a demonstrations' .json (``where``) records, as Mango passes them to ``gym.make``: every
+    key checked against what may be passed (a one-line MangoError naming the key otherwise), ``robot_uids`` a
+    tuple, and RoboFactory's ``config`` path replaced by its scene's name."""
+    out: dict[str, Any] = {}
+    for key, value in kwargs.items():
+        what = f"env_info.env_kwargs.{key}"
+        if key == "config":
+            scene = Path(value).parent.name if isinstance(value, str) else ""
+            if env_id.endswith("-rf") and scene and "$" not in scene and "{" not in scene:
+                out.setdefault("scene", files.component(scene, f"{what}'s scene", where))
+        elif key == "robot_uids":
+            if not (isinstance(value, list | tuple) and value and all(isinstance(u, str) for u in value)):
+                raise MangoError(f"{where}: {what} is not a list of robot names")
+            out[key] = tuple(files.component(u, what, where) for u in value)  # ManiSkill: a tuple is several robots
+        elif key in NAME_KWARGS:
+            out[key] = files.component(value, what, where)
+        elif key in VALUE_KWARGS:
+            if isinstance(value, bool) or (isinstance(value, int | float) and math.isfinite(value)):
+                out[key] = value
+            else:
+                raise MangoError(f"{where}: {what} is {value!r}, not a number or true/false")
+            if key == "num_envs" and value != 1:
+                raise MangoError(f"{where}: {what} is {value!r}; closed-loop evaluation runs one env per worker")
+        elif key in CAMERA_KWARGS:
+            out[key] = _camera_kwargs(value, what, where)
+        else:
+            allowed = ", ".join(("robot_uids", "config", *NAME_KWARGS, *VALUE_KWARGS, *CAMERA_KWARGS))
+            raise MangoError(f"{where}: {what} is not an argument Mango passes to the env (it passes {allowed})")
+    return out
+
+
+def _camera_kwargs(value: object, what: str, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise MangoError(f"{where}: {what} is not an object")
+    for k, v in value.items():
+        if k not in CAMERA_KEYS:
+            raise MangoError(f"{where}: {what}.{k} is not a camera setting Mango passes ({', '.join(CAMERA_KEYS)})")
+        if k == "shader_pack":
+            files.component(v, f"{what}.{k}", where)
+        elif isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise MangoError(f"{where}: {what}.{k} is {v!r}, not a positive number")
+    return dict(value)
 
 
 class EnvSlot:
@@ -75,7 +125,7 @@ class EnvSlot:
                 raise MangoError(f"--env {spec.env_id}: RoboFactory's envs need its package (robofactory, from "
                                  f"its git tree on PYTHONPATH, and its assets)") from None  # fmt: skip
         self.spec = spec
-        self.env = record.make_env(spec.env_id, env_kwargs(spec), spec.max_episode_steps, what)
+        self.env = record.make_env(spec.env_id, dict(spec.env_kwargs), spec.max_episode_steps, what)
         space = self.env.action_space
         names = list(space.keys())
         missing = [u for u in spec.uids if u not in names]

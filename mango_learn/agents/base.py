@@ -12,7 +12,7 @@ from torch import nn
 from torch.func import functional_call
 
 from mango_data.errors import MangoError
-from mango_learn.data import AgentDims, Batch
+from mango_learn.data import AgentDims, Batch, BatchImages
 from mango_learn.nets import GaussianActor, ImageEncoder
 
 # OGBench's value-goal mix for value-based agents (GCIVL, HIQL, GCIQL): 20 % current, 50 % future (geometric), 30 %
@@ -47,23 +47,31 @@ class Agent(nn.Module):
         self.dims = dims
         self.register_buffer("action_mask", dims.action_mask.clone())
         self.encoder: ImageEncoder | None = None
+        self.global_encoder: ImageEncoder | None = None
         if dims.image_size:
             if not self.takes_images:
                 raise MangoError(f"{type(self).__name__.lower()} does not learn from images; train it on a dataset "
                                  "without them or with --set images=false")  # fmt: skip
             self.encoder = ImageEncoder(dims.n_agents, dims.image_size, dims.image_features)
+        if dims.global_cameras:
+            assert self.global_views and dims.image_size  # the sampler loads global cameras for critics only
+            # The centralized critic's own encoder, one member per global camera (the paper's global visual goal).
+            self.global_encoder = ImageEncoder(dims.global_cameras, dims.image_size, dims.image_features)
 
     def encode(self, batch: Batch) -> Batch:
         """With camera images: every observation and goal of the batch with its image's features appended (one
-        encoder per agent, shared by the agent's networks and trained by all of its losses). Without: the batch."""
-        if self.encoder is None or batch.images is None:
-            return batch
-        im = batch.images
-        pairs = {"obs": im.obs, "next_obs": im.next_obs, "value_goal": im.value_goal, "actor_goal": im.actor_goal,
-                 "low_goal": im.low_goal, "high_target": im.high_target}  # fmt: skip
-        present = {k: v for k, v in pairs.items() if v is not None}
-        features = self.encoder(torch.cat(list(present.values()), dim=1)).split(batch.obs.shape[1], dim=1)
-        return replace(batch, **{k: cat(getattr(batch, k), f) for k, f in zip(present, features, strict=True)})
+        encoder per agent, shared by the agent's networks and trained by all of its losses), and, for a centralized
+        critic, every global view with the global cameras' features appended (their own encoder, trained by the
+        losses that reach the global views). Without: the batch."""
+        out = {}
+        if self.encoder is not None and batch.images is not None:
+            for name, features in _encoded(self.encoder, batch.images, _AGENT_VIEWS):
+                out[name] = cat(getattr(batch, name), features)  # [N, B, F] beside [N, B, Do]
+        if self.global_encoder is not None and batch.global_images is not None:
+            for name, features in _encoded(self.global_encoder, batch.global_images, _GLOBAL_VIEWS):
+                g, b, f = features.shape
+                out[name] = cat(getattr(batch, name), features.transpose(0, 1).reshape(b, g * f))  # beside [B, D]
+        return replace(batch, **out) if out else batch
 
     def act_on(self, obs: torch.Tensor, goal: torch.Tensor, obs_image: torch.Tensor | None = None,
                goal_image: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
@@ -119,6 +127,19 @@ class Agent(nn.Module):
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for name, p in self.named_parameters() if not name.startswith("target_")]
+
+
+# The batch fields each BatchImages field is the image of: the agents' own views, or the global views.
+_AGENT_VIEWS = ("obs", "next_obs", "value_goal", "actor_goal", "low_goal", "high_target")
+_GLOBAL_VIEWS = ("state", "next_state", "value_goal_state", "actor_goal_state", "low_goal_state", "high_target_state")
+
+
+def _encoded(encoder: ImageEncoder, images: BatchImages, views: tuple[str, ...]) -> list[tuple[str, torch.Tensor]]:
+    """(batch field, [M, B, F] features) for every image ``images`` has, through one encoder pass over them all."""
+    present = [(view, getattr(images, field)) for view, field in zip(views, _AGENT_VIEWS, strict=True)]
+    present = [(view, x) for view, x in present if x is not None]
+    features = encoder(torch.cat([x for _, x in present], dim=1)).split(present[0][1].shape[1], dim=1)
+    return [(view, f) for (view, _), f in zip(present, features, strict=True)]
 
 
 def group_metrics(plan: list[tuple[str, str]], group: str, info: Metrics) -> Metrics:

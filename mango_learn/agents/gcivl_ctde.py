@@ -60,7 +60,7 @@ class GCIVLCTDE(Agent):
 
     def __init__(self, config: GCIVLCTDEConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        self.value = StackedMLP(ENSEMBLE, 2 * dims.state_dim, config.hidden, 1, layer_norm=config.layer_norm)
+        self.value = StackedMLP(ENSEMBLE, 2 * dims.state_input_dim, config.hidden, 1, layer_norm=config.layer_norm)
         self.target_value = make_target(self.value)
         self.actor = GaussianActor(dims.n_agents, 2 * dims.input_dim, config.hidden, dims.action_dim)
 

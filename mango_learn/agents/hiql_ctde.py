@@ -70,7 +70,7 @@ class HIQLCTDE(Agent):
 
     def __init__(self, config: HIQLCTDEConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
-        n, do, d, h, z = dims.n_agents, dims.input_dim, dims.state_dim, config.hidden, config.rep_dim
+        n, do, d, h, z = dims.n_agents, dims.input_dim, dims.state_input_dim, config.hidden, config.rep_dim
         self.central_rep = StackedMLP(1, 2 * d, h, z, layer_norm=config.layer_norm)
         self.value = StackedMLP(ENSEMBLE, d + z, h, 1, layer_norm=config.layer_norm)
         self.target_value = make_target(self.value)
