@@ -108,6 +108,10 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
         distance = "" if math.isnan(t["final_distance"]) else f", final distance to goal {t['final_distance']:.2f}"
         click.echo(f"task {t['task_id']}: success {t['success']:.3f} over {t['episodes']} episodes, "
                    f"mean length {t['mean_length']:.1f}{distance}")  # fmt: skip
+    matching = result.get("scenes_matching_demos")
+    if matching is not None and matching < 1.0:
+        click.echo(f"warning: {1 - matching:.0%} of the resets did not show their demonstration's first frame: those "
+                   "episodes' goals come from another scene (docs/evaluation.md, 'Scenes')", err=True)  # fmt: skip
     if result.get("goal_stages"):
         click.echo(f"goal stages reached {result['goals_reached']:.3f} (fraction of the "
                    f"{len(result['goal_stages']['fractions'])} per episode, pursued one after another)")  # fmt: skip

@@ -209,6 +209,7 @@ def evaluate(
         extra = {"protocol": f"held-out demonstrations: their seeds and {goals} (docs/evaluation.md)",
                  "goal_stages": stages.to_json() if stages else None,
                  "goals_reached": float(np.mean([e.goals_reached / e.goals for e in episodes_run])),
+                 "scenes_matching_demos": _scenes_matching(episodes_run),
                  "demos": {"path": str(Path(demos).resolve()), "sha256": _sha256(Path(demos), "--demos")},
                  "episodes": [asdict(e) for e in episodes_run]}  # fmt: skip
     elif demos is not None or max_steps is not None or goal_stages is not None:
@@ -270,3 +271,9 @@ def _sha256(path: Path, what: str = "checkpoint") -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def _scenes_matching(episodes: list) -> float | None:
+    """The fraction of episodes whose reset showed its demonstration's first frame (None: the run sees no images)."""
+    checked = [e.scene_matches_demo for e in episodes if e.scene_matches_demo is not None]
+    return float(np.mean(checked)) if checked else None

@@ -40,6 +40,7 @@ HORIZON_FACTOR = 2  # an episode may take this many times its demonstration's le
 
 
 STAGE_TOLERANCE = 0.1  # a goal stage is reached when every joint position is this close (rad; m for the fingers)
+SCENE_TOLERANCE = 8  # a reset reproduces its demonstration when every pixel is this close (of 255) to its first frame
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,15 @@ class DemoGoal:
     reset: dict  # its reset_kwargs
     frames: tuple[GoalFrame, ...]  # its goals, pursued one after another: the success frame alone, or its stages
     length: int  # the demonstration's steps up to its success frame
+    first: GoalFrame | None = None  # its first frame (what the reset should reproduce), for a run that sees images
+
+
+def scene_matches(view_images: tuple[np.ndarray, ...], first: GoalFrame) -> bool:
+    """Whether the cameras after a reset show the demonstration's first frame: every agent's frame within
+    ``SCENE_TOLERANCE`` of it in every pixel (a seeded reset of Mango's tasks renders it again exactly)."""
+    assert first.images is not None
+    return all(int(np.max(np.abs(a.astype(np.int16) - b.astype(np.int16)), initial=0)) <= SCENE_TOLERANCE
+               for a, b in zip(view_images, first.images, strict=True))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -67,6 +77,7 @@ class EpisodeResult:
     length: int
     goals: int  # how many goals it was given one after another (1: the success frame)
     goals_reached: int  # how many of them the arms' joint positions came within STAGE_TOLERANCE of
+    scene_matches_demo: bool | None = None  # the reset's camera frames are the demonstration's first (None: no images)
 
 
 def demo_goals(demos: Path, uids: tuple[str, ...], cameras: tuple[str | None, ...], image_size: int,
@@ -85,14 +96,15 @@ def demo_goals(demos: Path, uids: tuple[str, ...], cameras: tuple[str | None, ..
         if not len(hits):
             continue
         rows = [int(lo + hits[0])] if stage_rows is None else [int(r) for r in stage_rows[lo]]
-        images: list = [None] * len(rows)
+        images: list = [None] * (len(rows) + 1)
         if image_size:
-            offsets = np.asarray(rows) - lo
+            offsets = np.asarray([*rows, lo]) - lo  # the goals' frames, then the first
             per_camera = [resize_frames(source.frames.read(cam, e)[offsets], image_size) for cam in cameras]
-            images = [tuple(frames[j] for frames in per_camera) for j in range(len(rows))]
+            images = [tuple(frames[j] for frames in per_camera) for j in range(len(rows) + 1)]
         frames = tuple(GoalFrame(row - int(lo), tuple(o[row] for o in source.obs), images[j])
                        for j, row in enumerate(rows))  # fmt: skip
-        goals.append(DemoGoal(e, resets.resets[e], frames, int(hits[0])))
+        first = GoalFrame(0, tuple(o[lo] for o in source.obs), images[-1]) if image_size else None
+        goals.append(DemoGoal(e, resets.resets[e], frames, int(hits[0]), first))
         if len(goals) == episodes:
             break
     if len(goals) < episodes:
@@ -161,6 +173,8 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
         for start in range(0, episodes, pool.size):
             wave = goals[start : start + pool.size]
             views = pool.run({s: ("reset", g.reset) for s, g in enumerate(wave)})
+            matches = [scene_matches(views[s].images, g.first) if g.first is not None else None
+                       for s, g in enumerate(wave)]  # fmt: skip
             clocks = [GoalClock(g, info["qpos"]) for g in wave]
             steps = [0] * len(wave)
             horizon = [min(limit, max_steps or HORIZON_FACTOR * max(g.length, 1)) for g in wave]
@@ -184,7 +198,8 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
                         still.append(s)
                         continue
                     results.append(EpisodeResult(wave[s].episode, int(wave[s].reset["seed"]), views[s].success,
-                                                 steps[s], len(wave[s].frames), len(clocks[s].reached)))  # fmt: skip
+                                                 steps[s], len(wave[s].frames), len(clocks[s].reached),
+                                                 matches[s]))  # fmt: skip
                     if progress is not None:
                         progress(len(results), episodes)
                 active = still

@@ -139,8 +139,9 @@ def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
     assert r["env"] == ENV and r["algo"] == "gcmbc" and r["step"] == 5 and r["episodes_per_task"] == 1
     assert [t["task_id"] for t in r["tasks"]] == [1] and r["tasks"][0]["episodes"] == 1
     assert r["episodes"] == [{"demo": 0, "seed": 500, "success": False, "length": 4, "goals": 1,
-                              "goals_reached": 0}]  # fmt: skip
-    assert r["goal_stages"] is None and r["goals_reached"] == 0.0
+                              "goals_reached": 0, "scene_matches_demo": True}]  # fmt: skip
+    assert r["goal_stages"] is None and r["goals_reached"] == 0.0 and r["scenes_matching_demos"] == 1.0
+    assert "warning" not in text
     assert r["demos"]["path"] == str((demos / "held.h5").resolve()) and len(r["demos"]["sha256"]) == 64
     assert r["dataset"]["content_sha256"] == m["content_sha256"] and r["overall_success"] == 0.0
     assert (run / "eval-step-5.json").is_file()
@@ -155,6 +156,18 @@ def test_convert_fit_and_evaluate_closed_loop(demos, tmp_path):
     assert s["episodes"][0]["goals"] == 5 and "goal stages, one after another" in s["protocol"]
     assert json.loads((run / "eval-step-5-goal-stages.json").read_text()) == s  # beside the run's own result
     assert json.loads((run / "eval-step-5.json").read_text())["goal_stages"] is None
+    # A reset that does not reproduce its demonstration's scene (here: another seed in its .json) is reported.
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (moved / "held.h5").write_bytes((demos / "held.h5").read_bytes())
+    meta = json.loads((demos / "held.json").read_text())
+    meta["episodes"][0]["reset_kwargs"]["seed"] = 501
+    (moved / "held.json").write_text(json.dumps(meta))
+    text = _ok(learn_cli, ["eval", run, "--demos", moved / "held.h5", "--episodes", 1, "--max-steps", 1,
+                           "--out", tmp_path / "moved.json", "-q"])  # fmt: skip
+    assert "warning: 100% of the resets did not show their demonstration's first frame" in text
+    m = json.loads((tmp_path / "moved.json").read_text())
+    assert m["scenes_matching_demos"] == 0.0 and m["episodes"][0]["scene_matches_demo"] is False
     assert "fractions must increase" in _error(learn_cli, ["eval", run, "--demos", demos / "held.h5",
                                                            "--goal-stages", "0.5,0.2"])  # fmt: skip
 
@@ -275,3 +288,83 @@ def test_robofactorys_envs_without_its_package_are_one_line():
     spec = RolloutSpec("LiftBarrier-rf", {"robot_uids": ("panda", "panda")}, 500, tuple(UIDS), (None, None), 0)
     with pytest.raises(MangoError, match=r"--env LiftBarrier-rf: RoboFactory's envs need its package"):
         RolloutPool(spec, 1)
+
+
+# A stand-in for RoboFactory's package: it registers LiftBarrier-rf as Mango's LiftBarrier with RoboFactory's two
+# habits that matter here: it takes a ``scene`` argument, and its scene builder places the barrier from NumPy's
+# global generator (``randp_scale * np.random.rand``), not from the env's seeded one.
+ROBOFACTORY_STAND_IN = '''
+import numpy as np
+import torch
+from mani_skill.utils.registration import register_env
+
+from mango_data.sim import maniskill_tasks
+
+SCENES = []
+
+
+class LiftBarrierEnv(maniskill_tasks._define()["MangoLiftBarrier-v1"]):
+    def __init__(self, *args, scene="table", **kwargs):
+        SCENES.append(scene)
+        super().__init__(*args, **kwargs)
+
+    def _uniform(self, b, low, scale):
+        u = torch.from_numpy(np.random.rand(b, len(low))).float()
+        return torch.tensor(low, dtype=torch.float32) + torch.tensor(scale, dtype=torch.float32) * u
+
+
+register_env("LiftBarrier-rf", max_episode_steps=500)(LiftBarrierEnv)
+'''
+
+
+def test_robofactorys_envs_reset_to_one_scene_per_seed_in_any_worker(tmp_path, monkeypatch):
+    import os
+    import sys
+
+    from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec, checked_env_kwargs
+
+    package = tmp_path / "rf" / "robofactory"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text(ROBOFACTORY_STAND_IN)
+    monkeypatch.syspath_prepend(str(tmp_path / "rf"))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path / "rf"), os.environ.get("PYTHONPATH", "")]))
+    recorded = {"config": "/home/someone/RoboFactory/robofactory/configs/table/lift_barrier.yaml",
+                "robot_uids": ["panda", "panda"], "obs_mode": "rgb", "control_mode": "pd_joint_pos",
+                "sim_backend": "cpu", "sensor_configs": {"width": 32, "height": 32}}  # fmt: skip
+    spec = RolloutSpec("LiftBarrier-rf", checked_env_kwargs("LiftBarrier-rf", recorded, "held.json"), 500,
+                       tuple(UIDS), tuple(CAMERAS[:2]), 16)  # fmt: skip
+    np.random.seed(1234)
+    caller = np.random.get_state()[1].copy()
+    with RolloutPool(spec, 2) as pool:
+        first = pool.run({0: ("reset", {"seed": 7}), 1: ("reset", {"seed": 8})})
+        again = pool.run({0: ("reset", {"seed": 8}), 1: ("reset", {"seed": 7})})
+    assert sys.modules["robofactory"].SCENES == ["table"]  # the recorded config's scene, in this process's env
+    for a, b in ((first[0], again[1]), (first[1], again[0])):  # a seed's scene, whichever worker and history
+        assert all(np.array_equal(x, y) for x, y in zip(a.images, b.images, strict=True))
+    assert not all(np.array_equal(x, y) for x, y in zip(first[0].images, first[1].images, strict=True))
+    assert np.array_equal(np.random.get_state()[1], caller)  # the caller's generator is left as it was
+
+
+def test_the_robofactory_check_script_runs_on_a_checkout(tmp_path):
+    """``benchmarks/robofactory_check.py`` on a checkout laid out as RoboFactory's (the stand-in package above as its
+    ``robofactory``): its JSON and exit status; a directory that is not a checkout is refused in one line."""
+    import subprocess
+    import sys
+
+    checkout = tmp_path / "RoboFactory"
+    (checkout / "robofactory" / "tasks").mkdir(parents=True)
+    (checkout / "robofactory" / "__init__.py").write_text(ROBOFACTORY_STAND_IN)
+    (checkout / "robofactory" / "tasks" / "lift_barrier.py").write_text("")
+    from pathlib import Path
+
+    script = [sys.executable, Path(__file__).parents[1] / "benchmarks" / "robofactory_check.py", "--robofactory"]
+    p = subprocess.run([*script, checkout, "--workdir", tmp_path / "work"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    result = json.loads(p.stdout)
+    assert result["ok"] and result["env_kwargs_passed"]["scene"] == "table" and len(set(result[
+        "unseeded_reset_seed_3_barrier_x"])) == 3  # fmt: skip
+    assert result["proprio_widths"] == [18, 18] and result["frame_shapes"] == [[16, 16, 3]] * 2
+    assert (tmp_path / "work" / "path" / "robofactory" / "assets" / "scenes" / "table" / "table.glb").is_file()
+    assert not (checkout / "robofactory" / "assets").exists()  # nothing written into the checkout
+    p = subprocess.run([*script, tmp_path, "--workdir", tmp_path / "w2"], capture_output=True, text=True)
+    assert p.returncode == 1 and "not a RoboFactory checkout" in p.stderr and "Traceback" not in p.stderr

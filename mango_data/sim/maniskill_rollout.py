@@ -13,13 +13,16 @@ mode and camera-size arguments only, ``robot_uids`` turned back into a tuple); `
 Mango's own tasks, and an id ending in ``-rf`` imports RoboFactory (its package registers those). RoboFactory's
 ``.json`` records ``config``, a path to a scene file on the generating machine; it is never passed on (nothing read
 from a file may make the simulator read a file), only its scene's name (``table`` of ``…/table/lift_barrier.yaml``),
-from which RoboFactory reads its own installed config.
+from which RoboFactory reads its own installed config. RoboFactory's scene builders draw from NumPy's global
+generator, so its envs are made and reset inside ``numpy_seeded`` (one scene per seed, the caller's state restored).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -108,6 +111,23 @@ def _camera_kwargs(value: object, what: str, where: str) -> dict[str, Any]:
     return dict(value)
 
 
+@contextlib.contextmanager
+def numpy_seeded(env_id: str, seed: int) -> Iterator[None]:
+    """For RoboFactory's envs (``*-rf``), NumPy's global generator seeded with ``seed`` inside the block and restored
+    after it: their scene builders draw the objects' placement from it, not from the env's seeded generator (its
+    own evaluation script seeds it before it makes the env), so a reset is then one scene per seed, in any worker,
+    whatever ran before. Other envs: nothing."""
+    if not env_id.endswith("-rf"):
+        yield
+        return
+    state = np.random.get_state()
+    try:
+        np.random.seed(seed % 2**32)
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 class EnvSlot:
     """One env in this process."""
 
@@ -125,7 +145,8 @@ class EnvSlot:
                 raise MangoError(f"--env {spec.env_id}: RoboFactory's envs need its package (robofactory, from "
                                  f"its git tree on PYTHONPATH, and its assets)") from None  # fmt: skip
         self.spec = spec
-        self.env = record.make_env(spec.env_id, dict(spec.env_kwargs), spec.max_episode_steps, what)
+        with numpy_seeded(spec.env_id, 0):
+            self.env = record.make_env(spec.env_id, dict(spec.env_kwargs), spec.max_episode_steps, what)
         space = self.env.action_space
         names = list(space.keys())
         missing = [u for u in spec.uids if u not in names]
@@ -137,7 +158,8 @@ class EnvSlot:
         """The episode ``reset_kwargs`` gives, in a rebuilt physics scene (``reconfigure``: no contact state carried
         over from the previous episode, so an episode does not depend on which worker ran what before)."""
         options = {**(reset_kwargs.get("options") or {}), "reconfigure": True}
-        obs, _ = self.env.reset(seed=reset_kwargs["seed"], options=options)
+        with numpy_seeded(self.spec.env_id, int(reset_kwargs["seed"])):
+            obs, _ = self.env.reset(seed=reset_kwargs["seed"], options=options)
         return self._view(obs, {}, False, False)
 
     def step(self, action: dict[str, np.ndarray]) -> AgentView:
