@@ -49,6 +49,9 @@ class SamplerConfig:
     images: bool = True  # multi-entity datasets: give the agents their camera images (when the dataset has them)
     global_images: bool = True  # with images: centralized critics also see the dataset's global cameras
     reward: Literal["sparse", "shaped"] = "sparse"  # shaped: mango_data.relabel.shaped_goal_reward (experiments)
+    # auto: a dataset whose actions leave [-1, 1] (joint-position targets) is learned in [-1, 1], each action column
+    # mapped by its range in the dataset (ActionScale), and acting maps it back; none: actions as stored
+    action_scaling: Literal["auto", "none"] = "auto"
     shaped_radius: Positive = 10.0  # shaped reward: the xy distance at which it reaches the miss value
 
     def value_sampling(self) -> GoalSampling:
@@ -117,6 +120,58 @@ class Batch:
     high_target_state: torch.Tensor | None = None
     # The global cameras at the global views' rows (centralized critics of image datasets; ``global_views`` only).
     global_images: BatchImages | None = None
+
+
+@dataclass(frozen=True)
+class ActionScale:
+    """The affine map from a dataset's joint actions to the [-1, 1] the actors act in: a = mid + half · a_learned,
+    per actuator column, from each column's range in the dataset (a constant column: half 1, learned as 0)."""
+
+    mid: tuple[float, ...]  # per column (max + min) / 2
+    half: tuple[float, ...]  # per column (max − min) / 2, > 0
+
+    @staticmethod
+    def of(action: np.ndarray) -> ActionScale | None:
+        """The scale for a dataset's actions [T, A] (float32), or None where every action is within [-1, 1]."""
+        if action.size == 0 or float(np.max(np.abs(action))) <= 1.0:
+            return None
+        lo, hi = action.min(axis=0).astype(np.float64), action.max(axis=0).astype(np.float64)
+        half = (hi - lo) / 2
+        return ActionScale(tuple(float(x) for x in (hi + lo) / 2), tuple(float(x) if x > 1e-6 else 1.0 for x in half))
+
+    def learned(self, action: torch.Tensor) -> torch.Tensor:
+        """Dataset actions [..., A] → the actors' [-1, 1]."""
+        mid, half = self._tensors(action)
+        return (action - mid) / half
+
+    def applied(self, action: torch.Tensor) -> torch.Tensor:
+        """The actors' actions [..., A] → the env's."""
+        mid, half = self._tensors(action)
+        return action * half + mid
+
+    def _tensors(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        def tensor(x: tuple[float, ...]) -> torch.Tensor:
+            return torch.tensor(x, dtype=torch.float64).to(like.dtype).to(like.device)
+
+        return tensor(self.mid), tensor(self.half)
+
+    def to_json(self) -> dict:
+        return {"mid": list(self.mid), "half": list(self.half)}
+
+    @staticmethod
+    def from_json(record: object, width: int, where: str) -> ActionScale | None:
+        """A run record's ``action_scale`` (None: actions as stored), checked against the joint action's width."""
+        if record is None:
+            return None
+        ok = isinstance(record, dict) and set(record) == {"mid", "half"}
+        cols = [record.get(k) for k in ("mid", "half")] if ok else []
+        ok = ok and all(isinstance(c, list) and len(c) == width for c in cols)
+        ok = ok and all(isinstance(x, int | float) and not isinstance(x, bool) and np.isfinite(x)
+                        for c in cols for x in c)  # fmt: skip
+        if not ok or any(x <= 0 for x in record["half"]):
+            raise MangoError(f"{where}: dataset.action_scale is not {{mid, half}}: {width} finite numbers each, "
+                             "half > 0")  # fmt: skip
+        return ActionScale(tuple(float(x) for x in record["mid"]), tuple(float(x) for x in record["half"]))
 
 
 @dataclass(frozen=True)
@@ -202,7 +257,11 @@ class Sampler:
         self.n_rows = n
         action = dataset.array("data/action")
         self.global_state = torch.from_numpy(state).to(device)  # [T, D]
-        self.global_action = torch.from_numpy(action).to(device)  # [T, A], actuator order
+        # [T, A], actuator order, in [-1, 1] when the dataset's actions leave it (``action_scaling``)
+        self.action_scale = ActionScale.of(action) if config.action_scaling == "auto" else None
+        self.global_action = torch.from_numpy(action).to(device)
+        if self.action_scale is not None:
+            self.global_action = self.action_scale.learned(self.global_action).contiguous()
         ends = dataset.episode_ends
         self.last_row = torch.from_numpy(episode_last_rows(ends)).to(device)
         valid = dataset.array("data/valid")

@@ -10,19 +10,21 @@ import torch
 from mango_data import numbers
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent
-from mango_learn.data import AgentLayout
+from mango_learn.data import ActionScale, AgentLayout
 from mango_learn.run import CHECKPOINT, CONFIG, get_agent_class, load_checkpoint, read_config, run_dir, saved_config
 
 
 class Policy:
     """Decentralized execution: agent i sees only (o_i, g_i); the agents' actions are assembled in actuator order."""
 
-    def __init__(self, agent: Agent, layout: AgentLayout, config: dict, step: int | None = None) -> None:
+    def __init__(self, agent: Agent, layout: AgentLayout, config: dict, step: int | None = None,
+                 action_scale: ActionScale | None = None) -> None:  # fmt: skip
         self.step = step  # the training step of the checkpoint it was loaded from
         self.agent = agent.eval()
         self.layout = layout
         self.config = config
         self.device = layout.obs_index.device
+        self.action_scale = action_scale  # how the actors' [-1, 1] maps to the dataset's actions (None: as is)
 
     @property
     def n_agents(self) -> int:
@@ -40,13 +42,14 @@ class Policy:
         obs_image: np.ndarray | None = None,
         goal_image: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Joint actions [B, A] (float32, in [-1, 1]) from per-agent local observations and goals: a list of N arrays
+        """Joint actions [B, A] (float32: in [-1, 1], or in the dataset's range for a run that learned its actions
+        scaled, ``SamplerConfig.action_scaling``) from per-agent local observations and goals: a list of N arrays
         [B, D_i] (or [D_i] for one step), or one array [N, B, Do]; a policy trained on camera images also takes each
         agent's current and goal image, uint8 [N, B, S, S, 3] (or [N, S, S, 3] for one step)."""
         o, single = self._stack(obs, "obs")
         g, _ = self._stack(goal, "goal")
         joint = self.layout.joint_action(self.agent.act_on(o, g, *self._images(obs_image, goal_image, single)))
-        out = joint.cpu().numpy().astype(np.float32)
+        out = self._applied(joint)
         return out[0] if single else out
 
     @torch.no_grad()
@@ -55,8 +58,14 @@ class Policy:
         s = torch.as_tensor(np.atleast_2d(state), dtype=torch.float32, device=self.device)
         g = torch.as_tensor(np.atleast_2d(goal_state), dtype=torch.float32, device=self.device)
         joint = self.layout.joint_action(self.agent.act_on(self.layout.local(s), self.layout.local(g)))
-        out = joint.cpu().numpy().astype(np.float32)
+        out = self._applied(joint)
         return out[0] if np.ndim(state) == 1 else out
+
+    def _applied(self, joint: torch.Tensor) -> np.ndarray:
+        """The actors' joint actions [B, A] as the env takes them (float32)."""
+        if self.action_scale is not None:
+            joint = self.action_scale.applied(joint)
+        return joint.cpu().numpy().astype(np.float32)
 
     def _images(self, obs_image: np.ndarray | None, goal_image: np.ndarray | None, single: bool) -> tuple:
         if obs_image is None or goal_image is None:
@@ -113,7 +122,8 @@ def load_policy(run: str | Path, device: str | torch.device = "cpu", checkpoint:
     except (RuntimeError, TypeError, AttributeError) as exc:
         raise MangoError(f"{path}: does not fit the run's {algo} networks ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None  # fmt: skip
-    return Policy(agent, layout, config, step=numbers.integer(state["step"], f"{path}: step", 0))
+    scale = ActionScale.from_json(record.get("action_scale"), layout.dims.joint_action_dim, str(run / CONFIG))
+    return Policy(agent, layout, config, step=numbers.integer(state["step"], f"{path}: step", 0), action_scale=scale)
 
 
 def _device(device: object) -> torch.device:

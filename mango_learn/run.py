@@ -310,8 +310,8 @@ def saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
             and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
         raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
     sampler = saved.get("sampler")
-    if isinstance(sampler, dict) and "global_images" not in sampler:
-        sampler = {**sampler, "global_images": False}  # a run made before centralized critics saw global cameras
+    if isinstance(sampler, dict):  # a run made before these options: as it was trained
+        sampler = {"global_images": False, "action_scaling": "none", **sampler}
     cfg = RunConfig(algo, checks.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
                     checks.build(SamplerConfig, sampler, f"{where}: sampler"),
                     checks.build(TrainConfig, saved.get("train"), f"{where}: train"),

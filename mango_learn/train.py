@@ -97,6 +97,7 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "joint_action_dim": sampler.dims.joint_action_dim,
         "image_size": sampler.dims.image_size,
         "global_cameras": sampler.global_cameras,
+        "action_scale": sampler.action_scale.to_json() if sampler.action_scale is not None else None,
     }
     return Run(out, cfg, agent, sampler, optimizers, 0, info)
 

@@ -77,12 +77,14 @@ def maniskill_h5(
     seed: int = 0,
     env_id: str = "LiftBarrier-rf",
     single_agent: bool = False,
+    joint_targets: bool = False,
 ) -> Path:
     """A trajectory file written exactly as RoboFactory's ``RecordEpisodeMA`` (or, ``single_agent``, ManiSkill's
     ``RecordEpisode``) lays it out, with its ``.json``: ``traj_<n>`` groups, ``actions/<uid>`` (T, 8) float64,
     ``obs/agent/<uid>/qpos|qvel`` (T+1, 9) float32, ``obs/sensor_param`` and ``obs/sensor_data/<cam>/rgb``
     (T+1, H, W, 3) uint8 gzip 5, ``terminated``/``truncated``/``success`` (T,) bool. Values drawn at random; the
-    frames are smooth gradients so resizing has something to average."""
+    frames are smooth gradients so resizing has something to average. ``joint_targets``: the arm actions are
+    ``pd_joint_pos`` targets within the Panda's joint limits (±2.9 rad), the gripper's in [-1, 1]."""
     import json
 
     import h5py
@@ -99,7 +101,10 @@ def maniskill_h5(
                 g.create_dataset("obs/agent/qvel", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
             else:
                 for uid in uids:
-                    g.create_dataset(f"actions/{uid}", data=rng.uniform(-1, 1, (t, 8)))  # float64, as the planner
+                    actions = rng.uniform(-1, 1, (t, 8))
+                    if joint_targets:
+                        actions[:, :7] *= 2.9
+                    g.create_dataset(f"actions/{uid}", data=actions)  # float64, as the planner
                     g.create_dataset(f"obs/agent/{uid}/qpos", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
                     g.create_dataset(f"obs/agent/{uid}/qvel", data=rng.normal(size=(t + 1, 9)).astype(np.float32))
             g.create_group("obs/extra")

@@ -31,6 +31,7 @@ def test_batch_matches_the_dataset(ds):
     valid = ds.array("data/valid")
     assert valid[rows].all()  # never the last row of an episode
     np.testing.assert_array_equal(b.next_state.numpy(), state[rows + 1])
+    assert s.action_scale is None and np.abs(action).max() <= 1.0  # OGBench's actions are learned as they are
     np.testing.assert_array_equal(b.joint_action.numpy(), action[rows])
     for k, agent in enumerate(ds.agents):
         np.testing.assert_array_equal(b.obs[k].numpy(), state[rows][:, list(agent.obs_columns)])

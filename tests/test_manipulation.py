@@ -408,7 +408,7 @@ def _with_flipped_global(batch):
     return replace(batch, global_images=flipped)
 
 
-def test_a_run_from_before_global_cameras_resumes_without_them(manipulation_ds, tmp_path):
+def test_a_run_from_before_global_cameras_and_action_scaling_resumes_as_it_was(manipulation_ds, tmp_path):
     import mango_learn
 
     run = tmp_path / "run"
@@ -416,9 +416,11 @@ def test_a_run_from_before_global_cameras_resumes_without_them(manipulation_ds, 
                     sets={**SMALL, "global_images": "false"})  # fmt: skip
     config = json.loads((run / "config.json").read_text())
     del config["sampler"]["global_images"], config["dataset"]["global_cameras"]  # as such a run's config was
+    del config["sampler"]["action_scaling"], config["dataset"]["action_scale"]
     (run / "config.json").write_text(json.dumps(config))
     resumed = mango_learn.fit("gcivl-ctde", "", run, steps=4, resume_run=True)
     assert resumed.step == 4 and resumed.agent.global_encoder is None
+    assert resumed.config.sampler.action_scaling == "none"
     assert mango_learn.load_policy(run).agent.global_encoder is None
 
 
@@ -433,3 +435,52 @@ def test_global_cameras_in_a_decentralized_runs_config_are_refused(manipulation_
     (run / "config.json").write_text(json.dumps(config))
     with pytest.raises(MangoError, match="only a centralized critic of an image run sees global cameras"):
         mango_learn.load_policy(run)
+
+
+def test_joint_position_targets_are_learned_in_unit_range_and_acted_in_theirs(tmp_path):
+    """Actions outside [-1, 1] (pd_joint_pos targets) are learned mapped to [-1, 1] by their range in the dataset
+    and mapped back when acting, so actors clamped to [-1, 1] still reach every target; data already within
+    [-1, 1] (OGBench's) is learned as it is."""
+    import torch
+
+    import mango_learn
+    from mango_learn.data import ActionScale, Sampler, SamplerConfig
+
+    src = helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", [12, 15, 10], height=24, width=32, joint_targets=True)
+    convert_entities([str(src)], tmp_path / "ds", EntityOptions(image_size=0, workers=1))
+    ds = mango_data.open(str(tmp_path / "ds"))
+    action = ds.array("data/action")
+    assert np.abs(action).max() > 2.5
+    scale = ActionScale.of(action)
+    lo, hi = action.min(0), action.max(0)
+    np.testing.assert_allclose(scale.mid, (hi.astype(np.float64) + lo) / 2)
+    np.testing.assert_allclose(scale.half, (hi.astype(np.float64) - lo) / 2)
+    assert ActionScale.of(np.clip(action, -1, 1)) is None
+    const = np.concatenate([action, np.full((len(action), 1), 2.0, np.float32)], axis=1)
+    assert ActionScale.of(const).half[-1] == 1.0 and ActionScale.of(const).mid[-1] == 2.0
+    sampler = Sampler(ds, SamplerConfig(), torch.device("cpu"), seed=0)
+    batch = sampler.sample(64)
+    learned = batch.joint_action.numpy()
+    assert learned.min() >= -1 - 1e-6 and learned.max() <= 1 + 1e-6
+    rows = _rows_of((action - np.array(scale.mid, np.float32)) / np.array(scale.half, np.float32), learned)
+    np.testing.assert_allclose(scale.applied(batch.joint_action.double()).numpy(), action[rows], atol=1e-5)
+    assert Sampler(ds, SamplerConfig(action_scaling="none"), torch.device("cpu"), seed=0).action_scale is None
+
+    mango_learn.fit("gcmbc", str(tmp_path / "ds"), tmp_path / "run", steps=2, batch_size=16, sets=SMALL)
+    record = json.loads((tmp_path / "run" / "config.json").read_text())["dataset"]
+    assert record["action_scale"] == scale.to_json()
+    policy = mango_learn.load_policy(tmp_path / "run")
+    obs = [ds.array(f"data/agents/{k}/obs")[:5] for k in range(2)]
+    joint = policy.act(obs, obs)
+    with torch.no_grad():
+        raw = policy.layout.joint_action(policy.agent.act_on(*(torch.as_tensor(np.stack(obs)),) * 2)).numpy()
+    np.testing.assert_allclose(joint, raw * np.array(scale.half) + np.array(scale.mid), rtol=1e-5, atol=1e-5)
+    assert (joint >= lo - 1e-5).all() and (joint <= hi + 1e-5).all()
+    off = mango_learn.fit("gcmbc", str(tmp_path / "ds"), tmp_path / "raw", steps=1, batch_size=16,
+                          sets={**SMALL, "action_scaling": "none"})  # fmt: skip
+    assert off.sampler.action_scale is None and mango_learn.load_policy(tmp_path / "raw").action_scale is None
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    config["dataset"]["action_scale"]["half"][0] = 0.0
+    (tmp_path / "run" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(MangoError, match=r"config\.json: dataset\.action_scale is not \{mid, half\}: 16 finite"):
+        mango_learn.load_policy(tmp_path / "run")
