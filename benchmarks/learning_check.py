@@ -97,7 +97,12 @@ def main(argv: list[str] | None = None) -> None:
                    "demonstrations)")
     p.add_argument("--camera-size", type=int, default=64, help="manipulation: cameras are recorded SxS")
     p.add_argument("--image-size", type=int, default=64, help="manipulation: the agents see SxS frames")
-    p.add_argument("--modes", default="images,state", help="manipulation: train with images, without, or both")
+    p.add_argument("--modes", default="images,state", help="manipulation: train with images, without, or both "
+                   "(state alone: demonstrations recorded without cameras)")
+    p.add_argument("--noise", type=float, default=0.0, help="manipulation: std (rad) of the planner's joint-target "
+                   "noise in the training demonstrations (held-out ones are clean)")
+    p.add_argument("--gripper-noise", type=float, default=0.0, help="manipulation: std of the planner's gripper "
+                   "noise in the training demonstrations")
     p.add_argument("--goal-stages", default="success", help="manipulation: also score every run on the held-out "
                    "demonstrations' goal stages one after another (the paper's multi-goal evaluation); '' for none")
     args = p.parse_args(argv)

@@ -1,7 +1,8 @@
 """The manipulation learning check (``benchmarks/learning_check.py --task lift-barrier`` or ``place-food``).
 
 Collects ``--episodes`` demonstrations of Mango's two-arm task with its scripted planner (``mango-data collect``,
-seeds 0…, cameras at ``--camera-size``) and ``--final-episodes`` held-out ones (seeds 100000…, successful only),
+seeds 0…, cameras at ``--camera-size``, or none when ``--modes state``; ``--noise`` / ``--gripper-noise`` on the
+planner's commands) and ``--final-episodes`` clean held-out ones (seeds 100000…, successful only),
 converts the training file (each arm's camera resized to ``--image-size``), trains each algorithm for each seed with
 images and with ``images=false`` at the same budget, and scores every run closed loop on the held-out
 demonstrations' goals (``mango-learn eval --demos``; docs/evaluation.md), beside a uniformly random policy (joint
@@ -53,15 +54,24 @@ class Baseline:
         return joint
 
 
-def demonstrations(workdir: Path, env: str, episodes: int, held_out: int, camera: int, workers: int) -> tuple:
+def demonstrations(workdir: Path, env: str, episodes: int, held_out: int, camera: int, workers: int,
+                   noise: float = 0.0, gripper_noise: float = 0.0) -> tuple:  # fmt: skip
+    """The training demonstrations (seeds 0…, with the planner's ``noise`` and ``gripper_noise``) and the held-out
+    ones (clean, successful only); ``camera`` 0: proprioception only."""
     from mango_data.sim.maniskill_collect import collect_manipulation, make_manipulation_spec
 
     out = {}
+    view = f"{camera}px" if camera else "state"
     for name, n, seed, only in (("train", episodes, 0, False), ("held", held_out, HELD_OUT_SEED, True)):
-        path = workdir / f"{env}-{name}-{n}-{camera}px.h5"
+        noisy = name == "train" and (noise or gripper_noise)
+        tag = f"-noise{noise}-grip{gripper_noise}" if noisy else ""
+        path = workdir / f"{env}-{name}-{n}-{view}{tag}.h5"
         if not path.exists():
-            log(f"collecting {n} {name} demonstrations of {env} ({camera}x{camera} cameras, {workers} workers)")
-            spec = make_manipulation_spec(env, n, seed, (camera, camera), only_success=only)
+            log(f"collecting {n} {name} demonstrations of {env} ({view}{tag}, {workers} workers)")
+            spec = make_manipulation_spec(env, n, seed, (camera, camera) if camera else None, only_success=only,
+                                          noise=noise if noisy else 0.0,
+                                          gripper_noise=gripper_noise if noisy else 0.0,
+                                          cameras=bool(camera))  # fmt: skip
             result = collect_manipulation(spec, path, workers=workers)
             log(f"  {result.successes}/{result.attempts} succeeded, {result.steps} steps, {result.wall_s:.0f}s")
         meta = json.loads(path.with_suffix(".json").read_text())
@@ -77,21 +87,23 @@ def run(args) -> dict:
 
     env = ENVS[args.task]
     episodes = args.episodes or 100
-    camera = args.camera_size
+    images = "images" in args.modes.split(",")
+    camera = args.camera_size if images else 0  # state only: nothing rendered
+    image_size = args.image_size if images else 0
     args.workdir.mkdir(parents=True, exist_ok=True)
-    (train, train_meta), (held, _) = demonstrations(args.workdir, env, episodes, args.final_episodes,
-                                                            camera, args.workers)  # fmt: skip
-    data = args.workdir / f"{env}-{episodes}-{args.image_size}px"
+    (train, train_meta), (held, _) = demonstrations(args.workdir, env, episodes, args.final_episodes, camera,
+                                                    args.workers, args.noise, args.gripper_noise)  # fmt: skip
+    data = args.workdir / f"{train.stem}-{image_size}px"
     if not data.exists():
-        convert_entities([train], data, EntityOptions(image_size=args.image_size, workers=args.workers))
+        convert_entities([train], data, EntityOptions(image_size=image_size, workers=args.workers))
     agents = mango_data.open(str(data)).manifest["agents"]
     demo_success = float(np.mean([e["success"] for e in train_meta["episodes"]]))
     result: dict = {
         "benchmark": "learning_check",
         "task": args.task,
         "env": env,
-        "dataset": {"episodes": episodes, "camera_size": camera, "image_size": args.image_size,
-                    "demo_success_rate": demo_success,
+        "dataset": {"episodes": episodes, "camera_size": camera, "image_size": image_size,
+                    "noise": args.noise, "gripper_noise": args.gripper_noise, "demo_success_rate": demo_success,
                     "steps": sum(e["elapsed_steps"] for e in train_meta["episodes"])},
         "held_out": {"episodes": args.final_episodes, "first_seed": HELD_OUT_SEED},
         "budget": {"steps": args.steps, "batch_size": args.batch_size, "hidden": args.hidden,

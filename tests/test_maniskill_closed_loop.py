@@ -368,3 +368,51 @@ def test_the_robofactory_check_script_runs_on_a_checkout(tmp_path):
     assert not (checkout / "robofactory" / "assets").exists()  # nothing written into the checkout
     p = subprocess.run([*script, tmp_path, "--workdir", tmp_path / "w2"], capture_output=True, text=True)
     assert p.returncode == 1 and "not a RoboFactory checkout" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_noisy_proprioceptive_demonstrations(demos, tmp_path):
+    """``--noise`` / ``--gripper-noise`` perturb the planner's commands (the noisy ones are recorded and replay
+    exactly; the same bytes for any --workers); ``--no-cameras`` records proprioception only; bad values are one
+    line."""
+    args = ["collect", ENV, "--episodes", 2, "--no-cameras", "--noise", 0.02, "--gripper-noise", 0.3, "-q"]
+    out = _ok(data_cli, [*args, "--out", tmp_path / "noisy.h5"])
+    assert "2 of 2 attempts succeeded, 100 %" in out
+    _ok(data_cli, [*args, "--out", tmp_path / "noisy-w2.h5", "--workers", 2])
+    assert (tmp_path / "noisy.h5").read_bytes() == (tmp_path / "noisy-w2.h5").read_bytes()
+    _ok(data_cli, ["collect", ENV, "--episodes", 2, "--no-cameras", "-q", "--out", tmp_path / "clean.h5"])
+    meta = json.loads((tmp_path / "noisy.json").read_text())
+    assert meta["env_info"]["env_kwargs"]["obs_mode"] == "state_dict" and "sensor_configs" not in meta["env_info"][
+        "env_kwargs"]  # fmt: skip
+    assert "noise std 0.02 rad on the joint targets and 0.3 on the gripper" in meta["source_desc"]
+    with h5py.File(tmp_path / "noisy.h5") as f, h5py.File(tmp_path / "clean.h5") as c:
+        assert "sensor_data" not in f["traj_0/obs"]
+        a, clean = f["traj_0/actions/panda-0"][...], c["traj_0/actions/panda-0"][...]
+        first = a[0, :7] - clean[0, :7]  # the same reset, so the first command differs by the noise alone
+        assert 0 < np.abs(first).max() < 0.1 and np.abs(a[:, 7]).max() <= 1.0
+        assert len(np.unique(np.round(a[:40, 7], 6))) > 10  # the gripper command varies while it is open
+        qpos = f["traj_0/obs/agent/panda-0/qpos"][...]
+        actions = {uid: f[f"traj_0/actions/{uid}"][...] for uid in UIDS}
+    env = gymnasium.make(ENV, max_episode_steps=500, **{**meta["env_info"]["env_kwargs"],
+                                                         "robot_uids": ("panda", "panda")})  # fmt: skip
+    try:
+        obs, _ = env.reset(**meta["episodes"][0]["reset_kwargs"])
+        got = [to_numpy(obs["agent"]["panda-0"]["qpos"])]
+        for t in range(len(actions["panda-0"])):
+            obs, *_ = env.step({uid: actions[uid][t].astype(np.float32) for uid in UIDS})
+            got.append(to_numpy(obs["agent"]["panda-0"]["qpos"]))
+        np.testing.assert_array_equal(np.stack(got), qpos)
+    finally:
+        env.close()
+    for flags, message in [(["--noise", 2], "--noise 2.0: a noise std must be a number in [0, 1.0] rad"),
+                           (["--camera-size", "32x32"], "--camera-size: not with --no-cameras")]:  # fmt: skip
+        line = _error(data_cli, ["collect", ENV, "--episodes", 1, "--no-cameras", "--out", tmp_path / "x.h5", *flags])
+        assert message in line, line
+    for flags, message in [(["--noise", "nan"], "Invalid value for '--noise': must be a finite number, got nan"),
+                           (["--gripper-noise", -1], "Invalid value for '--gripper-noise'")]:  # fmt: skip
+        r = CliRunner().invoke(data_cli, ["collect", ENV, "--episodes", 1, "--out", str(tmp_path / "x.h5"), *map(
+            str, flags)])  # fmt: skip
+        assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output, r.output
+    line = _error(data_cli, ["collect", "antmaze-medium-v0", "--kind", "navigate", "--episodes", 1, "--no-cameras",
+                             "--out", tmp_path / "a.npz"])  # fmt: skip
+    assert "--no-cameras: not an option for the maze" in line
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "a.npz").exists()

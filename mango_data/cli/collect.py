@@ -12,8 +12,8 @@ from mango_data.cli_support import ProgressBar, quiet_option, require
 from mango_data.errors import MangoError
 from mango_data.sim.maniskill_collect import TASKS
 
-MAZE_ONLY = ("kind", "noise", "expert", "episode_steps", "val_episodes")
-MANIPULATION_ONLY = ("camera_size", "only_success", "max_attempts")
+MAZE_ONLY = ("kind", "expert", "episode_steps", "val_episodes")
+MANIPULATION_ONLY = ("camera_size", "only_success", "max_attempts", "no_cameras", "gripper_noise")
 
 
 def _camera_size(text: str | None) -> tuple[int, int] | None:
@@ -39,7 +39,8 @@ def _refuse(given: dict, names: tuple[str, ...], env: str, kind: str) -> None:
               help="Training episodes (OGBench: 1000 navigate, 5000 stitch); demonstrations for a manipulation task.")
 @click.option("--out", "-o", required=True, help="FILE.npz for a maze, FILE.h5 (+ FILE.json) for a manipulation task.")
 @click.option("--noise", type=numbers.Real(0.0, 100.0),
-              help="Mazes: action noise std [default: OGBench's: ant 0.2, explore 1.0, point 0.5].")
+              help="Mazes: action noise std [default: OGBench's: ant 0.2, explore 1.0, point 0.5]; manipulation: "
+                   "std (rad) of noise on every arm joint target of the planner [default: 0].")
 @click.option("--expert", help="Mazes: ant expert weights [default: the one Mango ships].")
 @click.option("--seed", default=0, show_default=True, type=numbers.SEED,
               help="Mazes: the episodes' randomness; manipulation: attempt k resets with seed + k.")
@@ -50,6 +51,10 @@ def _refuse(given: dict, names: tuple[str, ...], env: str, kind: str) -> None:
 @click.option("--val-episodes", type=numbers.NON_NEGATIVE,
               help="Mazes: episodes in FILE-val.npz [default: a tenth; 0: no file].")
 @click.option("--camera-size", help="Manipulation: WIDTHxHEIGHT of every camera [default: the task's, 320x240].")
+@click.option("--gripper-noise", type=numbers.Real(0.0, 100.0),
+              help="Manipulation: std of noise on the planner's gripper command, in its [-1, 1] [default: 0].")
+@click.option("--no-cameras", is_flag=True,
+              help="Manipulation: record proprioception only (no camera rendered; for state-only runs).")
 @click.option("--only-success", is_flag=True,
               help="Manipulation: keep only successful attempts, until --episodes of them (RoboFactory's default).")
 @click.option("--max-attempts", type=numbers.COUNT,
@@ -92,11 +97,13 @@ def _collect_maze(env: str, episodes: int, out: str, seed: int, workers: int, fo
 
 def _collect_manipulation(env: str, episodes: int, out: str, seed: int, workers: int, force: bool, quiet: bool, *,
                           camera_size: str | None, only_success: bool, max_attempts: int | None,
+                          noise: float | None, gripper_noise: float | None, no_cameras: bool,
                           **_) -> None:  # fmt: skip
     from mango_data.sim.maniskill_collect import collect_manipulation, make_manipulation_spec
 
     require("maniskill")
-    spec = make_manipulation_spec(env, episodes, seed, _camera_size(camera_size), only_success, max_attempts)
+    spec = make_manipulation_spec(env, episodes, seed, _camera_size(camera_size), only_success, max_attempts,
+                                  noise or 0.0, gripper_noise or 0.0, not no_cameras)  # fmt: skip
     bar = ProgressBar(f"collecting {env}", "episodes", quiet=quiet)
     try:
         result = collect_manipulation(spec, files.local_path(out, "--out"), workers, force, progress=bar)

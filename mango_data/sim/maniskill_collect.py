@@ -19,12 +19,15 @@ rad from the same seed in a fresh env). Those reset kwargs are what the .json re
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from contextlib import closing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from mango_data.errors import MangoError
 from mango_data.sim import maniskill_record as record
@@ -41,6 +44,9 @@ TASKS = {
     "TwoRobotStackCube-v1": ManipulationTask(500),  # ManiSkill's own is 100 steps; the planner needs more
 }
 Progress = Callable[[int, int], None]  # (episodes kept, episodes wanted)
+ARM_JOINTS = 7  # a Panda's pd_joint_pos action: 7 arm joint targets, then the gripper
+MAX_NOISE = 1.0  # rad
+NOISE_STREAM = 0x6E6F6973  # the noise generator of attempt k is seeded (seed + k, this): apart from the env's
 
 
 @dataclass(frozen=True)
@@ -51,11 +57,14 @@ class ManipulationSpec:
     camera_size: tuple[int, int] | None  # (width, height) of every sensor camera; None: the task's own
     only_success: bool  # keep only the attempts that succeed
     max_attempts: int  # with only_success: give up after this many attempts
+    noise: float = 0.0  # std (rad) of Gaussian noise added to every arm joint target the planner commands
+    gripper_noise: float = 0.0  # std of Gaussian noise added to the gripper command (its range is [-1, 1])
+    cameras: bool = True  # False: proprioception only (obs_mode state_dict, no camera rendered)
 
     def env_kwargs(self) -> dict[str, Any]:
-        kwargs: dict[str, Any] = {"robot_uids": ("panda", "panda"), "obs_mode": "rgb",
+        kwargs: dict[str, Any] = {"robot_uids": ("panda", "panda"), "obs_mode": "rgb" if self.cameras else "state_dict",
                                   "control_mode": "pd_joint_pos", "sim_backend": "cpu"}  # fmt: skip
-        if self.camera_size is not None:
+        if self.camera_size is not None and self.cameras:
             kwargs["sensor_configs"] = {"width": self.camera_size[0], "height": self.camera_size[1]}
         return kwargs
 
@@ -82,9 +91,15 @@ def is_manipulation_task(env: str) -> bool:
 
 
 def make_manipulation_spec(env: str, episodes: int, seed: int = 0, camera_size: tuple[int, int] | None = None,
-                           only_success: bool = False,
-                           max_attempts: int | None = None) -> ManipulationSpec:  # fmt: skip
+                           only_success: bool = False, max_attempts: int | None = None, noise: float = 0.0,
+                           gripper_noise: float = 0.0, cameras: bool = True) -> ManipulationSpec:  # fmt: skip
     """Check the request; one-line errors naming the option."""
+    for flag, value, unit in (("--noise", noise, " rad"), ("--gripper-noise", gripper_noise, "")):
+        if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value)
+                                           and 0.0 <= value <= MAX_NOISE):  # fmt: skip
+            raise MangoError(f"{flag} {value!r}: a noise std must be a number in [0, {MAX_NOISE}]{unit}")
+    if camera_size is not None and not cameras:
+        raise MangoError("--camera-size: not with --no-cameras (nothing is rendered)")
     if env not in TASKS:
         raise MangoError(f"unknown manipulation task {env!r}; known: {', '.join(TASKS)}")
     if episodes < 1:
@@ -95,7 +110,8 @@ def make_manipulation_spec(env: str, episodes: int, seed: int = 0, camera_size: 
         max_attempts = 2 * episodes + 10 if only_success else episodes
     if max_attempts < episodes:
         raise MangoError(f"--max-attempts {max_attempts}: must be at least --episodes ({episodes})")
-    return ManipulationSpec(env, episodes, seed, camera_size, only_success, max_attempts)
+    return ManipulationSpec(env, episodes, seed, camera_size, only_success, max_attempts, float(noise),
+                            float(gripper_noise), cameras)  # fmt: skip
 
 
 def collect_manipulation(spec: ManipulationSpec, out: str | Path, workers: int = 1, force: bool = False,
@@ -133,7 +149,9 @@ def collect_manipulation(spec: ManipulationSpec, out: str | Path, workers: int =
     version = getattr(mani_skill, "__version__", "?")
     source = {"source_type": "motionplanning",
               "source_desc": (f"mango-data collect {spec.env}: Mango's scripted planner "
-                              f"(mango_data.sim.maniskill_planners), seeds from {spec.seed}, mani_skill {version}; "
+                              f"(mango_data.sim.maniskill_planners), seeds from {spec.seed}, "
+                              f"noise std {spec.noise} rad on the joint targets and {spec.gripper_noise} on the "
+                              f"gripper, mani_skill {version}; "
                               f"{successes} of {attempts} attempts succeeded")}  # fmt: skip
     uids = list(kept[0].control_mode)
     record.publish(out, [a.record for a in kept], entries, env_info, source, uids)
@@ -202,7 +220,11 @@ class _Recorder:
         obs, _ = self.env.reset(**reset_kwargs(seed))
         control_mode = {uid: str(mode) for uid, mode in self.env.unwrapped.agent.control_mode.items()}
         episode = record.EpisodeRecord(obs, self.spec.env, action_dtype=float)
+        noisy = self.spec.noise or self.spec.gripper_noise
+        noise = np.random.default_rng([seed, NOISE_STREAM]) if noisy else None
         for action in self.planner(self.env):
+            if noise is not None:
+                action = self._noisy(action, noise)
             obs, _, terminated, truncated, info = self.env.step(action)
             episode.add(action, obs, terminated, truncated, info)
             if bool(record.to_numpy(truncated)):
@@ -210,6 +232,22 @@ class _Recorder:
         if not episode.steps:
             raise MangoError(f"{self.spec.env}: the planner made no step for seed {seed}")
         return Attempt(seed, control_mode, episode)
+
+    def _noisy(self, action: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """The planner's action with N(0, noise²) on every arm joint target and N(0, gripper_noise²) on the
+        gripper command, clipped to the action space: what is executed and recorded, so a replay stays exact.
+        OGBench's noisy-expert data, for a manipulation planner: states off the planned path, labelled with targets
+        that lead back to it — and fingers a little open or closed whatever the phase, so a learner cannot read
+        the phase from the finger width (a clean planner's fingers close only when the command does, and a
+        cloned policy that closes them a little then reads 'closing' and closes them early)."""
+        out = {}
+        for uid in sorted(action):
+            a = np.asarray(action[uid], np.float64).copy()
+            a[:ARM_JOINTS] += rng.normal(0.0, self.spec.noise, ARM_JOINTS)
+            a[ARM_JOINTS:] += rng.normal(0.0, self.spec.gripper_noise, len(a) - ARM_JOINTS)
+            space = self.env.action_space[uid]
+            out[uid] = np.clip(a, space.low, space.high).astype(np.float32)
+        return {uid: out[uid] for uid in action}
 
     def close(self) -> None:
         self.env.close()
