@@ -45,6 +45,9 @@ SKIPPED = {
     r"mango-learn fit gcmbc data/lift-mango .*": "trains on the ManiSkill demos above "
     "(tests/test_maniskill_closed_loop.py)",
     r"mango-learn eval runs/lift-gcmbc .*": "ManiSkill closed loop; tests/test_maniskill_closed_loop.py runs it",
+    r"mango-data convert demos/lift-s\.h5 .*": "converts and trains on the noisy ManiSkill demos above "
+    "(benchmarks/learning_check.py --task lift-barrier --noise, docs/learning_check.md)",
+    r"mango-learn eval runs/lift-s .*": "ManiSkill closed loop; tests/test_maniskill_closed_loop.py runs eval --demos",
 }
 PYTHON_SKIPPED = {
     "mango_learn.fit(": "100k steps, and local_obs is the user's; docs/python.md's example is run by tests",
