@@ -273,7 +273,7 @@ def test_collect_refuses_bad_arguments_in_one_line(tmp_path):
         (["--episodes", 1, "--out", tmp_path / "a.h5", "--camera-size", "4x4"], "each side must be 8 to 4096"),
         (["--episodes", 1, "--out", tmp_path / "a.h5", "--camera-size", "big"], "expected WIDTHxHEIGHT"),
         (["--episodes", 3, "--out", tmp_path / "a.h5", "--only-success", "--max-attempts", 2], "at least --episodes"),
-        (["--episodes", 1, "--out", tmp_path / "a.h5", "--noise", 0.1], "--noise: not an option for the manipulation"),
+        (["--episodes", 1, "--out", tmp_path / "a.h5", "--expert", "w.pt"], "--expert: not an option for the"),
     ]
     for args, message in cases:
         assert message in _error(data_cli, ["collect", ENV, *args])

@@ -15,6 +15,10 @@ RoboFactory's planner writes them.
 makes one env, and every attempt resets it with ``options={"reconfigure": True}``, which rebuilds the physics scene
 (without it, PhysX's contact state carries over from the previous episode, and a grasp 50 steps in differs by 4e-4
 rad from the same seed in a fresh env). Those reset kwargs are what the .json records, so a replay is exact.
+
+``noise`` / ``gripper_noise`` add Gaussian noise to the planner's arm joint targets and gripper command (from a
+generator seeded by the attempt's seed, so the file still does not depend on ``workers``); the noisy commands are
+executed and recorded. ``cameras=False`` records proprioception only (``obs_mode="state_dict"``, nothing rendered).
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ TASKS = {
 Progress = Callable[[int, int], None]  # (episodes kept, episodes wanted)
 ARM_JOINTS = 7  # a Panda's pd_joint_pos action: 7 arm joint targets, then the gripper
 MAX_NOISE = 1.0  # rad
-NOISE_STREAM = 0x6E6F6973  # the noise generator of attempt k is seeded (seed + k, this): apart from the env's
+NOISE_STREAM = 0x6E6F6973  # attempt k's noise generator is seeded with (seed + k, this), a stream apart from the env's
 
 
 @dataclass(frozen=True)
