@@ -363,25 +363,26 @@ class Sampler:
             batch.low_goal = local[:, 4]
             batch.high_target = local[:, 5]
         if self.image_table is not None:
-            s = self.dims.image_size
-            rows_images = self.image_table.index_select(0, everything).view(r, b, n, s, s, 3)
-            images = rows_images.permute(2, 0, 1, 3, 4, 5)  # [N, R, B, S, S, 3]
-            batch.images = BatchImages(images[:, 0], images[:, 1], images[:, 2], images[:, 3])
-            if hierarchical:
-                batch.images.low_goal, batch.images.high_target = images[:, 4], images[:, 5]
+            batch.images = _batch_images(self.image_table, everything, b, hierarchical)
         if global_views:
             states = self.global_state.index_select(0, everything).view(r, b, -1)
             batch.state, batch.next_state, batch.value_goal_state, batch.actor_goal_state = states[:4]
             if hierarchical:
                 batch.low_goal_state, batch.high_target_state = states[4], states[5]
             if self.global_image_table is not None:
-                g, s = self.global_image_table.shape[1], self.dims.image_size
-                frames = self.global_image_table.index_select(0, everything).view(r, b, g, s, s, 3)
-                frames = frames.permute(2, 0, 1, 3, 4, 5)  # [G, R, B, S, S, 3]
-                batch.global_images = BatchImages(frames[:, 0], frames[:, 1], frames[:, 2], frames[:, 3])
-                if hierarchical:
-                    batch.global_images.low_goal, batch.global_images.high_target = frames[:, 4], frames[:, 5]
+                batch.global_images = _batch_images(self.global_image_table, everything, b, hierarchical)
         return batch
+
+
+def _batch_images(table: torch.Tensor, rows: torch.Tensor, batch_size: int, hierarchical: bool) -> BatchImages:
+    """A batch's images from a camera table [T, M, S, S, 3] at ``rows``, the batch's row groups one after another
+    (row, next row, value goal, actor goal and, ``hierarchical``, subgoal and high target; ``batch_size`` each)."""
+    _, m, *frame = table.shape
+    frames = table.index_select(0, rows).view(-1, batch_size, m, *frame).permute(2, 0, 1, 3, 4, 5)  # [M, R, B, …]
+    images = BatchImages(frames[:, 0], frames[:, 1], frames[:, 2], frames[:, 3])
+    if hierarchical:
+        images.low_goal, images.high_target = frames[:, 4], frames[:, 5]
+    return images
 
 
 def _camera_table(dataset: Dataset, names: list[str], rows: int, size: int) -> torch.Tensor:
