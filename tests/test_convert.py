@@ -75,8 +75,15 @@ def test_episode_layout_in_the_shards(antmaze_npz, tmp_path):
     state = g["data/state"]
     assert state.shape == (122, 29) and state.chunks[1] == 29 and state.shards is not None
     assert g.attrs["row_offset"] == 122
-    codecs = [c.to_dict()["name"] for c in state.metadata.codecs[0].codecs]
-    assert "zstd" in codecs
+    def inner(name: str) -> list[str]:  # the codecs of a sharded array's inner chunks (episode_ends: not sharded)
+        codecs = g[name].metadata.codecs
+        return [c.to_dict()["name"] for c in (codecs if name.startswith("meta/") else codecs[0].codecs)]
+
+    # float signals are only checksummed (zstd does not shrink them); integers, booleans and rewards are compressed
+    for name in ("data/state", "data/action", "data/goal", "data/agents/0/obs", "data/agents/1/goal"):
+        assert inner(name) == ["bytes", "crc32c"], name
+    for name in ("data/valid", "data/goal_index", "data/reward", "meta/episode_ends"):
+        assert inner(name) == ["bytes", "zstd"], name
     assert mango_data.validate(str(tmp_path / "ds")).ok
 
 

@@ -301,6 +301,53 @@ def test_learners_fit_on_images_and_resume_exactly(algo, manipulation_ds, tmp_pa
         policy.act(obs, goals)
 
 
+def test_gcmbc_encodes_only_the_images_its_loss_reads(manipulation_ds, tmp_path):
+    """GCMBC's loss reads the observation and the actor goal: only their images go through the encoder (half the
+    encoder's work of encoding every view), and the loss is the one every view's encoding gives."""
+    import torch
+
+    import mango_learn
+    from mango_learn.agents.base import Agent
+
+    run = mango_learn.fit("gcmbc", str(manipulation_ds), tmp_path / "run", steps=1, batch_size=8, sets=SMALL)
+    agent, batch = run.agent, run.sampler.sample(8, hierarchical=False)
+    seen = []
+    agent.encoder.register_forward_hook(lambda module, args, out: seen.append(args[0].shape[1]))
+    encoded = agent.encode(batch)
+    assert seen == [2 * 8]  # one pass over the two views' images of every agent
+    features = agent.dims.image_features
+    assert encoded.obs.shape[-1] == encoded.actor_goal.shape[-1] == batch.obs.shape[-1] + features
+    assert encoded.next_obs.shape == batch.next_obs.shape and encoded.value_goal.shape == batch.value_goal.shape
+    loss, _ = agent.actor_loss(encoded)
+    agent.image_views = Agent.image_views  # every view, as before
+    every = agent.encode(batch)
+    assert seen[-1] == 4 * 8 and every.next_obs.shape[-1] == batch.next_obs.shape[-1] + features
+    torch.testing.assert_close(loss, agent.actor_loss(every)[0])
+
+
+@pytest.mark.parametrize("algo", IMAGE_ALGOS)
+def test_the_views_an_agent_does_not_encode_are_not_read_by_its_losses(algo, manipulation_ds, tmp_path):
+    """``Agent.image_views`` leaves a view's images unencoded only where no loss reads that view: with those views'
+    observations made NaN, every loss is still finite."""
+    import dataclasses
+
+    import torch
+
+    import mango_learn
+    from mango_learn.agents.base import Agent
+
+    run = mango_learn.fit(algo, str(manipulation_ds), tmp_path / "run", steps=1, batch_size=8, sets=SMALL)
+    agent = run.agent
+    batch = run.sampler.sample(8, hierarchical=agent.hierarchical, global_views=agent.global_views)
+    skipped = [v for v in Agent.image_views if v not in agent.image_views and getattr(batch, v) is not None]
+    assert (algo in ("ihiql", "igcivl")) == (not skipped)  # the others leave some views out
+    poisoned = dataclasses.replace(batch, **{v: torch.full_like(getattr(batch, v), float("nan")) for v in skipped})
+    poisoned = dataclasses.replace(poisoned, images=dataclasses.replace(
+        batch.images, **{v: torch.zeros_like(getattr(batch.images, v)) for v in skipped}))  # fmt: skip
+    for _, loss, info in agent.updates(agent.encode(poisoned)):
+        assert torch.isfinite(loss), (algo, info)
+
+
 def test_offline_marl_baselines_refuse_images_but_train_on_proprioception(manipulation_ds, tmp_path):
     import mango_learn
 

@@ -381,8 +381,9 @@ def zstd_bomb(size: int = 512 << 20, content_size: bool = True) -> bytes:
     buf = io.BytesIO()
     c = zstandard.ZstdCompressor(level=1, write_content_size=content_size)
     with c.stream_writer(buf, size=size if content_size else -1, closefd=False) as w:
-        zeros = bytes(1 << 20)
-        for _ in range(size >> 20):
+        piece = min(size, 1 << 20)
+        zeros = bytes(piece)
+        for _ in range(size // piece):
             w.write(zeros)
     return buf.getvalue()
 
@@ -422,28 +423,28 @@ def small_dataset(tmp_path):
 def test_a_zstd_bomb_chunk_is_refused_by_validate(small_dataset, tmp_path, baseline_kb, monkeypatch):
     bomb = zstd_bomb()
     assert len(bomb) < 64 << 10
-    plant_chunk(small_dataset, "data/state", bomb, monkeypatch)
+    plant_chunk(small_dataset, "data/goal_index", bomb, monkeypatch)  # a zstd-compressed array (int64)
     run = mango("validate", small_dataset, cwd=tmp_path)
     assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr
     lines = run.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("invalid: "), run.stderr
-    assert "shard-00000.zarr/data/state" in lines[0]
+    assert "shard-00000.zarr/data/goal_index" in lines[0]
     assert "declares 536,870,912 bytes, more than the" in lines[0]
     bounded(run, baseline_kb, 0, margin_mb=150)
-    with pytest.raises(MangoError, match=r"shard-00000\.zarr/data/state: cannot be decoded .*declares 536,870,912"):
-        mango_data.open(str(small_dataset)).array("data/state")
+    with pytest.raises(MangoError, match=r"00000\.zarr/data/goal_index: cannot be decoded .*declares 536,870,912"):
+        mango_data.open(str(small_dataset)).array("data/goal_index")
 
 
 @pytest.mark.parametrize("frame,pattern", [
     (lambda: zstd_bomb(8 << 20, content_size=False), "does not declare its size"),
-    (lambda: zstd_bomb(1 << 20) + zstd_bomb(1 << 20), "bytes follow the zstd frame"),
+    (lambda: zstd_bomb(64 << 10) + zstd_bomb(64 << 10), "bytes follow the zstd frame"),
     (lambda: b"\x50\x2a\x4d\x18" + bytes(12), "skippable frame"),
 ])  # fmt: skip
 def test_zstd_frames_that_cannot_be_bounded_are_refused(small_dataset, monkeypatch, frame, pattern):
-    plant_chunk(small_dataset, "data/action", frame(), monkeypatch)
+    plant_chunk(small_dataset, "data/reward", frame(), monkeypatch)
     problems = mango_data.validate(str(small_dataset)).problems
     assert problems and all("\n" not in p for p in problems)
-    assert any("data/action" in p and pattern in p for p in problems), problems
+    assert any("data/reward" in p and pattern in p for p in problems), problems
 
 
 def test_bounded_codec_writes_what_zarr_writes(small_dataset):
@@ -451,13 +452,31 @@ def test_bounded_codec_writes_what_zarr_writes(small_dataset):
 
     from mango_data.format.codecs import BoundedZstdCodec
 
-    meta = json.loads((small_dataset / "shards" / "shard-00000.zarr" / "data" / "state" / "zarr.json").read_text())
+    meta = json.loads((small_dataset / "shards" / "shard-00000.zarr" / "data" / "goal_index" / "zarr.json").read_text())
     inner = meta["codecs"][0]["configuration"]["codecs"]
     assert {"name": "zstd", "configuration": {"level": -1, "checksum": True}} in inner
     assert zarr.config.get("codecs.zstd") == "mango_data.format.codecs.BoundedZstdCodec"
     assert BoundedZstdCodec(level=1, checksum=True).to_dict() == {"name": "zstd",
                                                                   "configuration": {"level": 1, "checksum": True}}
     assert mango_data.validate(str(small_dataset)).ok
+
+
+def test_a_flipped_byte_in_a_checksummed_float_chunk_is_refused(small_dataset, tmp_path):
+    """Float arrays are stored uncompressed behind a CRC-32C (``spec.array_compressors``): a flipped byte in one is
+    caught by its chunk's checksum, in validate and in every read."""
+    meta = json.loads((small_dataset / "shards" / "shard-00000.zarr" / "data" / "state" / "zarr.json").read_text())
+    assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == ["bytes", "crc32c"]
+    chunk = next(p for p in (small_dataset / "shards" / "shard-00000.zarr" / "data" / "state").rglob("*")
+                 if p.is_file() and p.name != "zarr.json")  # fmt: skip
+    raw = bytearray(chunk.read_bytes())
+    raw[100] ^= 0x01  # inside the first chunk's float bytes: the file decodes to other numbers of the same shape
+    chunk.write_bytes(bytes(raw))
+    run = mango("validate", small_dataset, cwd=tmp_path)
+    assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr
+    lines = run.stderr.splitlines()
+    assert len(lines) == 1 and "shard-00000.zarr/data/state" in lines[0], run.stderr
+    with pytest.raises(MangoError, match=r"shard-00000\.zarr/data/state: "):
+        mango_data.open(str(small_dataset)).array("data/state")
 
 
 # ---- RoboFactory's DP zarr ----

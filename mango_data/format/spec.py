@@ -15,7 +15,7 @@ import re
 from collections.abc import Iterable
 
 import numpy as np
-from zarr.codecs import ZstdCodec
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 FORMAT = "mango-shards"
 FORMAT_VERSION = 2  # 2: content_sha256 also covers what the dataset is (see ``description``)
@@ -36,6 +36,18 @@ def shard_path(index: int) -> str:
 
 def compressors() -> list:
     return [ZstdCodec(level=ZSTD_LEVEL, checksum=True)]
+
+
+def array_compressors(name: str, dtype: np.dtype) -> list:
+    """The codecs an array's chunks are written with: zstd (``compressors()``) for integer, boolean and image arrays
+    and rewards, which shrink many times over; only a CRC-32C checksum for the other floating-point arrays (states,
+    observations, goals, actions, proprioception), which zstd does not shrink (antmaze states: 100.0 % of their bytes
+    at level -1, 93.8 % at level 1; actions 94 % at level -1) but would cost a compression and a decompression pass
+    each time (zstd -1 encodes about 1 GB/s, CRC-32C 11 GB/s here). Either way a damaged chunk fails to decode.
+    Codecs do not enter any hash; readers take any of them."""
+    if np.dtype(dtype).kind == "f" and not name.endswith("reward"):
+        return [Crc32cCodec()]
+    return compressors()
 
 
 def chunk_rows(row_bytes: int) -> int:

@@ -400,7 +400,7 @@ def _create(group: zarr.Group, name: str, spec: ArraySpec, rows: int, block_rows
         dtype=spec.dtype,
         chunks=(chunk, *spec.tail),
         shards=(block_rows, *spec.tail),
-        compressors=fmt.compressors(),
+        compressors=fmt.array_compressors(name, spec.dtype),
         fill_value=0,
     )
 

@@ -40,6 +40,10 @@ class Agent(nn.Module):
     hierarchical: ClassVar[bool] = False  # needs HIQL's subgoals and high-level targets in its batches
     global_views: ClassVar[bool] = False  # needs the global state of every row in its batches (centralized critics)
     takes_images: ClassVar[bool] = True  # can learn from camera images (through the shared per-agent encoder)
+    # The agents' own views whose images its losses read (Batch field names); the others are not encoded (a view
+    # left out here is not read at all: tests/test_manipulation.py). Every view by default; the global cameras'
+    # views (centralized critics) are all encoded.
+    image_views: ClassVar[tuple[str, ...]] = ("obs", "next_obs", "value_goal", "actor_goal", "low_goal", "high_target")
 
     def __init__(self, config: Any, dims: AgentDims) -> None:
         super().__init__()
@@ -65,10 +69,10 @@ class Agent(nn.Module):
         losses that reach the global views). Without: the batch."""
         out = {}
         if self.encoder is not None and batch.images is not None:
-            for name, features in _encoded(self.encoder, batch.images, _AGENT_VIEWS):
+            for name, features in _encoded(self.encoder, batch.images, _AGENT_VIEWS, self.image_views):
                 out[name] = cat(getattr(batch, name), features)  # [N, B, F] beside [N, B, Do]
         if self.global_encoder is not None and batch.global_images is not None:
-            for name, features in _encoded(self.global_encoder, batch.global_images, _GLOBAL_VIEWS):
+            for name, features in _encoded(self.global_encoder, batch.global_images, _GLOBAL_VIEWS, _AGENT_VIEWS):
                 g, b, f = features.shape
                 out[name] = cat(getattr(batch, name), features.transpose(0, 1).reshape(b, g * f))  # beside [B, D]
         return replace(batch, **out) if out else batch
@@ -134,9 +138,12 @@ _AGENT_VIEWS = ("obs", "next_obs", "value_goal", "actor_goal", "low_goal", "high
 _GLOBAL_VIEWS = ("state", "next_state", "value_goal_state", "actor_goal_state", "low_goal_state", "high_target_state")
 
 
-def _encoded(encoder: ImageEncoder, images: BatchImages, views: tuple[str, ...]) -> list[tuple[str, torch.Tensor]]:
-    """(batch field, [M, B, F] features) for every image ``images`` has, through one encoder pass over them all."""
-    present = [(view, getattr(images, field)) for view, field in zip(views, _AGENT_VIEWS, strict=True)]
+def _encoded(encoder: ImageEncoder, images: BatchImages, views: tuple[str, ...],
+             wanted: tuple[str, ...]) -> list[tuple[str, torch.Tensor]]:  # fmt: skip
+    """(batch field, [M, B, F] features) for every image ``images`` has of a view in ``wanted`` (``BatchImages``
+    field names), through one encoder pass over them all."""
+    present = [(view, getattr(images, field)) for view, field in zip(views, _AGENT_VIEWS, strict=True)
+               if field in wanted]  # fmt: skip
     present = [(view, x) for view, x in present if x is not None]
     features = encoder(torch.cat([x for _, x in present], dim=1)).split(present[0][1].shape[1], dim=1)
     return [(view, f) for (view, _), f in zip(present, features, strict=True)]

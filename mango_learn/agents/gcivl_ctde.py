@@ -57,6 +57,7 @@ class GCIVLCTDE(Agent):
     Config = GCIVLCTDEConfig
     sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     global_views = True
+    image_views: ClassVar[tuple[str, ...]] = ("obs", "actor_goal")  # its actor's; the critic reads global views
 
     def __init__(self, config: GCIVLCTDEConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)

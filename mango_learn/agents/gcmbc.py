@@ -26,6 +26,7 @@ class GCMBCConfig:
 class GCMBC(Agent):
     Config = GCMBCConfig
     sampler_defaults: ClassVar[dict[str, Any]] = {"actor_p_traj": 1.0, "actor_p_rand": 0.0, "actor_geometric": False}
+    image_views: ClassVar[tuple[str, ...]] = ("obs", "actor_goal")  # its only loss reads these two
 
     def __init__(self, config: GCMBCConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)

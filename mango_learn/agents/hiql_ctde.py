@@ -67,6 +67,8 @@ class HIQLCTDE(Agent):
     sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     hierarchical = True
     global_views = True
+    # Its agents' own views that its actors read (the critics read the global views, through the global encoder).
+    image_views: ClassVar[tuple[str, ...]] = ("obs", "actor_goal", "low_goal", "high_target")
 
     def __init__(self, config: HIQLCTDEConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)

@@ -44,6 +44,7 @@ class ICRL(Agent):
         "value_p_rand": 0.0,
         "value_geometric": True,
     }
+    image_views: ClassVar[tuple[str, ...]] = ("obs", "value_goal", "actor_goal")  # no loss reads next_obs
 
     def __init__(self, config: ICRLConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)
