@@ -67,8 +67,13 @@ def main(argv: list[str] | None = None) -> None:
                 seconds.setdefault((pname, mode), []).append(time.perf_counter() - start)
         log(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{p}/{m} {v[-1]:.3f}s" for (p, m), v in seconds.items()))
     rows = []
-    for pname, dtype in precisions.items():
-        rate = matmul_rate(dtype, torch.device("cpu"), seconds=args.rate_seconds)["gflop_per_s"] * 1e9
+    rates = {p: matmul_rate(d, torch.device("cpu"), seconds=args.rate_seconds)["gflop_per_s"] * 1e9
+             for p, d in precisions.items()}  # fmt: skip
+    for pname in precisions:
+        # A CPU without native bf16 (no AMX or AVX512-BF16: e.g. an AMD EPYC without them) emulates bf16 matmuls far
+        # below its fp32 rate, while oneDNN's bf16 convolutions convert and run at about the fp32 one: the bound is
+        # the faster of the two rates.
+        rate = max(rates.values()) if pname == "bf16" else rates[pname]
         for mode in passes:
             median = statistics.median(seconds[(pname, mode)])
             rows.append({"precision": pname, "mode": mode, "seconds_median": round(median, 4),
@@ -82,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
         "members": args.members, "images_per_member": args.images, "size": args.size, "threads": args.threads,
         "rounds": args.rounds, "flops_per_pass": flops,
         "limit": "FLOPs (torch.utils.flop_counter: convolutions and the linear layer, forward and backward) / "
-                 "torch.bmm's best rate at the same precision",
+                 "torch.bmm's best rate at the same precision (bf16: the faster of the bf16 and fp32 rates)",
         "results": rows, "per_agent_speedup_over_grouped": speedup,
     }, indent=2))  # fmt: skip
 
