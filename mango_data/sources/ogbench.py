@@ -8,6 +8,7 @@ file (the "compact" view of ``ogbench.utils.load_dataset``), so episodes keep al
 
 from __future__ import annotations
 
+import os
 import struct
 import zipfile
 import zlib
@@ -237,7 +238,7 @@ def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None
     (episode_ends)`` is called as soon as the (small) ``terminals`` array is read and checked, before the large
     arrays are decompressed, so callers can start work that needs only the episode structure."""
     where = str(path)
-    with ThreadPoolExecutor(max_workers=1) as pool:
+    with ThreadPoolExecutor(max_workers=2) as pool:
         identity = pool.submit(file_identity, path, FORMAT)  # hashes the file while the arrays are decompressed
         try:
             with open_regular(path, "an OGBench .npz file") as raw:
@@ -248,8 +249,12 @@ def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None
                     episode_ends = _episode_ends(_load(raw, members["terminals"], where, False), where)
                     if on_episodes is not None:
                         on_episodes(episode_ends)
+                    # The actions inflate on the other core while the observations do, from the same open file
+                    # (positional reads: neither moves the other's offset); in turn where there is no pread.
+                    actions_f = pool.submit(_load, _PositionalReader(raw.fileno()), members["actions"], where, True) \
+                        if hasattr(os, "pread") else None  # fmt: skip
                     observations = _load(raw, members["observations"], where, True)
-                    actions = _load(raw, members["actions"], where, True)
+                    actions = actions_f.result() if actions_f else _load(raw, members["actions"], where, True)
         except MangoError:
             identity.cancel()
             raise
@@ -257,6 +262,23 @@ def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None
             raise MangoError(f"{where}: not a readable .npz file (truncated or corrupt?): {exc}") from None
         files = (identity.result(),)
     return _checked(observations, actions, episode_ends, files, where)
+
+
+class _PositionalReader:
+    """``seek`` and ``read`` over an open file descriptor through ``os.pread``, with an offset of its own: a second
+    reader of the same open file for ``_MemberData``, from another thread."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd, self.offset = fd, 0
+
+    def seek(self, offset: int) -> int:
+        self.offset = offset
+        return offset
+
+    def read(self, size: int) -> bytes:
+        data = os.pread(self.fd, size, self.offset)
+        self.offset += len(data)
+        return data
 
 
 def _episode_ends(terminals: np.ndarray, where: str) -> np.ndarray:
