@@ -431,7 +431,8 @@ def test_a_zstd_bomb_chunk_is_refused_by_validate(small_dataset, tmp_path, basel
     assert "shard-00000.zarr/data/goal_index" in lines[0]
     assert "declares 536,870,912 bytes, more than the" in lines[0]
     bounded(run, baseline_kb, 0, margin_mb=150)
-    with pytest.raises(MangoError, match=r"00000\.zarr/data/goal_index: cannot be decoded .*declares 536,870,912"):
+    decoded = r"shard-00000\.zarr/data/goal_index: cannot be decoded .*declares 536,870,912"
+    with pytest.raises(MangoError, match=decoded):
         mango_data.open(str(small_dataset)).array("data/goal_index")
 
 

@@ -143,8 +143,7 @@ def _encoded(encoder: ImageEncoder, images: BatchImages, views: tuple[str, ...],
     """(batch field, [M, B, F] features) for every image ``images`` has of a view in ``wanted`` (``BatchImages``
     field names), through one encoder pass over them all."""
     present = [(view, getattr(images, field)) for view, field in zip(views, _AGENT_VIEWS, strict=True)
-               if field in wanted]  # fmt: skip
-    present = [(view, x) for view, x in present if x is not None]
+               if field in wanted and getattr(images, field) is not None]  # fmt: skip
     features = encoder(torch.cat([x for _, x in present], dim=1)).split(present[0][1].shape[1], dim=1)
     return [(view, f) for (view, _), f in zip(present, features, strict=True)]
 
