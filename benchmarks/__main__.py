@@ -5,7 +5,8 @@ manipulation, expert, verify), each figure printed beside the limit it is measur
   raw (I/O), for 1 and 2 workers (``benchmarks/convert.py``);
 - ``verify``: loading what the learner reads with checksum verification vs without (+10 % allowed)
   (``benchmarks/verify_load.py``);
-- ``train`` (P2, P3): the sampler's batch time vs one plain gather of the same bytes, and gradient steps/s of every
+- ``train`` (P2, P3): the sampler's batch time vs one plain gather of the same bytes and vs plain gathers of the same
+  rows with their indices drawn in advance, and gradient steps/s of every
   algorithm vs the matmul-FLOP limit at this CPU's measured fp32/bf16 rate (``benchmarks/train_step.py``); with
   ``--ogbench CHECKOUT`` also each step time beside OGBench's own JAX agent's, eager and compiled, at (256, 2×256)
   and (1024, 3×512) (``benchmarks/side_by_side.py``);
@@ -79,6 +80,10 @@ def train_section(work: Path, quick: bool, ogbench: Path | None = None, jax_pyth
                     f"{' hierarchical' if s['hierarchical'] else ''} {s.get('mode', 'eager')}", s["ms_per_batch"], "ms",
                     s["gather_limit_ms"], "one index_select of the same bytes (memory)")
             for s in out["sampler"]]
+    rows += [_figure("sampler", f"sampler batch {out['batch_size']}, {s['factorization']}"
+                     f"{' hierarchical' if s['hierarchical'] else ''} {s.get('mode', 'eager')}", s["ms_per_batch"],
+                     "ms", s["row_gather_limit_ms"], "index_select of the same rows, indices known (memory)")
+             for s in out["sampler"] if "row_gather_limit_ms" in s]  # fmt: skip
     rows += [_figure("train", f"{r['algo']} {r['factorization']} {r['precision']} batch {out['batch_size']}",
                      r["steps_per_s"], "steps/s", r["limit_steps_per_s"],
                      f"matmul FLOPs at {out['matmul_rate'][r['precision']]['gflop_per_s']:.0f} GFLOP/s",

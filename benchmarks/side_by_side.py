@@ -17,7 +17,11 @@ GCMBC/IGCIVL/IHIQL/ICRL):
   3). Compilation (XLA's and inductor's) is paid before the first round and reported (``ready_s``).
 
 Ratios are Mango's time over OGBench's one-agent time of the same size and algorithm (< 1: Mango is faster). Without
-``--ogbench`` only Mango's figures are printed. One JSON object goes to stdout, progress to stderr.
+``--ogbench`` only Mango's figures are printed. Each row also has the step's matmul FLOPs (``gflop_per_step``, by
+layer sizes as ``benchmarks/train_step.py`` counts them) and the rate each side reaches with them
+(``mango_gflop_per_s``; ``ogbench_gflop_per_s`` with the 1x8 step's count, OGBench's problem, where 1x8 was
+timed): agents multiply the FLOPs, so a ratio alone does not say whether a side is fast per FLOP. One JSON object
+goes to stdout, progress to stderr.
 """
 
 from __future__ import annotations
@@ -168,6 +172,11 @@ class MangoConfig:
         shared = (str(dataset), json.dumps(self.run.config.sampler.to_json(), sort_keys=True))
         self.run.sampler = samplers.setdefault(shared, self.run.sampler)
         self.precision = precision
+        from benchmarks import train_step
+
+        # Matmul FLOPs of one step, by layer sizes (the same count as benchmarks/train_step.py); a 1x8 step is
+        # OGBench's one-agent problem, so its count is OGBench's step's too.
+        self.flops = (train_step.step_flops(algo, self.run.agent, batch_size) or {}).get("flops_per_step")
         self.step = (CompiledStep(self.run.agent, self.run.optimizers, self.run.sampler, batch_size, precision)
                      if compiled else None)  # fmt: skip
         start_time = time.perf_counter()
@@ -257,6 +266,7 @@ def main(argv: list[str] | None = None) -> None:
     scratch = workdir / "runs"
     times: dict[str, list[float]] = {}
     ready: dict[str, float] = {}
+    flops: dict[str, int | None] = {}
     ogbench_info = []
     for algo in algos:  # one algorithm at a time: its configurations alive together, rounds interleaved
         jax_side = None
@@ -276,6 +286,7 @@ def main(argv: list[str] | None = None) -> None:
                         log(f"Mango {config.key} ready in {config.ready_s} s ({config.n} steps per round)")
                         mango.append(config)
                         ready[config.key] = config.ready_s
+                        flops[config.key] = config.flops
         for r in range(args.rounds):
             if jax_side is not None:
                 for key, ms in jax_side.round().items():
@@ -295,10 +306,16 @@ def main(argv: list[str] | None = None) -> None:
         ogbench_algo = next(a for a, m in PAIRS.items() if m == algo)
         reference = median.get(f"ogbench/{ogbench_algo}/{size}")
         ms = median[f"mango/{key}"]
+        # OGBench's one agent computes the 1x8 problem: its FLOPs are the 1x8 step's, where one was timed
+        one_agent = next((n for k, n in flops.items() if n and k.split("/")[:3] == [algo, "1x8", size]), None)
         rows.append({"ogbench": ogbench_algo, "mango": algo, "factorization": factorization, "size": size,
                      "batch": SIZES[size][0], "hidden": SIZES[size][1], "precision": precision, "mode": mode,
                      "mango_ms": ms, "ogbench_ms": reference, "ready_s": ready[key],
-                     "ratio": round(ms / reference, 3) if reference else None})  # fmt: skip
+                     "ratio": round(ms / reference, 3) if reference else None,
+                     "gflop_per_step": round(flops[key] / 1e9, 3) if flops[key] else None,
+                     "mango_gflop_per_s": round(flops[key] / ms / 1e6, 1) if flops[key] else None,
+                     "ogbench_gflop_per_s": round(one_agent / reference / 1e6, 1) if one_agent and reference
+                     else None})  # fmt: skip
         log(f"{key}: {ms:.2f} ms" + (f" vs OGBench {reference:.2f} ms: {ms / reference:.2f}×" if reference
                                             else ""))  # fmt: skip
     print(json.dumps({"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,

@@ -25,7 +25,9 @@ What is measured:
   ``flops_per_step_3x_all`` is the cruder 3x-forward-of-everything count. ``ratio_to_limit = measured / limit``.
 - The sampler: batches/s and ms per batch of ``Sampler.sample(1024, hierarchical=...)`` (IHIQL's sampler config),
   2000 timed calls after 50 warm-up calls, on each dataset, with and without HIQL's subgoals; eager, and compiled
-  (``Sampler.batch_from`` under ``torch.compile``: the batch as the compiled step builds it).
+  (``Sampler.batch_from`` under ``torch.compile``: the batch as the compiled step builds it). Two limits:
+  ``gather_limit_ms``, one ``index_select`` of the batch's bytes as 1024 long rows, and ``row_gather_limit_ms``,
+  plain ``index_select`` calls of as many random rows of each table as the batch reads (``row_gather_limit``).
 
 ``reference`` holds OGBench's numbers on this CPU and the goals. One JSON object goes to stdout; progress goes to
 stderr.
@@ -316,20 +318,44 @@ def batch_bytes(batch: Any) -> int:
     return 0
 
 
-def gather_limit(nbytes: int, rows: int, device: torch.device, calls: int = 200) -> float:
-    """Seconds of one ``index_select`` of ``nbytes`` (BATCH random rows of a float32 table as wide as needed) from a
-    table of ``rows`` rows: the memory-gather floor of drawing a batch of that size, with no relabeling."""
-    width = max(1, nbytes // (4 * BATCH))
-    table = torch.randn(rows, width, device=device)
-    idx = torch.randint(rows, (BATCH,), device=device)
-    for _ in range(10):
-        torch.index_select(table, 0, idx)
+def _timed_gathers(plans: list[tuple[torch.Tensor, torch.Tensor]], calls: int) -> float:
+    """Seconds per call of ``index_select(table, 0, index[c])`` for every (table, index [calls + 10, rows]) in
+    ``plans``: call c reads its own rows, so a call never finds the rows the previous one left in the caches (a
+    batch of 1024 rows is about 1 MB, which the caches hold: repeating one index measured cache, not memory)."""
+    device = plans[0][0].device
+    for c in range(10):
+        for table, index in plans:
+            torch.index_select(table, 0, index[calls + c])
     synchronize(device)
     start = time.perf_counter()
-    for _ in range(calls):
-        torch.index_select(table, 0, idx)
+    for c in range(calls):
+        for table, index in plans:
+            torch.index_select(table, 0, index[c])
     synchronize(device)
     return (time.perf_counter() - start) / calls
+
+
+def gather_limit(nbytes: int, rows: int, device: torch.device, calls: int = 200) -> float:
+    """Seconds of one ``index_select`` of ``nbytes`` (BATCH random rows of a float32 table as wide as needed) from a
+    table of ``rows`` rows: the memory-gather floor of drawing a batch of that size, with no relabeling, were its
+    bytes BATCH long rows."""
+    width = max(1, nbytes // (4 * BATCH))
+    table = torch.randn(rows, width, device=device)
+    return _timed_gathers([(table, torch.randint(rows, (calls + 10, BATCH), device=device))], calls)
+
+
+def row_gather_limit(sampler: Any, hierarchical: bool, calls: int = 200) -> float:
+    """Seconds of the plain gathers a batch of BATCH rows needs, with random row indices drawn in advance and no
+    relabeling: one ``index_select`` per table the sampler reads, of as many rows as it reads there (the valid-row
+    and episode-end lookups, the actions twice, and the agents' local columns at every row group: row, next row, two
+    goals and, ``hierarchical``, HIQL's two subgoals). ``gather_limit`` moves the same bytes as BATCH long rows; a
+    batch is R × BATCH short ones from a table of ``sampler.n_rows`` rows, each a random access of its own."""
+    groups = 6 if hierarchical else 4
+    device = sampler.valid_rows.device
+    reads = [(sampler.valid_rows, BATCH), (sampler.valid_last, BATCH), (sampler.action_table, BATCH),
+             (sampler.global_action, BATCH), (sampler.local_table, groups * BATCH)]  # fmt: skip
+    plans = [(table, torch.randint(table.shape[0], (calls + 10, rows), device=device)) for table, rows in reads]
+    return _timed_gathers(plans, calls)
 
 
 def time_sampler(dataset: Path, factorization: str, device: torch.device) -> list[dict[str, Any]]:
@@ -350,6 +376,7 @@ def time_sampler(dataset: Path, factorization: str, device: torch.device) -> lis
         draws = {"eager": lambda h=hierarchical: sampler.sample(BATCH, h),
                  "compiled": lambda h=hierarchical, c=compiled: c(sampler.uniforms(BATCH), h)}  # fmt: skip
         limit_s = gather_limit(batch_bytes(sampler.sample(BATCH, hierarchical)), sampler.n_rows, device)
+        rows_limit_s = row_gather_limit(sampler, hierarchical)
         for mode, draw in draws.items():
             for _ in range(SAMPLER_WARMUP):
                 draw()
@@ -369,9 +396,11 @@ def time_sampler(dataset: Path, factorization: str, device: torch.device) -> lis
                 "batches_per_s": round(SAMPLER_CALLS / seconds, 1),
                 "ms_per_batch": round(1e3 * seconds / SAMPLER_CALLS, 4),
                 "gather_limit_ms": round(1e3 * limit_s, 4),
+                "row_gather_limit_ms": round(1e3 * rows_limit_s, 4),
             })  # fmt: skip
             log(f"sampler {factorization} {mode} hierarchical={hierarchical}: "
-                f"{results[-1]['ms_per_batch']:.3f} ms/batch (gather limit {1e3 * limit_s:.3f} ms)")  # fmt: skip
+                f"{results[-1]['ms_per_batch']:.3f} ms/batch (gather limit {1e3 * limit_s:.3f} ms, "
+                f"the same rows' plain gathers {1e3 * rows_limit_s:.3f} ms)")  # fmt: skip
     return results
 
 
@@ -403,6 +432,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="comma list of precisions (default fp32,bf16)")  # fmt: skip
     parser.add_argument("--factorizations", type=comma_list(), default=list(FACTORIZATIONS),
                         help="comma list of factorizations (default 2x4,4x2)")  # fmt: skip
+    parser.add_argument("--sampler-only", action="store_true", help="time the sampler only, no training")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.episode_rows < 2 or args.steps < 1:
         parser.error("need --episodes >= 1, --episode-rows >= 2 and --steps >= 1")
@@ -438,7 +468,7 @@ def main(argv: list[str] | None = None) -> None:
     sampler = [row for f, path in datasets.items() for row in time_sampler(path, f, device)]
 
     runs = []
-    for algo in args.algos:
+    for algo in [] if args.sampler_only else args.algos:
         for factorization, path in datasets.items():
             for j, precision in enumerate(args.precisions):
                 row = time_training(algo, path, factorization, precision, args.steps, workdir, check_flops=j == 0)

@@ -262,12 +262,14 @@ class Sampler:
         self.global_action = torch.from_numpy(action).to(device)
         if self.action_scale is not None:
             self.global_action = self.action_scale.learned(self.global_action).contiguous()
-        ends = dataset.episode_ends
-        self.last_row = torch.from_numpy(episode_last_rows(ends)).to(device)
         valid = dataset.array("data/valid")
-        self.valid_rows = torch.from_numpy(np.flatnonzero(valid).astype(np.int64)).to(device)
-        if self.valid_rows.numel() == 0:
+        valid_rows = np.flatnonzero(valid).astype(np.int64)
+        if valid_rows.size == 0:
             raise MangoError(f"{dataset.root}: has no valid transitions (every episode is one row long)")
+        self.valid_rows = torch.from_numpy(valid_rows).to(device)
+        # The last row of each valid row's episode, beside it: a batch then looks both up at the same random
+        # position (two independent loads), not the last row at a position the first lookup returns.
+        self.valid_last = torch.from_numpy(episode_last_rows(dataset.episode_ends)[valid_rows]).to(device)
         self.stored_goal = torch.from_numpy(dataset.array("data/goal_index")).to(device)
         self.stored_reward = torch.from_numpy(dataset.array("data/reward")).to(device)
         params = dataset.manifest["params"]
@@ -323,8 +325,8 @@ class Sampler:
         no Python work per row, so a compiled training step can trace it (its ``generator`` is left unset)."""
         batch_size = u.shape[1]
         nv = self.valid_rows.numel()
-        i = self.valid_rows.index_select(0, torch.clamp((u[0] * nv).long(), max=nv - 1))
-        last = self.last_row.index_select(0, i)
+        pick = torch.clamp((u[0] * nv).long(), max=nv - 1)
+        i, last = self.valid_rows.index_select(0, pick), self.valid_last.index_select(0, pick)
         if self.config.goals == "stored":
             value_goal = actor_goal = self.stored_goal.index_select(0, i)
             reward = self.stored_reward.index_select(0, i)

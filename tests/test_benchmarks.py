@@ -52,3 +52,35 @@ def test_convert_benchmark_measures_the_childs_own_peak_memory(tmp_path):
     run = run_child(["--version"], tmp_path / "version.log")
     assert "mango-data, version" in (tmp_path / "version.log").read_text()
     assert 10 << 20 < run.peak_rss_bytes < 300 << 20 < held.nbytes
+
+
+def test_sampler_gather_limits_read_new_rows_every_call(monkeypatch):
+    """Both gather limits of the sampler benchmark draw their rows in advance but read other rows at every call: one
+    repeated index measured ~1 MB the caches held, not memory. The row limit reads, per table, as many rows as a
+    batch does (6 row groups with HIQL's subgoals)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from benchmarks import train_step
+
+    calls: list[tuple[int, torch.Tensor]] = []
+    real = torch.index_select
+
+    def recording(table, dim, index):
+        calls.append((table.shape[1] if table.ndim == 2 else 1, index.clone()))
+        return real(table, dim, index)
+
+    monkeypatch.setattr(torch, "index_select", recording)
+    assert train_step.gather_limit(4 * train_step.BATCH * 3, 5000, torch.device("cpu"), calls=4) > 0
+    assert len(calls) == 14 and all(width == 3 and len(index) == train_step.BATCH for width, index in calls)
+    assert len({tuple(index.tolist()) for _, index in calls}) == 14
+
+    calls.clear()
+    sampler = SimpleNamespace(valid_rows=torch.arange(5000), valid_last=torch.arange(5000),
+                              action_table=torch.zeros(5000, 8), global_action=torch.zeros(5000, 8),
+                              local_table=torch.zeros(5000, 42))  # fmt: skip
+    assert train_step.row_gather_limit(sampler, hierarchical=True, calls=4) > 0
+    assert [(w, len(i)) for w, i in calls[:5]] == [(1, 1024), (1, 1024), (8, 1024), (8, 1024), (42, 6 * 1024)]
+    local = [tuple(i.tolist()) for w, i in calls if w == 42]
+    assert len(local) == 14 and len(set(local)) == 14
