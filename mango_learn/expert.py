@@ -36,7 +36,7 @@ from mango_data.errors import MangoError
 from mango_data.sim import actor as runtime_actor
 from mango_learn import checks
 from mango_learn import run as run_files
-from mango_learn.agents.sac import SAC, SACConfig, Transitions
+from mango_learn.agents.sac import SAC, SACConfig, Transitions, resolve_precision
 from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.compiled import CompiledSACUpdate
 from mango_learn.config import COMPILE_MIN_STEPS, CompileSetting, compile_setting, parse_value
@@ -231,6 +231,7 @@ def train_expert(
 def _new(out: Path, config: ExpertConfig, sac_config: SACConfig) -> ExpertRun:
     if config.compile == "auto":
         config = replace(config, compile="true" if config.steps >= COMPILE_MIN_STEPS else "false")
+    sac_config = replace(sac_config, precision=resolve_precision(sac_config.precision))  # recorded resolved
     torch.manual_seed(config.seed)
     sac = SAC(sac_config, obs_dim=29, action_dim=8)
     write_json(out / CONFIG, {**run_files.marker("expert"), "expert": asdict(config), "sac": asdict(sac_config),

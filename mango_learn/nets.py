@@ -16,6 +16,17 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def native_bf16(device: torch.device | str = "cpu") -> bool:
+    """Whether bf16 matmuls run natively on ``device``: a CUDA GPU that supports bf16, or a CPU with AMX or
+    AVX512-BF16. Elsewhere (an AVX2-only CPU) oneDNN emulates them, and bf16 autocast makes training slower than
+    fp32, not faster (an IHIQL image step here: 5.4 s against 0.40 s)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    return any(check() for check in checks if check is not None)
+
+
 def variance_scaling_(weight: torch.Tensor, scale: float = 1.0) -> None:
     """JAX's variance_scaling(scale, 'fan_avg', 'uniform') for weights shaped [members, fan_in, fan_out]."""
     fan_in, fan_out = weight.shape[-2], weight.shape[-1]

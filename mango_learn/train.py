@@ -27,6 +27,7 @@ from mango_learn.agents.base import Agent
 from mango_learn.compiled import CompiledStep, resolve_compile
 from mango_learn.config import RunConfig, TrainConfig, build_config
 from mango_learn.data import Sampler
+from mango_learn.nets import native_bf16
 from mango_learn.run import (
     CHECKPOINT,
     CONFIG,
@@ -294,4 +295,6 @@ def describe(run: Run) -> str:
         f"on {run.sampler.device}, {c.train.precision}{', compiled step' if c.train.compile == 'true' else ''}, "
         f"step {run.step} → {c.train.steps:,}, batch {c.train.batch_size}"
         + (f"\noverrides from the dataset's recipe: {overrides}" if overrides else "")
+        + ("\nnote: bf16 is emulated here (a CPU without AMX or AVX512-BF16): fp32 trains faster on this machine"
+           if c.train.precision == "bf16" and not native_bf16(run.sampler.device) else "")
     )

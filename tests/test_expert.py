@@ -218,3 +218,18 @@ def test_compiled_expert_training_resumes_exactly_and_records_its_mode(tmp_path,
     (tmp_path / "auto" / "config.json").write_text(json.dumps(saved))
     again = train_expert(tmp_path / "auto", _tiny(steps=140), resume=True)
     assert again.config.compile == "false" and again.step == 140
+
+
+def test_expert_precision_auto_is_recorded_as_what_the_cpu_runs(tmp_path, monkeypatch):
+    """The default precision resolves when the run starts, bf16 only on a CPU that multiplies bf16 natively, and the
+    run records the result, so a resume on another machine continues in the precision it began with."""
+    from mango_learn.agents import sac as sac_module
+
+    for native, expected in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(sac_module, "native_bf16", lambda device, native=native: native)
+        run = train_expert(tmp_path / expected, _tiny(steps=101, eval_every=101, checkpoint_every=101))
+        assert json.loads((tmp_path / expected / "config.json").read_text())["sac"]["precision"] == expected
+        assert run.sac.config.precision == expected and run.sac.critic.bf16 == native
+    monkeypatch.setattr(sac_module, "native_bf16", lambda device: True)
+    resumed = train_expert(tmp_path / "fp32", _tiny(steps=102, eval_every=101, checkpoint_every=101), resume=True)
+    assert resumed.sac.config.precision == "fp32" and not resumed.sac.critic.bf16

@@ -61,6 +61,22 @@ def test_fit_takes_typed_settings_by_name(antmaze_2x4, tmp_path):
     assert saved["sampler"]["value_p_cur"] == 0.4 and saved["sampler"]["subgoal_steps"] == 5
 
 
+def test_fit_says_when_bf16_is_emulated_on_this_cpu(antmaze_2x4, tmp_path, monkeypatch):
+    """A bf16 run on a CPU without native bf16 matmuls (no AMX or AVX512-BF16) trains slower than fp32: the
+    announcement says so; where the CPU has them, or in fp32, it says nothing of it."""
+    from mango_learn import train
+
+    said = {}
+    for native, precision in ((False, "bf16"), (True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(train, "native_bf16", lambda device, native=native: native)
+        lines: list[str] = []
+        mango_learn.fit("gcmbc", antmaze_2x4, tmp_path / f"{native}-{precision}", steps=1, precision=precision,
+                        announce=lines.append, **SMALL)  # fmt: skip
+        said[native, precision] = "\n".join(lines)
+    assert "note: bf16 is emulated here (a CPU without AMX or AVX512-BF16)" in said[False, "bf16"]
+    assert "emulated" not in said[True, "bf16"] and "emulated" not in said[False, "fp32"]
+
+
 @pytest.mark.parametrize(("kwargs", "message"), [
     (dict(hidden="32,32"), "hidden: expected a non-empty list of integers, got '32,32'"),
     (dict(hidden=(32, 0)), "hidden: must be in [1, 65536], got 0"),

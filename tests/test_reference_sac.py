@@ -256,11 +256,20 @@ def test_sac_keeps_exact_gelu(monkeypatch: pytest.MonkeyPatch) -> None:
     assert max(moved) > 10 * RTOL, moved
 
 
-def test_default_precision_is_bf16() -> None:
-    """Deviation 4 (docs/fidelity.md): the expert's hidden matmuls run in bf16 by default (AMX); ``precision="fp32"``,
-    which the comparison uses, is OGBench's fp32 throughout. The output layers and the losses are fp32 either way."""
-    assert SACConfig().precision == "bf16"
-    sac = SAC(SACConfig(hidden=(16, 16)), 6, 2)
-    assert sac.actor.bf16 and sac.critic.bf16 and sac.target_critic.bf16
+def test_default_precision_is_bf16_where_the_cpu_has_it(monkeypatch) -> None:
+    """Deviation 4 (docs/fidelity.md): the expert's hidden matmuls run in bf16 by default where the CPU multiplies
+    bf16 natively (AMX or AVX512-BF16), in fp32 where it would emulate it; ``precision="fp32"``, which the comparison
+    uses, is OGBench's fp32 throughout. The output layers and the losses are fp32 either way."""
+    from mango_learn.agents import sac as sac_module
+
+    assert SACConfig().precision == "auto"
+    for native, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(sac_module, "native_bf16", lambda device, native=native: native)
+        assert sac_module.resolve_precision("auto") == expected
+        sac = SAC(SACConfig(hidden=(16, 16)), 6, 2)
+        assert sac.actor.bf16 == sac.critic.bf16 == sac.target_critic.bf16 == native
+        assert sac_module.resolve_precision("bf16") == "bf16" and sac_module.resolve_precision("fp32") == "fp32"
+        bf16 = SAC(SACConfig(hidden=(16, 16), precision="bf16"), 6, 2)
+        assert bf16.actor.bf16 and bf16.critic.bf16 and bf16.target_critic.bf16
     fp32 = SAC(SACConfig(hidden=(16, 16), precision="fp32"), 6, 2)
     assert not (fp32.actor.bf16 or fp32.critic.bf16 or fp32.target_critic.bf16)

@@ -27,7 +27,7 @@ from torch import nn
 
 from mango_learn.agents.base import Metrics, frozen, make_target, soft_update
 from mango_learn.checks import Count, Discount, Finite, Positive, Rate, Widths
-from mango_learn.nets import StackedLinear, StackedMLP
+from mango_learn.nets import StackedLinear, StackedMLP, native_bf16
 
 
 @dataclass
@@ -39,7 +39,16 @@ class SACConfig:
     target_entropy_multiplier: Finite = 0.5  # H_target = −multiplier · |A|
     actor_init_scale: Positive = 0.01  # initialization scale of the actor's mean and log-std heads
     critics: Count = 2  # size of the critic ensemble; the target takes their minimum
-    precision: Literal["bf16", "fp32"] = "bf16"  # hidden matmuls in bf16 (AMX) or fp32; output layers always fp32
+    # hidden matmuls in bf16 (AMX) or fp32 (output layers always fp32); "auto": bf16 where the CPU multiplies bf16
+    # natively (AMX or AVX512-BF16), fp32 where it would emulate it (nets.native_bf16), resolved when a run starts
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+
+
+def resolve_precision(setting: str) -> str:
+    """``SACConfig.precision`` as a run records it: "auto" is bf16 on a CPU with native bf16 matmuls, else fp32."""
+    if setting == "auto":
+        return "bf16" if native_bf16("cpu") else "fp32"
+    return setting
 
 
 @dataclass
@@ -132,10 +141,10 @@ class SAC(nn.Module):
         self.actor = SquashedGaussianActor(obs_dim, action_dim, config.hidden, config.actor_init_scale)
         self.critic = Critics(obs_dim, action_dim, config.hidden, config.critics)
         self.target_critic = make_target(self.critic)
-        if config.precision not in ("bf16", "fp32"):
-            raise ValueError(f"precision {config.precision!r}: expected bf16 or fp32")
+        if config.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"precision {config.precision!r}: expected auto, bf16 or fp32")
         for net in (self.actor, self.critic, self.target_critic):
-            net.bf16 = config.precision == "bf16"
+            net.bf16 = resolve_precision(config.precision) == "bf16"
         self.log_alpha = nn.Parameter(torch.zeros(()))
         self.target_entropy = -config.target_entropy_multiplier * action_dim
 
