@@ -24,6 +24,25 @@ def _kill_after(cmd, delay):
     return p.wait()
 
 
+def _kill_once_replaced(cmd, path, delay, timeout=300.0):
+    """Run ``cmd`` and SIGKILL it ``delay`` seconds after it first replaces ``path`` (a new inode: the atomic rename of
+    a checkpoint), so every kill lands after real progress however slowly a loaded machine starts the process."""
+    before = path.stat().st_ino
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    deadline = time.monotonic() + timeout
+    while p.poll() is None and time.monotonic() < deadline:
+        try:
+            if path.stat().st_ino != before:
+                break
+        except FileNotFoundError:  # between unlink and rename on a filesystem that does it that way
+            pass
+        time.sleep(0.01)
+    time.sleep(delay)
+    if p.poll() is None:
+        os.kill(p.pid, signal.SIGKILL)
+    return p.wait()
+
+
 def test_killed_conversions_leave_nothing_or_a_whole_dataset(tmp_path):
     src = helpers.uneven_episodes(tmp_path / "antmaze-medium-navigate-v0.npz", [500] * 200)  # 100k rows
     out = tmp_path / "ds"
@@ -57,7 +76,8 @@ def test_killed_training_keeps_the_last_good_checkpoint(antmaze_2x4, tmp_path):
     rng = np.random.default_rng(1)
     steps = []
     for _ in range(4):
-        _kill_after(resume, float(rng.uniform(3.0, 7.0)))  # while it writes a checkpoint at every step
+        rc = _kill_once_replaced(resume, run / "checkpoint.pt", float(rng.uniform(0.0, 2.0)))  # mid-checkpointing
+        assert rc == -signal.SIGKILL
         ckpt = torch.load(run / "checkpoint.pt", weights_only=True)  # never a torn file
         steps.append(int(ckpt["step"]))
     assert steps[-1] > 20 and steps == sorted(steps)  # progress was kept across kills
