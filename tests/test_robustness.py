@@ -42,10 +42,19 @@ def test_readers_of_a_dataset_replaced_with_force_never_see_a_mix(tmp_path):
     versions = {convert(src, tmp_path / f"ref-{s}", ConvertOptions("2x4", seed=s, shard_rows=5000))["content_sha256"]
                 for s in (1, 2)}  # fmt: skip
     convert(src, out, ConvertOptions("2x4", seed=2, shard_rows=5000))
-    replace = ("from mango_data.convert.joint import ConvertOptions, convert\n"
-               f"for seed in (1, 2, 1, 2):\n"
-               f"    convert({str(src)!r}, {str(out)!r}, ConvertOptions('2x4', seed=seed, shard_rows=5000, "
-               "workers=1, force=True))\n")  # fmt: skip
+    stop = tmp_path / "stop"  # the reader has read both versions whole: the writer may stop
+    # At least 4 replacements, then on until the reader has seen both versions (a loaded machine may read more slowly
+    # than it converts, so a fixed count could leave one version never read whole), with a short random pause after
+    # each replacement; readers still overlap every replacement, which is what is tested.
+    replace = ("import pathlib, random, time\n"
+               "from mango_data.convert.joint import ConvertOptions, convert\n"
+               "rng = random.Random(0)\n"
+               "for i in range(60):\n"
+               f"    if i >= 4 and pathlib.Path({str(stop)!r}).exists():\n"
+               "        break\n"
+               f"    convert({str(src)!r}, {str(out)!r}, ConvertOptions('2x4', seed=1 + i % 2, shard_rows=5000, "
+               "workers=1, force=True))\n"
+               "    time.sleep(rng.uniform(0.0, 0.5))\n")  # fmt: skip
     seen: list[str] = []
     wrong: list[str] = []
     done = threading.Event()
@@ -54,6 +63,8 @@ def test_readers_of_a_dataset_replaced_with_force_never_see_a_mix(tmp_path):
         while not done.is_set():
             try:
                 seen.append(_read_whole(str(out)))
+                if versions <= set(seen):
+                    stop.touch()
             except MangoError as exc:  # the one error a reader may get: it opened the version being replaced
                 if REPLACED not in str(exc):
                     wrong.append(str(exc))
