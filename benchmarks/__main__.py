@@ -76,13 +76,15 @@ def train_section(work: Path, quick: bool, ogbench: Path | None = None, jax_pyth
     argv = ["--workdir", str(work / "train"), "--factorizations", "2x4"]
     argv += ["--episodes", "40", "--steps", "3", "--algos", "gcmbc,ihiql"] if quick else []
     out = _run("train_step", argv)
-    rows = [_figure("sampler", f"sampler batch {out['batch_size']}, {s['factorization']}"
-                    f"{' hierarchical' if s['hierarchical'] else ''} {s.get('mode', 'eager')}", s["ms_per_batch"], "ms",
-                    s["gather_limit_ms"], "one index_select of the same bytes (memory)")
-            for s in out["sampler"]]
-    rows += [_figure("sampler", f"sampler batch {out['batch_size']}, {s['factorization']}"
-                     f"{' hierarchical' if s['hierarchical'] else ''} {s.get('mode', 'eager')}", s["ms_per_batch"],
-                     "ms", s["row_gather_limit_ms"], "index_select of the same rows, indices known (memory)")
+
+    def sampler_label(s: dict) -> str:
+        return (f"sampler batch {out['batch_size']}, {s['factorization']}"
+                f"{' hierarchical' if s['hierarchical'] else ''} {s.get('mode', 'eager')}")  # fmt: skip
+
+    rows = [_figure("sampler", sampler_label(s), s["ms_per_batch"], "ms", s["gather_limit_ms"],
+                    "one index_select of the same bytes (memory)") for s in out["sampler"]]  # fmt: skip
+    rows += [_figure("sampler", sampler_label(s), s["ms_per_batch"], "ms", s["row_gather_limit_ms"],
+                     "index_select of the same rows, indices known (memory)")
              for s in out["sampler"] if "row_gather_limit_ms" in s]  # fmt: skip
     rows += [_figure("train", f"{r['algo']} {r['factorization']} {r['precision']} batch {out['batch_size']}",
                      r["steps_per_s"], "steps/s", r["limit_steps_per_s"],

@@ -16,23 +16,16 @@ from tests import helpers
 ENV = {**os.environ, "MANGO_OFFLINE": "1", "MUJOCO_GL": "egl"}
 
 
-def _kill_after(cmd, delay):
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-    time.sleep(delay)
-    if p.poll() is None:
-        os.kill(p.pid, signal.SIGKILL)
-    return p.wait()
-
-
-def _kill_once_replaced(cmd, path, delay, timeout=300.0):
-    """Run ``cmd`` and SIGKILL it ``delay`` seconds after it first replaces ``path`` (a new inode: the atomic rename of
-    a checkpoint), so every kill lands after real progress however slowly a loaded machine starts the process."""
-    before = path.stat().st_ino
+def _kill_after(cmd, delay, once_replaced=None, timeout=300.0):
+    """Run ``cmd`` and SIGKILL it ``delay`` seconds after it starts or, with ``once_replaced``, after it first
+    replaces that file (a new inode: the atomic rename of a checkpoint), so a kill lands after real progress however
+    slowly a loaded machine starts the process."""
+    before = once_replaced.stat().st_ino if once_replaced is not None else None
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
     deadline = time.monotonic() + timeout
-    while p.poll() is None and time.monotonic() < deadline:
+    while before is not None and p.poll() is None and time.monotonic() < deadline:
         try:
-            if path.stat().st_ino != before:
+            if once_replaced.stat().st_ino != before:
                 break
         except FileNotFoundError:  # between unlink and rename on a filesystem that does it that way
             pass
@@ -76,7 +69,7 @@ def test_killed_training_keeps_the_last_good_checkpoint(antmaze_2x4, tmp_path):
     rng = np.random.default_rng(1)
     steps = []
     for _ in range(4):
-        rc = _kill_once_replaced(resume, run / "checkpoint.pt", float(rng.uniform(0.0, 2.0)))  # mid-checkpointing
+        rc = _kill_after(resume, float(rng.uniform(0.0, 2.0)), once_replaced=run / "checkpoint.pt")  # mid-save
         assert rc == -signal.SIGKILL
         ckpt = torch.load(run / "checkpoint.pt", weights_only=True)  # never a torn file
         steps.append(int(ckpt["step"]))
