@@ -3,7 +3,8 @@
 The rules, built once:
 
 - **Inputs are regular files.** A FIFO, a device or a socket is refused without being opened for reading (it could
-  block forever or stream without end); a symbolic link is followed and the resolved path is what provenance records.
+  block forever or stream without end); a symbolic link is followed (provenance records the file's name as
+  given, its size and its sha256, never a path).
 - **Structured inputs are bounded.** JSON and TOML files are refused past a size and a nesting depth before they are
   parsed.
 - **Names from users or files are single path components** (``split --names``, camera and topic names, …): no

@@ -355,9 +355,9 @@ def test_lock_two_datasets_of_one_name_both_verify(small, tmp_path):
     for out, seed in ((a, 1), (b, 2)):
         assert mango("convert", src, "-f", "2x4", "--out", out, "--seed", seed).returncode == 0
     lock = tmp_path / "mango.lock"
-    lock.write_text(mango("lock", a).stdout + mango("lock", b).stdout)
+    lock.write_text(mango("lock", a, cwd=tmp_path).stdout + mango("lock", b, cwd=tmp_path).stdout)
     pins = tomllib.loads(lock.read_text())["dataset"]
-    assert [p["path"] for p in pins] == [str(a), str(b)] and pins[0]["name"] == pins[1]["name"]
+    assert [p["path"] for p in pins] == ["a/train", "b/train"] and pins[0]["name"] == pins[1]["name"]
     for out in (a, b):
         p = mango("verify", out, "--lock", lock)
         assert p.returncode == 0 and p.stdout.startswith(f"ok: {out}"), p.stderr

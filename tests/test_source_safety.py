@@ -213,7 +213,11 @@ def test_devices_and_dangling_links_are_refused(tmp_path):
             load_source(device)
 
 
-def test_a_symlinked_source_is_recorded_by_its_resolved_path(tmp_path):
+def test_a_symlinked_source_is_recorded_by_its_name_and_bytes_not_its_path(tmp_path):
+    """A source is recorded by the name it was given, its size and sha256 (of the file the link resolves to), never
+    by a path: the same bytes elsewhere give the same manifest."""
+    import hashlib
+
     from mango_data.convert.entities import EntityOptions, convert_entities
     from mango_data.convert.joint import ConvertOptions, convert
 
@@ -221,15 +225,22 @@ def test_a_symlinked_source_is_recorded_by_its_resolved_path(tmp_path):
     link = tmp_path / "antmaze-medium-navigate-v0.npz"
     link.symlink_to(real)
     m = convert(link, tmp_path / "ds", ConvertOptions("2x4"))
-    assert m["source"][0]["name"] == link.name and m["source"][0]["path"] == str(real.resolve())
-    assert json.loads((tmp_path / "ds" / "manifest.json").read_text())["source"][0]["path"] == str(real.resolve())
+    data = real.read_bytes()
+    expected = {"name": link.name, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+                "format": "ogbench-npz"}  # fmt: skip
+    assert m["source"] == [expected]
+    assert json.loads((tmp_path / "ds" / "manifest.json").read_text())["source"] == [expected]
     h5 = h5_source(tmp_path / "h5real")
     (tmp_path / "h5").mkdir()
     for suffix in (".h5", ".json"):
         (tmp_path / "h5" / f"LiftBarrier-rf{suffix}").symlink_to(h5.with_suffix(suffix))
     m = convert_entities([str(tmp_path / "h5" / "LiftBarrier-rf.h5")], tmp_path / "ds2",
                          EntityOptions(image_size=8, workers=1))  # fmt: skip
-    assert [s["path"] for s in m["source"]] == [str(h5.resolve()), str(h5.with_suffix(".json").resolve())]
+    assert [s["name"] for s in m["source"]] == ["LiftBarrier-rf.h5", "LiftBarrier-rf.json"]
+    assert [s["sha256"] for s in m["source"]] == [hashlib.sha256(p.read_bytes()).hexdigest()
+                                                  for p in (h5, h5.with_suffix(".json"))]  # fmt: skip
+    assert not any("path" in s for s in m["source"])
+    assert str(tmp_path) not in (tmp_path / "ds2" / "manifest.json").read_text()
 
 
 # ---- 2. HDF5 never makes Mango read other files ----

@@ -398,11 +398,20 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
 
 @cli.command()
 @click.argument("path")
-def lock(path: str) -> None:
-    """Print a lock entry pinning the dataset at PATH (append it to mango.lock)."""
-    from mango_data.format.lock import lock_entry
+@click.option("--lock", "lock_file", help="Append the entry to this lock file (made if missing), its path relative "
+              "to the lock file's directory [default: print it, its path relative to the directory of the file "
+              "standard output is redirected to, else the current directory].")  # fmt: skip
+def lock(path: str, lock_file: str | None) -> None:
+    """Pin the dataset at PATH: print a lock entry (append it to mango.lock), or append it to --lock FILE."""
+    from mango_data.format.lock import append_lock, lock_entry, printed_lock_dir
 
-    click.echo(lock_entry(path), nl=False)
+    if lock_file is not None:
+        import tomllib
+
+        pin = tomllib.loads(append_lock(path, lock_file))["dataset"][0]
+        click.echo(f"pinned {pin['name']} {pin['content_sha256'][:16]}… at {pin['path']} in {lock_file}")
+        return
+    click.echo(lock_entry(path, printed_lock_dir()), nl=False)
 
 
 @cli.command()

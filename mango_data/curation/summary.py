@@ -86,7 +86,8 @@ def format_summary(s: dict) -> str:
         f"{'geometric' if g['geometric'] else 'uniform'} offsets, discount {g['discount']}",
         f"reward          {r['kind']}: {r['hit']} at the goal, {r['miss']} elsewhere"
         + (f" (goal columns {r['columns']} within {r['threshold']})" if r["kind"] == "distance" else ""),
-        f"tool            {s['tool']['name']} {s['tool']['version']}, created {s['created']}",
+        f"tool            {s['tool']['name']} {s['tool']['version']}"
+        + (f", created {s['created']}" if s.get("created") else ""),
     ]
     lineage = p.get("derived_from")
     if isinstance(lineage, dict):

@@ -120,7 +120,9 @@ def check_output(out: Path, force: bool, owned: Callable[[Path], None] | None = 
 
 def prepare_output(out: str | Path, force: bool) -> tuple[Path, RemoteTarget | None]:
     """Where to build the dataset: ``out`` itself (checked: nothing there, or ``force`` and a Mango dataset), or for
-    an fsspec URL a local staging directory and the remote target to upload it to."""
+    an fsspec URL a local staging directory and the remote target to upload it to. A malformed
+    ``SOURCE_DATE_EPOCH`` is refused here, before anything is written (``spec.created``)."""
+    fmt.created()
     if files.is_url(out):
         target = RemoteTarget(str(out))
         target.check(force)

@@ -8,14 +8,18 @@ frame checksum).
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import json
 import math
+import os
 import re
 from collections.abc import Iterable
 
 import numpy as np
 from zarr.codecs import Crc32cCodec, ZstdCodec
+
+from mango_data.errors import MangoError
 
 FORMAT = "mango-shards"
 FORMAT_VERSION = 2  # 2: content_sha256 also covers what the dataset is (see ``description``)
@@ -28,6 +32,24 @@ ZSTD_LEVEL = -1  # zstd's fast mode: float states barely compress at any level; 
 
 EPISODE_ENDS = "meta/episode_ends"
 SHARD_PATH_RE = re.compile(r"^shards/shard-\d{5,}\.zarr$")
+
+
+LATEST_EPOCH = 253402300799  # 9999-12-31T23:59:59Z, the last second an ISO 8601 date can write
+
+
+def created() -> str | None:
+    """The manifest's ``created`` time: none by default, so the same command on the same input writes the same bytes
+    whenever it runs; where ``SOURCE_DATE_EPOCH`` (the Reproducible Builds convention: whole seconds since
+    1970-01-01 UTC) is set, that time in ISO 8601, UTC. An empty value counts as unset; any other value that is not a
+    whole number of seconds is refused (checked before a dataset is written, ``mango_data.format.publish``)."""
+    text = os.environ.get("SOURCE_DATE_EPOCH", "")
+    if not text:
+        return None
+    if not (text.isascii() and text.isdigit()) or len(text) > 12 or int(text) > LATEST_EPOCH:
+        shown = text if len(text) <= 40 else text[:40] + "…"
+        raise MangoError(f"SOURCE_DATE_EPOCH={shown!r} is not a whole number of seconds since 1970-01-01 UTC "
+                         f"(0 to {LATEST_EPOCH})")  # fmt: skip
+    return dt.datetime.fromtimestamp(int(text), dt.UTC).isoformat(timespec="seconds")
 
 
 def shard_path(index: int) -> str:

@@ -10,7 +10,6 @@ in memory (curation, the import of a Mango export). See docs/format.md.
 
 from __future__ import annotations
 
-import datetime as dt
 import hashlib
 import os
 import warnings
@@ -145,13 +144,20 @@ def conversion_record(
     return {
         "kind": kind,
         "tool": {"name": "mango-data", "version": __version__},
-        "source": [{k: v for k, v in s.items() if k != "path"} for s in sources],  # the same bytes moved: the same
+        "source": [recorded_source(s) for s in sources],  # the same bytes moved: the same
         "params": params,
         "agents": agents,
         "arrays": {name: [spec.dtype.name, list(spec.tail)] for name, spec in arrays.items()},
         "block_rows": block_rows,
         "shards": [[s.row_offset, s.rows, len(s.episode_ends)] for s in shards],
     }
+
+
+def recorded_source(source: dict) -> dict:
+    """A source file as a manifest records it: by name, size, sha256 and format, never by where it was read (a path
+    would make the same conversion of the same bytes differ between folders and machines). A source inherited from
+    a manifest written before paths were dropped (curation, imports of Mango exports) loses its ``path`` too."""
+    return {k: v for k, v in source.items() if k != "path"}
 
 
 def make_manifest(
@@ -178,15 +184,16 @@ def make_manifest(
         "episodes": episodes,
         "dataset": dataset,
         "recipe": recipe,
-        "source": sources,
+        "source": [recorded_source(s) for s in sources],
         "tool": {"name": "mango-data", "version": __version__},
         "params": params,
         "agents": agents,
         "arrays": logical,
         "shards": shard_entries,
         "stats": stats,
-        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
+    if (created := fmt.created()) is not None:
+        manifest["created"] = created  # only from SOURCE_DATE_EPOCH: no wall-clock time by default
     manifest["content_sha256"] = fmt.manifest_content_sha256(manifest)
     return manifest
 

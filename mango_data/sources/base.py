@@ -16,18 +16,18 @@ from mango_data.numbers import FLOAT32_MAX
 
 @dataclass(frozen=True)
 class SourceFile:
-    """Identity of one input file, recorded in the manifest: its name as given, the resolved path that was read (a
-    symbolic link followed), its bytes' sha256 and size."""
+    """Identity of one input file, recorded in the manifest: its name as given, its bytes' sha256 and size, its
+    format. The resolved path that was read (a symbolic link followed) is kept for messages but not recorded: the
+    same bytes in another folder or on another machine give the same manifest."""
 
     name: str
     sha256: str
     bytes: int
     format: str
-    path: str = ""  # the resolved (absolute, links followed) path of what was read
+    path: str = ""  # the resolved (absolute, links followed) path of what was read; not in the manifest
 
     def to_json(self) -> dict:
-        return {"name": self.name, "path": self.path, "sha256": self.sha256, "bytes": self.bytes,
-                "format": self.format}  # fmt: skip
+        return {"name": self.name, "sha256": self.sha256, "bytes": self.bytes, "format": self.format}
 
 
 @dataclass(frozen=True)
