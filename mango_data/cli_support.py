@@ -126,8 +126,13 @@ def duration(seconds: float) -> str:
 
 
 def losses(metrics: dict[str, float]) -> str:
-    """The ``*_loss`` metrics, by their last name (``value/value_loss`` → ``value_loss=0.25``)."""
-    return " ".join(f"{k.rsplit('/', 1)[-1]}={v:.4g}" for k, v in metrics.items() if k.endswith("_loss"))
+    """The ``*_loss`` metrics, by their last name where no other loss shown has it (``value/value_loss`` →
+    ``value_loss=0.25``), else by their whole name (IHIQL's ``low_actor/actor_loss`` and ``high_actor/actor_loss``
+    both stay, prefixed)."""
+    shown = [k for k in metrics if k.endswith("_loss")]
+    last = [k.rsplit("/", 1)[-1] for k in shown]
+    return " ".join(f"{short if last.count(short) == 1 else k}={metrics[k]:.4g}"
+                    for k, short in zip(shown, last, strict=True))  # fmt: skip
 
 
 class _Reporter:

@@ -232,6 +232,18 @@ def test_quiet_reporters_write_nothing_even_on_a_terminal(monkeypatch):
 def test_durations_and_losses_are_compact():
     assert [duration(s) for s in (0, 42.4, 185, 7620)] == ["0s", "42s", "3m05s", "2h07m"]
     assert losses({"a/actor_loss": 1.23456, "alpha": 0.2, "critic_loss": 10.0}) == "actor_loss=1.235 critic_loss=10"
+    two = {"value/value_loss": 0.5, "low_actor/actor_loss": 1.0, "low_actor/adv": 0.1, "high_actor/actor_loss": 2.0}
+    assert losses(two) == "value_loss=0.5 low_actor/actor_loss=1 high_actor/actor_loss=2"  # IHIQL's two actors
+
+
+def test_ihiql_lines_name_both_actors_losses(antmaze_2x4, tmp_path):
+    """IHIQL's low and high actor both log ``actor_loss``: the line keeps them apart by their prefixes."""
+    p = learn("fit", "ihiql", antmaze_2x4, "--out", tmp_path / "run", "--steps", 10, "--batch-size", 16, "--hidden",
+              "16,16", "--log-every", 10, interval=0)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    line = _lines(p.stderr, "training: step 10/")[-1]
+    shown = re.findall(r"([\w/]+_loss)=", line)
+    assert shown == ["value_loss", "low_actor/actor_loss", "high_actor/actor_loss"], line
 
 
 def test_a_bad_interval_is_a_one_line_error(antmaze_npz, tmp_path):
@@ -259,6 +271,13 @@ def test_help_lists_the_example_names_and_every_factorization():
     convert = _help(data_cli, "convert")
     assert "2x4, 2x4d, 4x2 or 1x8 (ant); 2x1 or 1x2 (point); or FILE.toml:NAME" in convert
     assert all(name in convert for name in factorization_names())
+
+
+def test_convert_help_lists_every_source_format():
+    text = _help(data_cli, "convert")
+    for source in ("OGBench .npz", "ManiSkill / RoboFactory trajectory .h5", "Diffusion Policy .zarr", "MCAP file",
+                   "--mapping", "LeRobotDataset v3 directory", "--recipe"):  # fmt: skip
+        assert source in text, source
 
 
 def test_lr_help_gives_the_per_algorithm_default():

@@ -104,7 +104,8 @@ def cli() -> None:
 @quiet_option
 def convert(quiet: bool, **options) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
-    (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, a LeRobotDataset v3
+    (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, an MCAP file (one that
+    `mango-data export` wrote, or robot logs, one or more .mcap files, with --mapping), a LeRobotDataset v3
     directory, or a --recipe's file."""
     from mango_data.convert import ConvertRequest, convert_sources
 
