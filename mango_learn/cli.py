@@ -37,12 +37,15 @@ def cli() -> None:
 @click.option("--checkpoint-every", type=COUNT, help="Keep a checkpoint every N steps [default: 100,000].")
 @click.option("--eval-every", type=NON_NEGATIVE, help="Evaluate in the simulator every N steps [default: never].")
 @click.option("--eval-episodes", type=COUNT, help="Episodes per task in those evaluations [default: 10].")
+@click.option("--threads", type=numbers.Integer(0, 4096),
+              help="torch threads [default: 0, one per CPU that other processes leave free when the run starts; "
+                   "recorded, a resume keeps it].")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any agent/sampler/train field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out to --steps.")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
 @quiet_option
 def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precision, goals, log_every,
-        checkpoint_every, eval_every, eval_episodes, sets, resume, force, quiet) -> None:  # fmt: skip
+        checkpoint_every, eval_every, eval_episodes, threads, sets, resume, force, quiet) -> None:  # fmt: skip
     """Train ALGO on the Mango dataset DATASET into the run directory --out.
 
     ALGO: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde."""
@@ -55,7 +58,8 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
         if value is not None:
             overrides[key] = str(value)
     given = dict(batch_size=batch_size, seed=seed, device=device, precision=precision, log_every=log_every,
-                 checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)  # fmt: skip
+                 checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes,
+                 threads=threads)  # fmt: skip
     train = {k: v for k, v in given.items() if v is not None}
     if not resume and dataset is None:
         raise MangoError("give the DATASET to train on (or --resume an existing run)")
@@ -86,10 +90,12 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
               help="Manipulation runs: feed each demonstration's goal stages one after another (the paper's "
                    "multi-goal evaluation), spelled as for convert: 'success' (five equal steps to its success "
                    "frame), 'success:0.5,1', '0.2,0.4,0.6,0.8,1' [default: its success frame alone].")
+@click.option("--threads", type=numbers.Integer(0, 4096), default=0, show_default=True,
+              help="torch threads of the policy; 0: one per CPU that other processes leave free (mango_learn.threads).")
 @quiet_option
 def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int, out: str | None,
              video: str | None, demos: str | None, workers: int, max_steps: int | None, goal_stages: str | None,
-             quiet: bool) -> None:  # fmt: skip
+             threads: int, quiet: bool) -> None:  # fmt: skip
     """Evaluate RUN in the simulator and print the success rates: a locomotion run on each task's goal (OGBench's
     protocol), a manipulation run closed loop on held-out demonstrations' goals (--demos; docs/evaluation.md)."""
     require("learn", "maniskill" if demos else "sim")
@@ -101,7 +107,8 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     bar = ProgressBar("evaluating", "episodes", quiet=quiet)
     try:
         result = run_eval(run, env_id, task_ids, episodes, seed, out, progress=bar, video=video, demos=demos,
-                          workers=workers, max_steps=max_steps, goal_stages=goal_stages)  # fmt: skip
+                          workers=workers, max_steps=max_steps, goal_stages=goal_stages,
+                          threads=threads)  # fmt: skip
     finally:
         bar.close()
     for t in result["tasks"]:
@@ -116,7 +123,8 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
         click.echo(f"goal stages reached {result['goals_reached']:.3f} (fraction of the "
                    f"{len(result['goal_stages']['fractions'])} per episode, pursued one after another)")  # fmt: skip
     click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
-               f"{result['step']}, {result['wall_s']:.1f}s)")  # fmt: skip
+               f"{result['step']}, {result['wall_s']:.1f}s, {result['threads']} torch "
+               f"thread{'s' * (result['threads'] != 1)})")  # fmt: skip
 
 
 @cli.command()

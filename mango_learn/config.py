@@ -41,6 +41,9 @@ class TrainConfig:
     # COMPILE_MIN_STEPS steps and its networks are at most COMPILE_MAX_WIDTH wide (where benchmarks/side_by_side.py
     # measures the gain); resolved to "true" or "false" when the run starts.
     compile: CompileSetting = "auto"
+    # torch's CPU threads; 0: one per CPU that other processes leave at least half free when the run starts
+    # (mango_learn.threads), resolved and recorded, so a resumed run keeps the count it started with.
+    threads: NonNegativeInt = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "compile", compile_setting(self.compile))

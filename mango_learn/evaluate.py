@@ -25,6 +25,7 @@ from mango_data import files, numbers
 from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
 from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
+from mango_learn import threads as torch_threads
 from mango_learn.env_pool import EpisodeEnvs
 from mango_learn.policy import load_policy
 from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
@@ -172,6 +173,7 @@ def evaluate(
     workers: int = 1,
     max_steps: int | None = None,
     goal_stages: str | None = None,
+    threads: int = 0,
 ) -> dict:
     """Evaluate the run directory ``run`` (its latest checkpoint) and return (and write to ``out``) the result.
 
@@ -180,11 +182,14 @@ def evaluate(
     A manipulation run (a multi-entity dataset) is evaluated closed loop on the held-out demonstrations ``demos``
     (``mango_learn.evaluate_manipulation``), on their success frames or, with ``goal_stages``, on their goal stages
     one after another; ``tasks`` and ``video`` are for locomotion. Either way the simulators run in ``workers``
-    processes."""
+    processes. The policy runs on ``threads`` torch threads (0: one per CPU that other processes leave free,
+    ``mango_learn.threads``), recorded in the result."""
     run = run_dir(run, "RUN")
+    threads = numbers.integer(threads, "threads", 0, numbers.COUNT_MAX)
     out = files.local_path(out, "--out") if out is not None else None
     video_dir = files.local_path(video, "--video") if video is not None else None
     policy = load_policy(run)
+    chosen = torch_threads.use(threads)
     checked = check_dataset(run, policy.config["dataset"])
     trained_env = policy.config["dataset"].get("env")
     env_id = env_id or trained_env
@@ -232,6 +237,7 @@ def evaluate(
         "dataset": {k: policy.config["dataset"].get(k) for k in ("name", "content_sha256", "factorization", "env")},
         "dataset_checked": checked,
         "wall_s": round(time.perf_counter() - start, 3),
+        "threads": chosen.threads,
         "videos": videos,
         **extra,
     }

@@ -36,6 +36,7 @@ from mango_data.errors import MangoError
 from mango_data.sim import actor as runtime_actor
 from mango_learn import checks
 from mango_learn import run as run_files
+from mango_learn import threads as torch_threads
 from mango_learn.agents.sac import SAC, SACConfig, Transitions, resolve_precision
 from mango_learn.checks import Count, NonNegativeInt, Seed
 from mango_learn.compiled import CompiledSACUpdate
@@ -63,7 +64,9 @@ class ExpertConfig:
     eval_every: Count = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
     eval_episodes: Count = 5  # 1000-step episodes per evaluation
     log_every: Count = 1000  # write training metrics every this many steps
-    threads: Count = 1  # torch intra-op threads (1 leaves a core to other work; 2 make the compiled update 1.2x faster)
+    # torch intra-op threads; 0: one per CPU that other processes leave at least half free when the run starts
+    # (mango_learn.threads), resolved and recorded, so a resume keeps the count
+    threads: NonNegativeInt = 0
     # The update as one torch.compile'd graph (mango_learn.compiled.CompiledSACUpdate): "auto" compiles runs of at
     # least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a resume
     # keeps the mode.
@@ -231,6 +234,7 @@ def train_expert(
 def _new(out: Path, config: ExpertConfig, sac_config: SACConfig) -> ExpertRun:
     if config.compile == "auto":
         config = replace(config, compile="true" if config.steps >= COMPILE_MIN_STEPS else "false")
+    config = replace(config, threads=torch_threads.choose(config.threads).threads)
     sac_config = replace(sac_config, precision=resolve_precision(sac_config.precision))  # recorded resolved
     torch.manual_seed(config.seed)
     sac = SAC(sac_config, obs_dim=29, action_dim=8)
@@ -278,7 +282,7 @@ def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
 
 def _train(run: ExpertRun, progress: Progress | None) -> None:
     c, sac = run.config, run.sac
-    torch.set_num_threads(c.threads)
+    torch.set_num_threads(c.threads or torch_threads.choose().threads)
     segment = run.step // c.checkpoint_every
     envs = [DirectionalAnt(_env_rng(c.seed, k, segment)) for k in range(c.envs)]
     obs = np.stack([e.reset() for e in envs]).astype(np.float32)

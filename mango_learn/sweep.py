@@ -265,6 +265,7 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
 
     if threads:
         torch.set_num_threads(threads)
+    train = {"threads": threads, **run.train} if threads else dict(run.train)  # a spec's own threads win
     start = time.perf_counter()
     state = status(run)
     summary: dict[str, Any] = {"task": run.task, "algo": run.algo, "seed": run.seed, "out": run.out, "was": state}
@@ -280,9 +281,9 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
             out = Path(run.out)
             force = files.exists(out / CONFIG)  # a run of this sweep (`fit` refuses anything that is not a run)
             fit(run.algo, run.dataset, run.out, steps=run.steps, seed=run.seed, sets=dict(run.sets), force=force,
-                **run.train)  # fmt: skip
+                **train)  # fmt: skip
         result = evaluate(run.out, tasks=run.eval_goals, episodes=run.eval_episodes, seed=run.seed,
-                          out=Path(run.out) / RESULT)  # fmt: skip
+                          out=Path(run.out) / RESULT, threads=threads or 0)  # fmt: skip
     except MangoError as e:
         return {**summary, "status": "failed", "error": str(e), "wall_s": round(time.perf_counter() - start, 1)}
     return {**summary, "status": "done", "overall_success": result["overall_success"],

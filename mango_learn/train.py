@@ -23,6 +23,7 @@ import mango_data
 from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import run as run_files
+from mango_learn import threads as torch_threads
 from mango_learn.agents.base import Agent
 from mango_learn.compiled import CompiledStep, resolve_compile
 from mango_learn.config import RunConfig, TrainConfig, build_config
@@ -79,12 +80,14 @@ def resolve_device(name: str) -> torch.device:
 
 def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
     device = resolve_device(cfg.train.device)
+    # resolved by start and recorded: a resume keeps the run's own (a run recorded before threads existed: auto)
+    torch.set_num_threads(cfg.train.threads or torch_threads.choose().threads)
     torch.manual_seed(cfg.train.seed)
     agent_cls = get_agent_class(algo)
     sampler = Sampler(ds, cfg.sampler, device, seed=cfg.train.seed + 1, global_views=agent_cls.global_views)
     agent = agent_cls(cfg.agent, sampler.dims).to(device)
     optimizers = {
-        group: torch.optim.Adam(params, lr=cfg.agent.lr, foreach=True)
+        group: adam(params, cfg.agent.lr, device)
         for group, params in agent.optimizer_groups().items()
     }
     info = {
@@ -101,6 +104,14 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "action_scale": sampler.action_scale.to_json() if sampler.action_scale is not None else None,
     }
     return Run(out, cfg, agent, sampler, optimizers, 0, info)
+
+
+def adam(params: list[torch.nn.Parameter], lr: float, device: torch.device) -> torch.optim.Adam:
+    """A plain Adam over ``params``: PyTorch's fused kernel on a CPU (one pass over each parameter's state: 5x
+    faster than the foreach update at 1.5 M parameters on an AVX2 core), the foreach one elsewhere."""
+    if device.type == "cpu":
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 def start(
@@ -134,7 +145,8 @@ def start(
         ds = open_dataset(dataset)
         cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
         widest = max(getattr(cfg.agent, "hidden", ()) or (0,))
-        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, cfg.train.steps, widest))
+        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, cfg.train.steps, widest),
+                            threads=torch_threads.choose(cfg.train.threads).threads)  # fmt: skip
         run = _build(algo, ds, cfg, out)
         if replace_paths:
             run_files.clear_run(run_files.run_entries(out))  # listed again: what is there now, checked again
@@ -293,7 +305,8 @@ def describe(run: Run) -> str:
     return (
         f"{c.algo} on {run.dataset['name']} ({run.sampler.dims.n_agents} agents, {run.sampler.n_rows:,} rows) "
         f"on {run.sampler.device}, {c.train.precision}{', compiled step' if c.train.compile == 'true' else ''}, "
-        f"step {run.step} → {c.train.steps:,}, batch {c.train.batch_size}"
+        f"step {run.step} → {c.train.steps:,}, batch {c.train.batch_size}, "
+        f"{c.train.threads} torch thread{'s' * (c.train.threads != 1)}"
         + (f"\noverrides from the dataset's recipe: {overrides}" if overrides else "")
         + ("\nnote: bf16 is emulated here (a CPU without AMX or AVX512-BF16): fp32 trains faster on this machine"
            if c.train.precision == "bf16" and not native_bf16(run.sampler.device) else "")
