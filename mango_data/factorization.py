@@ -11,7 +11,6 @@ file and the key. A dataset made from a user file records the factorization's wh
 
 from __future__ import annotations
 
-import tomllib
 from collections import deque
 from dataclasses import dataclass
 from functools import cache
@@ -146,8 +145,9 @@ MAX_COLUMNS = 1 << 16
 @cache
 def _body_files() -> tuple[tuple[str, dict], ...]:
     root = resources.files("mango_data.manifests").joinpath("factorizations")
-    return tuple((f"manifests/factorizations/{f.name}", tomllib.loads(f.read_text()))
-                 for f in sorted(root.iterdir(), key=lambda p: p.name) if f.name.endswith(".toml"))  # fmt: skip
+    names = sorted(f.name for f in root.iterdir() if f.name.endswith(".toml"))
+    return tuple((f"manifests/factorizations/{n}", files.parse_toml(root.joinpath(n).read_text(),
+                                                                    f"manifests/factorizations/{n}")) for n in names)
 
 
 def factorization_names() -> list[str]:
@@ -296,6 +296,8 @@ def build_factorization(body: object, name: str, where: str, neighbour_depth: in
         key = f"factorizations.{name}.agents[{i}]"
         table(a, key, {"name", "joints"}, ("name", "joints"))
         own = tuple(joint_name(j, f"{key}.joints[{k}]") for k, j in enumerate(array(a["joints"], f"{key}.joints")))
+        if not own:  # it would have no action: nothing to learn, and an array of width 0 to store
+            raise bad(f"{key}.joints", f"agent {a['name']!r} controls no joint; every agent controls at least one")
         for j in own:
             if j not in actuators:
                 raise bad(f"{key}.joints", f"joint {j!r} has no actuator; actuated: {', '.join(actuators)}")

@@ -17,6 +17,7 @@ from mango_data.errors import MangoError
 SEED_MAX = 2**63 - 1  # numpy's and torch's generators take any seed in 0..2**63-1 here
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 COUNT_MAX = 2**40  # rows, episodes, steps: larger is never meant (and would not fit in memory)
+BATCH_MAX = 1_000_000  # rows a batch: OGBench's are 256 to 1024; a batch of 1e8 rows would take ~100 GB
 
 
 def _describe(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
@@ -53,6 +54,12 @@ def integer(value: object, what: str, lo: int | None = None, hi: int | None = No
     if (lo is not None and x < lo) or (hi is not None and x > hi):
         raise MangoError(f"{what}: must be {_describe(lo, hi, False, False)}, got {value!r}")
     return x
+
+
+def is_count(value: object, hi: int = COUNT_MAX) -> bool:
+    """Whether ``value`` is an int (not a bool) in [0, ``hi``]: a count, size or offset read from a file, which must
+    fit numpy's int64 (and memory) before any array is made from it."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and 0 <= value <= hi
 
 
 def seed(value: object, what: str = "seed") -> int:
@@ -122,6 +129,7 @@ class Integer(click.ParamType):
 
 SEED = Integer(0, SEED_MAX)
 COUNT = Integer(1)
+BATCH = Integer(1, BATCH_MAX)
 NON_NEGATIVE = Integer(0)
 PROBABILITY = Real(0.0, 1.0)
 FRACTION = Real(0.0, 1.0, lo_open=True)  # (0, 1]

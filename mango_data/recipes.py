@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import os
 import socket
-import tomllib
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
 from pathlib import Path
 
+from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.relabel import GoalSampling
 
@@ -46,7 +46,8 @@ class Recipe:
 
 @cache
 def recipes() -> dict[str, Recipe]:
-    data = tomllib.loads(resources.files("mango_data.manifests").joinpath("recipes.toml").read_text())
+    text = resources.files("mango_data.manifests").joinpath("recipes.toml").read_text()
+    data = files.parse_toml(text, "mango_data/manifests/recipes.toml")
     out = {}
     for dataset, spec in data["datasets"].items():
         for fact in data["factorizations"]:

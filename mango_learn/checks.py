@@ -38,6 +38,7 @@ Discount = Annotated[float, Range(0.0, 1.0, lo_open=True, hi_open=True)]  # γ i
 Expectile = Annotated[float, Range(0.0, 1.0, lo_open=True, hi_open=True)]
 Rate = Annotated[float, Range(0.0, 1.0, lo_open=True)]  # soft target update rate τ in (0, 1]
 Count = Annotated[int, Range(1, numbers.COUNT_MAX)]
+BatchSize = Annotated[int, Range(1, numbers.BATCH_MAX)]  # rows a batch
 NonNegativeInt = Annotated[int, Range(0, numbers.COUNT_MAX)]
 Width = Annotated[int, Range(1, WIDTH_MAX)]
 Widths = Annotated[tuple[int, ...], Range(1, WIDTH_MAX)]  # MLP widths: at least one layer, each >= 1

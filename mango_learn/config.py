@@ -9,7 +9,7 @@ from typing import Any, Literal
 from mango_data.errors import MangoError
 from mango_data.recipes import recipes
 from mango_learn import checks
-from mango_learn.checks import Count, NonNegativeInt, Seed
+from mango_learn.checks import BatchSize, Count, NonNegativeInt, Seed
 from mango_learn.data import SamplerConfig
 
 COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's cache, a minute cold) doesn't pay
@@ -28,7 +28,7 @@ def compile_setting(value: Any) -> Any:
 @dataclass(frozen=True)
 class TrainConfig:
     steps: Count = 1_000_000  # gradient steps
-    batch_size: Count = 1024  # rows per batch (for every agent)
+    batch_size: BatchSize = 1024  # rows per batch (for every agent)
     seed: Seed = 0  # network initialization and batch sampling
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto | cpu | cuda
     precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast the forward passes (AMX on this CPU)

@@ -278,9 +278,9 @@ def truncate_metrics(path: Path, step: int) -> None:
         if not line:
             continue
         try:
-            record = json.loads(line)
+            record = files.parse_json(line, f"{path}:{n}")
             logged = record["step"]
-        except (ValueError, TypeError, KeyError):
+        except (MangoError, ValueError, TypeError, KeyError):
             if n == len(lines):  # torn tail
                 break
             raise MangoError(f"{path}:{n}: not a metrics record") from None

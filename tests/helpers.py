@@ -263,3 +263,77 @@ def require_maniskill_simulator() -> None:
         if os.environ.get("MANGO_MANISKILL"):
             pytest.fail(f"MANGO_MANISKILL is set but ManiSkill cannot run: {exc}")
         pytest.skip(f"ManiSkill cannot run here: {exc}", allow_module_level=True)
+
+
+def lerobot_dir(
+    root: Path, lengths: list[int], state_dim: int = 1, action_dim: int = 1, fps: int = 10, seed: int = 0,
+    robot_type: str = "one_joint", episodes_files: int = 1,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """A LeRobotDataset v3 directory without videos, written to the layout LeRobot's ``datasets/utils.py`` and
+    ``lerobot-dataset-v3.mdx`` define: ``meta/info.json``, ``meta/stats.json``, ``meta/tasks.parquet``, the
+    episodes in ``meta/episodes/chunk-000/file-000.parquet`` (``episodes_files`` > 1: split over that many files,
+    the last ones possibly empty but for their columns) and the frames in ``data/chunk-000/file-000.parquet``. A
+    feature of shape ``[1]`` is a plain column (LeRobot's ``datasets.Value``), a wider one a fixed-size list
+    (``datasets.Sequence(length=n)``). Returns the values written (state, action, episode ends)."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(seed)
+    n, ends = sum(lengths), np.cumsum(lengths)
+    starts = ends - np.asarray(lengths)
+    state = rng.normal(size=(n, state_dim)).astype(np.float32)
+    action = rng.uniform(-1, 1, (n, action_dim)).astype(np.float32)
+    episode = np.repeat(np.arange(len(lengths)), lengths)
+    frame = np.arange(n) - np.repeat(starts, lengths)
+
+    def column(values: np.ndarray):
+        if values.shape[1] == 1:
+            return pa.array(values[:, 0])
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+
+    def feature(dtype: str, shape: list[int], names=None) -> dict:
+        return {"dtype": dtype, "shape": shape, "names": names}
+
+    (root / "meta/episodes/chunk-000").mkdir(parents=True, exist_ok=True)
+    (root / "data/chunk-000").mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table({
+        "observation.state": column(state), "action": column(action),
+        "timestamp": pa.array((frame / fps).astype(np.float32)), "frame_index": pa.array(frame.astype(np.int64)),
+        "episode_index": pa.array(episode.astype(np.int64)), "index": pa.array(np.arange(n, dtype=np.int64)),
+        "task_index": pa.array(np.zeros(n, np.int64)),
+    }), root / "data/chunk-000/file-000.parquet")  # fmt: skip
+    e = len(lengths)
+    episodes = pa.table({
+        "episode_index": pa.array(np.arange(e, dtype=np.int64)), "tasks": pa.array([["move"]] * e),
+        "length": pa.array(np.asarray(lengths, np.int64)), "data/chunk_index": pa.array(np.zeros(e, np.int64)),
+        "data/file_index": pa.array(np.zeros(e, np.int64)),
+        "dataset_from_index": pa.array(starts.astype(np.int64)), "dataset_to_index": pa.array(ends.astype(np.int64)),
+        "meta/episodes/chunk_index": pa.array(np.zeros(e, np.int64)),
+        "meta/episodes/file_index": pa.array(np.zeros(e, np.int64)),
+    })  # fmt: skip
+    cuts = np.array_split(np.arange(e), episodes_files) if episodes_files > 1 else [np.arange(e)]
+    for i, rows in enumerate(cuts):
+        path = root / f"meta/episodes/chunk-000/file-{i:03d}.parquet"
+        pq.write_table(episodes.take(pa.array(rows, pa.int64())), path)
+    pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array(["move"])}),
+                   root / "meta/tasks.parquet")  # fmt: skip
+    stats = {k: {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
+                 "std": v.std(0).tolist(), "count": [n]} for k, v in (("observation.state", state), ("action", action))}
+    (root / "meta/stats.json").write_text(json.dumps(stats))
+    info = {
+        "codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": e, "total_frames": n,
+        "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
+        "fps": fps, "splits": {"train": f"0:{e}"},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
+        "features": {
+            "observation.state": feature("float32", [state_dim], [f"joint_{i}" for i in range(state_dim)]),
+            "action": feature("float32", [action_dim], [f"joint_{i}" for i in range(action_dim)]),
+            "timestamp": feature("float32", [1]), "frame_index": feature("int64", [1]),
+            "episode_index": feature("int64", [1]), "index": feature("int64", [1]),
+            "task_index": feature("int64", [1]),
+        },
+    }  # fmt: skip
+    (root / "meta/info.json").write_text(json.dumps(info, indent=4))
+    return {"state": state, "action": action, "ends": ends.astype(np.int64)}

@@ -55,6 +55,19 @@ def encode(img: np.ndarray, fmt: str) -> bytes:
     return buf.getvalue()
 
 
+def png_declaring(width: int, height: int) -> bytes:
+    """A PNG whose header (IHDR, its CRC right) declares ``width`` x ``height`` RGB pixels, followed by a few bytes
+    of image data: what a decompression bomb looks like to a reader that trusts the header."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+
+
 def _schedule(episodes: int, seconds: float, gap: float, streams: dict[str, float], t0: float = 100.0):
     """(log time ns, topic, episode, index) of every message, in time order; each topic at its rate, offset a
     little so streams interleave."""
@@ -68,10 +81,12 @@ def _schedule(episodes: int, seconds: float, gap: float, streams: dict[str, floa
 
 
 def ros2_log(path: Path, episodes: int = 2, seconds: float = 2.0, gap: float = 1.0, size: tuple[int, int] = (6, 8),
-             compressed: str = "PNG", pad: int = 4, markers: bool = True, seed: int = 0) -> Log:  # fmt: skip
+             compressed: str = "PNG", pad: int = 4, markers: bool = True, seed: int = 0,
+             compressed_data: bytes | None = None) -> Log:  # fmt: skip
     """Two topics per arm for one arm (JointState 50 Hz, Float64MultiArray 20 Hz), a wrist camera (Image rgb8 with
     ``pad`` bytes of row padding, 15 Hz), an overhead camera (CompressedImage, ``compressed``, 5 Hz) and an Empty on
-    ``/episode_start`` at each episode's start, through ``mcap_ros2.writer.Writer``."""
+    ``/episode_start`` at each episode's start, through ``mcap_ros2.writer.Writer``. ``compressed_data``: the
+    overhead camera's every message carries these bytes instead (a hostile image)."""
     from mcap_ros2.writer import Writer
 
     h, w = size
@@ -109,7 +124,8 @@ def ros2_log(path: Path, episodes: int = 2, seconds: float = 2.0, gap: float = 1
                            "step": w * 3 + pad, "data": rows.tobytes()}  # fmt: skip
                     schema = schemas["sensor_msgs/msg/Image"]
                 else:
-                    msg = {"header": header, "format": compressed.lower(), "data": encode(img, compressed)}
+                    data = encode(img, compressed) if compressed_data is None else compressed_data
+                    msg = {"header": header, "format": compressed.lower(), "data": data}
                     schema = schemas["sensor_msgs/msg/CompressedImage"]
             writer.write_message(topic, schema, msg, log_time=t, publish_time=t, sequence=seq)
         writer.finish()

@@ -407,9 +407,9 @@ def lock(path: str, lock_file: str | None) -> None:
     from mango_data.format.lock import append_lock, lock_entry, printed_lock_dir
 
     if lock_file is not None:
-        import tomllib
+        from mango_data import files
 
-        pin = tomllib.loads(append_lock(path, lock_file))["dataset"][0]
+        pin = files.parse_toml(append_lock(path, lock_file), lock_file)["dataset"][0]
         click.echo(f"pinned {pin['name']} {pin['content_sha256'][:16]}… at {pin['path']} in {lock_file}")
         return
     click.echo(lock_entry(path, printed_lock_dir()), nl=False)

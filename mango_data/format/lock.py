@@ -14,7 +14,6 @@ from __future__ import annotations
 import os
 import stat
 import sys
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,7 +92,8 @@ def lock_entry(path: str, lock_dir: str | os.PathLike = os.curdir) -> str:
                     for s in sources if isinstance(s, dict)],
     }  # fmt: skip
     entry = tomli_w.dumps({"dataset": [pin]})
-    parsed = tomllib.loads(entry)["dataset"][0]  # never append what would make the lock file unreadable
+    # never append what would make the lock file unreadable
+    parsed = files.parse_toml(entry, "the lock entry")["dataset"][0]
     assert parsed["content_sha256"] == ds.content_sha256 and parsed["name"] == printable(str(m.get("name")))
     return entry
 

@@ -7,7 +7,7 @@ import os
 from collections.abc import Callable
 from pathlib import PurePosixPath
 
-from mango_data import files
+from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.relabel import GoalSampling, RewardSpec
@@ -84,13 +84,13 @@ def _check_structure(m: dict, where: str) -> None:
     def array_entry(entry: object, what: str) -> None:
         need(isinstance(entry, dict), f"{what} is not an object")
         assert isinstance(entry, dict)
-        need(isinstance(entry.get("shape"), list) and all(isinstance(x, int) for x in entry["shape"]),
-             f"{what}.shape is not a list of integers")  # fmt: skip
+        need(isinstance(entry.get("shape"), list) and all(numbers.is_count(x) for x in entry["shape"]),
+             f"{what}.shape is not a list of sizes (integers in [0, 2**40])")  # fmt: skip
         need(isinstance(entry.get("dtype"), str), f"{what}.dtype is not a string")
         need(isinstance(entry.get("sha256"), str), f"{what}.sha256 is not a string")
 
     for key in ("rows", "episodes"):
-        need(isinstance(m[key], int) and not isinstance(m[key], bool) and m[key] >= 0, f"{key} is not a count")
+        need(numbers.is_count(m[key]), f"{key} is not a count (an integer in [0, 2**40])")
     need(isinstance(m["content_sha256"], str), "content_sha256 is not a string")
     need(isinstance(m["params"], dict), "params is not an object")
     need(isinstance(m["arrays"], dict), "arrays is not an object")
@@ -116,7 +116,7 @@ def _check_structure(m: dict, where: str) -> None:
     for i, shard in enumerate(m["shards"]):
         need(isinstance(shard, dict), f"shards[{i}] is not an object")
         for key in ("rows", "episodes", "row_offset"):
-            need(isinstance(shard.get(key), int) and shard[key] >= 0, f"shards[{i}].{key} is not a count")
+            need(numbers.is_count(shard.get(key)), f"shards[{i}].{key} is not a count (an integer in [0, 2**40])")
         need(isinstance(shard.get("arrays"), dict), f"shards[{i}].arrays is not an object")
         for name, entry in shard["arrays"].items():
             array_entry(entry, f"shards[{i}].arrays[{name!r}]")
@@ -152,8 +152,7 @@ def _check_description(m: dict, need: Callable[[bool, str], None]) -> None:
     params = m["params"]
     need(text(params.get("factorization")), "params.factorization is not a string")
     for key in ("neighbour_depth", "seed"):
-        need(key not in params or (isinstance(params[key], int) and not isinstance(params[key], bool)
-                                   and params[key] >= 0), f"params.{key} is not a count")  # fmt: skip
+        need(key not in params or numbers.is_count(params[key], numbers.SEED_MAX), f"params.{key} is not a count")
     cameras = params.get("global_cameras", [])
     need(isinstance(cameras, list) and all(text(c) for c in cameras), "params.global_cameras is not a list of names")
     for c in cameras:

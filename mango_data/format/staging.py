@@ -170,11 +170,12 @@ class Staging:
         conversion = {"format": RECORD_FORMAT, "format_version": RECORD_VERSION, **conversion}
         path = self.root / CONVERSION
         if path.exists():
-            try:
-                previous = json.loads(path.read_text())
-            except (OSError, ValueError):
-                previous = None
-            if previous != json.loads(json.dumps(conversion)):
+            try:  # bounded in size and depth like any JSON Mango reads, its own records included
+                previous = files.read_json(path, "conversion record")
+            except MangoError as exc:
+                raise MangoError(f"{exc}; the interrupted conversion's record is unusable: run without --resume to "
+                                 "start over") from None  # fmt: skip
+            if previous != _as_json(conversion, path):
                 differs = _differences(previous, conversion)
                 raise MangoError(f"{path}: the interrupted conversion there had other {differs}; run without "
                                  "--resume to start over")  # fmt: skip
@@ -196,11 +197,11 @@ class Staging:
         if not self.resumable:
             return None
         try:
-            record = json.loads(self._record_path(index).read_text())
+            record = files.read_json(self._record_path(index), "shard completion record")
             shard_dir = self.dataset / record["entry"]["path"]
             if record["entry"]["path"] == fmt.shard_path(index) and _shard_files(shard_dir) == record["files"]:
                 return record
-        except (OSError, ValueError, KeyError, TypeError):
+        except (MangoError, OSError, ValueError, KeyError, TypeError):  # unusable: the shard is written again
             pass
         return None
 
@@ -244,13 +245,18 @@ def _check_staging_path(root: Path) -> None:
                          "it (remove it yourself, or choose another --out)")  # fmt: skip
 
 
+def _as_json(obj: object, where: object) -> object:
+    """``obj`` as JSON reads it back (tuples become lists), through the one bounded JSON reader."""
+    return files.parse_json(json.dumps(obj), str(where))
+
+
 def _differences(previous: object, current: dict) -> str:
     """What differs between two conversion records, in words."""
     if not isinstance(previous, dict):
         return "contents (its record is unreadable)"
     words = {"source": "source files", "shards": "shard plan (--shard-rows)", "tool": "mango-data version",
              "agents": "agents", "arrays": "arrays", "kind": "kind of dataset"}  # fmt: skip
-    current = json.loads(json.dumps(current))
+    current = _as_json(current, "the conversion")
     out = []
     for key in current.keys() | previous.keys():
         if previous.get(key) == current.get(key):

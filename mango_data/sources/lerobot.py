@@ -27,6 +27,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from mango_data import files
+from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.sources.base import Camera, MultiEntitySource, SourceFile, check_finite, open_regular
 from mango_data.sources.lerobot_video import LeRobotFrames
@@ -218,9 +219,10 @@ def read_parquet(path: Path, wanted: dict[str, int], rows: int | None, what: str
     return {name: table.column(name).combine_chunks() for name in wanted}
 
 
-def column_values(col, width: int | None, dtype, where: str, key: str) -> np.ndarray:
+def column_values(col, width: int | None, dtype, where: str, key: str, role: str = "numbers") -> np.ndarray:
     """A parquet column as numpy: [rows] for a scalar (``width`` None or a one-value list), [rows, width] for a
-    list column whose every entry holds ``width`` values. Nulls and other types are refused."""
+    list column whose every entry holds ``width`` values. Nulls and values of a type ``role`` does not allow
+    (``mango_data.dtypes``) are refused."""
     pa, _ = pyarrow_modules()
     if col.null_count:
         raise MangoError(f"{where}: column {key!r} holds nulls")
@@ -239,8 +241,7 @@ def column_values(col, width: int | None, dtype, where: str, key: str) -> np.nda
         if width not in (None, 1):
             raise MangoError(f"{where}: column {key!r} is {t}, not lists of {width} values")
         values, shape = col, (len(col),) if width is None else (len(col), 1)
-    if not (pa.types.is_integer(values.type) or pa.types.is_floating(values.type) or pa.types.is_boolean(values.type)):
-        raise MangoError(f"{where}: column {key!r} holds {values.type}, not numbers")
+    check_dtype(values.type, key, where, role)  # before the values are turned into numpy
     out = values.to_numpy(zero_copy_only=False).reshape(shape)
     check_finite(out, key, where)  # on the stored values, before any cast
     return out.astype(dtype, copy=False)
@@ -287,12 +288,17 @@ def _episodes(root: Path, info: dict, video_keys: list[str]) -> tuple[dict[str, 
         rel = p.relative_to(root).as_posix()
         cols = read_parquet(member(root, rel, "LeRobot episode metadata"), wanted, None, "episode metadata")
         for c, col in cols.items():
-            parts[c].append(column_values(col, None, np.float64 if c.endswith("timestamp") else np.int64,
-                                          str(p), c))  # fmt: skip
+            timestamp = c.endswith("timestamp")
+            parts[c].append(column_values(col, None, np.float64 if timestamp else np.int64, str(p), c,
+                                          "numbers" if timestamp else "integers"))  # fmt: skip
         rels.append(rel)
     ep = {c: np.concatenate(v) for c, v in parts.items()}
     n_ep, n = info["total_episodes"], info["total_frames"]
     lengths, lo, hi = ep["length"], ep["dataset_from_index"], ep["dataset_to_index"]
+    if len(lengths) == 0:  # an empty file among others is fine (it adds no episode); no episode at all is not
+        named = found[0] if len(found) == 1 else f"{where} ({len(found)} files)"
+        raise MangoError(f"{named}: holds no episodes (its columns but no rows); info.json's total_episodes says "
+                         f"{n_ep}")  # fmt: skip
     if len(lengths) != n_ep or hi[-1] != n:
         raise MangoError(f"{where}: the episodes hold {len(lengths)} episodes of {int(hi[-1]):,} frames; info.json's "
                          f"total_episodes and total_frames say {n_ep} and {n:,}")  # fmt: skip
@@ -346,8 +352,9 @@ def read_lerobot(path: str | os.PathLike, keys: list[str]) -> LeRobotDir:
             shape = features[k]["shape"] if k in keys else [1]
             width = None if list(shape) == [1] else math.prod(shape)
             dtype = DTYPES[features[k]["dtype"]] if k in keys else np.int64
-            values = column_values(col, width, dtype, str(p), k)
-            parts[k].append(values.reshape(len(values), *shape) if width else values)
+            values = column_values(col, width, dtype, str(p), k, "numbers" if k in keys else "integers")
+            # a feature keeps its shape, [1] included (a one-joint robot's state: LeRobot's plain float column)
+            parts[k].append(values.reshape(len(values), *shape) if k in keys else values)
         read.append(rel)
     columns = {k: np.concatenate(v) for k, v in parts.items()}
     n = int(ends[-1])

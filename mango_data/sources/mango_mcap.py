@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files, numbers
+from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.factorization import factorization_from_params
 from mango_data.format import spec as fmt
@@ -106,11 +107,13 @@ def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], n
     vectors = {}
     for key in ("/state", "/action"):
         try:
-            x = np.asarray([m["data"] for m in rows[key]], dtype=np.float64)
+            x = np.asarray([m["data"] for m in rows[key]])  # its own dtype first: strings are not numbers
         except (ValueError, TypeError, OverflowError):
             x = None
         if x is None or x.ndim != 2:
             raise MangoError(f"{path}: {key} messages do not all hold a list of numbers of one length")
+        check_dtype(x.dtype, key, str(path))
+        x = x.astype(np.float64)
         check_finite(x, key, str(path))  # float64 first: beyond float32's range is refused, not written as inf
         vectors[key] = x
     state, action = vectors["/state"], vectors["/action"]

@@ -21,6 +21,7 @@ import h5py
 import numpy as np
 
 from mango_data import files
+from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
 
@@ -93,10 +94,12 @@ def check_tree(f: h5py.File, where: str) -> None:
                                      "refusing to read other files")  # fmt: skip
 
 
-def check_declared(ds: h5py.Dataset, key: str, where: str, file_bytes: int) -> None:
-    """Refuse a dataset whose declared shape is more than its stored bytes can hold, before it is read: unfiltered
-    data must be stored (an unallocated dataset reads as fill values, so a tiny file could declare terabytes), and a
-    compressed one cannot exceed deflate's ratio. Stored bytes cannot exceed the file."""
+def check_declared(ds: h5py.Dataset, key: str, where: str, file_bytes: int, role: str = "numbers") -> None:
+    """Refuse a dataset whose dtype its ``role`` does not allow (``mango_data.dtypes``), or whose declared shape is
+    more than its stored bytes can hold, before it is read: unfiltered data must be stored (an unallocated dataset
+    reads as fill values, so a tiny file could declare terabytes), and a compressed one cannot exceed deflate's
+    ratio. Stored bytes cannot exceed the file."""
+    check_dtype(ds.dtype, key, where, role)
     declared = ds.dtype.itemsize
     for d in ds.shape or ():
         declared *= int(d)
@@ -253,11 +256,12 @@ def _plan(f: h5py.File, groups: list[str], uids: tuple[str, ...], multi: bool, c
             if key not in traj:
                 raise MangoError(f"{here}: missing '{key}'")
             rgb = _dataset(traj, key, here)
+            check_dtype(rgb.dtype, key, here, "image")
             if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != t + 1 or rgb.shape[3] != 3:
                 raise MangoError(f"{here}: '{key}' is {rgb.dtype} {rgb.shape}; expected uint8 ({t + 1}, H, W, 3)")
             if widths.setdefault(key, rgb.shape[1:3]) != rgb.shape[1:3]:
                 raise MangoError(f"{here}: '{key}' frames are {rgb.shape[1:3]}, earlier ones {widths[key]}")
-            check_declared(rgb, key, here, file_bytes)
+            check_declared(rgb, key, here, file_bytes, "image")
         if "success" in traj:
             s = _dataset(traj, "success", here)
             if s.shape != (t,):

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files, numbers
+from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.format.codecs import ChunkTooLarge, zstd_header
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
@@ -68,6 +69,7 @@ CHUNK_RATIO = 1032  # a chunk may declare at most this many bytes per compressed
 CHUNK_SLACK = 1 << 20  # lz4 on real logs stay far below it), plus this much for tiny chunks
 MIN_MESSAGE_BYTES = 31  # a message record's fixed part: opcode, length, channel, sequence, two times
 MAX_RATE = 1e6  # Hz: a common clock faster than a microsecond tick is never meant
+MIN_RATE = 1e-6  # Hz: a tick of 11.6 days; slower is never meant (and its tick in ns would overflow int64 by 1e-9)
 MAX_UPSAMPLE = 1000  # rows a mapped import may make per message read (a fast clock over slow streams)
 MAX_MAPPING_NAME = 256
 
@@ -275,7 +277,10 @@ def load_mapping(path: str | Path) -> dict:
     names = [c.name for c in cameras]
     if len(set(names)) != len(names):
         raise MangoError(f"{path}: camera {next(n for n in names if names.count(n) > 1)!r} is named twice")
-    numbers.real(mapping.get("rate"), f"{path}: 'rate' (Hz of the common clock)", 0.0, MAX_RATE, lo_open=True)
+    rate = numbers.real(mapping.get("rate"), f"{path}: 'rate' (Hz of the common clock)", 0.0, MAX_RATE, lo_open=True)
+    if rate < MIN_RATE:  # its tick in nanoseconds must fit the int64 clock
+        raise MangoError(f"{path}: 'rate' (Hz of the common clock): {mapping['rate']!r} Hz is a tick of more than "
+                         f"{1 / MIN_RATE / 86400:.1f} days; must be at least {MIN_RATE:g}")  # fmt: skip
     episodes = mapping.get("episodes") or {}
     if not isinstance(episodes, dict):
         raise MangoError(f"{path}: [episodes] must be a table")
@@ -359,7 +364,9 @@ def _scan(path: Path, by_topic: dict[str, list[Stream]], cameras: dict[str, Mapp
     ts = {t: np.asarray(v, np.int64)[order[t]] for t, v in times.items()}
     series: dict[Stream, tuple[np.ndarray, np.ndarray]] = {}
     for s, vals in values.items():
-        array = np.asarray(vals, np.float64)
+        array = np.asarray(vals)
+        check_dtype(array.dtype, f"{s.topic} {s.field}", str(path))
+        array = array.astype(np.float64, copy=False)
         check_finite(array, f"{s.topic} {s.field}", str(path))  # row: the message's index in the file
         series[s] = (ts[s.topic], array[order[s.topic]])
     for topic in cameras:  # a row's frame is named by its message's log time

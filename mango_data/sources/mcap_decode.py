@@ -26,6 +26,7 @@ import base64
 import binascii
 import importlib
 import io
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -256,8 +257,16 @@ def _raw_layout(payload: object, where: str) -> tuple[int, int, int, str]:
 def _compressed(payload: object, where: str):
     from PIL import Image, UnidentifiedImageError
 
+    data = _data(payload, where)
     try:
-        im = Image.open(io.BytesIO(_data(payload, where)), formats=PIL_FORMATS)
+        with warnings.catch_warnings():  # Pillow warns (on stderr) of a large image, and raises past twice that
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            im = Image.open(io.BytesIO(data), formats=PIL_FORMATS)
+    except (Image.DecompressionBombWarning, Image.DecompressionBombError):
+        w, h = _declared_size(data)
+        size = f"{w}x{h} pixels" if w and h else "more pixels than Pillow opens"
+        raise MangoError(f"{where}: its compressed image declares {size}, more than the {MAX_FRAME_PIXELS:,} Mango "
+                         "decodes (a decompression bomb?)") from None  # fmt: skip
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
         raise MangoError(f"{where}: its compressed image is not a readable JPEG or PNG ({_first_line(exc)})") from None
     w, h = im.size
@@ -267,6 +276,19 @@ def _compressed(payload: object, where: str):
         raise MangoError(f"{where}: a {im.format} image of mode {im.mode!r}; Mango reads 8-bit images "
                          f"({', '.join(PIL_MODES)})")  # fmt: skip
     return im
+
+
+def _declared_size(data: bytes) -> tuple[int, int]:
+    """(width, height) a PNG or JPEG header declares, read without Pillow (which refuses to open a huge one)."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    at = 2
+    while data[:2] == b"\xff\xd8" and at + 9 <= len(data) and data[at] == 0xFF:
+        marker, length = data[at + 1], int.from_bytes(data[at + 2 : at + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame: height, then width
+            return int.from_bytes(data[at + 7 : at + 9], "big"), int.from_bytes(data[at + 5 : at + 7], "big")
+        at += 2 + length
+    return 0, 0
 
 
 def frame_size(payload: object, kind: str, where: str) -> tuple[int, int]:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from numpy.lib import format as npy
 
+from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.sources.base import JointControlSource, SourceFile, check_finite, file_identity, open_regular
 
@@ -113,11 +114,11 @@ def _declared(zf: zipfile.ZipFile, archive_bytes: int, where: str) -> dict[str, 
         raise MangoError(
             f"{where}: 'observations' are uint8 images (a visual dataset); only state datasets are supported"
         )
+    for key, m in members.items():  # from the headers: nothing is read or cast before
+        check_dtype(m.dtype, key, where)
     for key in ("observations", "actions"):
-        if members[key].dtype.kind not in "fiu":
+        if members[key].dtype.kind == "b":
             raise MangoError(f"{where}: '{key}' has dtype {members[key].dtype}; expected numbers")
-    if members["terminals"].dtype.kind not in "fbiu":
-        raise MangoError(f"{where}: 'terminals' must be 0/1 or bool, got dtype {members['terminals'].dtype}")
     n = members["observations"].rows
     for key, m in members.items():
         if m.rows != n:

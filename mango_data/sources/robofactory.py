@@ -22,6 +22,7 @@ import numpy as np
 import zarr
 
 from mango_data import files
+from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.format.codecs import ChunkTooLarge, check_zstd
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, SourceFile, check_finite, open_regular
@@ -31,7 +32,8 @@ AGENT_FILE = re.compile(r"^(?P<task>.+)_Agent(?P<agent>\d+)_(?P<num>\d+)\.zarr$"
 MAX_ENTRIES = 1_000_000  # files and directories a store may hold
 METADATA_BYTES = 16 << 20  # .zarray, .zgroup, .zattrs, .zmetadata
 DEFLATE_RATIO = 1032  # deflate's ceiling: bytes out per byte in
-ARRAYS = ("meta/episode_ends", "data/state", "data/action", "data/head_camera")  # what a conversion reads
+ARRAYS = {"meta/episode_ends": "integers", "data/state": "numbers", "data/action": "numbers",
+          "data/head_camera": "image"}  # what a conversion reads, and the dtypes each may have (mango_data.dtypes)
 
 
 def check_store(path: Path) -> Path:
@@ -250,6 +252,7 @@ def load_dp_zarr(paths: list[Path]) -> MultiEntitySource:
         g = _open(root)
         declared = {key: _array(g, key, str(p)) for key in ARRAYS}
         for key, z in declared.items():
+            check_dtype(z.dtype, key, str(p), ARRAYS[key])
             check_array(root, z, key, str(p))
         e_meta = declared["meta/episode_ends"]
         if e_meta.ndim != 1 or e_meta.dtype.kind not in "iu":
