@@ -15,7 +15,9 @@ manipulation, expert, verify), each figure printed beside the limit it is measur
 - ``eval`` (P4): OGBench's evaluation protocol vs the simulator alone (``benchmarks/eval.py``);
 - ``manipulation`` (P5): RoboFactory-layout conversion vs h5py decoding of its frames
   (``benchmarks/convert_manipulation.py``);
-- ``expert``: one SAC update vs its FLOP limit, env step and policy call (``benchmarks/expert_train.py``).
+- ``expert``: one SAC update vs its FLOP limit, env step and policy call (``benchmarks/expert_train.py``);
+- ``shared``: ``fit`` and the README's Quick start with one core kept busy by another process vs quiet
+  (``benchmarks/shared_machine.py``).
 
 ``--quick`` shrinks every section to a smoke run (seconds to minutes: the figures are then not the reference
 ones); without it each section runs at its own defaults (antmaze-sized data: tens of minutes in all). The table goes
@@ -34,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("convert", "verify", "train", "images", "eval", "manipulation", "expert")
+SECTIONS = ("convert", "verify", "train", "images", "eval", "manipulation", "expert", "shared")
 
 
 def _run(module: str, argv: list[str]) -> dict[str, Any]:
@@ -94,11 +96,16 @@ def train_section(work: Path, quick: bool, ogbench: Path | None = None, jax_pyth
         argv = ["--workdir", str(work / "train"), "--ogbench", str(ogbench)]
         argv += ["--jax-python", jax_python] if jax_python else []
         argv += ["--episodes", "40", "--rounds", "2", "--seconds", "0.1", "--algos", "hiql", "--sizes", "small",
-                 "--factorizations", "1x8,2x4"] if quick else []  # fmt: skip
+                 "--factorizations", "1x8,2x4"] if quick else ["--threads", "1,2"]  # fmt: skip
         out["side_by_side"] = _run("side_by_side", argv)
+        if not out["side_by_side"]["trusted"]:  # the harness's self-check failed: its figures are not published
+            print("[benchmarks] side_by_side is not trusted (" + "; ".join(out["side_by_side"]["untrusted_because"])
+                  + "): its rows are left out of the table", file=sys.stderr, flush=True)  # fmt: skip
+            return out, rows
         rows += [_figure("train", f"{r['mango']} {r['factorization']} {r['precision']} {r['mode']} batch {r['batch']} "
                          f"{'×'.join(map(str, r['hidden']))}", r["mango_ms"], "ms", r["ogbench_ms"],
-                         f"OGBench's JAX {r['ogbench'].upper()}, one agent, same size")
+                         f"OGBench's JAX {r['ogbench'].upper()}, one agent, same size, {r['threads']} thread(s), "
+                         f"{r['isa']}")
                  for r in out["side_by_side"]["rows"] if r["ogbench_ms"]]  # fmt: skip
     return out, rows
 
@@ -145,6 +152,14 @@ def expert_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
         if "compiled_update_ms" in r:
             rows.append(_figure("expert", f"SAC update batch {out['batch_size']} {p}, compiled",
                                 r["compiled_update_ms"], "ms", r["flop_limit_ms"], limit))  # fmt: skip
+    return out, rows
+
+
+def shared_section(work: Path, quick: bool) -> tuple[dict, list[dict]]:
+    argv = ["--workdir", str(work / "shared")] + (["--rounds", "1", "--steps", "20", "--only", "fit"] if quick else [])
+    out = _run("shared_machine", argv)
+    rows = [_figure("shared", f"{r['what']}, one core busy", r["one_core_busy_s"], "s", r["quiet_s"],
+                    "the same command on a quiet machine") for r in out["rows"]]  # fmt: skip
     return out, rows
 
 

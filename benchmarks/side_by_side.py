@@ -22,6 +22,15 @@ layer sizes as ``benchmarks/train_step.py`` counts them) and the rate each side 
 (``mango_gflop_per_s``; ``ogbench_gflop_per_s`` with the 1x8 step's count, OGBench's problem, where 1x8 was
 timed): agents multiply the FLOPs, so a ratio alone does not say whether a side is fast per FLOP. One JSON object
 goes to stdout, progress to stderr.
+
+The harness checks itself. After the interleaved rounds of an algorithm, every configuration is timed again alone,
+in a fresh process (``--solo``: a new JAX worker with only that configuration, or a new Mango process with only that
+step), and its median is compared with the harness's. While the rounds run, the other processes' work on the pinned
+CPUs is read from ``/proc/stat`` (all work there less this process's and the JAX worker's own). Where a figure and
+its solo figure differ by more than ``TOLERANCE`` (10 %), or other processes took more than ``TOLERANCE`` of the
+pinned CPUs, the run says so, marks its JSON ``"trusted": false`` and writes no table (``--table FILE``: a Markdown
+table of the rows, written only when trusted). Every row names the CPU (model and ISA) and the thread count.
+``--threads 1,2`` runs each thread count in a fresh process of its own and merges their rows.
 """
 
 from __future__ import annotations
@@ -41,6 +50,7 @@ from pathlib import Path
 
 PAIRS = {"gcbc": "gcmbc", "gcivl": "igcivl", "hiql": "ihiql", "crl": "icrl"}  # OGBench agent → Mango algorithm
 SIZES = {"small": (256, (256, 256)), "large": (1024, (512, 512, 512))}
+TOLERANCE = 0.10  # largest allowed solo-vs-harness difference, and share of the pinned CPUs other processes may use
 OBS_DIM, ACTION_DIM = 29, 8  # antmaze's observation and action widths
 
 
@@ -123,6 +133,7 @@ class JaxSide:
                str(args.threads), "--seconds", str(args.seconds), "--configs", json.dumps(configs)]  # fmt: skip
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         self.info = self._read()
+        self.proc.send_signal(signal.SIGSTOP)  # until its first round
 
     def _read(self) -> dict:
         assert self.proc.stdout is not None
@@ -130,8 +141,6 @@ class JaxSide:
         if not line:
             raise SystemExit(f"the OGBench worker ended (exit {self.proc.wait()}); see its stderr above")
         return json.loads(line)
-
-        self.proc.send_signal(signal.SIGSTOP)
 
     def round(self) -> dict[str, float]:
         """One timed round; between rounds the worker is stopped (SIGSTOP): XLA's idle thread pool would
@@ -216,6 +225,126 @@ def cpu_name() -> str:
     return train_step.cpu_name()
 
 
+def cpu_isa() -> str:
+    """The vector ISA torch's kernels use on this CPU (AVX2, AVX512), with AMX where it has it."""
+    import torch
+
+    isa = torch.backends.cpu.get_cpu_capability()
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return f"{isa}+AMX" if amx is not None and amx() else isa
+
+
+class LoadWatch:
+    """Other processes' work on the pinned CPUs while rounds run: the CPUs' busy time (``/proc/stat``: user, nice,
+    system, irq, softirq, steal) less this process's and the JAX worker's own CPU time."""
+
+    def __init__(self) -> None:
+        self.cpus = os.sched_getaffinity(0)
+        self.other_s = 0.0  # CPU-seconds of other processes
+        self.wall_s = 0.0
+        self._start: tuple[float, float, float] | None = None
+        self.pids: list[int] = []
+
+    def _ticks(self) -> float:
+        busy = 0
+        for line in Path("/proc/stat").read_text().splitlines():
+            name, _, rest = line.partition(" ")
+            if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in self.cpus:
+                user, nice, system, _idle, _iowait, irq, softirq, steal = (int(v) for v in rest.split()[:8])
+                busy += user + nice + system + irq + softirq + steal
+        return busy / os.sysconf("SC_CLK_TCK")
+
+    def _ours(self) -> float:
+        t = os.times()
+        total = t.user + t.system
+        for pid in self.pids:
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return total
+
+    def __enter__(self) -> LoadWatch:
+        self._start = (self._ticks(), self._ours(), time.perf_counter())
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self._start is not None
+        ticks, ours, wall = self._start
+        self.other_s += max(0.0, (self._ticks() - ticks) - (self._ours() - ours))
+        self.wall_s += time.perf_counter() - wall
+
+    @property
+    def share(self) -> float:
+        """Other processes' work as a share of the pinned CPUs' time."""
+        return self.other_s / max(self.wall_s * len(self.cpus), 1e-9)
+
+
+def solo_mango(args: argparse.Namespace) -> None:
+    """``--solo KEY`` (a Mango configuration): that configuration alone in this fresh process, ``--rounds`` rounds;
+    prints {"ms": [...]}."""
+    pin(args.threads)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    algo, factorization, size, precision, mode = args.solo.split("/")
+    data = datasets(args.workdir, [factorization], args.episodes)
+    config = MangoConfig(algo, factorization, size, precision, mode == "compiled", data[factorization],
+                         args.workdir / "runs-solo", {}, args.seconds)  # fmt: skip
+    ms = [config.time(config.n) for _ in range(args.rounds)]
+    config.run.release()
+    print(json.dumps({"ms": ms}), flush=True)
+
+
+def solo_figures(args: argparse.Namespace, workdir: Path, keys: list[str]) -> dict[str, float]:
+    """Each key's median step time measured alone in a fresh process (``mango/…``: a new Mango process;
+    ``ogbench/…``: a new JAX worker with only that configuration)."""
+    out = {}
+    for key in keys:
+        side, _, config = key.partition("/")
+        if side == "ogbench":
+            jax_side = JaxSide(args, [config])
+            values = [jax_side.round()[config] for _ in range(args.rounds)]
+            jax_side.close()
+        else:
+            cmd = [sys.executable, "-m", "benchmarks.side_by_side", "--solo", config, "--workdir", str(workdir),
+                   "--threads", str(args.threads), "--rounds", str(args.rounds), "--seconds", str(args.seconds),
+                   "--episodes", str(args.episodes)]  # fmt: skip
+            done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True,
+                                  cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+            values = json.loads(done.stdout.strip().splitlines()[-1])["ms"]
+        out[key] = round(statistics.median(values), 3)
+        log(f"alone: {key} {out[key]:.2f} ms")
+    return out
+
+
+def self_check(harness_ms: dict[str, float], alone_ms: dict[str, float], other_share: float,
+               checked: bool = True) -> list[str]:  # fmt: skip
+    """Why a run's figures are not to be published (none: trusted): a figure more than ``TOLERANCE`` away from the
+    same configuration timed alone, other processes above ``TOLERANCE`` of the pinned CPUs, or no check made."""
+    why = [] if checked else ["--no-self-check: no figure was checked alone"]
+    for key, alone in alone_ms.items():
+        off = abs(harness_ms[key] - alone) / alone
+        if off > TOLERANCE:
+            why.append(f"{key}: {harness_ms[key]:.2f} ms in the harness, {alone:.2f} ms alone ({off:.0%} apart)")
+    if other_share > TOLERANCE:
+        why.append(f"other processes used {other_share:.0%} of the pinned CPUs during the rounds")
+    return why
+
+
+def markdown_table(result: dict) -> str:
+    """The rows as the Markdown table docs/performance.md publishes."""
+    lines = ["| CPU | threads | OGBench (1 agent) | Mango | agents | batch, hidden | precision | mode | OGBench ms "
+             "| Mango ms | ratio | GFLOP/s OGBench / Mango |", "|" + "---|" * 12]  # fmt: skip
+    for r in result["rows"]:
+        hidden = "×".join(map(str, r["hidden"]))
+        ratio = f"{r['ratio']:.2f}×" if r["ratio"] is not None else "-"
+        lines.append(f"| {r['cpu']} ({r['isa']}) | {r['threads']} | {r['ogbench'].upper()} | {r['mango'].upper()} "
+                     f"| {r['factorization']} | {r['batch']}, {hidden} | {r['precision']} | {r['mode']} "
+                     f"| {r['ogbench_ms'] if r['ogbench_ms'] is not None else '-'} | {r['mango_ms']} | {ratio} "
+                     f"| {r['ogbench_gflop_per_s'] or '-'} / {r['mango_gflop_per_s'] or '-'} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def datasets(workdir: Path, factorizations: list[str], episodes: int) -> dict[str, Path]:
     """Antmaze-shaped Mango datasets (benchmarks/convert.py's source: real simulated episodes, tiled), cached."""
     from benchmarks import train_step
@@ -238,19 +367,73 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--sizes", default="small,large")
     p.add_argument("--precisions", default="fp32,bf16", help="Mango's; bf16 is timed at the large size only")
     p.add_argument("--modes", default="eager,compiled")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", default="2", help="thread count, or several (1,2): each in a fresh process")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--seconds", type=float, default=0.6, help="time per configuration per round (at least 3 steps)")
     p.add_argument("--episodes", type=int, default=1000, help="episodes of 1001 rows in the Mango datasets")
+    p.add_argument("--no-self-check", action="store_true",
+                   help="skip timing each configuration alone (the run is then never trusted)")  # fmt: skip
+    p.add_argument("--table", type=Path, help="write the rows as a Markdown table here, only if the run is trusted")
     p.add_argument("--configs", help=argparse.SUPPRESS)
+    p.add_argument("--solo", help=argparse.SUPPRESS)
     p.add_argument("--jax-worker", action="store_true", help=argparse.SUPPRESS)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    try:
+        args.thread_counts = [int(t) for t in str(args.threads).split(",") if t.strip()]
+    except ValueError:
+        p.error(f"--threads {args.threads!r}: expected a count or counts like 1,2")
+    if not args.thread_counts or min(args.thread_counts) < 1:
+        p.error(f"--threads {args.threads!r}: expected counts of at least 1")
+    args.threads = args.thread_counts[0]
+    return args
+
+
+def several_thread_counts(args: argparse.Namespace, argv: list[str]) -> dict:
+    """Every thread count of ``--threads`` in a fresh process of its own (``--threads N``), rows merged."""
+    workdir = args.workdir or Path(tempfile.mkdtemp(prefix="mango-bench-side-by-side-"))
+    parts = []
+    for n in args.thread_counts:
+        rest = [a for i, a in enumerate(argv) if a != "--threads" and (i == 0 or argv[i - 1] != "--threads")
+                and not a.startswith("--threads=") and a != "--table" and (i == 0 or argv[i - 1] != "--table")]
+        cmd = [sys.executable, "-m", "benchmarks.side_by_side", *rest, "--threads", str(n), "--workdir", str(workdir)]
+        log(f"threads {n}: {' '.join(cmd[3:])}")
+        done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+        parts.append(json.loads(done.stdout))
+    merged = {**parts[0], "threads": args.thread_counts, "rows": [r for part in parts for r in part["rows"]],
+              "trusted": all(part["trusted"] for part in parts), "untrusted_because":
+              [f"threads {part['threads']}: {why}" for part in parts for why in part["untrusted_because"]],
+              "by_threads": {str(part["threads"]): {k: part[k] for k in ("load", "all_rounds_ms", "solo_ms")}
+                             for part in parts}}  # fmt: skip
+    for key in ("load", "all_rounds_ms", "solo_ms"):
+        merged.pop(key, None)
+    return merged
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     if args.jax_worker:
         return jax_worker(args)
+    if args.solo:
+        return solo_mango(args)
+    result = several_thread_counts(args, argv) if len(args.thread_counts) > 1 else harness(args)
+    finish(args, result)
+
+
+def finish(args: argparse.Namespace, result: dict) -> None:
+    """Print the JSON; say why a run is not trusted, or write its table."""
+    if not result["trusted"]:
+        for why in result["untrusted_because"]:
+            log(f"NOT TRUSTED: {why}")
+        log("the machine was not quiet or a figure does not reproduce alone: no table written")
+    elif args.table:
+        args.table.write_text(markdown_table(result))
+        log(f"table written to {args.table}")
+    print(json.dumps(result, indent=1))
+
+
+def harness(args: argparse.Namespace) -> dict:
     pin(args.threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -267,13 +450,17 @@ def main(argv: list[str] | None = None) -> None:
     times: dict[str, list[float]] = {}
     ready: dict[str, float] = {}
     flops: dict[str, int | None] = {}
+    solo: dict[str, float] = {}
     ogbench_info = []
+    watch = LoadWatch()
+    loadavg_before = Path("/proc/loadavg").read_text().split()[:3]
     for algo in algos:  # one algorithm at a time: its configurations alive together, rounds interleaved
         jax_side = None
         if args.ogbench:
             jax_side = JaxSide(args, [f"{algo}/{size}" for size in sizes])
             log(f"OGBench {algo} ready: {jax_side.info}")
             ogbench_info.append(jax_side.info)
+            watch.pids = [jax_side.proc.pid]
         mango, samplers = [], {}
         for size in sizes:
             for factorization in data:
@@ -288,19 +475,24 @@ def main(argv: list[str] | None = None) -> None:
                         ready[config.key] = config.ready_s
                         flops[config.key] = config.flops
         for r in range(args.rounds):
-            if jax_side is not None:
-                for key, ms in jax_side.round().items():
-                    times.setdefault(f"ogbench/{key}", []).append(ms)
-            for config in mango:
-                times.setdefault(f"mango/{config.key}", []).append(config.time(config.n))
-            log(f"{algo}: round {r + 1}/{args.rounds} done")
+            with watch:
+                if jax_side is not None:
+                    for key, ms in jax_side.round().items():
+                        times.setdefault(f"ogbench/{key}", []).append(ms)
+                for config in mango:
+                    times.setdefault(f"mango/{config.key}", []).append(config.time(config.n))
+            log(f"{algo}: round {r + 1}/{args.rounds} done (other processes: {watch.share:.1%} of the CPUs so far)")
         if jax_side is not None:
             jax_side.close()
+        keys = [f"mango/{config.key}" for config in mango]
         for config in mango:
             config.run.release()
         del mango, samplers
+        if not args.no_self_check:
+            keys += [f"ogbench/{algo}/{size}" for size in sizes] if args.ogbench else []
+            solo.update(solo_figures(args, workdir, keys))
     median = {key: round(statistics.median(v), 3) for key, v in times.items()}
-    rows = []
+    isa, cpu, rows = cpu_isa(), cpu_name(), []
     for key in (k.removeprefix("mango/") for k in times if k.startswith("mango/")):
         algo, factorization, size, precision, mode = key.split("/")
         ogbench_algo = next(a for a, m in PAIRS.items() if m == algo)
@@ -308,20 +500,28 @@ def main(argv: list[str] | None = None) -> None:
         ms = median[f"mango/{key}"]
         # OGBench's one agent computes the 1x8 problem: its FLOPs are the 1x8 step's, where one was timed
         one_agent = next((n for k, n in flops.items() if n and k.split("/")[:3] == [algo, "1x8", size]), None)
-        rows.append({"ogbench": ogbench_algo, "mango": algo, "factorization": factorization, "size": size,
+        rows.append({"cpu": cpu, "isa": isa, "threads": args.threads,
+                     "ogbench": ogbench_algo, "mango": algo, "factorization": factorization, "size": size,
                      "batch": SIZES[size][0], "hidden": SIZES[size][1], "precision": precision, "mode": mode,
                      "mango_ms": ms, "ogbench_ms": reference, "ready_s": ready[key],
                      "ratio": round(ms / reference, 3) if reference else None,
                      "gflop_per_step": round(flops[key] / 1e9, 3) if flops[key] else None,
                      "mango_gflop_per_s": round(flops[key] / ms / 1e6, 1) if flops[key] else None,
                      "ogbench_gflop_per_s": round(one_agent / reference / 1e6, 1) if one_agent and reference
-                     else None})  # fmt: skip
+                     else None,
+                     "mango_alone_ms": solo.get(f"mango/{key}"),
+                     "ogbench_alone_ms": solo.get(f"ogbench/{ogbench_algo}/{size}")})  # fmt: skip
         log(f"{key}: {ms:.2f} ms" + (f" vs OGBench {reference:.2f} ms: {ms / reference:.2f}×" if reference
                                             else ""))  # fmt: skip
-    print(json.dumps({"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
-                      "seconds_per_round": args.seconds, "torch": torch.__version__, "cpu": cpu_name(),
-                      "ogbench": ogbench_info or None, "rows": rows,
-                      "all_rounds_ms": {k: [round(x, 3) for x in v] for k, v in times.items()}}, indent=1))  # fmt: skip
+    untrusted = self_check(median, solo, watch.share, not args.no_self_check)
+    if untrusted and watch.share > TOLERANCE:
+        untrusted[-1] += f" (load average {' '.join(loadavg_before)} before)"
+    return {"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
+            "seconds_per_round": args.seconds, "torch": torch.__version__, "cpu": cpu, "isa": isa,
+            "ogbench": ogbench_info or None, "rows": rows, "trusted": not untrusted, "untrusted_because": untrusted,
+            "load": {"other_processes_share": round(watch.share, 4), "loadavg_before": loadavg_before,
+                     "loadavg_after": Path("/proc/loadavg").read_text().split()[:3]},
+            "solo_ms": solo, "all_rounds_ms": {k: [round(x, 3) for x in v] for k, v in times.items()}}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -108,13 +108,32 @@ def adam_step(group: AdamGroup, grads: list[torch.Tensor], scalars: torch.Tensor
     torch._foreach_add_(group.params, update)
 
 
-def resolve_compile(setting: str, steps: int, widest: int = 0) -> str:
+AVX2_COMPILE_MAX_WORK = 50_000_000  # batch rows × trainable parameters up to which compiling gains on an AVX2 CPU
+
+
+def compile_gains(device_type: str = "cpu", work: int = 0) -> bool:
+    """Whether a compiled step of networks narrower than ``COMPILE_MAX_WIDTH`` is measured faster than eager on this
+    machine, for a step of ``work`` = batch rows × trainable parameters (proportional to its matmul FLOPs): on CUDA,
+    and on a CPU whose torch kernels use AVX-512 (the Xeon with AMX: 5–48 % faster at 2×256 for every algorithm). On
+    an AVX2-only CPU only for small steps, whose time is Python and dispatch: there inductor's generated LayerNorm and
+    GELU kernels are slower than ATen's, so a step bound by its kernels loses. On a 2-core AMD EPYC at one thread,
+    (256, 2×256): GCMBC 1x8 / 2x4 (21 M / 40 M) 1.75× / 1.80× faster compiled; IGCIVL 1x8 (63 M) 0.96×; IHIQL 1x8 /
+    2x4 (103 M / 197 M) 0.92× / 0.82× (docs/performance.md)."""
+    if device_type != "cpu":
+        return True
+    if torch.backends.cpu.get_cpu_capability().startswith("AVX512"):
+        return True
+    return 0 < work <= AVX2_COMPILE_MAX_WORK
+
+
+def resolve_compile(setting: str, steps: int, widest: int = 0, device_type: str = "cpu", work: int = 0) -> str:
     """``train.compile`` as a run records it: "true" or "false". "auto" is true when the run has at least
-    ``COMPILE_MIN_STEPS`` steps and its widest hidden layer (``widest``) is at most ``COMPILE_MAX_WIDTH``: there the
-    compiled step is 5–48 % faster on the CPU; at OGBench's 3×512 it is within ±11 % of eager
-    (docs/performance.md)."""
+    ``COMPILE_MIN_STEPS`` steps, its widest hidden layer (``widest``) is at most ``COMPILE_MAX_WIDTH`` and compiling
+    gains on this machine for a step of ``work`` (``compile_gains``): at OGBench's 3×512 the compiled step is within
+    ±11 % of eager on the Xeon and slower on an AVX2-only CPU (docs/performance.md)."""
     if setting == "auto":
-        return "true" if steps >= COMPILE_MIN_STEPS and widest <= COMPILE_MAX_WIDTH else "false"
+        gains = steps >= COMPILE_MIN_STEPS and widest <= COMPILE_MAX_WIDTH and compile_gains(device_type, work)
+        return "true" if gains else "false"
     return setting
 
 

@@ -115,8 +115,12 @@ def tanh_gelu(x: torch.Tensor) -> torch.Tensor:
 
 
 # "gelu" is the exact (erf) GELU, kept on purpose: OGBench's flax MLPs compute the tanh approximation ("gelu_tanh"),
-# which differs by at most 4.7e-4 and costs 14 % (fp32) to 23 % (bf16) more per IHIQL step in eager PyTorch on CPU
-# (docs/fidelity.md); "gelu_erf" names the exact one explicitly, as the shipped SAC ant expert was trained with it.
+# which differs by at most 4.7e-4 and is the slower of the two in ATen on both CPUs measured: 14 % (fp32) to 23 %
+# (bf16) more per IHIQL step on the Xeon with AMX, and on an AVX2-only AMD EPYC its forward kernel is 3.1x (256x256)
+# to 4.2x (1024x512) slower than the erf one, forward + backward 1.8-3.1x (docs/performance.md, "GELU"; written as
+# x·sigmoid(·) it is still 1.5x slower; compiled by inductor either is slower than ATen's erf kernel there). So the
+# default stays the erf GELU; "gelu_tanh" is OGBench's function (the golden tests use it), "gelu_erf" the exact one
+# by name, as the shipped SAC ant expert was trained with it.
 ACTIVATIONS = {"gelu": F.gelu, "gelu_erf": F.gelu, "gelu_tanh": tanh_gelu, "relu": F.relu}
 
 

@@ -9,8 +9,10 @@ default of 2 threads than at 1 (docs/performance.md, "Threads"). So ``threads=0`
 - the CPUs this process may run on: its affinity mask (``taskset``, a container's cpuset), capped by a cgroup v2 CPU
   quota (``cpu.max``, Docker's ``--cpus``);
 - how busy those CPUs are with other processes, sampled from ``/proc/stat`` over ``SAMPLE_S`` seconds, minus this
-  process's own CPU time. Niced processes (``nice`` > 0) do not count: the scheduler gives them the core when this
-  process wants it. Steal time counts (a hypervisor's other guests hold the core);
+  process's own CPU time. Niced processes count too: the scheduler gives this process the core first, but each time
+  one of its threads waits at a barrier the niced process runs and the thread wakes late (IHIQL's Quick start fit
+  took 70 s at 2 threads beside a niced test run, 42 s alone). Steal time counts (a hypervisor's other guests hold
+  the core);
 
 and uses one thread per CPU that is at least half free, at least one. The choice is made once, when a run starts, and
 recorded resolved in the run's ``config.json`` (``train.threads``): a resumed run keeps it, so a resume equals an
@@ -46,23 +48,23 @@ class ThreadChoice:
         return f"{self.threads} torch thread{'s' * (self.threads != 1)} ({self.cpus} CPUs, {load})"
 
 
-def usable_cpus() -> int:
+def usable_cpus(proc: Path = Path("/proc"), cgroup_root: Path = Path("/sys/fs/cgroup")) -> int:
     """CPUs this process may run on: its affinity mask, capped by a cgroup v2 CPU quota (rounded up)."""
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    quota = _cgroup_quota()
+    quota = cgroup_quota(proc, cgroup_root)
     if quota is not None:
         cpus = min(cpus, max(1, math.ceil(quota - 1e-9)))
     return max(1, cpus)
 
 
-def _cgroup_quota() -> float | None:
+def cgroup_quota(proc: Path = Path("/proc"), cgroup_root: Path = Path("/sys/fs/cgroup")) -> float | None:
     """The cgroup v2 ``cpu.max`` quota of this process's cgroup in CPUs, or None (no limit, no cgroup v2)."""
     try:
-        lines = Path("/proc/self/cgroup").read_text().splitlines()
+        lines = (proc / "self" / "cgroup").read_text().splitlines()
         group = next((line.split(":", 2)[2] for line in lines if line.startswith("0::")), None)
-        if group is None:
+        if group is None or ".." in Path(group).parts:
             return None
-        text = (Path("/sys/fs/cgroup") / group.lstrip("/") / "cpu.max").read_text().split()
+        text = (cgroup_root / group.lstrip("/") / "cpu.max").read_text().split()
     except (OSError, IndexError, ValueError):
         return None
     if len(text) != 2 or text[0] == "max":
@@ -75,8 +77,8 @@ def _cgroup_quota() -> float | None:
 
 
 def _cpu_ticks(cpus: set[int]) -> tuple[int, int] | None:
-    """(busy, total) clock ticks of ``cpus`` from /proc/stat; busy counts user, system, irq, softirq and steal time,
-    not nice (niced processes yield the core) or idle/iowait."""
+    """(busy, total) clock ticks of ``cpus`` from /proc/stat; busy counts user, nice, system, irq, softirq and steal
+    time, not idle or iowait."""
     try:
         lines = Path("/proc/stat").read_text().splitlines()
     except OSError:
@@ -91,14 +93,14 @@ def _cpu_ticks(cpus: set[int]) -> tuple[int, int] | None:
         if len(values) < 8:
             return None
         user, nice, system, idle, iowait, irq, softirq, steal = values
-        busy += user + system + irq + softirq + steal
+        busy += user + nice + system + irq + softirq + steal
         total += user + nice + system + idle + iowait + irq + softirq + steal
         seen += 1
     return (busy, total) if seen else None
 
 
 def busy_elsewhere(sample_s: float = SAMPLE_S) -> float | None:
-    """CPUs' worth of work that other (un-niced) processes did on this process's CPUs over ``sample_s`` seconds, or
+    """CPUs' worth of work that other processes did on this process's CPUs over ``sample_s`` seconds, or
     None where /proc/stat cannot be read."""
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
     before, own_before, t0 = _cpu_ticks(cpus), _own_seconds(), time.monotonic()

@@ -144,10 +144,12 @@ def start(
             replace_paths = run_files.run_entries(out)  # refuses anything that is not a run's own file
         ds = open_dataset(dataset)
         cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
-        widest = max(getattr(cfg.agent, "hidden", ()) or (0,))
-        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, cfg.train.steps, widest),
-                            threads=torch_threads.choose(cfg.train.threads).threads)  # fmt: skip
+        cfg.train = replace(cfg.train, threads=torch_threads.choose(cfg.train.threads).threads)
         run = _build(algo, ds, cfg, out)
+        widest = max(getattr(cfg.agent, "hidden", ()) or (0,))
+        work = cfg.train.batch_size * sum(p.numel() for p in run.agent.trainable_parameters())
+        cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, cfg.train.steps, widest,
+                                                               run.sampler.device.type, work))  # fmt: skip
         if replace_paths:
             run_files.clear_run(run_files.run_entries(out))  # listed again: what is there now, checked again
         write_json(out / CONFIG, {**run_files.marker("fit"), "mango_learn": __version__, "dataset": run.dataset,

@@ -84,3 +84,47 @@ def test_sampler_gather_limits_read_new_rows_every_call(monkeypatch):
     assert [(w, len(i)) for w, i in calls[:5]] == [(1, 1024), (1, 1024), (8, 1024), (8, 1024), (42, 6 * 1024)]
     local = [tuple(i.tolist()) for w, i in calls if w == 42]
     assert len(local) == 14 and len(set(local)) == 14
+
+
+def test_side_by_side_publishes_only_what_reproduces_on_a_quiet_machine():
+    from benchmarks.side_by_side import markdown_table, self_check
+
+    harness = {"mango/ihiql/1x8/small/fp32/eager": 30.0, "ogbench/hiql/small": 26.0}
+    assert self_check(harness, {"mango/ihiql/1x8/small/fp32/eager": 28.0, "ogbench/hiql/small": 25.0}, 0.02) == []
+    why = self_check(harness, {"mango/ihiql/1x8/small/fp32/eager": 24.0, "ogbench/hiql/small": 25.0}, 0.02)
+    assert why == ["mango/ihiql/1x8/small/fp32/eager: 30.00 ms in the harness, 24.00 ms alone (25% apart)"]
+    assert self_check(harness, {}, 0.35) == ["other processes used 35% of the pinned CPUs during the rounds"]
+    assert self_check(harness, {}, 0.0, checked=False) == ["--no-self-check: no figure was checked alone"]
+    row = {"cpu": "AMD EPYC", "isa": "AVX2", "threads": 1, "ogbench": "hiql", "mango": "ihiql", "factorization": "1x8",
+           "batch": 256, "hidden": [256, 256], "precision": "fp32", "mode": "eager", "ogbench_ms": 26.0,
+           "mango_ms": 30.0, "ratio": 1.154, "ogbench_gflop_per_s": 54.4, "mango_gflop_per_s": 43.7}  # fmt: skip
+    line = markdown_table({"rows": [row]}).splitlines()[2]
+    assert line == ("| AMD EPYC (AVX2) | 1 | HIQL | IHIQL | 1x8 | 256, 256×256 | fp32 | eager | 26.0 | 30.0 | 1.15× "
+                    "| 54.4 / 43.7 |")  # fmt: skip
+
+
+def test_side_by_side_sees_another_process_on_its_cpus():
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from benchmarks.side_by_side import LoadWatch
+
+    watch = LoadWatch()
+    with watch:
+        time.sleep(0.4)
+    quiet = watch.share
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    spinner = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{cpu}}})\n"
+                                "end = time.monotonic() + 20\nwhile time.monotonic() < end: pass"])  # fmt: skip
+    try:
+        time.sleep(0.5)
+        loaded = LoadWatch()
+        with loaded:
+            time.sleep(0.6)
+    finally:
+        spinner.kill()
+        spinner.wait()
+    assert loaded.share >= 0.7 / len(os.sched_getaffinity(0)), (quiet, loaded.share)
+    assert loaded.share > quiet

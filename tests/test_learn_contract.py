@@ -10,7 +10,7 @@ import torch
 import mango_data
 import mango_learn
 from mango_learn.agents import AGENTS
-from mango_learn.compiled import CompiledStep
+from mango_learn.compiled import AVX2_COMPILE_MAX_WORK, CompiledStep, compile_gains, resolve_compile
 from mango_learn.config import TrainConfig
 from mango_learn.train import gradient_step, resume, save_checkpoint, start, train
 
@@ -223,14 +223,15 @@ def test_train_compile_runs_inductors_code_like_eager(antmaze_2x4, tmp_path):
 @pytest.mark.parametrize(("algo", "steps", "setting", "hidden", "recorded"), [
     ("ihiql", 5_000, "auto", "32,32", "true"),  # long enough to pay for compiling
     ("ihiql", 4_999, "auto", "32,32", "false"),
-    ("ihiql", 5_000, "auto", "511,511", "true"),
+    ("gcmbc", 5_000, "auto", "511,511", "true"),  # the widest compiled (a step small enough for any CPU)
     ("ihiql", 1_000_000, "auto", "512,512,512", "false"),  # OGBench's networks: no gain measured
     ("gcomar", 5_000, "auto", "32,32", "true"),  # its losses' noise is drawn outside the graph
     ("igcivl", 10, "true", "512", "true"),
     ("igcivl", 1_000_000, "false", "32,32", "false"),
 ])  # fmt: skip
 def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, hidden, recorded, antmaze_2x4, tmp_path):
-    """What ``train.compile`` did is in config.json, so a resumed run keeps it (whatever --steps it gets)."""
+    """What ``train.compile`` did is in config.json, so a resumed run keeps it (whatever --steps it gets). These
+    steps are small enough (batch × parameters) to compile on any CPU (``compile_gains``)."""
     config = TrainConfig(steps=steps, compile=setting, **TRAIN)
     run = start(algo, str(antmaze_2x4), tmp_path / "run", config, {"hidden": hidden})
     run.release()
@@ -238,3 +239,23 @@ def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, hidd
     again = resume(tmp_path / "run", steps + 1)
     again.release()
     assert again.config.train.compile == recorded
+
+
+def test_compile_auto_compiles_only_where_it_is_measured_to_gain(monkeypatch, antmaze_2x4, tmp_path):
+    """An AVX2-only CPU compiles small steps only (batch × parameters up to AVX2_COMPILE_MAX_WORK: inductor's kernels
+    lose to ATen's where the kernels are the time); AVX-512 and CUDA compile any step of narrow networks."""
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    assert resolve_compile("auto", 10_000, 256, "cpu", AVX2_COMPILE_MAX_WORK) == "true"
+    assert resolve_compile("auto", 10_000, 256, "cpu", AVX2_COMPILE_MAX_WORK + 1) == "false"
+    assert resolve_compile("auto", 10_000, 256, "cuda", 10**12) == "true"
+    assert resolve_compile("true", 10, 512, "cpu", 10**12) == "true"
+    assert not compile_gains("cpu", 0)
+    # through start(): GCMBC at (256, 2×256) compiles, IHIQL at the same size does not
+    for algo, recorded in (("gcmbc", "true"), ("ihiql", "false")):
+        config = TrainConfig(steps=10_000, batch_size=256, compile="auto", seed=0)
+        run = start(algo, str(antmaze_2x4), tmp_path / algo, config, {"hidden": "256,256"})
+        run.release()
+        assert json.loads((tmp_path / algo / "config.json").read_text())["train"]["compile"] == recorded, algo
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    assert resolve_compile("auto", 10_000, 256, "cpu", 10**12) == "true"
+    assert resolve_compile("auto", 10_000, 512, "cpu", 10**12) == "false"

@@ -35,7 +35,7 @@ from mango_learn.agents import gcomar
 from mango_learn.agents.gcomar import GCOMAR, GCOMARConfig
 from mango_learn.agents.gcomiga import GCOMIGA, GCOMIGAConfig
 from mango_learn.data import AgentDims, Batch
-from mango_learn.train import gradient_step
+from mango_learn.train import adam, gradient_step
 
 FIXTURES = Path(__file__).parent / "reference" / "marl"
 RTOL = 1e-5
@@ -72,7 +72,7 @@ def mango_batch(f, global_views):
 
 def step(agent, batch):
     """One ``gradient_step`` with the trainer's optimizers: (metrics, {group: (grads before, after clipping)})."""
-    optimizers = {group: torch.optim.Adam(params, lr=agent.config.lr, foreach=True)
+    optimizers = {group: adam(params, agent.config.lr, torch.device("cpu"))
                   for group, params in agent.optimizer_groups().items()}  # fmt: skip
     names = {id(p): k for k, p in agent.named_parameters()}
     seen = {}

@@ -33,7 +33,7 @@ from mango_learn.agents.igcivl import IGCIVL
 from mango_learn.agents.ihiql import IHIQL
 from mango_learn.data import AgentDims, Batch, SamplerConfig
 from mango_learn.nets import ACTIVATIONS, GaussianActor, StackedLayerNorm, StackedMLP, length_normalize
-from mango_learn.train import gradient_step
+from mango_learn.train import adam, gradient_step
 
 FIXTURES = Path(__file__).parent / "reference" / "ogbench"
 
@@ -156,7 +156,7 @@ def mango_batch(arrays: dict[str, np.ndarray], key: str) -> Batch:
 
 def optimizers_of(agent: Agent) -> dict[str, torch.optim.Optimizer]:
     """One Adam per optimizer group, as the trainer builds them (``train._build``)."""
-    return {g: torch.optim.Adam(ps, lr=agent.config.lr, foreach=True) for g, ps in agent.optimizer_groups().items()}
+    return {g: adam(ps, agent.config.lr, torch.device("cpu")) for g, ps in agent.optimizer_groups().items()}
 
 
 def assert_tensor_close(got: torch.Tensor, expected: np.ndarray, what: str, rtol: float = RTOL) -> None:
