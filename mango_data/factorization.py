@@ -2,11 +2,12 @@
 
 The facts (joint addresses, actuator order, observation layouts, MaMuJoCo partitions) live in
 ``manifests/factorizations/*.toml``; this module only reads them and derives column indices. A user defines their own
-in a file of the same schema and names it ``FILE.toml:NAME``; every file, shipped or not, is checked key by key
-(every actuator controlled exactly once, known joints, columns that fit each layout) with one-line errors naming the
-file and the key. A dataset made from a user file records the factorization's whole definition in its manifest
-(``params.factorization_definition``), so it is read, validated and trained on without that file
-(``factorization_from_params``).
+in a file of the same schema and names it ``FILE.toml:NAME``; a file that gives only ``body = "ant"`` (a shipped
+body's name) and ``[factorizations.*]`` extends that shipped body (``extend_shipped_body``). Every file, shipped or
+not, is checked key by key (every actuator controlled exactly once, known joints, columns that fit each layout) with
+one-line errors naming the file and the key. A dataset made from a user file records the factorization's whole
+definition in its manifest (``params.factorization_definition``), so it is read, validated and trained on without
+that file (``factorization_from_params``).
 """
 
 from __future__ import annotations
@@ -169,7 +170,7 @@ def load_factorization(name: str, neighbour_depth: int = 0) -> Factorization:
         raise MangoError(f"factorization: expected a name, got {name!r}")
     if is_file_reference(name):
         path, _, key = name.rpartition(":")
-        body = files.read_toml(path, "factorization file")
+        body = extend_shipped_body(files.read_toml(path, "factorization file"), path)
         fact = build_factorization(body, key, path, neighbour_depth)
         return _with_definition(fact, body, key)
     for where, body in _body_files():
@@ -177,6 +178,27 @@ def load_factorization(name: str, neighbour_depth: int = 0) -> Factorization:
             return build_factorization(body, name, where, neighbour_depth)
     raise MangoError(f"unknown factorization {name!r}; known: {', '.join(factorization_names())}, "
                      "or FILE.toml:NAME for your own (docs/factorizations.md)")  # fmt: skip
+
+
+def shipped_bodies() -> dict[str, dict]:
+    """Each shipped body by its name (``ant``, ``point``): its file's parsed contents."""
+    return {body["body"]: body for _, body in _body_files()}
+
+
+def extend_shipped_body(body: object, where: str) -> object:
+    """A user file that gives only ``body`` (a shipped body's name) and ``[factorizations.*]`` extends that body: its
+    actuators, joints, edges and layouts are the shipped file's. A file that gives any of them defines its own body
+    and must give them all (``build_factorization`` checks every key either way)."""
+    if not isinstance(body, dict) or set(body) - {"body", "factorizations"} or "factorizations" not in body:
+        return body
+    name, shipped = body.get("body"), shipped_bodies()
+    if not isinstance(name, str):
+        return body  # build_factorization names the bad key
+    if name not in shipped:
+        raise MangoError(f"{where}: body: {name!r} is not a shipped body ({', '.join(sorted(shipped))}); a file "
+                         "that gives only body and [factorizations] extends a shipped body, otherwise give "
+                         "actuators, joints and layouts too")  # fmt: skip
+    return {**{k: v for k, v in shipped[name].items() if k != "factorizations"}, **body}
 
 
 def factorization_from_params(params: dict, where: str = "manifest") -> Factorization:

@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -135,4 +136,68 @@ def test_a_bad_user_file_through_the_cli(antmaze_npz, tmp_path):
     p = mango("convert", antmaze_npz, "--factorization", f"{path}:3p5", "--out", tmp_path / "ds")
     assert p.returncode == 1 and "Traceback" not in p.stderr and len(p.stderr.splitlines()) == 1
     assert "controlled by two agents" in p.stderr and str(path) in p.stderr
+    assert not (tmp_path / "ds").exists() and not list(tmp_path.glob(".ds*"))
+
+
+SHORT = """body = "ant"
+
+[factorizations.3p5]
+description = "three joints and five"
+agents = [
+    { name = "few", joints = ["hip_1", "ankle_1", "hip_2"] },
+    { name = "many", joints = ["ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4"] },
+]
+"""
+
+
+def test_a_user_file_may_name_a_shipped_body_and_give_only_its_partitions(antmaze_npz, tmp_path):
+    """``body = "ant"`` and ``[factorizations.*]`` alone: the shipped ant's actuators, joints, edges and layouts,
+    recorded whole in the manifest, so the dataset is the one a full copy of ant.toml makes, hash for hash."""
+    short = tmp_path / "short.toml"
+    short.write_text(SHORT)
+    full = user_file(tmp_path / "full.toml")
+    full.write_text(full.read_text().replace("[factorizations.3p5]\n", '[factorizations.3p5]\ndescription = '
+                                             '"three joints and five"\n'))  # fmt: skip
+    for path, out in ((short, "ds-short"), (full, "ds-full")):
+        p = mango("convert", antmaze_npz, "--factorization", f"{path}:3p5", "--out", tmp_path / out, "--quiet")
+        assert p.returncode == 0, p.stderr
+    a, b = (json.loads((tmp_path / d / "manifest.json").read_text()) for d in ("ds-short", "ds-full"))
+    definition = a["params"]["factorization_definition"]
+    shipped = tomllib.loads(ANT_TOML.read_text())
+    assert definition == {**{k: v for k, v in shipped.items() if k != "factorizations"},
+                          "factorizations": {"3p5": tomllib.loads(SHORT)["factorizations"]["3p5"]}}  # fmt: skip
+    assert definition["actuators"] == ACTUATORS and sorted(definition["layouts"]) == ["antmaze", "antsoccer"]
+    assert a["content_sha256"] == b["content_sha256"] and a["agents"] == b["agents"]
+    assert [len(x["obs_columns"]) for x in a["agents"]] == [13 + 3 + 3, 13 + 5 + 5]
+    short.unlink()  # the manifest's copy is complete: validated and inspected without the file
+    assert mango("validate", tmp_path / "ds-short", "--deep").returncode == 0
+    assert "3p5 on the antmaze layout" in mango("inspect", tmp_path / "ds-short").stdout
+
+
+def test_a_user_file_extends_the_point_mass_too(tmp_path):
+    path = tmp_path / "swap.toml"
+    path.write_text('body = "point"\n[factorizations.yx]\nagents = [{ name = "y", joints = ["bally"] }, '
+                    '{ name = "x", joints = ["ballx"] }]\n')  # fmt: skip
+    fact = load_factorization(f"{path}:yx")
+    assert [list(a.action_columns) for a in fact.agent_columns(fact.layout_for_width(2, "x"))] == [[1], [0]]
+    assert fact.definition["layouts"]["pointmaze"]["width"] == 2 and set(fact.definition["factorizations"]) == {"yx"}
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ('body = "spider"\n[factorizations.a]\nagents = []\n',
+     r": body: 'spider' is not a shipped body \(ant, point\); a file that gives only body and \[factorizations\] "
+     r"extends a shipped body, otherwise give actuators, joints and layouts too"),
+    (SHORT.replace('body = "ant"', 'body = "ant"\njoints = []'), r": actuators: missing"),
+    (SHORT.replace('"hip_2"] }', '"hip_9"] }'),
+     r": factorizations\.3p5\.agents\[0\]\.joints\[2\]: unknown joint 'hip_9'; known: hip_1, "),
+    (SHORT.replace('"ankle_4"] }', '"hip_1"] }'),
+     r": factorizations\.3p5\.agents\[1\]\.joints: actuator 'hip_1' is controlled by two agents"),
+])  # fmt: skip
+def test_a_bad_extending_file_is_one_line_through_the_cli(antmaze_npz, tmp_path, text, message):
+    path = tmp_path / "mine.toml"
+    path.write_text(text)
+    name = "a" if "spider" in text else "3p5"
+    p = mango("convert", antmaze_npz, "--factorization", f"{path}:{name}", "--out", tmp_path / "ds")
+    assert p.returncode == 1 and "Traceback" not in p.stderr and len(p.stderr.splitlines()) == 1, p.stderr
+    assert re.search("^Error: " + re.escape(str(path)) + message, p.stderr), p.stderr
     assert not (tmp_path / "ds").exists() and not list(tmp_path.glob(".ds*"))
