@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 import click
 
@@ -98,7 +99,7 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
              threads: int, quiet: bool) -> None:  # fmt: skip
     """Evaluate RUN in the simulator and print the success rates: a locomotion run on each task's goal (OGBench's
     protocol), a manipulation run closed loop on held-out demonstrations' goals (--demos; docs/evaluation.md)."""
-    require("learn", "maniskill" if demos else "sim")
+    require("learn", "maniskill" if demos or _is_manipulation_run(run) else "sim")
     from mango_learn.evaluate import evaluate as run_eval
 
     task_ids = tuple(numbers.parse_int(t, f"--tasks {tasks!r}", 1, 1 << 20) for t in tasks.split(",") if t.strip())
@@ -125,6 +126,21 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     click.echo(f"overall success {result['overall_success']:.3f} on {result['env']} ({result['algo']}, step "
                f"{result['step']}, {result['wall_s']:.1f}s, {result['threads']} torch "
                f"thread{'s' * (result['threads'] != 1)})")  # fmt: skip
+
+
+def _is_manipulation_run(run: str) -> bool:
+    """Whether RUN was trained on a manipulation dataset (its ``config.json`` records a per-robot dataset), so that
+    its evaluation needs ManiSkill (the maniskill extra), not OGBench's simulators; read without importing torch.
+    False where the config cannot be read: ``eval`` then says why, once the extras are there."""
+    from mango_data import files
+    from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
+
+    try:
+        config = files.read_json(Path(run) / "config.json", "run config", limit=16 << 20)
+    except (MangoError, OSError, ValueError):
+        return False
+    dataset = config.get("dataset") if isinstance(config, dict) else None
+    return isinstance(dataset, dict) and dataset.get("factorization") == PER_ROBOT
 
 
 @cli.command()

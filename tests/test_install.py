@@ -128,3 +128,48 @@ def test_a_command_that_needs_an_extra_names_it(data_only, cli, args, needs, tmp
 def test_the_learners_help_works_without_torch(data_only):
     assert "fit" in ok(data_only("mango_learn.cli", "--help"))
     assert "mango-learn" in ok(data_only("mango_learn.cli", "--version"))
+
+
+SIM = ("mujoco", "ogbench", "dm_control")  # the sim extra's own packages (ManiSkill brings Gymnasium itself)
+
+
+def _without(blocked: tuple[str, ...], root: Path, fake: tuple[str, ...] = ()) -> dict:
+    """An environment where ``blocked`` cannot be imported and each of ``fake`` is an installed, empty package."""
+    site = root / "site"
+    site.mkdir(parents=True, exist_ok=True)
+    (site / "sitecustomize.py").write_text(BLOCKER.replace(repr(OPTIONAL), repr(blocked)))
+    for name in fake:
+        (site / name).mkdir(exist_ok=True)
+        (site / name / "__init__.py").write_text("")
+    path = os.pathsep.join([str(site), str(Path(__file__).parents[1])])
+    return {**os.environ, "MANGO_OFFLINE": "1", "PYTHONPATH": path}
+
+
+def _learn(env: dict, *args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mango_learn.cli", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=300)  # fmt: skip
+
+
+def test_evaluating_a_maniskill_run_needs_the_maniskill_extra_not_sim(tmp_path, antmaze_npz):
+    h5 = helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", steps=[6, 5], height=8, width=8)
+    runs = {}
+    for name, source, extra in (("lift", h5, ["--image-size", "8"]), ("maze", antmaze_npz, ["-f", "2x4"])):
+        ok(subprocess.run([sys.executable, "-m", "mango_data.cli", "convert", source, "--out", tmp_path / name,
+                           "--quiet", *extra], capture_output=True, text=True))  # fmt: skip
+        runs[name] = tmp_path / f"run-{name}"
+        ok(_learn(os.environ, "fit", "gcmbc", tmp_path / name, "--out", runs[name], "--steps", "2", "--batch-size",
+                  "8", "--hidden", "8", "--quiet"))  # fmt: skip
+    neither = _without((*SIM, "mani_skill", "sapien"), tmp_path / "neither")
+    for args in ([runs["lift"]], [runs["lift"], "--demos", h5]):
+        p = _learn(neither, "eval", *args)
+        assert p.returncode == 1 and len(p.stderr.splitlines()) == 1, p.stderr
+        assert p.stderr == ("Error: this command needs ManiSkill (maniskill), not installed: pip install torch==2.13.0 "
+                            "first (the CPU build), then pip install 'mango[maniskill]'\n")  # fmt: skip
+    p = _learn(neither, "eval", runs["maze"])  # a locomotion run is evaluated in OGBench's simulator
+    assert p.returncode == 1 and "MuJoCo, OGBench (sim)" in p.stderr and "mango[sim]" in p.stderr, p.stderr
+    # with ManiSkill there (an empty stand-in) and no MuJoCo or OGBench, eval gets past the extras to its own checks
+    maniskill_only = _without(SIM, tmp_path / "maniskill", fake=("mani_skill",))
+    p = _learn(maniskill_only, "eval", runs["lift"])
+    assert p.returncode == 1 and "Traceback" not in p.stderr and len(p.stderr.splitlines()) == 1, p.stderr
+    assert p.stderr.startswith(f"Error: {runs['lift']}: a manipulation run is evaluated on held-out demonstrations: "
+                               "pass --demos FILE.h5"), p.stderr  # fmt: skip
