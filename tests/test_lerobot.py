@@ -235,7 +235,7 @@ def test_a_generic_lerobot_dataset_converts_as_one_robot(entity_export, entity_d
     meta["robot_type"] = "bimanual"
     (tmp_path / "lr/meta/info.json").write_text(json.dumps(meta))
     r = run("convert", tmp_path / "lr", "--out", tmp_path / "ds", "--image-size", 32)
-    assert r.exit_code == 0 and "19 rows, 3 episodes, 1 agents" in r.output, r.output
+    assert r.exit_code == 0 and "19 rows, 3 episodes, 1 agent, " in r.output, r.output
     b, a = mango_data.open(str(tmp_path / "ds")), mango_data.open(str(entity_ds))
     assert [x.name for x in b.agents] == ["bimanual"] and b.manifest["params"]["layout"] == "lerobot-v3"
     assert b.manifest["params"]["global_cameras"] == ["wrist_0", "wrist_1", "overhead"]
@@ -243,6 +243,59 @@ def test_a_generic_lerobot_dataset_converts_as_one_robot(entity_export, entity_d
     np.testing.assert_array_equal(b.episode_ends, a.episode_ends)
     assert b.agents[0].obs_names[:2] == ("left/q0", "left/q1")
     assert b.manifest["source"][0]["format"] == "lerobot-v3" and len(b.manifest["source"][0]["sha256"]) == 64
+
+
+def test_a_lerobot_import_reads_as_robot_data_in_convert_and_inspect(entity_export, tmp_path):
+    """What a new user saw after importing a LeRobot dataset: "1 agents", the simulator warning, ``env None`` and
+    "per agent camera" beside an agent with no camera. One robot, no simulator (and no warning about it), its videos
+    global cameras, and inspect saying so in the images line and the camera column alike."""
+    shutil.copytree(entity_export, tmp_path / "lr")
+    _edit_info(tmp_path / "lr", lambda m: (m.pop("mango"), m.update(robot_type="so100")))
+    r = CliRunner().invoke(cli, ["convert", str(tmp_path / "lr"), "--out", str(tmp_path / "ds"), "--image-size", "32",
+                                 "--quiet"])  # fmt: skip
+    assert r.exit_code == 0 and r.stderr == "", r.output
+    sha = mango_data.open(str(tmp_path / "ds")).manifest["content_sha256"]
+    assert r.stdout == f"wrote {tmp_path / 'ds'}: 19 rows, 3 episodes, 1 agent, 1 shard(s)\ncontent_sha256 {sha}\n"
+    lines = run("inspect", tmp_path / "ds").output.splitlines()
+    assert lines[2].endswith("  [lr/train, no simulator (real-robot data)]"), lines[2]
+    images = next(x for x in lines if x.startswith("images "))
+    assert images.startswith("images          32x32: no agent camera, global wrist_0, wrist_1, overhead ("), images
+    header = next(i for i, x in enumerate(lines) if x.startswith("#  agent"))
+    assert lines[header].split()[:3] == ["#", "agent", "camera"] and lines[header + 2].split()[:3] == ["0", "so100",
+                                                                                                     "-"]  # fmt: skip
+    # the Mango export it came from: two arms with a camera each, and a simulator
+    lines = run("inspect", _imported(entity_export, tmp_path)).output.splitlines()
+    assert lines[2].endswith(", env LiftBarrier-rf]"), lines[2]
+    images = next(x for x in lines if x.startswith("images "))
+    assert images.startswith("images          64x64: per agent camera, global overhead ("), images
+    rows = [x.split()[:3] for x in lines[lines.index(next(x for x in lines if x.startswith("#  agent"))) + 2:][:2]]
+    assert rows == [["0", "left", "wrist_0"], ["1", "right", "wrist_1"]]
+
+
+def _imported(export: Path, tmp_path: Path) -> Path:
+    r = run("convert", export, "--out", tmp_path / "mango", "--quiet")
+    assert r.exit_code == 0 and r.stderr == "", r.output
+    return tmp_path / "mango"
+
+
+def test_robot_logs_convert_without_a_simulator_warning_and_one_agent_is_singular(tmp_path):
+    from tests import helpers
+
+    log = helpers.robot_log_mcap(tmp_path / "robot.mcap")
+    mapping = tmp_path / "map.toml"
+    one = helpers.ROBOT_MAPPING.format(by="topic")
+    mapping.write_text(one[: one.index('[[agents]]\nname = "right"')])  # the left arm alone
+    r = CliRunner().invoke(cli, ["convert", str(log), "--mapping", str(mapping), "--out", str(tmp_path / "ds"),
+                                 "--quiet"])  # fmt: skip
+    assert r.exit_code == 0 and r.stderr == "", r.output
+    assert r.stdout.startswith(f"wrote {tmp_path / 'ds'}: ") and ", 2 episodes, 1 agent, 1 shard(s)\n" in r.stdout
+    assert run("inspect", tmp_path / "ds").output.splitlines()[2].endswith(", no simulator (real-robot data)]")
+    # an OGBench-shaped file whose name pairs with no simulator still gets the warning: there --env helps
+    npz = helpers.uneven_episodes(tmp_path / "mine.npz", [20, 30])
+    r = CliRunner().invoke(cli, ["convert", str(npz), "-f", "2x4", "--out", str(tmp_path / "am"), "--quiet"])
+    assert r.exit_code == 0 and r.stderr.startswith(f"warning: no simulator is known for {tmp_path / 'am'} ("), r.output
+    assert ", 2 agents, " in r.stdout
+    assert run("inspect", tmp_path / "am").output.splitlines()[2].endswith(", no simulator known]")
 
 
 def _rewrite_data(root: Path, edit) -> None:
@@ -470,7 +523,7 @@ def test_a_dataset_lerobot_wrote_converts(tmp_path, lerobot_python):
     in_lerobot(lerobot_python, LEROBOT_READER, made, tmp_path / "items.npz", home=tmp_path)
     items = np.load(tmp_path / "items.npz")
     r = run("convert", made, "--out", tmp_path / "ds", "--image-size", 32)
-    assert r.exit_code == 0 and "12 rows, 2 episodes, 1 agents" in r.output, r.output
+    assert r.exit_code == 0 and "12 rows, 2 episodes, 1 agent, " in r.output, r.output
     ds = mango_data.open(str(tmp_path / "ds"))
     np.testing.assert_array_equal(ds.episode_ends, [5, 12])
     np.testing.assert_array_equal(ds.array("data/state"), items["observation.state"])

@@ -67,7 +67,7 @@ def test_a_one_joint_lerobot_robot_converts_exactly(tmp_path):
     out = tmp_path / "ds"
     run = mango("convert", src, "--out", out, cwd=tmp_path)
     assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
-    assert "19 rows, 3 episodes, 1 agents" in run.stdout, run.stdout
+    assert "19 rows, 3 episodes, 1 agent, " in run.stdout, run.stdout
     ds = mango_data.open(str(out))
     np.testing.assert_array_equal(ds.array("data/state"), values["state"])
     np.testing.assert_array_equal(ds.array("data/action"), values["action"])

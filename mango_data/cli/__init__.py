@@ -131,12 +131,16 @@ def convert(quiet: bool, **options) -> None:
         if failed:
             sys.exit(1)
         return
+    from mango_data.sources import is_robot_recording
+
     manifest, events = result.manifest, result.shard_events
+    agents = len(manifest["agents"])
     click.echo(
         f"wrote {out}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, "
-        f"{len(manifest['agents'])} agents, {len(manifest['shards'])} shard(s)"
+        f"{agents} agent{'s' * (agents != 1)}, {len(manifest['shards'])} shard(s)"
     )
-    if not (manifest.get("dataset") or {}).get("env"):
+    robot = is_robot_recording(manifest["params"].get("layout"))  # no simulator expected: nothing to warn about
+    if not (manifest.get("dataset") or {}).get("env") and not robot:
         click.echo(f"warning: no simulator is known for {out} (not a recipe, and its file name is not an OGBench "
                    "dataset's); pass --env so that eval and plot can use it", err=True)  # fmt: skip
     if options["resume"]:

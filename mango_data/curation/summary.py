@@ -77,7 +77,7 @@ def format_summary(s: dict) -> str:
         f"{s['name']}  ({s['path']})",
         f"content_sha256  {s['content_sha256']}",
         f"source          {', '.join(f['name'] + ' sha256:' + f['sha256'][:12] for f in s['source'])}"
-        f"  [{ds.get('name')}/{ds.get('split')}, env {ds.get('env')}]",
+        f"  [{ds.get('name')}/{ds.get('split')}, {_simulator(ds.get('env'), p.get('layout'))}]",
         f"rows            {s['rows']:,} ({s['valid_rows']:,} valid transitions) in {s['episodes']:,} episodes "
         f"(length {el['min']}..{el['max']}, mean {el['mean']:.1f}), {s['shards']} shard(s)",
         f"factorization   {p['factorization']} on the {p.get('layout')} layout, neighbour depth "
@@ -94,9 +94,7 @@ def format_summary(s: dict) -> str:
         head.insert(-1, f"lineage         {describe_lineage(lineage)}")
     if s.get("kind") == "multi-entity":
         stages = p.get("goal_stages")
-        head.insert(-1, f"images          {p['image_size']}x{p['image_size']} per agent camera"
-                        + (f", global {', '.join(p['global_cameras'])}" if p.get("global_cameras") else "")
-                        + f" ({p['image_resize']})" if p.get("image_size") else "images          none")
+        head.insert(-1, f"images          {_images(p, s['agents'])}")
         if stages:
             head.insert(-1, f"goal stages     {len(stages['fractions'])} per episode at {stages['fractions']} of the "
                             f"way to its {'first success' if stages['anchor'] == 'success' else 'end'}")
@@ -128,6 +126,28 @@ def format_summary(s: dict) -> str:
             _table(["array", "shape", "dtype", "mean", "std", "min", "max"], array_rows),
         ]
     )
+
+
+def _simulator(env: object, layout: object) -> str:
+    """The source line's simulator: ``env antmaze-large-v0``; for robot recordings without one, saying so."""
+    from mango_data.sources import is_robot_recording
+
+    if env:
+        return f"env {env}"
+    return "no simulator (real-robot data)" if is_robot_recording(layout) else "no simulator known"
+
+
+def _images(p: dict, agents: list[dict]) -> str:
+    """The images line: the frame size, which agents have a camera of their own, the global cameras, the resize."""
+    size = p.get("image_size")
+    if not size:
+        return "none"
+    own = [a["camera"] for a in agents if a.get("camera")]
+    views = "per agent camera" if len(own) == len(agents) else (
+        f"{len(own)} of {len(agents)} agents with a camera" if own else "no agent camera")
+    cameras = p.get("global_cameras") or []
+    where = f", global {', '.join(cameras)}" if cameras else ""
+    return f"{size}x{size}: {views}{where} ({p['image_resize']})"
 
 
 def _ranges(cols: list[int]) -> str:

@@ -16,6 +16,17 @@ from mango_data.sources.base import JointControlSource, MultiEntitySource
 MANIPULATION_SUFFIXES = (".h5", ".zarr")
 
 
+def is_robot_recording(layout: object) -> bool:
+    """Whether a dataset whose ``params.layout`` is ``layout`` was recorded from robots rather than simulated: a
+    LeRobot dataset, or MCAP robot logs. Such a dataset names no simulator unless its conversion was told one
+    (``--env``, or the mapping's ``env``), and that is expected: Mango's ``eval`` and ``plot`` know OGBench's and
+    ManiSkill's simulators only."""
+    from mango_data.sources.lerobot import FORMAT as LEROBOT
+    from mango_data.sources.mcap import FORMAT as MCAP
+
+    return layout in (LEROBOT, MCAP)
+
+
 def is_manipulation_source(path: str | Path) -> bool:
     """A ManiSkill / RoboFactory trajectory file (.h5) or RoboFactory Diffusion Policy zarr."""
     return Path(path).suffix in MANIPULATION_SUFFIXES
