@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files, numbers
-from mango_data.convert.images import resize_frames
+from mango_data.convert.images import DEFAULT_FIT, check_fit, resize_frames
 from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
 from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec, checked_env_kwargs
@@ -81,7 +81,8 @@ class EpisodeResult:
 
 
 def demo_goals(demos: Path, uids: tuple[str, ...], cameras: tuple[str | None, ...], image_size: int,
-               episodes: int, stages: GoalStages | None = None) -> tuple[list[DemoGoal], dict]:  # fmt: skip
+               episodes: int, stages: GoalStages | None = None,
+               image_fit: str = DEFAULT_FIT) -> tuple[list[DemoGoal], dict]:  # fmt: skip
     """The first ``episodes`` successful demonstrations of ``demos`` as goals (their success frames, or their
     ``stages``), and the file's env_info with each agent's joint-position columns (``qpos``)."""
     source = load_h5(demos)
@@ -99,7 +100,8 @@ def demo_goals(demos: Path, uids: tuple[str, ...], cameras: tuple[str | None, ..
         images: list = [None] * (len(rows) + 1)
         if image_size:
             offsets = np.asarray([*rows, lo]) - lo  # the goals' frames, then the first
-            per_camera = [resize_frames(source.frames.read(cam, e)[offsets], image_size) for cam in cameras]
+            per_camera = [resize_frames(source.frames.read(cam, e)[offsets], image_size, image_fit)
+                          for cam in cameras]  # fmt: skip
             images = [tuple(frames[j] for frames in per_camera) for j in range(len(rows) + 1)]
         frames = tuple(GoalFrame(row - int(lo), tuple(o[row] for o in source.obs), images[j])
                        for j, row in enumerate(rows))  # fmt: skip
@@ -158,14 +160,15 @@ def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20,
     cameras = tuple(a.get("camera") for a in agents)
     if image_size and not all(cameras):
         raise MangoError("the run sees camera images, but its dataset names no camera for some agent")
-    goals, info = demo_goals(demos, uids, cameras, image_size, episodes, goal_stages)
+    fit = check_fit(policy.config["dataset"].get("image_fit") or "stretch", "the run's dataset.image_fit")
+    goals, info = demo_goals(demos, uids, cameras, image_size, episodes, goal_stages, fit)
     if info["env_id"] != env_id:
         raise MangoError(f"{demos}: its demonstrations were recorded in {info['env_id']}, not {env_id}")
     limit = info["max_episode_steps"] or 500
     kwargs = checked_env_kwargs(env_id, info["env_kwargs"], str(demos.with_suffix(".json")))
     if not image_size:  # a state-only run: the same physics, without rendering the cameras it does not see
         kwargs["obs_mode"] = "state_dict"
-    spec = RolloutSpec(env_id, kwargs, limit, uids, cameras, image_size)
+    spec = RolloutSpec(env_id, kwargs, limit, uids, cameras, image_size, fit)
     columns = [np.asarray(a["action_columns"]) for a in agents]
     agent_ids = range(len(uids))
     results: list[EpisodeResult] = []

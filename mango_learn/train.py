@@ -100,6 +100,7 @@ def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
         "state_dim": sampler.dims.state_dim,
         "joint_action_dim": sampler.dims.joint_action_dim,
         "image_size": sampler.dims.image_size,
+        "image_fit": ds.manifest["params"].get("image_fit"),  # how its frames were made square (None: stretch)
         "global_cameras": sampler.global_cameras,
         "action_scale": sampler.action_scale.to_json() if sampler.action_scale is not None else None,
     }

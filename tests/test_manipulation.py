@@ -151,9 +151,24 @@ def test_resize_is_an_area_average():
     np.testing.assert_array_equal(out[0, 1, 1], [10, 20, 30])
     np.testing.assert_array_equal(out[0, 0, 1], [0, 0, 0])
     big = np.random.default_rng(0).integers(0, 256, (2, 24, 32, 3), dtype=np.uint8)
-    expected = np.asarray(Image.fromarray(big[1]).resize((8, 8), Image.Resampling.BOX))
-    np.testing.assert_array_equal(resize_frames(big, 8)[1], expected)
-    assert resize_frames(big[:, :8, :8], 8).tobytes() == big[:, :8, :8].tobytes()  # already the size: unchanged
+    stretched = np.asarray(Image.fromarray(big[1]).resize((8, 8), Image.Resampling.BOX))
+    np.testing.assert_array_equal(resize_frames(big, 8, "stretch")[1], stretched)
+    cropped = np.asarray(Image.fromarray(big[1][:, 4:28]).resize((8, 8), Image.Resampling.BOX))  # the centred 24x24
+    np.testing.assert_array_equal(resize_frames(big, 8, "crop")[1], cropped)
+    np.testing.assert_array_equal(resize_frames(big, 8)[1], cropped)  # crop is the default
+    padded = resize_frames(big, 8, "pad")[1]  # 32 wide -> 8, so 24 high -> 6, centred: rows 1..6
+    assert not padded[0].any() and not padded[7].any()
+    np.testing.assert_array_equal(padded[1:7], np.asarray(Image.fromarray(big[1]).resize((8, 6), Image.Resampling.BOX)))
+    tall = np.ascontiguousarray(big.transpose(0, 2, 1, 3))  # 32 high, 24 wide: the bands are columns
+    np.testing.assert_array_equal(resize_frames(tall, 8, "pad")[1][:, 1:7],
+                                  np.asarray(Image.fromarray(tall[1]).resize((6, 8), Image.Resampling.BOX)))
+    assert not resize_frames(tall, 8, "pad")[:, :, [0, 7]].any()
+    np.testing.assert_array_equal(resize_frames(tall, 8, "crop")[1],
+                                  np.asarray(Image.fromarray(tall[1][4:28]).resize((8, 8), Image.Resampling.BOX)))
+    square = big[:, :, :24]
+    assert len({resize_frames(square, 8, fit).tobytes() for fit in ("crop", "pad", "stretch")}) == 1  # all agree
+    for fit in ("crop", "pad", "stretch"):  # already the size: unchanged
+        assert resize_frames(big[:, :8, :8], 8, fit).tobytes() == big[:, :8, :8].tobytes()
 
 
 def test_goal_stages():

@@ -93,6 +93,9 @@ def cli() -> None:
 @click.option("--reward-threshold", default=0.5, show_default=True, type=numbers.Real(0.0, lo_open=True))
 @click.option("--image-size", type=numbers.Integer(1, 4096),
               help="Manipulation: camera frames become SxS [default: 64, or the recipe's].")
+@click.option("--image-fit", type=click.Choice(["crop", "pad", "stretch"]),
+              help="Manipulation: how a non-square frame becomes SxS: crop (the centred square, aspect ratio kept), "
+              "pad (the whole frame on black bands) or stretch (aspect ratio not kept) [default: crop].")
 @click.option("--goal-stages", help="Manipulation: sequential goals, e.g. 0.2,0.4,0.6,0.8,1 or success.")
 @click.option("--mapping", type=click.Path(dir_okay=False, path_type=Path),
               help="MCAP robot logs: the TOML mapping of topics to agents (not needed for Mango's own exports).")

@@ -16,6 +16,7 @@ from pathlib import Path
 from mango_data import files
 from mango_data.convert.batch import convert_pattern
 from mango_data.convert.entities import FACTORIZATION, EntityOptions, convert_entities
+from mango_data.convert.images import DEFAULT_FIT
 from mango_data.convert.joint import ConvertOptions, convert
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
@@ -55,6 +56,7 @@ class ConvertRequest:
     reward_miss: float = -1.0
     reward_threshold: float = 0.5
     image_size: int | None = None
+    image_fit: str | None = None  # crop, pad or stretch [default: crop]
     goal_stages: str | None = None
     mapping: Path | None = None
     env: str | None = None  # the simulator the data comes from [default: the recipe's, or the file name's]
@@ -111,11 +113,14 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
         if r.mapping is None:
             if r.env:
                 raise MangoError("--env applies to conversions; a Mango export keeps its own env")
+            if r.image_fit:
+                raise MangoError("--image-fit applies to conversions; a Mango export keeps its own frames")
             done.manifest = import_mango_mcap(paths, r.out, r.force, r.resume)
         else:
-            options = EntityOptions(image_size=r.image_size if r.image_size is not None else 64, seed=r.seed,
-                                    goals=goals, reward=reward, shard_rows=r.shard_rows, workers=r.workers,
-                                    force=r.force, resume=r.resume, env=r.env)  # fmt: skip
+            options = EntityOptions(image_size=r.image_size if r.image_size is not None else 64,
+                                    image_fit=r.image_fit or DEFAULT_FIT, seed=r.seed, goals=goals, reward=reward,
+                                    shard_rows=r.shard_rows, workers=r.workers, force=r.force, resume=r.resume,
+                                    env=r.env)  # fmt: skip
             done.manifest = convert_entities(read_mapped_mcap(paths, r.mapping), r.out, options, progress=progress,
                                              on_shard=on_shard)  # fmt: skip
     elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
@@ -124,8 +129,9 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
         done.manifest = convert_entities(list(sources), r.out, _entity_options(r, rec, goals, reward), recipe=rec,
                                          progress=progress, on_shard=on_shard)  # fmt: skip
     else:
-        if r.image_size is not None or r.goal_stages:
-            raise MangoError("--image-size and --goal-stages apply to manipulation sources (.h5, .zarr)")
+        if r.image_size is not None or r.image_fit is not None or r.goal_stages:
+            raise MangoError("--image-size, --image-fit and --goal-stages apply to manipulation sources (.h5, .zarr, "
+                             "MCAP robot logs, LeRobot datasets)")
         if len(sources) != 1:
             raise MangoError(f"{', '.join(map(str, sources))}: convert one OGBench .npz file at a time")
         if not factorization:
@@ -161,7 +167,7 @@ def _convert_lerobot(r: ConvertRequest, sources, options: EntityOptions, rec: Re
         return convert_entities(load_lerobot(sources[0]), r.out, options, recipe=rec, progress=progress,
                                 on_shard=on_shard)  # fmt: skip
     given = [o for o, v in (("--env", r.env), ("--resume", r.resume), ("--image-size", r.image_size),
-                            ("--goal-stages", r.goal_stages)) if v]  # fmt: skip
+                            ("--image-fit", r.image_fit), ("--goal-stages", r.goal_stages)) if v]  # fmt: skip
     if given:
         raise MangoError(f"{sources[0]}: {', '.join(given)} apply to conversions; a Mango export keeps its own")
     base, arrays, ends = read_mango_lerobot(sources[0])
@@ -172,7 +178,8 @@ def _entity_options(r: ConvertRequest, rec: Recipe | None, goals: GoalSampling, 
     stages = r.goal_stages or (rec.goal_stages if rec else None)
     return EntityOptions(
         image_size=r.image_size if r.image_size is not None else (rec.image_size if rec else 64),
-        seed=r.seed, goals=goals, reward=reward, goal_stages=GoalStages.parse(stages) if stages else None,
+        image_fit=r.image_fit or DEFAULT_FIT, seed=r.seed, goals=goals, reward=reward,
+        goal_stages=GoalStages.parse(stages) if stages else None,
         shard_rows=r.shard_rows, workers=r.workers, force=r.force, resume=r.resume, env=r.env,
     )  # fmt: skip
 
@@ -182,8 +189,8 @@ def _refuse_per_recipe_options(r: ConvertRequest) -> None:
     given = dict(sources=r.sources, factorization=r.factorization, neighbour_depth=r.neighbour_depth,
                  p_cur=r.p_cur != 0.2, p_traj=r.p_traj != 0.5, p_rand=r.p_rand != 0.3, offsets=r.offsets != "geometric",
                  discount=r.discount, reward=r.reward_kind != "index", reward_hit=r.reward_hit != 0.0,
-                 reward_miss=r.reward_miss != -1.0, image_size=r.image_size, goal_stages=r.goal_stages,
-                 mapping=r.mapping, env=r.env)  # fmt: skip
+                 reward_miss=r.reward_miss != -1.0, image_size=r.image_size, image_fit=r.image_fit,
+                 goal_stages=r.goal_stages, mapping=r.mapping, env=r.env)  # fmt: skip
     extra = [k for k, v in given.items() if v]
     if extra:
         raise MangoError(f"--recipe {r.recipe!r} converts each recipe with its own settings; drop "

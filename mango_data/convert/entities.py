@@ -4,10 +4,10 @@
 One row per observation: a ManiSkill trajectory of T actions gives T+1 rows, the last with a zero action and
 ``data/valid`` false, so the final state (where a successful demo reaches its goal) can be a goal. Per agent k:
 ``data/agents/k/obs`` its proprioception (qpos ‖ qvel), ``action``, ``goal`` (its obs at ``goal_index``) and
-``image`` (its camera at ``--image-size``, see ``mango_data.convert.images``); global cameras go to
-``data/images/<name>``; ``data/reward`` is [R, N], one goal reward per agent (``mango_data.relabel.entity_rewards``;
-``distance``: within the threshold on the agent's own observation columns). Image goals are given by ``goal_index``,
-not copied. See docs/format.md.
+``image`` (its camera at ``--image-size``, fitted by ``--image-fit``, see ``mango_data.convert.images``); global
+cameras go to ``data/images/<name>``; ``data/reward`` is [R, N], one goal reward per agent
+(``mango_data.relabel.entity_rewards``; ``distance``: within the threshold on the agent's own observation columns).
+Image goals are given by ``goal_index``, not copied. See docs/format.md.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data.convert.images import RESIZE, resize_frames
+from mango_data.convert.images import DEFAULT_FIT, check_fit, resize_description, resize_frames
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats
@@ -47,6 +47,7 @@ class EntityOptions:
     """Everything that decides a manipulation conversion's output (besides the sources)."""
 
     image_size: int = 64  # S: every camera frame becomes S×S (0: no images)
+    image_fit: str = DEFAULT_FIT  # how a non-square frame becomes square: crop, pad or stretch
     seed: int = 0  # seed of the goal relabeling
     goals: GoalSampling = field(default_factory=GoalSampling)
     reward: RewardSpec = field(default_factory=RewardSpec)
@@ -68,10 +69,11 @@ class _EntityBlock:
     hi: int
 
 
-def _episode_frames(reader: FrameReader, cameras: tuple[str, ...], episode: int, size: int) -> dict[str, np.ndarray]:
-    """One episode's frames of every camera at ``size`` (run in a worker thread: PIL and the zarr codecs release
-    the GIL)."""
-    return {c: resize_frames(reader.read(c, episode), size) for c in cameras}
+def _episode_frames(reader: FrameReader, cameras: tuple[str, ...], episode: int, size: int,
+                    fit: str) -> dict[str, np.ndarray]:  # fmt: skip
+    """One episode's frames of every camera at ``size``, fitted by ``fit`` (run in a worker thread: PIL and the zarr
+    codecs release the GIL)."""
+    return {c: resize_frames(reader.read(c, episode), size, fit) for c in cameras}
 
 
 class _Frames:
@@ -79,8 +81,9 @@ class _Frames:
 
     AHEAD = 4  # episodes read ahead per worker
 
-    def __init__(self, src: MultiEntitySource, size: int, pool: ThreadPoolExecutor | None, workers: int) -> None:
-        self.src, self.size, self.pool = src, size, pool
+    def __init__(self, src: MultiEntitySource, size: int, fit: str, pool: ThreadPoolExecutor | None,
+                 workers: int) -> None:  # fmt: skip
+        self.src, self.size, self.fit, self.pool = src, size, fit, pool
         self.ahead = self.AHEAD * workers
         self.cameras = tuple(c.name for c in src.cameras)
         self.ends = src.episode_ends
@@ -92,7 +95,7 @@ class _Frames:
         if episode in self.done:
             return self.done[episode]
         if self.pool is None:
-            frames = _episode_frames(self.src.frames, self.cameras, episode, self.size)
+            frames = _episode_frames(self.src.frames, self.cameras, episode, self.size, self.fit)
         else:
             window = episode + self.ahead
             for e in [e for e in self.pending if e < episode]:  # episodes of a shard --resume reused
@@ -100,7 +103,8 @@ class _Frames:
             self.next_to_submit = max(self.next_to_submit, episode)
             while self.next_to_submit < min(window, len(self.ends)):
                 e = self.next_to_submit
-                self.pending[e] = self.pool.submit(_episode_frames, self.src.frames, self.cameras, e, self.size)
+                self.pending[e] = self.pool.submit(_episode_frames, self.src.frames, self.cameras, e, self.size,
+                                                   self.fit)  # fmt: skip
                 self.next_to_submit += 1
             frames = self.pending.pop(episode).result()
         self.done[episode] = frames
@@ -135,6 +139,7 @@ def convert_entities(
     workers = writer_workers(options.shard_rows, options.workers)
     if options.image_size < 0 or options.image_size > 1024:
         raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
+    check_fit(options.image_fit)
     options = replace(options, workers=workers)
     with staged_output(out, options.force, options.resume, on_shard) as (local, target, staging):
         src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
@@ -169,6 +174,8 @@ def _convert(
 ) -> dict:
     size = options.image_size
     image = size > 0 and bool(src.cameras)
+    # the fit is recorded (and hashed) only where it decides the frames: some camera's are not square
+    fit = options.image_fit if image and any(c.height != c.width for c in src.cameras) else None
     agents = _agents_json(src, image)
     global_cameras = [c.name for c in src.cameras if c.agent is None] if image else []
     state = np.concatenate(src.obs, axis=1)
@@ -211,7 +218,8 @@ def _convert(
         "goals": options.goals.to_json(),
         "reward": options.reward.to_json(),
         "image_size": size if image else 0,
-        "image_resize": RESIZE if image else None,
+        "image_resize": resize_description(fit or "stretch") if image else None,
+        **({"image_fit": fit} if fit else {}),
         "global_cameras": global_cameras,
         "goal_stages": options.goal_stages.to_json() if options.goal_stages else None,
     }
@@ -222,7 +230,7 @@ def _convert(
     if image and options.workers > 1:
         pool = ThreadPoolExecutor(options.workers)
     try:
-        frames = _Frames(src, size, pool, options.workers) if image else None
+        frames = _Frames(src, size, options.image_fit, pool, options.workers) if image else None
 
         def block(lo: int, hi: int) -> _EntityBlock:
             images = frames.rows(lo, hi) if frames is not None else {}

@@ -138,7 +138,8 @@ def _simulator(env: object, layout: object) -> str:
 
 
 def _images(p: dict, agents: list[dict]) -> str:
-    """The images line: the frame size, which agents have a camera of their own, the global cameras, the resize."""
+    """The images line: the frame size, which agents have a camera of their own, the global cameras, how non-square
+    frames were made square (``--image-fit``) and the resize."""
     size = p.get("image_size")
     if not size:
         return "none"
@@ -147,7 +148,8 @@ def _images(p: dict, agents: list[dict]) -> str:
         f"{len(own)} of {len(agents)} agents with a camera" if own else "no agent camera")
     cameras = p.get("global_cameras") or []
     where = f", global {', '.join(cameras)}" if cameras else ""
-    return f"{size}x{size}: {views}{where} ({p['image_resize']})"
+    fit = f"; fit {p['image_fit']}" if p.get("image_fit") else ""  # recorded where some camera is not square
+    return f"{size}x{size}: {views}{where}{fit} ({p['image_resize']})"
 
 
 def _ranges(cols: list[int]) -> str:

@@ -160,6 +160,8 @@ def _check_description(m: dict, need: Callable[[bool, str], None]) -> None:
             files.component(c, "params.global_cameras entry")
         except MangoError as exc:
             need(False, str(exc))
+    fit = params.get("image_fit")
+    need(fit is None or fit in fmt.IMAGE_FITS, f"params.image_fit is not one of {', '.join(fmt.IMAGE_FITS)}")
     for key, spec in (("goals", GoalSampling), ("reward", RewardSpec)):
         value = params.get(key)
         need(isinstance(value, dict), f"params.{key} is not an object")

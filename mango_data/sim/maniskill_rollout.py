@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from mango_data import files
-from mango_data.convert.images import resize_frames
+from mango_data.convert.images import DEFAULT_FIT, resize_frames
 from mango_data.errors import MangoError
 from mango_data.sim import maniskill_record as record
 from mango_data.sim.lockstep import Lockstep
@@ -44,6 +44,7 @@ class RolloutSpec:
     uids: tuple[str, ...]  # the agents, in the run's order
     cameras: tuple[str | None, ...]  # per agent: the camera whose frames it sees (None: none)
     image_size: int  # S: frames are resized to S×S (0: the agents see no frames)
+    image_fit: str = DEFAULT_FIT  # how a non-square frame becomes square: the run's dataset's (params.image_fit)
 
 
 @dataclass
@@ -180,7 +181,8 @@ class EnvSlot:
                     frame = record.to_numpy(obs["sensor_data"][cam]["rgb"])
                 except KeyError:
                     raise MangoError(f"{self.spec.env_id}: the observation has no camera {cam!r}") from None
-                images.append(resize_frames(np.ascontiguousarray(frame, np.uint8)[None], self.spec.image_size)[0])
+                images.append(resize_frames(np.ascontiguousarray(frame, np.uint8)[None], self.spec.image_size,
+                                            self.spec.image_fit)[0])  # fmt: skip
             images = tuple(images)
         success = bool(record.to_numpy(info.get("success", False)))
         return AgentView(proprio, images, success, terminated or truncated)
