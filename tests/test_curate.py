@@ -222,15 +222,16 @@ def test_hostile_datasets_are_refused_before_reading(uneven, tmp_path):
         mango_data.open(str(ds)).array("data/state")
     report = mango_data.validate(str(ds))
     assert not report.ok and "leads outside the dataset" in report.problems[0]
-    # zarr metadata declaring an absurd size (manifest edited to agree): refused before allocating
+    # zarr metadata declaring an absurd size (manifest edited to agree) that a manifest may still declare (at most
+    # 2**40 rows): refused before allocating
     big = tmp_path / "big"
     _shutil.copytree(uneven, big)
     group_meta = big / "shards" / "shard-00000.zarr" / "zarr.json"  # consolidated: the shapes readers see
     meta = _json.loads(group_meta.read_text())
-    meta["consolidated_metadata"]["metadata"]["data/state"]["shape"][0] = 10**13
+    meta["consolidated_metadata"]["metadata"]["data/state"]["shape"][0] = 10**12
     group_meta.write_text(_json.dumps(meta))
     m = _json.loads((big / "manifest.json").read_text())
-    m["shards"][0]["arrays"]["data/state"]["shape"][0] = 10**13
+    m["shards"][0]["arrays"]["data/state"]["shape"][0] = 10**12
     (big / "manifest.json").write_text(_json.dumps(m))
     with pytest.raises(MangoError, match="more than this machine's memory"):
         mango_data.open(str(big)).array("data/state")
