@@ -2,7 +2,7 @@
 
 torch's CPU kernels run on OpenMP threads that wait for each other at the end of every parallel region. When another
 process keeps one of the cores busy, the thread that shares its core is descheduled for whole time slices and every
-other thread waits for it: on a 2-core machine with one core busy, IHIQL (2x4, 2×256) trained 3.4× slower at torch's
+other thread waits for it: on a 2-core machine with one core busy, IHIQL (2x4, 2×256) trained 2.2× slower at torch's
 default of 2 threads than at 1 (docs/performance.md, "Threads"). So ``threads=0`` ("auto", the default of ``fit``,
 ``eval``, ``expert train`` and the sweep's serial runs) looks at the machine before the work starts:
 
