@@ -246,13 +246,12 @@ class LoadWatch:
         self.pids: list[int] = []
 
     def _ticks(self) -> float:
-        busy = 0
-        for line in Path("/proc/stat").read_text().splitlines():
-            name, _, rest = line.partition(" ")
-            if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in self.cpus:
-                user, nice, system, _idle, _iowait, irq, softirq, steal = (int(v) for v in rest.split()[:8])
-                busy += user + nice + system + irq + softirq + steal
-        return busy / os.sysconf("SC_CLK_TCK")
+        from mango_learn.threads import cpu_ticks
+
+        ticks = cpu_ticks(self.cpus)
+        if ticks is None:
+            raise SystemExit("side_by_side: /proc/stat is not readable here, so the machine's load cannot be watched")
+        return ticks[0] / os.sysconf("SC_CLK_TCK")
 
     def _ours(self) -> float:
         t = os.times()

@@ -76,7 +76,7 @@ def cgroup_quota(proc: Path = Path("/proc"), cgroup_root: Path = Path("/sys/fs/c
     return quota / period if quota > 0 and period > 0 else None
 
 
-def _cpu_ticks(cpus: set[int]) -> tuple[int, int] | None:
+def cpu_ticks(cpus: set[int]) -> tuple[int, int] | None:
     """(busy, total) clock ticks of ``cpus`` from /proc/stat; busy counts user, nice, system, irq, softirq and steal
     time, not idle or iowait."""
     try:
@@ -103,11 +103,11 @@ def busy_elsewhere(sample_s: float = SAMPLE_S) -> float | None:
     """CPUs' worth of work that other processes did on this process's CPUs over ``sample_s`` seconds, or
     None where /proc/stat cannot be read."""
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
-    before, own_before, t0 = _cpu_ticks(cpus), _own_seconds(), time.monotonic()
+    before, own_before, t0 = cpu_ticks(cpus), _own_seconds(), time.monotonic()
     if before is None:
         return None
     time.sleep(sample_s)
-    after, own_after, t1 = _cpu_ticks(cpus), _own_seconds(), time.monotonic()
+    after, own_after, t1 = cpu_ticks(cpus), _own_seconds(), time.monotonic()
     if after is None or after[1] <= before[1]:
         return None
     tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100

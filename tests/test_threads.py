@@ -39,9 +39,11 @@ def test_the_cgroup_quota_caps_the_cpus(tmp_path):
 
 
 def test_this_process_own_work_is_not_counted_as_busy():
-    """A busy loop in this very process while sampling: its CPU time is subtracted."""
+    """A busy loop in this very process while sampling: its CPU time is subtracted (measured against the same
+    sample without it, so that whatever else the machine runs cancels out)."""
     import threading
 
+    without = threads.busy_elsewhere(0.3)
     stop = time.monotonic() + 0.6
 
     def spin() -> None:
@@ -52,7 +54,8 @@ def test_this_process_own_work_is_not_counted_as_busy():
     worker.start()
     busy = threads.busy_elsewhere(0.3)
     worker.join()
-    assert busy is not None and busy < 0.5
+    assert busy is not None and without is not None
+    assert busy - without < 0.5, (without, busy)
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to leave one free")
