@@ -5,7 +5,8 @@ goals, how fast it moves, how much of the maze it covers; plus a coverage pictur
 Navigate defaults to OGBench's size (1000 episodes × 1001 steps); stitch and explore default to smaller samples
 (OGBench: 5000 × 201 and 10000 × 501) since their statistics settle quickly. One JSON object on stdout.
 
-    MUJOCO_GL=egl python benchmarks/ant_data.py --workdir /tmp/mango-ant-data --workers 2 > benchmarks/results/ant_data.json
+    MUJOCO_GL=egl python benchmarks/ant_data.py --workdir /tmp/mango-ant-data --workers 2 \
+        > benchmarks/results/ant_data.json
 """
 
 from __future__ import annotations
