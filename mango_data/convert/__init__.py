@@ -28,6 +28,9 @@ from mango_data.sources.lerobot import is_lerobot_dir, load_lerobot
 from mango_data.sources.mango_lerobot import export_mark, read_mango_lerobot
 from mango_data.sources.mango_mcap import read_mango_mcap
 from mango_data.sources.mcap import read_mapped_mcap
+from mango_data.sources.minari import dataset_dir as minari_dataset_dir
+from mango_data.sources.minari import env_id as minari_env_id
+from mango_data.sources.minari import is_minari_dir, load_minari_entity
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,8 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
 
     if any(is_lerobot_dir(s) for s in sources):
         done.manifest = _convert_lerobot(r, sources, _entity_options(r, rec, goals, reward), rec, progress, on_shard)
+    elif any(is_minari_dir(s) for s in sources):
+        done.manifest = _convert_minari(r, sources, factorization, goals, reward, rec, progress, on_shard)
     elif any(Path(s).suffix == ".mcap" for s in sources):
         paths = [Path(s) for s in sources]
         if r.mapping is None:
@@ -172,6 +177,25 @@ def _convert_lerobot(r: ConvertRequest, sources, options: EntityOptions, rec: Re
         raise MangoError(f"{sources[0]}: {', '.join(given)} apply to conversions; a Mango export keeps its own")
     base, arrays, ends = read_mango_lerobot(sources[0])
     return write_arrays(r.out, arrays, ends, base, force=r.force)
+
+
+def _convert_minari(r: ConvertRequest, sources, factorization: str | None, goals: GoalSampling, reward: RewardSpec,
+                    rec: Recipe | None, progress, on_shard) -> dict:  # fmt: skip
+    """A Minari dataset directory: with ``--factorization``, the ant split into agents (``joint``: its observations
+    in OGBench's ant layout); without, one agent (``entities``). See ``mango_data.sources.minari``."""
+    if len(sources) != 1:
+        raise MangoError(f"{', '.join(map(str, sources))}: convert one Minari dataset directory at a time")
+    if r.mapping or r.image_size is not None or r.image_fit or r.goal_stages:
+        raise MangoError("--mapping, --image-size, --image-fit and --goal-stages do not apply to a Minari dataset")
+    root = minari_dataset_dir(sources[0])
+    if factorization in (None, FACTORIZATION):
+        return convert_entities(load_minari_entity(root), r.out, _entity_options(r, rec, goals, reward), recipe=rec,
+                                progress=progress, on_shard=on_shard)  # fmt: skip
+    env = r.env or minari_env_id(root)
+    options = ConvertOptions(factorization=factorization, neighbour_depth=r.neighbour_depth, seed=r.seed, goals=goals,
+                             reward=reward, shard_rows=r.shard_rows, workers=r.workers, force=r.force,
+                             resume=r.resume, env=env)  # fmt: skip
+    return convert(root, r.out, options, recipe=rec, progress=progress, on_shard=on_shard)
 
 
 def _entity_options(r: ConvertRequest, rec: Recipe | None, goals: GoalSampling, reward: RewardSpec) -> EntityOptions:

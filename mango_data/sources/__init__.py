@@ -1,6 +1,7 @@
 """Source formats: reading them, never writing. Each format is known in exactly one module (``sources/<format>.py``:
-``ogbench``, ``maniskill``, ``robofactory``, ``mcap``, and ``mango_mcap`` for MCAP files Mango exported); what they read
-into is ``sources.base``. Turning what they read into a dataset's rows is ``mango_data.convert``'s job."""
+``ogbench``, ``maniskill``, ``robofactory``, ``mcap``, ``minari``, and ``mango_mcap`` for MCAP files Mango
+exported); what they read into is ``sources.base``. Turning what they read into a dataset's rows is
+``mango_data.convert``'s job."""
 
 from __future__ import annotations
 
@@ -66,8 +67,13 @@ def load_source(path: str | Path, on_episodes: Callable[[np.ndarray], None] | No
         from mango_data.sources.ogbench import load_npz
 
         return load_npz(path, on_episodes)
+    if path.is_dir():
+        from mango_data.sources.minari import is_minari_dir, load_minari_joint
+
+        if is_minari_dir(path):
+            return load_minari_joint(path, on_episodes)
     if not path.exists():
         raise MangoError(f"{path}: no such file")
     if path.is_dir():
-        raise MangoError(f"{path}: is a directory; expected an OGBench .npz file")
+        raise MangoError(f"{path}: is a directory; expected an OGBench .npz file or a Minari dataset directory")
     raise MangoError(f"{path}: unknown source format {path.suffix!r}; expected an OGBench .npz file")
