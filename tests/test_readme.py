@@ -54,14 +54,15 @@ PYTHON_SKIPPED = {
 }
 
 
-def blocks(lang: str) -> list[str]:
-    return re.findall(rf"^```{lang}\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+def blocks(lang: str, text: str | None = None) -> list[str]:
+    """The ``lang`` code blocks of ``text`` (default the README), in order; docs/pipelines.md's test reads its own."""
+    return re.findall(rf"^```{lang}\n(.*?)^```", README.read_text() if text is None else text, flags=re.S | re.M)
 
 
-def commands() -> list[str]:
+def commands(text: str | None = None) -> list[str]:
     """Each command line of the bash blocks: continuations joined, trailing comments dropped."""
     found = []
-    for block in blocks("bash"):
+    for block in blocks("bash", text):
         for line in block.replace("\\\n", " ").splitlines():
             line = " ".join(re.sub(r"(^|\s)#.*$", "", line).split())
             if line:
