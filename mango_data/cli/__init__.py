@@ -252,11 +252,11 @@ def demo(out: str, force: bool, quiet: bool) -> None:
 def _resume_hint(out: str) -> None:
     """Say on stderr that an interrupted conversion to ``out`` left shards ``--resume`` would reuse (this run, without
     it, discards them and starts over)."""
-    from mango_data.format.staging import finished_shards, staging_dir
+    from mango_data.format.writer import interrupted_shards
 
-    n = finished_shards(out)
+    staging, n = interrupted_shards(out)
     if n:
-        click.echo(f"{staging_dir(Path(out))}: an interrupted conversion to {out} finished {n} shard(s); --resume "
+        click.echo(f"{staging}: an interrupted conversion to {out} finished {n} shard(s); --resume "
                    "would reuse them (without it they are discarded and the conversion starts over)", err=True)
 
 
@@ -348,11 +348,12 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
 
 @cli.command()
 @click.argument("path")
-@click.option("--format", "fmt_name", type=click.Choice(["mcap", "dp-zarr", "lerobot"]), default="mcap",
+@click.option("--format", "fmt_name", type=click.Choice(["mcap", "dp-zarr", "lerobot", "minari"]), default="mcap",
               show_default=True, help="mcap: one MCAP file for Foxglove; dp-zarr: RoboFactory's Diffusion Policy "
-              "zarr, one per agent; lerobot: a LeRobotDataset v3 directory.")
+              "zarr, one per agent; lerobot: a LeRobotDataset v3 directory; minari: a Minari dataset directory.")
 @click.option("--out", "-o", required=True, help="FILE.mcap to write, or (dp-zarr) the directory of per-agent zarrs, "
-              "or (lerobot) the LeRobot dataset directory.")
+              "or (lerobot) the LeRobot dataset directory, or (minari) the Minari dataset directory, named "
+              "<name>-v<N>.")
 @click.option("--episodes", help="Comma-separated episode indices [default: all].")
 @click.option("--rate", default=10.0, show_default=True, type=numbers.Real(0.0, 1e6, lo_open=True),
               help="Control rate (Hz): row r is logged at --start-time + r / rate s (lerobot: the fps, an integer).")
@@ -385,6 +386,17 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
         videos = f", {len(result['videos'])} video(s) ({result['codec']})" if result["videos"] else ""
         click.echo(f"wrote {out}: {result['rows']:,} frames of {result['episodes']} episode(s) at {result['fps']} "
                    f"fps{videos}")  # fmt: skip
+        return
+    if fmt_name == "minari":
+        from mango_data.curation.minari_export import export_minari
+
+        if click.get_current_context().get_parameter_source("rate") != click.core.ParameterSource.DEFAULT:
+            raise MangoError("--rate applies to --format mcap and lerobot; a Minari dataset has no clock")
+        if start_time is not None:
+            raise MangoError("--start-time applies to --format mcap only; a Minari dataset has no clock")
+        result = export_minari(open_dataset(path), files.local_path(out, "--out"), chosen, force)
+        click.echo(f"wrote {out}: {result['episodes']} episode(s), {result['steps']:,} steps; open it with "
+                   f"MINARI_DATASETS_PATH={Path(out).parent} and minari.load_dataset({Path(out).name!r})")  # fmt: skip
         return
     if fmt_name == "dp-zarr":
         from mango_data.curation.dp_export import export_dp_zarr

@@ -88,6 +88,7 @@ class MinariEpisodes:
     files: tuple[SourceFile, ...]
     env_id: str | None  # env_spec's id (or, for Mango's own export, the env it records)
     env_kwargs: dict
+    layout: str | None  # Mango's export of a joint-control dataset: the layout its observations are in
     fields: tuple[tuple[str, np.ndarray], ...]  # (key, float32 [R, D_k]) of the observation ("" for a Box)
     actions: np.ndarray  # float32 [R, A]; zero on each episode's last row
     terminated: np.ndarray  # bool [R]: true on the last row of an episode whose last step terminated
@@ -139,7 +140,7 @@ def _box(space: dict, key: str, where: str) -> None:
                          "supported)")  # fmt: skip
 
 
-def _metadata(data: Path, where: str) -> tuple[dict, tuple[str, ...] | None, str | None, dict]:
+def _metadata(data: Path, where: str) -> tuple[dict, tuple[str, ...] | None, str | None, dict, str | None]:
     meta = files.read_json(data / METADATA, "Minari metadata.json", METADATA_BYTES)
     here = str(data / METADATA)
     if not isinstance(meta, dict):
@@ -160,14 +161,16 @@ def _metadata(data: Path, where: str) -> tuple[dict, tuple[str, ...] | None, str
         env_id = spec.get("id")
         kwargs = spec.get("kwargs") if isinstance(spec.get("kwargs"), dict) else {}
     mark = meta.get(EXPORT_MARK)
-    if env_id is None and isinstance(mark, dict):
+    mark = mark if isinstance(mark, dict) else {}
+    if env_id is None:
         env_id = mark.get("env")
+    layout = mark.get("layout") if mark.get("kind") == "joint-control" else None
     if env_id is not None:
         try:
             files.component(env_id, "env id", here)
         except MangoError:  # a namespaced id (ALE/Pong-v5) names no simulator Mango's --env could take
             env_id = None
-    return meta, keys, env_id, kwargs
+    return meta, keys, env_id, kwargs, layout if isinstance(layout, str) else None
 
 
 def _member(group: h5py.Group, key: str, where: str, dataset: bool = True):
@@ -258,7 +261,7 @@ def read_minari(path: str | Path, on_episodes: Callable[[np.ndarray], None] | No
     if root is None:
         raise MangoError(f"{path}: not a Minari dataset (expected data/{METADATA} and data/{MAIN})")
     data = root / "data"
-    meta, keys, env_id, kwargs = _metadata(data, str(path))
+    meta, keys, env_id, kwargs, layout = _metadata(data, str(path))
     h5 = data / MAIN
     where = str(h5)
     identity = [file_identity(data / METADATA, FORMAT), file_identity(h5, FORMAT)]
@@ -279,7 +282,7 @@ def read_minari(path: str | Path, on_episodes: Callable[[np.ndarray], None] | No
             ends = np.cumsum([p["steps"] + 1 for p in plan], dtype=np.int64)
             if on_episodes is not None:
                 on_episodes(ends)
-            return _rows(plan, ends, keys, env_id, kwargs, tuple(identity), root.name, where)
+            return _rows(plan, ends, keys, env_id, kwargs, layout, tuple(identity), root.name, where)
     except MangoError:
         raise
     except H5_ERRORS as exc:
@@ -287,7 +290,7 @@ def read_minari(path: str | Path, on_episodes: Callable[[np.ndarray], None] | No
 
 
 def _rows(plan: list[dict], ends: np.ndarray, keys: tuple[str, ...] | None, env_id: str | None, kwargs: dict,
-          identity: tuple[SourceFile, ...], name: str, where: str) -> MinariEpisodes:  # fmt: skip
+          layout: str | None, identity: tuple[SourceFile, ...], name: str, where: str) -> MinariEpisodes:  # fmt: skip
     n = int(ends[-1])
     first = plan[0]
     fields = {k: np.empty((n, ds.shape[1]), np.float32) for k, ds in first["fields"].items()}
@@ -307,32 +310,41 @@ def _rows(plan: list[dict], ends: np.ndarray, keys: tuple[str, ...] | None, env_
             for c, ds in enumerate(p["xy"]):
                 xy[lo:hi, c] = _read(ds, where)
         lo = int(hi)
-    return MinariEpisodes(files=identity, env_id=env_id, env_kwargs=kwargs,
+    return MinariEpisodes(files=identity, env_id=env_id, env_kwargs=kwargs, layout=layout,
                           fields=tuple(fields.items()) if keys is None else tuple((k, fields[k]) for k in keys),
                           actions=actions, terminated=terminated, infos_xy=xy, episode_ends=ends, name=name,
                           where=where)  # fmt: skip
 
 
-def _ogbench_ant_width(env_id: str | None) -> int | None:
-    """The width of OGBench's ant layout for one of its ant environments (``antmaze-medium-v0``...), else None."""
+def _ogbench_ant_width(env_id: str | None, layout: str | None = None) -> int | None:
+    """The width of OGBench's ant layout for one of its ant environments (``antmaze-medium-v0``...) or of the
+    layout named ``layout``, else None."""
     from mango_data.factorization import load_factorization
 
-    for layout in load_factorization("2x4").layouts:
-        if env_id in layout.envs:
-            return layout.width
+    for lay in load_factorization("2x4").layouts:
+        if env_id in lay.envs or layout == lay.name:
+            return lay.width
     return None
 
 
 def is_ant(ep: MinariEpisodes) -> bool:
     """Whether the dataset's environment is the MuJoCo ant (see the module's docstring)."""
     env = ep.env_id or ""
-    return env.startswith("AntMaze_") or bool(GYM_ANT.match(env)) or _ogbench_ant_width(ep.env_id) is not None
+    return (env.startswith("AntMaze_") or bool(GYM_ANT.match(env))
+            or _ogbench_ant_width(ep.env_id, ep.layout) is not None)  # fmt: skip
 
 
 def ant_state(ep: MinariEpisodes) -> np.ndarray:
     """The episodes' observations in OGBench's ant layout (qpos 15 ‖ qvel 14, or OGBench's own wider layouts); a
     one-line MangoError where the dataset does not hold the state that needs."""
     env, where = ep.env_id or "", ep.where
+    if ep.layout is not None and _ogbench_ant_width(None, ep.layout) is not None:  # Mango's export: as it wrote
+        (key, obs), = ep.fields
+        width = _ogbench_ant_width(None, ep.layout)
+        if key != "" or obs.shape[1] != width:
+            raise MangoError(f"{where}: Mango's export in the {ep.layout} layout holds {obs.shape[1]} columns, "
+                             f"not {width}")  # fmt: skip
+        return obs
     if env.startswith("AntMaze_"):
         obs, xy = ep.field("observation"), ep.field("achieved_goal")
         if obs is None or xy is None or xy.shape[1] != 2 or obs.shape[1] - ANT_QPOS_QVEL not in ANT_EXTRA:
