@@ -1,12 +1,15 @@
 """The wall-clock instant an MCAP export starts at (``mango-data export --start-time``): an ISO-8601 time
 (``2026-01-02T03:04:05Z``, ``2026-01-02T04:04:05+01:00``; without an offset, UTC) or unix seconds
-(``1767323045.25``), as integer nanoseconds since 1970-01-01T00:00:00Z. Unix seconds are read as a decimal, so every
-digit up to the nanosecond is kept. NaN, infinities, times before 1970 and from 2100 on are refused."""
+(``1767323045.25``), as integer nanoseconds since 1970-01-01T00:00:00Z. Both forms keep every digit up to the
+nanosecond: unix seconds are read as a decimal, and an ISO time's fraction of a second is read here (``datetime``
+keeps only microseconds and drops the rest silently). A fraction finer than the nanosecond, NaN, infinities, times
+before 1970 and from 2100 on are refused."""
 
 from __future__ import annotations
 
 import datetime as dt
 import decimal
+import re
 
 import click
 
@@ -16,6 +19,7 @@ NS = 1_000_000_000
 EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
 LATEST = dt.datetime(2100, 1, 1, tzinfo=dt.UTC)  # a log starting later is a typo (log times are uint64 ns)
 MAX_NS = (LATEST - EPOCH).days * 86400 * NS
+FRACTION = re.compile(r"(?<=\d\d[:]\d\d[:]\d\d)[.,](\d+)|(?<=[T ]\d{6})[.,](\d+)")  # after hh:mm:ss or hhmmss
 
 
 def parse_start_time(text: str, what: str = "--start-time") -> int:
@@ -35,22 +39,34 @@ def parse_start_time(text: str, what: str = "--start-time") -> int:
             raise MangoError(f"{what}: {text!r} lies outside 1970-01-01T00:00:00Z .. 2100-01-01T00:00:00Z")
         ns = int((seconds * NS).to_integral_value(decimal.ROUND_HALF_EVEN))
     else:
+        found = FRACTION.search(text)
+        digits = (found.group(1) or found.group(2)) if found else ""
+        if len(digits.rstrip("0")) > 9:
+            raise MangoError(f"{what}: {text!r} gives the time to {len(digits)} decimal places; MCAP log times keep "
+                             "nanoseconds (9 places)")  # fmt: skip
         try:
-            when = dt.datetime.fromisoformat(text)
+            when = dt.datetime.fromisoformat(text[:found.start()] + text[found.end():] if found else text)
         except ValueError:
             raise MangoError(bad) from None
         if when.tzinfo is None:
             when = when.replace(tzinfo=dt.UTC)
         delta = when - EPOCH
-        ns = (delta.days * 86400 + delta.seconds) * NS + delta.microseconds * 1000
+        ns = (delta.days * 86400 + delta.seconds) * NS + int(digits[:9].ljust(9, "0") or 0)
     if not 0 <= ns < MAX_NS:
         raise MangoError(f"{what}: {text!r} lies outside 1970-01-01T00:00:00Z .. 2100-01-01T00:00:00Z")
     return ns
 
 
 def iso(ns: int) -> str:
-    """``ns`` as an ISO-8601 UTC time (to the microsecond)."""
-    return (EPOCH + dt.timedelta(microseconds=ns // 1000)).isoformat().replace("+00:00", "Z")
+    """``ns`` as an ISO-8601 UTC time: to the microsecond where that is exact (as ``datetime`` writes it), else to
+    the nanosecond."""
+    whole, fraction = divmod(ns, NS)
+    text = (EPOCH + dt.timedelta(seconds=whole)).isoformat().removesuffix("+00:00")
+    if fraction % 1000:
+        text += f".{fraction:09d}"
+    elif fraction:
+        text += f".{fraction // 1000:06d}"
+    return text + "Z"
 
 
 class StartTime(click.ParamType):

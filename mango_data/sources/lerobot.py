@@ -26,7 +26,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from mango_data import files
+from mango_data import files, sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.sources.base import Camera, MultiEntitySource, SourceFile, check_finite, open_regular
@@ -44,7 +44,8 @@ DATA_PATH = f"data/{CHUNK_FILE}.parquet"
 VIDEO_PATH = "videos/{video_key}/" + CHUNK_FILE + ".mp4"
 CHUNKS_SIZE = 1000  # LeRobot's DEFAULT_CHUNK_SIZE: files per chunk directory
 IMAGES = "observation.images."
-MARK = "mango"  # the info.json key of a Mango export
+MANGO_META = "meta/mango.json"  # a Mango export's own metadata (its mark, its manifest)
+MARK = "mango"  # the mark's name; earlier exports kept it as info.json's top-level key (LeRobot 0.6+ warns)
 DEFAULT_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
                     "task_index": "int64"}  # fmt: skip
 DTYPES = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "int32": np.int32, "int16": np.int16,
@@ -187,8 +188,9 @@ def _leaves(t) -> int:
 
 def read_parquet(path: Path, wanted: dict[str, int], rows: int | None, what: str) -> dict:
     """Columns ``wanted`` (name -> most bytes a row of it may take) of the parquet file ``path`` as pyarrow arrays,
-    after checking from its footer alone that it has ``rows`` rows and that no column chunk declares more
-    uncompressed bytes than such rows can hold."""
+    after checking from its footer alone that it has ``rows`` rows, that those rows of those columns fit what the
+    file's bytes can give (``mango_data.sizes``) and that no column chunk declares more uncompressed bytes than such
+    rows can hold."""
     pa, pq = pyarrow_modules()
     with open_regular(path, what) as f:
         try:
@@ -198,6 +200,9 @@ def read_parquet(path: Path, wanted: dict[str, int], rows: int | None, what: str
             raise MangoError(f"{path}: not a readable parquet file (truncated or corrupt?): {exc}") from None
         if rows is not None and md.num_rows != rows:
             raise MangoError(f"{path}: holds {md.num_rows:,} rows; the episodes say {rows:,} ({what})")
+        # the arrays the columns become, against what the file's bytes can give (its footer may lie about both)
+        sizes.check(md.num_rows * sum(wanted.values()), os.fstat(f.fileno()).st_size, str(path),
+                    f"{md.num_rows:,} rows of {', '.join(map(repr, wanted))}")  # fmt: skip
         first, leaf = {}, 0
         for field in schema:
             first[field.name] = (leaf, _leaves(field.type))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data import files, numbers
+from mango_data import files, numbers, sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.factorization import factorization_from_params
@@ -19,7 +19,7 @@ from mango_data.format import spec as fmt
 from mango_data.format.derived import rebuild_derived
 from mango_data.relabel import RewardSpec
 from mango_data.sources.base import check_finite
-from mango_data.sources.mcap import CHUNK_RATIO, MIN_MESSAGE_BYTES, message_counts, messages, open_reader
+from mango_data.sources.mcap import MIN_MESSAGE_BYTES, message_counts, messages, open_reader
 from mango_data.sources.mcap_decode import frame_pixels, image_kind
 
 METADATA = "mango"  # the MCAP metadata record holding the exported manifest
@@ -73,7 +73,7 @@ def _read_export(path: Path, meta: dict) -> tuple[dict, dict[str, np.ndarray], n
         raise MangoError(f"{path}: the export's 'rows' is {rows_text!r}, not a count")
     n = numbers.count(int(rows_text), f"{path}: the export's 'rows'")
     size = os.stat(path).st_size
-    if n * MIN_MESSAGE_BYTES * 3 > size * CHUNK_RATIO:
+    if not sizes.fits(n * MIN_MESSAGE_BYTES * 3, size, slack=0):
         raise MangoError(f"{path}: declares {n:,} rows, more than its {size:,} bytes can hold")
     names = manifest["arrays"]
     cameras = manifest["params"].get("global_cameras", [])

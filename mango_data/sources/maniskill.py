@@ -20,7 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from mango_data import files
+from mango_data import files, sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
@@ -29,8 +29,6 @@ FORMAT = "maniskill-h5"
 TRAJECTORY = re.compile(r"^traj_(\d+)$")
 AGENT_CAMERA = re.compile(r"^head_camera_agent(\d+)$")
 SINGLE_AGENT = "agent"  # the name of the one agent of a single-agent (flat ``actions``) file
-COMPRESSION_RATIO = 1032  # deflate's ceiling (bytes out per byte in); every filtered dataset is held to it
-SIZE_SLACK = 1 << 20  # bytes any dataset may declare beyond its stored bytes (fill values of a tiny dataset)
 MAX_OBJECTS = 1_000_000  # links a file may hold before the tree check gives up
 
 
@@ -107,8 +105,7 @@ def check_declared(ds: h5py.Dataset, key: str, where: str, file_bytes: int, role
     filtered = ds.chunks is not None and ds.id.get_create_plist().get_nfilters() > 0
     if stored > file_bytes:
         raise MangoError(f"{where}: '{key}' claims {stored:,} stored bytes, more than the file's {file_bytes:,}")
-    most = stored * (COMPRESSION_RATIO if filtered else 1) + SIZE_SLACK
-    if declared > most:
+    if not sizes.fits(declared, stored, compressed=filtered):  # fill values of a tiny dataset: within the slack
         raise MangoError(f"{where}: '{key}' declares shape {ds.shape} {ds.dtype} ({declared:,} bytes) but stores "
                          f"{stored:,} bytes{' compressed' if filtered else ''}; refusing to allocate it (a size bomb "
                          "or a damaged file)")  # fmt: skip

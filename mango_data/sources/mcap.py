@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data import files, numbers
+from mango_data import files, numbers, sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.format.codecs import ChunkTooLarge, zstd_header
@@ -65,8 +65,6 @@ FORMAT = "mcap"
 NS = 1_000_000_000
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK, FOOTER = 0x06, 0x02
-CHUNK_RATIO = 1032  # a chunk may declare at most this many bytes per compressed byte (deflate's ceiling; zstd and
-CHUNK_SLACK = 1 << 20  # lz4 on real logs stay far below it), plus this much for tiny chunks
 MIN_MESSAGE_BYTES = 31  # a message record's fixed part: opcode, length, channel, sequence, two times
 MAX_RATE = 1e6  # Hz: a common clock faster than a microsecond tick is never meant
 MIN_RATE = 1e-6  # Hz: a tick of 11.6 days; slower is never meant (and its tick in ns would overflow int64 by 1e-9)
@@ -102,10 +100,8 @@ def scan_records(f, path: Path) -> None:
             if compressed > length - 40 - name_len:
                 raise MangoError(f"{bad} the chunk at byte {pos:,} declares {compressed:,} bytes, more than it "
                                  "holds")  # fmt: skip
-            if compression == "":
-                ok = uncompressed == compressed
-            else:
-                ok = uncompressed <= compressed * CHUNK_RATIO + CHUNK_SLACK
+            # zstd and lz4 on real logs stay far below deflate's ratio
+            ok = uncompressed == compressed if compression == "" else sizes.fits(uncompressed, compressed)
             if ok and compression == "zstd":
                 try:
                     declared, _, _ = zstd_header(f.read(min(compressed, 18)), f"{path} chunk at byte {pos:,}")

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from numpy.lib import format as npy
 
+from mango_data import sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.sources.base import JointControlSource, SourceFile, check_finite, file_identity, open_regular
@@ -32,7 +33,6 @@ except ImportError:  # pragma: no cover - isal is a dependency; zlib is the fall
 REQUIRED_KEYS = ("observations", "actions", "terminals")
 ROW_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")  # every array with one entry per row
 FORMAT = "ogbench-npz"
-DEFLATE_RATIO = 1032  # deflate's ceiling: a 258-byte match per ~2 bits of code, so at most ~1032 bytes out per byte in
 MEMBER_SLACK = 1024  # bytes a tiny member may exceed the ratio by (headers, the last block)
 BLOCK_BYTES = 16 << 20  # how much of a member is decompressed at a time
 RAW_BYTES = 1 << 20  # how much compressed input is read at a time
@@ -68,9 +68,8 @@ def _member(zf: zipfile.ZipFile, key: str, archive_bytes: int, where: str) -> Me
     if info.compress_size > archive_bytes:
         raise MangoError(f"{here} declares {info.compress_size:,} compressed bytes, more than the file's "
                          f"{archive_bytes:,}")  # fmt: skip
-    most = info.compress_size if info.compress_type == zipfile.ZIP_STORED else (
-        info.compress_size * DEFLATE_RATIO + MEMBER_SLACK)  # fmt: skip
-    if info.file_size > most:
+    stored = info.compress_type == zipfile.ZIP_STORED
+    if not sizes.fits(info.file_size, info.compress_size, compressed=not stored, slack=0 if stored else MEMBER_SLACK):
         raise MangoError(f"{here} declares {info.file_size:,} bytes uncompressed, more than its "
                          f"{info.compress_size:,} compressed bytes can hold (a zip bomb or a damaged "
                          "archive)")  # fmt: skip

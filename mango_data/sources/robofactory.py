@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from mango_data import files
+from mango_data import files, sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError
 from mango_data.format.codecs import ChunkTooLarge, check_zstd
@@ -31,7 +31,6 @@ FORMAT = "robofactory-dp-zarr"
 AGENT_FILE = re.compile(r"^(?P<task>.+)_Agent(?P<agent>\d+)_(?P<num>\d+)\.zarr$")
 MAX_ENTRIES = 1_000_000  # files and directories a store may hold
 METADATA_BYTES = 16 << 20  # .zarray, .zgroup, .zattrs, .zmetadata
-DEFLATE_RATIO = 1032  # deflate's ceiling: bytes out per byte in
 ARRAYS = {"meta/episode_ends": "integers", "data/state": "numbers", "data/action": "numbers",
           "data/head_camera": "image"}  # what a conversion reads, and the dtypes each may have (mango_data.dtypes)
 
@@ -133,13 +132,15 @@ def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
     if codec not in (None, "blosc", "zstd", "zlib", "gzip", "lz4"):
         raise MangoError(f"{where}: '{key}' is compressed with {codec!r}, which Mango cannot bound before decoding "
                          "(RoboFactory uses blosc)")  # fmt: skip
+    stored = 0
     for index, chunk in sorted(present.items()):
         size = chunk.stat().st_size
+        stored += size
         label = f"{where}: '{key}' chunk {'.'.join(map(str, index))}"
         if codec is None:
             ok = size == chunk_bytes
         elif codec in ("zlib", "gzip"):
-            ok = size * DEFLATE_RATIO + 1024 >= chunk_bytes
+            ok = sizes.fits(chunk_bytes, size, slack=1024)
         else:
             with open_regular(chunk, f"part of zarr store {root}") as fh:
                 head = fh.read(16 if codec == "blosc" else 4) if codec != "zstd" else fh.read()
@@ -163,6 +164,8 @@ def check_array(root: Path, z: zarr.Array, key: str, where: str) -> None:
         raise MangoError(f"{where}: '{key}' declares shape {shape} ({itemsize * math.prod(shape):,} bytes) but only "
                          f"{len(present):,} of its {total:,} chunks exist (chunk {first} is missing); RoboFactory "
                          "writes every chunk, so the store is damaged")  # fmt: skip
+    # each chunk's header may be honest and the whole still more than the chunks' bytes can give (blosc's zstd)
+    sizes.check(itemsize * math.prod(shape), stored, where, f"'{key}' of shape {shape}", compressed=codec is not None)
 
 
 def _grid(grid: tuple[int, ...]):
