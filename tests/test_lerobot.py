@@ -1,6 +1,7 @@
 """``mango-data export --format lerobot`` and ``mango-data convert`` of a LeRobotDataset v3 directory: the round trip
 through the command line, the layout, bad input refused in one line, and (marked ``lerobot``) LeRobot's own
-``LeRobotDataset`` loading the export in a virtual environment of its own (``MANGO_LEROBOT_PYTHON``)."""
+``LeRobotDataset`` loading the export, and writing a dataset Mango converts, in a virtual environment of its own per
+LeRobot version (0.4.4: ``MANGO_LEROBOT_PYTHON``; the newest, 0.7.1: ``MANGO_LEROBOT_NEW_PYTHON``)."""
 
 from __future__ import annotations
 
@@ -108,6 +109,16 @@ def info(root: Path) -> dict:
     return json.loads((root / "meta/info.json").read_text())
 
 
+def mark(root: Path) -> dict:
+    return json.loads((root / "meta/mango.json").read_text())
+
+
+# LeRobot 0.7.1's DatasetInfo fields (src/lerobot/datasets/utils.py) less its optional storage_format and tools: any
+# other top-level key of info.json makes it warn "Unknown fields in DatasetInfo"
+LEROBOT_INFO = {"codebase_version", "fps", "features", "total_episodes", "total_frames", "total_tasks", "chunks_size",
+                "data_files_size_in_mb", "video_files_size_in_mb", "data_path", "video_path", "robot_type", "splits"}
+
+
 def non_image(ds) -> list[str]:
     return [n for n in ds.array_names if not (n.endswith("/image") or n.startswith("data/images/"))]
 
@@ -124,7 +135,11 @@ def test_a_joint_control_dataset_round_trips_exactly(antmaze_2x4, tmp_path):
     assert {"observation.agent_0.state", "action.agent_1", "observation.agent_1.goal", "goal_index"} <= set(ft)
     assert list(ft)[-5:] == ["timestamp", "frame_index", "episode_index", "index", "task_index"]
     src = mango_data.open(str(antmaze_2x4))
-    assert meta["mango"]["manifest"]["content_sha256"] == src.content_sha256
+    assert set(meta) == LEROBOT_INFO  # Mango's own metadata is in meta/mango.json
+    own = mark(tmp_path / "lr")
+    assert (own["export"], own["episodes"], own["source_content_sha256"]) == ("lerobot", "all", src.content_sha256)
+    assert own["manifest"]["content_sha256"] == src.content_sha256 and own["features"]["data/state"] == (
+        "observation.state")  # fmt: skip
     table = pq.read_table(tmp_path / "lr/data/chunk-000/file-000.parquet")
     assert table.schema.field("observation.state").type == pa.list_(pa.field("element", pa.float32()), 29)
     np.testing.assert_array_equal(table.column("timestamp").to_numpy()[:3], np.array([0, 0.05, 0.1], np.float32))
@@ -227,13 +242,11 @@ def test_some_episodes_and_several_files(entity_ds, tmp_path, monkeypatch):
 
 
 def test_a_generic_lerobot_dataset_converts_as_one_robot(entity_export, entity_ds, tmp_path):
-    """A LeRobot dataset Mango did not make (here: the export without its mark): observation.state and action
-    become one agent, every video feature a global camera."""
+    """A LeRobot dataset Mango did not make (here: the export without its mark, meta/mango.json): observation.state
+    and action become one agent, every video feature a global camera."""
     shutil.copytree(entity_export, tmp_path / "lr")
-    meta = info(tmp_path / "lr")
-    del meta["mango"]
-    meta["robot_type"] = "bimanual"
-    (tmp_path / "lr/meta/info.json").write_text(json.dumps(meta))
+    (tmp_path / "lr/meta/mango.json").unlink()
+    _edit_info(tmp_path / "lr", lambda m: m.update(robot_type="bimanual"))
     r = run("convert", tmp_path / "lr", "--out", tmp_path / "ds", "--image-size", 32)
     assert r.exit_code == 0 and "19 rows, 3 episodes, 1 agent, " in r.output, r.output
     b, a = mango_data.open(str(tmp_path / "ds")), mango_data.open(str(entity_ds))
@@ -250,7 +263,8 @@ def test_a_lerobot_import_reads_as_robot_data_in_convert_and_inspect(entity_expo
     "per agent camera" beside an agent with no camera. One robot, no simulator (and no warning about it), its videos
     global cameras, and inspect saying so in the images line and the camera column alike."""
     shutil.copytree(entity_export, tmp_path / "lr")
-    _edit_info(tmp_path / "lr", lambda m: (m.pop("mango"), m.update(robot_type="so100")))
+    (tmp_path / "lr/meta/mango.json").unlink()
+    _edit_info(tmp_path / "lr", lambda m: m.update(robot_type="so100"))
     r = CliRunner().invoke(cli, ["convert", str(tmp_path / "lr"), "--out", str(tmp_path / "ds"), "--image-size", "32",
                                  "--quiet"])  # fmt: skip
     assert r.exit_code == 0 and r.stderr == "", r.output
@@ -309,6 +323,32 @@ def _edit_info(root: Path, edit) -> None:
     (root / "meta/info.json").write_text(json.dumps(meta))
 
 
+def _legacy(root: Path) -> None:
+    """An export of the layout Mango wrote before meta/mango.json (docs/lerobot.md, "Earlier exports"): the same mark
+    as info.json's last, top-level ``mango`` entry."""
+    own = mark(root)
+    (root / "meta/mango.json").unlink()
+    _edit_info(root, lambda m: m.update(mango=own))
+
+
+def _mark_as(make):
+    def edit(root: Path) -> None:
+        p = root / "meta/mango.json"
+        p.unlink()
+        make(p)
+
+    return edit
+
+
+def _linked_mark(p: Path) -> None:
+    (p.parent / "elsewhere.json").write_text(json.dumps({"export": "lerobot", "manifest": {}}))
+    p.symlink_to("elsewhere.json")
+
+
+def _deep_mark(p: Path) -> None:
+    p.write_text('{"export": "lerobot", "manifest": {}, "x": ' + "[" * 100 + "]" * 100 + "}")
+
+
 def _nan_state(t):
     values = t.column("observation.state").combine_chunks()
     flat = values.flatten().to_numpy().copy()
@@ -357,6 +397,18 @@ BAD = {
     "link out": (_link_out, "leads out of the dataset directory"),
     "tampered": (lambda r: _rewrite_data(r, _tampered_agent), "the export was edited"),
     "frames": (lambda r: _edit_info(r, lambda m: m.update(total_frames=20)), "total_frames say 3 and 20"),
+    "mark a link": (_mark_as(_linked_mark), "meta/mango.json: is a symbolic link; a Mango export's "
+                    "meta/mango.json is a regular file"),
+    "mark a FIFO": (_mark_as(os.mkfifo), "meta/mango.json: is not a regular file (a FIFO); refusing to read it"),
+    "mark a directory": (_mark_as(Path.mkdir), "meta/mango.json: is a directory; expected a file"),
+    "mark too deep": (_mark_as(_deep_mark), "meta/mango.json: nested more than 64 levels deep"),
+    "mark not JSON": (_mark_as(lambda p: p.write_text('{"export": "lerobot"')), "meta/mango.json: not valid JSON"),
+    "mark of another": (_mark_as(lambda p: p.write_text('{"export": "mcap", "manifest": {}}')),
+                        "meta/mango.json: is not a Mango LeRobot export's mark"),
+    "mark twice": (lambda r: _edit_info(r, lambda m: m.update(mango=mark(r))), "has a 'mango' entry beside "
+                   "meta/mango.json"),
+    "legacy mark not a mark": (lambda r: (_legacy(r), _edit_info(r, lambda m: m.update(mango=[1]))),
+                               "meta/info.json: its 'mango' entry: is not a Mango LeRobot export's mark"),
 }  # fmt: skip
 
 
@@ -367,6 +419,31 @@ def test_bad_input_is_refused_in_one_line(entity_export, tmp_path, case):
     edit(tmp_path / "lr")
     fails(says, "convert", tmp_path / "lr", "--out", tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
+
+
+def test_the_mark_is_bounded_in_size(entity_export, tmp_path, monkeypatch):
+    from mango_data.sources import mango_lerobot
+
+    monkeypatch.setattr(mango_lerobot, "MARK_BYTES", 1000)
+    line = fails("meta/mango.json: ", "convert", entity_export, "--out", tmp_path / "ds")
+    size = (entity_export / "meta/mango.json").stat().st_size
+    assert line.endswith(f": {size:,} bytes, more than the 1,000 a Mango meta/mango.json may have"), line
+    assert not (tmp_path / "ds").exists()
+
+
+def test_an_export_of_the_earlier_layout_still_converts(entity_ds, entity_export, tmp_path):
+    """Exports Mango wrote before meta/mango.json kept the mark in info.json's ``mango`` entry: they import as they
+    did (the same dataset as the new layout gives, same content_sha256), and ``--force`` replaces one."""
+    shutil.copytree(entity_export, tmp_path / "old")
+    _legacy(tmp_path / "old")
+    assert info(tmp_path / "old")["mango"]["export"] == "lerobot"
+    new, old = _imported(entity_export, tmp_path), tmp_path / "old-back"
+    assert run("convert", tmp_path / "old", "--out", old, "--quiet").exit_code == 0
+    assert mango_data.open(str(old)).content_sha256 == mango_data.open(str(new)).content_sha256
+    fails("a Mango export keeps its own", "convert", tmp_path / "old", "-o", tmp_path / "x", "--image-size", 8)
+    r = run("export", entity_ds, "--format", "lerobot", "-o", tmp_path / "old", "--force")
+    assert r.exit_code == 0, r.output
+    assert set(info(tmp_path / "old")) == LEROBOT_INFO and mark(tmp_path / "old")["export"] == "lerobot"
 
 
 def test_export_options_and_force(entity_ds, entity_export, tmp_path):
@@ -402,20 +479,24 @@ def test_without_the_extra_one_line_says_what_to_install(entity_ds, entity_expor
 
 # -- LeRobot itself ------------------------------------------------------------------------------------------------
 
-# LeRobot 0.4.4 reads the directory: LeRobotDataset (offline), every frame (videos decoded by torchcodec), its
-# metadata and stats. PyPI's torchvision 0.28 is built for CUDA, so with the CPU torch its C ops do not load and
-# `import torchvision` fails registering fakes for the two ops it does not guard; declaring those two (no kernels)
-# lets it import. LeRobotDataset uses no torchvision op (torchcodec decodes the videos).
+# LeRobot reads the directory: LeRobotDataset (offline), every frame (videos decoded by torchcodec), its metadata and
+# stats. With 0.4.4's CPU torch, PyPI's torchvision 0.28 (a CUDA build) cannot load its C ops, and `import
+# torchvision` fails registering fakes for the two ops it does not guard; declaring those two (no kernels) lets it
+# import. LeRobotDataset uses no torchvision op (torchcodec decodes the videos). 0.7.1's torch and torchvision are
+# PyPI's matching builds, which need nothing of the kind. argv[1] is the LeRobot version the venv must have.
 LEROBOT_READER = r"""
-import json, sys
+import importlib.metadata, json, sys
+if importlib.metadata.version("lerobot") != sys.argv[1]:
+    sys.exit(f"lerobot {importlib.metadata.version('lerobot')} is installed, not {sys.argv[1]}")
 import torch
-lib = torch.library.Library("torchvision", "DEF")
-lib.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
-lib.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+if torch.version.cuda is None:
+    lib = torch.library.Library("torchvision", "DEF")
+    lib.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+    lib.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-root, items_out = sys.argv[1], sys.argv[2]
+root, items_out = sys.argv[2], sys.argv[3]
 ds = LeRobotDataset(repo_id="local/x", root=root)
 items = {}
 for i in range(len(ds)):
@@ -424,7 +505,8 @@ for i in range(len(ds)):
             items.setdefault(k, []).append(v.numpy())
 np.savez(items_out, **{k: np.stack(v) for k, v in items.items()})
 print(json.dumps({
-    "len": len(ds), "episodes": ds.num_episodes, "fps": ds.fps, "backend": ds.video_backend, "task": ds[0]["task"],
+    "len": len(ds), "episodes": ds.num_episodes, "fps": ds.fps, "task": ds[0]["task"],
+    "backend": getattr(ds, "video_backend", getattr(ds, "_video_backend", None)),
     "shapes": {k: list(v["shape"]) for k, v in ds.features.items()}, "video_keys": ds.meta.video_keys,
     "bounds": [[int(e["dataset_from_index"]), int(e["dataset_to_index"])] for e in ds.meta.episodes],
     "stats": {k: {s: np.asarray(v).tolist() for s, v in st.items()} for k, st in ds.meta.stats.items()},
@@ -435,7 +517,7 @@ print(json.dumps({
 # 5 and 7 frames, a 3-value state, a 2-value action, one 32x32 camera (SVT-AV1 3.x, in LeRobot's PyAV 15, crashes on
 # smaller frames).
 LEROBOT_WRITER = LEROBOT_READER.split("root, items_out")[0] + r"""
-root = sys.argv[1]
+root = sys.argv[2]
 features = {"observation.state": {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]},
             "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
             "observation.images.cam": {"dtype": "video", "shape": (32, 32, 3),
@@ -453,39 +535,56 @@ for e, n in enumerate([5, 7]):
 ds.finalize()
 """
 
+# The LeRobot versions tested, each in a virtual environment of its own that .ci/run makes: 0.4.4 (Python 3.11, the
+# CPU torch) and the newest, 0.7.1 (Python >= 3.12, PyPI's torch)
+LEROBOTS = {"0.4.4": "MANGO_LEROBOT_PYTHON", "0.7.1": "MANGO_LEROBOT_NEW_PYTHON"}
+UNKNOWN_FIELDS = "Unknown fields in DatasetInfo"  # LeRobot 0.6+ logs it for a top-level key of info.json it lacks
 
-@pytest.fixture(scope="session")
-def lerobot_python():
-    """A Python with LeRobot 0.4.4 (and no Mango): ``MANGO_LEROBOT_PYTHON``, which ``.ci/run`` makes, so in CI this
-    never skips; unset (a developer's machine without it) the tests skip."""
-    given = os.environ.get("MANGO_LEROBOT_PYTHON")
+
+@dataclass(frozen=True)
+class LeRobot:
+    version: str
+    python: str
+
+
+@pytest.fixture(scope="session", params=list(LEROBOTS))
+def lerobot(request) -> LeRobot:
+    """A Python with that LeRobot (and no Mango), named by its variable (``LEROBOTS``), which ``.ci/run`` sets, so in
+    CI this never skips; unset (a developer's machine without it) the tests skip."""
+    var = LEROBOTS[request.param]
+    given = os.environ.get(var)
     if not given:
-        pytest.skip("MANGO_LEROBOT_PYTHON is unset; .ci/run makes a LeRobot virtual environment")
-    return given
+        pytest.skip(f"{var} is unset; .ci/run makes a virtual environment with LeRobot {request.param}")
+    return LeRobot(request.param, given)
 
 
-def in_lerobot(python: str, script: str, *args, home: Path) -> str:
+def in_lerobot(lr: LeRobot, script: str, *args, home: Path, unknown: str | None = None) -> str:
+    """``script``'s stdout, run by ``lr``'s Python (offline, its caches in ``home``); LeRobot's log (stderr) has no
+    "Unknown fields" warning, or (``unknown``) this one."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(HF_HUB_OFFLINE="1", HF_HOME=str(home / "hf"), HF_LEROBOT_HOME=str(home / "lerobot"), SVT_LOG="1")
-    p = subprocess.run([python, "-c", script, *map(str, args)], capture_output=True, text=True, timeout=600, env=env)
+    p = subprocess.run([lr.python, "-c", script, lr.version, *map(str, args)], capture_output=True, text=True,
+                       timeout=600, env=env)  # fmt: skip
     assert p.returncode == 0, p.stderr[-4000:]
+    warned = [x for x in p.stderr.splitlines() if UNKNOWN_FIELDS in x]
+    assert (warned and unknown in warned[0]) if unknown else not warned, p.stderr[-4000:]
     return p.stdout
 
 
 @pytest.mark.lerobot
-def test_lerobot_loads_the_export(entity_ds, small_ds, tmp_path, lerobot_python, monkeypatch):
+def test_lerobot_loads_the_export(entity_ds, small_ds, tmp_path, lerobot, monkeypatch):
     monkeypatch.setattr(lerobot_export, "DATA_FILE_BYTES", 4000)  # two data files (episodes 0-1, 2), two mp4s
     out = tmp_path / "lr"
     result = lerobot_export.export_lerobot(mango_data.open(str(entity_ds)), out)
     assert result["files"] == 2
-    got = json.loads(in_lerobot(lerobot_python, LEROBOT_READER, out, tmp_path / "items.npz", home=tmp_path))
+    got = json.loads(in_lerobot(lerobot, LEROBOT_READER, out, tmp_path / "items.npz", home=tmp_path))  # no warning
     items = np.load(tmp_path / "items.npz")
     a = mango_data.open(str(entity_ds))
     assert (got["len"], got["episodes"], got["fps"], got["task"]) == (19, 3, 10, "LiftBarrier-rf")
     assert got["bounds"] == [[0, 6], [6, 14], [14, 19]] and got["backend"] == "torchcodec"
     assert got["shapes"]["observation.state"] == [8] and got["shapes"]["observation.images.wrist_1"] == [64, 64, 3]
     np.testing.assert_array_equal(items["episode_index"], np.repeat([0, 1, 2], LENGTHS))
-    for name, key in info(out)["mango"]["features"].items():
+    for name, key in mark(out)["features"].items():
         if name.endswith("/image") or name.startswith("data/images/"):  # (C, H, W) floats in [0, 1]
             frames = np.rint(items[key] * 255).astype(int).transpose(0, 2, 3, 1)
             err = np.abs(frames - a.array(name))
@@ -509,18 +608,19 @@ def test_lerobot_loads_the_export(entity_ds, small_ds, tmp_path, lerobot_python,
     assert np.abs(back.array("data/images/overhead").astype(int) - frames).max() <= 2  # PyAV vs torchcodec decoders
 
     lerobot_export.export_lerobot(mango_data.open(str(small_ds)), tmp_path / "small")  # H.264
-    got = json.loads(in_lerobot(lerobot_python, LEROBOT_READER, tmp_path / "small", tmp_path / "small.npz",
-                                home=tmp_path))  # fmt: skip
+    _legacy(tmp_path / "small")  # and the earlier layout, which the newest LeRobot warns about (0.4.4 does not)
+    got = json.loads(in_lerobot(lerobot, LEROBOT_READER, tmp_path / "small", tmp_path / "small.npz", home=tmp_path,
+                                unknown=None if lerobot.version == "0.4.4" else f"{UNKNOWN_FIELDS}: ['mango']"))
     frames = np.rint(np.load(tmp_path / "small.npz")["observation.images.wrist_0"] * 255).astype(int)
     err = np.abs(frames.transpose(0, 2, 3, 1) - mango_data.open(str(small_ds)).array("data/agents/0/image"))
     assert got["len"] == 19 and err.max() <= 40 and err.mean() <= 6, (err.max(), err.mean())
 
 
 @pytest.mark.lerobot
-def test_a_dataset_lerobot_wrote_converts(tmp_path, lerobot_python):
+def test_a_dataset_lerobot_wrote_converts(tmp_path, lerobot):
     made = tmp_path / "made"
-    in_lerobot(lerobot_python, LEROBOT_WRITER, made, home=tmp_path)
-    in_lerobot(lerobot_python, LEROBOT_READER, made, tmp_path / "items.npz", home=tmp_path)
+    in_lerobot(lerobot, LEROBOT_WRITER, made, home=tmp_path)
+    in_lerobot(lerobot, LEROBOT_READER, made, tmp_path / "items.npz", home=tmp_path)
     items = np.load(tmp_path / "items.npz")
     r = run("convert", made, "--out", tmp_path / "ds", "--image-size", 32)
     assert r.exit_code == 0 and "12 rows, 2 episodes, 1 agent, " in r.output, r.output

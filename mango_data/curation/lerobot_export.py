@@ -12,8 +12,10 @@ frames each, LeRobot's ``data_files_size_in_mb``, whole episodes) and ``videos/o
 Which feature holds which Mango array is ``mango_data.sources.mango_lerobot``'s table: the flat
 ``observation.state`` and ``action`` LeRobot's policies read, and beside them the goals, the goal rows, the rewards
 and every agent's own ``observation.agent_<k>.state``, ``action.agent_<k>`` and ``observation.agent_<k>.goal``.
-``info.json`` also holds a ``mango`` entry: what was exported (the source's ``content_sha256``, the episodes) and its
-manifest (kind, params, agents, factorization, recipe, sources), so ``mango-data convert OUT`` rebuilds the dataset:
+``meta/mango.json``, a file of Mango's own (``info.json`` holds only LeRobot's fields, so LeRobot loads the export
+without a warning), says what was exported (the source's ``content_sha256``, the episodes, the feature of each
+array) and holds its manifest (kind, params, agents, factorization, recipe, sources), so ``mango-data convert OUT``
+rebuilds the dataset:
 the same arrays bit for bit, except camera frames (lossy video), and for a whole dataset without cameras the same
 ``content_sha256``.
 
@@ -44,7 +46,7 @@ from mango_data.format.publish import REFUSE, built_export, check_output, export
 from mango_data.format.reader import Dataset, is_image
 from mango_data.sources import lerobot as layout
 from mango_data.sources.lerobot_video import av_module
-from mango_data.sources.mango_lerobot import EXPORT, feature_keys
+from mango_data.sources.mango_lerobot import EXPORT, feature_keys, find_mark
 from mango_data.version import __version__
 
 DATA_FILE_BYTES = 100 << 20  # LeRobot's data_files_size_in_mb: a data file holds whole episodes up to about this
@@ -53,7 +55,7 @@ CODECS = (("libsvtav1", "av1", {"g": "2", "crf": "23", "preset": "12"}), ("libx2
 PIX_FMT = "yuv420p"
 AV1_MIN_SIDE = 32
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's DEFAULT_QUANTILES
-META = ("info.json", "stats.json", "tasks.parquet", "episodes")
+META = ("info.json", "mango.json", "stats.json", "tasks.parquet", "episodes")
 CHUNK, FILE = re.compile(r"^chunk-\d{3,}$"), re.compile(r"^file-\d{3,}\.(parquet|mp4)$")
 
 
@@ -75,7 +77,8 @@ def video_codec(side: int | None) -> tuple[str, str, dict]:
 
 def check_is_export(root: Path) -> None:
     """A MangoError (naming the first foreign entry) unless ``root`` holds only what ``export_lerobot`` writes, with
-    the export's mark in ``meta/info.json``: what ``--force`` requires before it replaces a directory."""
+    the export's mark (``meta/mango.json``, or an earlier export's ``mango`` entry in ``meta/info.json``): what
+    ``--force`` requires before it replaces a directory."""
     if not files.is_real_dir(root):
         raise MangoError(f"{root}: is not a directory (a symbolic link?); {REFUSE}")
     for p, parts, is_dir in export_entries(root, "LeRobot"):
@@ -92,12 +95,11 @@ def check_is_export(root: Path) -> None:
         if not ok:
             raise MangoError(f"{p}: is not part of a Mango LeRobot export at {root}; {REFUSE}")
     try:
-        mark = files.read_json(root / layout.INFO, "LeRobot meta/info.json", 64 << 20)
+        found = find_mark(root)
     except MangoError as exc:
         raise MangoError(f"{exc}; so {root} is not a Mango LeRobot export, {REFUSE}") from None
-    entry = mark.get(layout.MARK) if isinstance(mark, dict) else None
-    if not isinstance(entry, dict) or entry.get("export") != EXPORT:
-        raise MangoError(f"{root / layout.INFO}: has no Mango export mark; {REFUSE}")
+    if found is None:
+        raise MangoError(f"{root}: has no {layout.MANGO_META} (a Mango export's mark); {REFUSE}")
 
 
 def _chunked(parts: tuple[str, ...], is_dir: bool, suffix: str) -> bool:
@@ -411,12 +413,13 @@ def export_lerobot(ds: Dataset, out: str | Path, episodes: list[int] | None = No
                 "total_frames": n, "total_tasks": 1, "chunks_size": layout.CHUNKS_SIZE, "data_files_size_in_mb": 100,
                 "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{len(ends)}"},
                 "data_path": layout.DATA_PATH, "video_path": layout.VIDEO_PATH if any(map(is_image, keys)) else None,
-                "features": features,
-                layout.MARK: {"export": EXPORT, "tool": f"mango-data {__version__}", "dataset": ds.manifest.get("name"),
-                       "source_content_sha256": ds.content_sha256, "episodes": "all" if episodes is None else chosen,
-                       "features": keys, "manifest": exported}}  # fmt: skip
+                "features": features}  # fmt: skip
+        mark = {"export": EXPORT, "tool": f"mango-data {__version__}", "dataset": ds.manifest.get("name"),
+                "source_content_sha256": ds.content_sha256, "episodes": "all" if episodes is None else chosen,
+                "features": keys, "manifest": exported}  # fmt: skip
         (tmp / layout.STATS).write_text(json.dumps(_jsonable(stats), indent=4) + "\n")
         (tmp / layout.INFO).write_text(json.dumps(info, indent=4) + "\n")
+        (tmp / layout.MANGO_META).write_text(json.dumps(mark, indent=4) + "\n")
     videos = [k for n_, k in keys.items() if is_image(n_)]
     return {"path": str(out), "rows": n, "episodes": len(ends), "files": len(plan), "videos": videos,
             "codec": codec[1] if videos else None, "fps": fps}  # fmt: skip

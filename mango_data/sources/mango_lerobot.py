@@ -1,7 +1,8 @@
 """Reading back a LeRobot v3 directory that Mango exported (``mango_data.curation.lerobot_export``): the manifest in
-``meta/info.json``'s ``mango`` entry and the frame columns become the arrays of the dataset it was exported from,
-checked before anything is written (the per-agent columns, goals and rewards must be what the state, action and goal
-rows give, as ``validate`` would require). Writing them is ``mango_data.convert``'s job.
+``meta/mango.json`` (in exports of the earlier layout: ``meta/info.json``'s ``mango`` entry) and the frame columns
+become the arrays of the dataset it was exported from, checked before anything is written (the per-agent columns,
+goals and rewards must be what the state, action and goal rows give, as ``validate`` would require). Writing them is
+``mango_data.convert``'s job.
 
 Which feature holds which Mango array (``feature_keys``):
 
@@ -27,6 +28,7 @@ Mango array                    LeRobot feature                 dtype, shape
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +39,20 @@ from mango_data.factorization import factorization_from_params
 from mango_data.format import spec as fmt
 from mango_data.format.derived import rebuild_derived
 from mango_data.relabel import GoalSampling, RewardSpec
-from mango_data.sources.lerobot import IMAGES, INFO, INFO_BYTES, MARK, check_info, frames_of, member, read_lerobot
+from mango_data.sources.lerobot import (
+    IMAGES,
+    INFO,
+    INFO_BYTES,
+    MANGO_META,
+    MARK,
+    check_info,
+    frames_of,
+    member,
+    read_lerobot,
+)
 
 EXPORT = "lerobot"  # the mark's "export"
+MARK_BYTES = 64 << 20  # meta/mango.json: the manifest and the feature table
 
 
 def feature_key(name: str, manifest: dict) -> str | None:
@@ -73,17 +86,44 @@ def feature_keys(manifest: dict) -> dict[str, str]:
     return keys
 
 
-def export_mark(path: str | os.PathLike) -> dict | None:
-    """The ``mango`` entry of a LeRobot directory's info.json (None for a dataset Mango did not export)."""
+@dataclass(frozen=True)
+class ExportMark:
+    """What marks a LeRobot directory as a Mango export: its ``meta/mango.json`` (``where`` names the file, or
+    info.json's ``mango`` entry in an export of the earlier layout) and what it holds (``mark``)."""
+
+    mark: dict
+    where: str
+
+
+def find_mark(path: str | os.PathLike) -> ExportMark | None:
+    """The Mango mark of a LeRobot directory (None for a dataset Mango did not export): ``meta/mango.json``, read as
+    a regular file inside the directory (a link, a FIFO, a directory in its place is refused), bounded in size and
+    depth; or, in an export of the earlier layout, ``meta/info.json``'s ``mango`` entry. Both at once is refused."""
     given = Path(path)
     info = check_info(files.read_json(member(given.resolve(), INFO, "LeRobot meta/info.json"),
                                       "LeRobot meta/info.json", INFO_BYTES), str(given / INFO))  # fmt: skip
-    mark = info.get(MARK)
-    if mark is None:
+    legacy, own = info.get(MARK), given / MANGO_META
+    if files.exists(own):
+        if legacy is not None:
+            raise MangoError(f"{given / INFO}: has a '{MARK}' entry beside {MANGO_META}; a Mango export keeps its "
+                             "mark in one of them, refusing to read it")  # fmt: skip
+        if own.is_symlink():
+            raise MangoError(f"{own}: is a symbolic link; a Mango export's {MANGO_META} is a regular file, refusing "
+                             "to read it")  # fmt: skip
+        mark, where = files.read_json(own, f"Mango {MANGO_META}", MARK_BYTES), str(own)
+    elif legacy is None:
         return None
+    else:
+        mark, where = legacy, f"{given / INFO}: its '{MARK}' entry"
     if not isinstance(mark, dict) or mark.get("export") != EXPORT or not isinstance(mark.get("manifest"), dict):
-        raise MangoError(f"{given / INFO}: its '{MARK}' entry is not a Mango LeRobot export's")
-    return mark
+        raise MangoError(f"{where}: is not a Mango LeRobot export's mark (export 'lerobot' and a manifest)")
+    return ExportMark(mark, where)
+
+
+def export_mark(path: str | os.PathLike) -> dict | None:
+    """The mark of a LeRobot directory Mango exported (``find_mark``), None for any other LeRobot dataset."""
+    found = find_mark(path)
+    return None if found is None else found.mark
 
 
 def _text(x: object) -> bool:
@@ -159,11 +199,10 @@ def _check_columns(m: dict, d: int, a: int, where: str) -> None:
 def read_mango_lerobot(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
     """(base manifest, arrays, episode ends) of a LeRobot directory that Mango exported, checked as ``validate``
     would check the dataset they make, so that an edited export is refused before anything is written."""
-    mark = export_mark(path)
-    where = f"{Path(path) / INFO}: the '{MARK}' manifest"
-    if mark is None:
-        raise MangoError(f"{Path(path) / INFO}: has no '{MARK}' entry; not a LeRobot directory Mango exported")
-    manifest = mark["manifest"]
+    found = find_mark(path)
+    if found is None:
+        raise MangoError(f"{Path(path)}: has no {MANGO_META}; not a LeRobot directory Mango exported")
+    manifest, where = found.mark["manifest"], f"{found.where}: the manifest"
     try:
         _check_manifest(manifest, where)
         keys = feature_keys(manifest)
