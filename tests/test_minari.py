@@ -6,6 +6,7 @@ refused in one line. Everything through the CLI."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -19,8 +20,12 @@ from mango_data.format.reader import open_dataset
 from tests.minari_fixtures import Recording, record
 from tests.test_source_safety_round2 import refuses
 
-minari = pytest.importorskip("minari")
-pytest.importorskip("gymnasium_robotics")
+if os.environ.get("CI"):  # the dev extra installs them: in CI these tests run, never skip
+    import gymnasium_robotics  # noqa: F401
+    import minari
+else:
+    minari = pytest.importorskip("minari")
+    pytest.importorskip("gymnasium_robotics")
 
 
 def run(*args) -> str:
@@ -129,8 +134,6 @@ def test_other_env_is_one_agent(recordings, tmp_path):
 
 def iterate(path: Path) -> list:
     """Every episode of the Minari dataset at ``path``, as ``minari.load_dataset`` opens it by its local path rules."""
-    import os
-
     before = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(path.parent)
     try:
