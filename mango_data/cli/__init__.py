@@ -41,7 +41,8 @@ def cli() -> None:
 @cli.command()
 @click.argument("sources", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, help="Dataset directory (or fsspec URL) to write.")
-@click.option("--factorization", "-f", help=f"How agents split the robot (OGBench sources): {_FACTORIZATIONS}.")
+@click.option("--factorization", "-f", help=f"How agents split the robot (OGBench and Minari ant sources): "
+              f"{_FACTORIZATIONS}.")
 @click.option("--recipe", help="A MangoBench recipe (see `mango-data recipes`); sets source, factorization, discount.")
 @click.option(
     "--source-dir",
@@ -109,7 +110,7 @@ def convert(quiet: bool, **options) -> None:
     """Convert SOURCES into a Mango dataset at --out: an OGBench .npz, a ManiSkill / RoboFactory trajectory .h5
     (with its .json), RoboFactory's per-agent Diffusion Policy .zarr files given together, an MCAP file (one that
     `mango-data export` wrote, or robot logs, one or more .mcap files, with --mapping), a LeRobotDataset v3
-    directory, or a --recipe's file."""
+    directory, a Minari dataset directory (the ant with --factorization, else one agent), or a --recipe's file."""
     from mango_data.convert import ConvertRequest, convert_sources
 
     def log(outcome: dict) -> None:  # a recipe pattern's recipes, one line each as they end
