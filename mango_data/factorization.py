@@ -173,11 +173,19 @@ def load_factorization(name: str, neighbour_depth: int = 0) -> Factorization:
         body = extend_shipped_body(files.read_toml(path, "factorization file"), path)
         fact = build_factorization(body, key, path, neighbour_depth)
         return _with_definition(fact, body, key)
+    fact = _shipped(name, neighbour_depth)
+    if fact is None:
+        raise MangoError(f"unknown factorization {name!r}; known: {', '.join(factorization_names())}, "
+                         "or FILE.toml:NAME for your own (docs/factorizations.md)")  # fmt: skip
+    return fact
+
+
+def _shipped(name: str, neighbour_depth: int) -> Factorization | None:
+    """The shipped factorization called ``name`` (None if there is none): only Mango's own files are read."""
     for where, body in _body_files():
         if name in body.get("factorizations", {}):
             return build_factorization(body, name, where, neighbour_depth)
-    raise MangoError(f"unknown factorization {name!r}; known: {', '.join(factorization_names())}, "
-                     "or FILE.toml:NAME for your own (docs/factorizations.md)")  # fmt: skip
+    return None
 
 
 def shipped_bodies() -> dict[str, dict]:
@@ -203,16 +211,30 @@ def extend_shipped_body(body: object, where: str) -> object:
 
 def factorization_from_params(params: dict, where: str = "manifest") -> Factorization:
     """The factorization a dataset was made with: the definition its manifest records (a user's), else the shipped
-    one of that name."""
+    one of that name. Never a file that the manifest names: a dataset's meaning comes from the dataset alone, so a
+    ``FILE.toml:NAME`` (or any name Mango does not ship) without a recorded definition is refused."""
     depth = params.get("neighbour_depth", 0)
     definition = params.get("factorization_definition")
     if definition is None:
-        return load_factorization(params.get("factorization"), depth)
+        name = params.get("factorization")
+        if not isinstance(depth, int) or isinstance(depth, bool) or depth < 0:
+            raise MangoError(f"{where}: params.neighbour_depth {depth!r} is not an integer >= 0")
+        fact = _shipped(name, depth) if isinstance(name, str) and not is_file_reference(name) else None
+        if fact is None:
+            raise MangoError(f"{where}: {unrecorded_factorization(name)}")
+        return fact
     if not isinstance(definition, dict):
         raise MangoError(f"{where}: params.factorization_definition is not an object")
     name = params.get("factorization")
     fact = build_factorization(definition, name, f"{where}: params.factorization_definition", depth)
     return _with_definition(fact, definition, name)
+
+
+def unrecorded_factorization(name: object) -> str:
+    """Why a manifest whose ``params.factorization`` is ``name`` and which records no definition is refused."""
+    what = "names a file" if isinstance(name, str) and is_file_reference(name) else "is not a shipped factorization"
+    return (f"params.factorization {name!r} {what} and params.factorization_definition is missing; a manifest "
+            "must record its factorization (Mango never opens a file a manifest names)")
 
 
 def _with_definition(fact: Factorization, body: dict, name: str) -> Factorization:

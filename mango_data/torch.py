@@ -288,7 +288,9 @@ class ShardStream(IterableDataset):
     """Iterable dataset that reads one shard at a time: transitions (``horizon=None``) or windows (``horizon``,
     ``pad_before``, ``pad_after`` as ``WindowDataset``), in the view and with the goals of ``TransitionDataset``.
 
-    Each shard's arrays are checked against the manifest's checksums of that shard. ``shuffle``: the shards' order,
+    Each shard's arrays are checked against that shard's checksums as ``Dataset.pin`` proved them, when the stream
+    is made, by what ``content_sha256`` covers: one pass over the arrays it reads (their whole-array checksums;
+    the manifest's per-shard checksums alone are not covered). ``shuffle``: the shards' order,
     and the items within each shard (the shard is the shuffle buffer), are permuted by a generator seeded from
     ``(seed, epoch)``; without it, shards and rows come in order. In a ``DataLoader`` with workers, worker ``w`` of
     ``W`` takes every ``W``-th shard of that order, so each item comes exactly once per epoch over all workers (a
@@ -304,6 +306,8 @@ class ShardStream(IterableDataset):
         if horizon is not None:
             _check_window(horizon, pad_before, pad_after)
         ds = _open(dataset)
+        ds.pin((*_names(relabel), fmt.EPISODE_ENDS))  # once, here: the workers check against what it proved
+        self.pinned = dict(ds.pinned)
         self.root, self.manifest, self.identity = ds.root, ds.manifest, ds.identity
         self.agents, self.view, self.horizon = ds.agents, view, horizon
         self.pad_before, self.pad_after = pad_before, pad_after
@@ -322,6 +326,7 @@ class ShardStream(IterableDataset):
 
     def __iter__(self):
         ds = Dataset(self.root, self.manifest, self.identity)  # a fresh reader in each worker process
+        ds.pinned.update(self.pinned)
         items = _Items(ds, self.view)
         worker = get_worker_info()
         mine = self.shard_order()[worker.id :: worker.num_workers] if worker is not None else self.shard_order()
@@ -341,15 +346,7 @@ class ShardStream(IterableDataset):
                     yield items.window(rows, int(entry[0]), int(entry[1]), int(entry[2]), self.horizon)
 
     def _load(self, ds: Dataset, shard: ShardInfo, episode_offset: int, k: int) -> _Rows:
-        arrays = {name: self._verified(ds, shard, name) for name in (*_names(self.relabel), fmt.EPISODE_ENDS)}
+        arrays = {name: ds.shard_array(shard, name) for name in (*_names(self.relabel), fmt.EPISODE_ENDS)}
         seed = _epoch_seed(self.seed, self.epoch, k, 2)
         return _rows(self.manifest, arrays, arrays[fmt.EPISODE_ENDS], shard.row_offset, episode_offset,
                      self.relabel, seed)  # fmt: skip
-
-    @staticmethod
-    def _verified(ds: Dataset, shard: ShardInfo, name: str) -> np.ndarray:
-        data = ds.shard_array(shard, name)
-        if fmt.array_digest([data]) != shard.arrays[name]["sha256"]:
-            raise MangoError(f"{ds.root}/{shard.path}/{name}: checksum mismatch (the stored values are not the "
-                             "ones the manifest records); run mango-data validate --deep")  # fmt: skip
-        return data

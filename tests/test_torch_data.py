@@ -237,12 +237,15 @@ def test_a_damaged_shard_is_refused_by_the_stream(three_shards, tmp_path):
 
     copy = tmp_path / "ds"
     shutil.copytree(three_shards, copy)
+    stream = ShardStream(copy, shuffle=False)  # made while intact: the shards' checksums are proven once, here
     state = zarr.open_array(str(copy / "shards" / "shard-00001.zarr" / "data" / "state"), mode="r+")
     state[0, 0] = 1e6
-    items = iter(ShardStream(copy, shuffle=False))
+    items = iter(stream)
     next(items)  # shard 0 is intact
     with pytest.raises(MangoError, match=r"shard-00001\.zarr/data/state: checksum mismatch"):
         list(items)
+    with pytest.raises(MangoError, match=r"shard-00001\.zarr/data/state: checksum mismatch"):
+        ShardStream(copy, shuffle=False)  # damaged before: refused when made, before any item
 
 
 @pytest.mark.parametrize(("make", "message"), [

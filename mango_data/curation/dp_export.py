@@ -188,7 +188,7 @@ def export_dp_zarr(ds: Dataset, out: str | Path, episodes: list[int] | None = No
             for k, col in enumerate(columns):
                 for x in ("obs", "action", "image"):
                     name = f"data/agents/{k}/{x}"
-                    data = np.ascontiguousarray(ds.shard_array(shard, name))
+                    data = np.ascontiguousarray(ds.shard_array(shard, name, verify=False))  # hashed whole below
                     hashes[name].update(data.data)
                     kept = data[rows]
                     if x == "image":

@@ -211,7 +211,7 @@ def _image_blocks(ds: Dataset, name: str, keep: np.ndarray):
     """The kept rows of image array ``name``, shard by shard; its checksum is verified once all are read."""
     digest = hashlib.sha256()
     for shard in ds.shards:
-        data = np.ascontiguousarray(ds.shard_array(shard, name))
+        data = np.ascontiguousarray(ds.shard_array(shard, name, verify=False))  # hashed whole below
         digest.update(data.data)
         yield data[keep[shard.row_offset : shard.row_offset + shard.rows]]
     if digest.hexdigest() != ds.manifest["arrays"][name]["sha256"]:

@@ -9,6 +9,7 @@ from pathlib import PurePosixPath
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
+from mango_data.factorization import is_file_reference, unrecorded_factorization
 from mango_data.format import spec as fmt
 from mango_data.relabel import GoalSampling, RewardSpec
 
@@ -151,6 +152,11 @@ def _check_description(m: dict, need: Callable[[bool, str], None]) -> None:
                                          for v in stats.values()), "stats is not an object of per-array numbers")
     params = m["params"]
     need(text(params.get("factorization")), "params.factorization is not a string")
+    if params.get("factorization_definition") is None and is_file_reference(params["factorization"]):
+        need(False, unrecorded_factorization(params["factorization"]))  # self-contained: never opened as a file
+    env = (described or {}).get("env")
+    need(env is None or ":" not in env, f"dataset.env {env!r} holds ':', which makes gymnasium import the module "
+         "before it; a manifest never makes Mango load code or files it names")  # fmt: skip
     for key in ("neighbour_depth", "seed"):
         need(key not in params or numbers.is_count(params[key], numbers.SEED_MAX), f"params.{key} is not a count")
     cameras = params.get("global_cameras", [])

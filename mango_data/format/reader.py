@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -80,6 +81,10 @@ class Dataset:
         )
         self._groups: dict[str, zarr.Group] = {}
         self._arrays: dict[tuple[str, str], zarr.Array] = {}
+        self._index = {s.path: k for k, s in enumerate(self.shards)}
+        # (shard index, array name) -> that shard's sha256 of the array, proven by ``pin`` against the logical
+        # checksum that content_sha256 covers (the manifest's per-shard checksums are not covered)
+        self.pinned: dict[tuple[int, str], str] = {}
 
     def __repr__(self) -> str:
         return (
@@ -121,8 +126,18 @@ class Dataset:
         if self.identity is not None and _identity(self.root) != self.identity:
             raise MangoError(f"{self.root}: was replaced while being read (by a --force conversion?); open it again")
 
-    def shard_array(self, shard: ShardInfo, name: str) -> np.ndarray:
-        return self._read(shard, name, slice(None))
+    def shard_array(self, shard: ShardInfo, name: str, verify: bool = True) -> np.ndarray:
+        """The array ``name`` of one shard (``meta/episode_ends`` shard-local). ``verify``: refuse it unless it has
+        the shard's checksum as ``pin`` proved it (the first call for ``name`` reads the whole array once, in
+        order); ``verify=False`` only for a caller that hashes every shard in order against the logical
+        checksum itself."""
+        if not verify:
+            return self._read(shard, name, slice(None))
+        self.pin([name])
+        data = self._read(shard, name, slice(None))
+        if fmt.array_digest([data]) != self.pinned[(self._index[shard.path], name)]:
+            raise MangoError(self._shard_mismatch(shard, name))
+        return data
 
     def _read(self, shard: ShardInfo, name: str, rows: slice) -> np.ndarray:
         """Rows ``rows`` of ``name`` in ``shard``; a missing array or a chunk that fails to decode (bad checksum,
@@ -178,12 +193,15 @@ class Dataset:
     def array(self, name: str, verify: bool = True) -> np.ndarray:
         """The whole logical array ``name`` (all shards; ``meta/episode_ends`` made dataset-global).
 
-        ``verify``: hash the decoded bytes while reading (in a second thread, a block behind the decoder: one pass,
-        since the logical checksum is over the shards' bytes in order) and refuse them unless they have the
-        manifest's checksum, which ``content_sha256`` covers (``check_identity``). Only on a mismatch are the
+        ``verify``: refuse a manifest whose ``content_sha256`` is not its own (``check_identity``), hash the decoded
+        bytes while reading (in a second thread, a block behind the decoder: one pass, since the logical checksum is
+        over the shards' bytes in order) and refuse them unless they have the manifest's checksum, which
+        ``content_sha256`` covers. Only on a mismatch are the
         shards' own checksums computed, from the values already read, to name the shard. A MangoError names it."""
         if name not in self.manifest["arrays"]:
             raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+        if verify:
+            self.check_identity()
         logical = hashlib.sha256()
         parts = []
         hash_blocks = verify and name != fmt.EPISODE_ENDS  # episode ends are hashed dataset-global, at the end
@@ -219,47 +237,132 @@ class Dataset:
         for shard, part in zip(self.shards, parts, strict=True):
             local = part - shard.row_offset if name == fmt.EPISODE_ENDS else part
             if hashlib.sha256(np.ascontiguousarray(local).data).hexdigest() != shard.arrays[name]["sha256"]:
-                return (f"{join(self.root, shard.path)}/{name}: checksum mismatch (the stored values are not the "
-                        "ones the manifest records); run mango-data validate --deep")  # fmt: skip
-        return (f"{self.root}: array {name} does not match the manifest's checksum of the whole array; run "
-                "mango-data validate --deep")  # fmt: skip
+                return self._shard_mismatch(shard, name)
+        return self._whole_mismatch(name)
+
+    def _shard_mismatch(self, shard: ShardInfo, name: str) -> str:
+        return (f"{join(self.root, shard.path)}/{name}: checksum mismatch (the stored values are not the ones the "
+                "manifest records); run mango-data validate --deep")  # fmt: skip
+
+    def _whole_mismatch(self, name: str) -> str:
+        return (f"{self.root}: array {name} does not match the manifest's checksum of the whole array (which "
+                "content_sha256 covers); run mango-data validate --deep")  # fmt: skip
+
+    def pin(self, names: Iterable[str]) -> None:
+        """Prove each shard's own checksum of the arrays ``names`` by what ``content_sha256`` covers, once per
+        array: ``check_identity``, then (for a dataset of several shards) one pass over the array in shard order
+        that hashes each shard and the whole, refused unless the whole has the manifest's logical checksum and each
+        shard its entry's. The proven checksums go into ``pinned``; ``shard_array`` checks each shard read against
+        them. A one-shard dataset needs no pass: its shard checksum must equal the logical one."""
+        self.check_identity()
+        for name in names:
+            if name not in self.manifest["arrays"]:
+                raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
+            if all((k, name) in self.pinned for k in range(len(self.shards))):
+                continue
+            logical = self.manifest["arrays"][name]["sha256"]
+            first = self.shards[0]
+            if len(self.shards) == 1 and first.row_offset == 0 and self._entry(first, name)["sha256"] == logical:
+                self.pinned[(0, name)] = logical
+            else:
+                self._scan(name, {})
+
+    def _entry(self, shard: ShardInfo, name: str) -> dict:
+        entry = shard.arrays.get(name)
+        if entry is None:
+            raise MangoError(f"{join(self.root, shard.path)}: the manifest's shard entry lacks {name!r}")
+        return entry
+
+    def _scan(self, name: str, wanted: dict[int, list[tuple[int, int]]]) -> dict[int, list[np.ndarray]]:
+        """Read ``name`` whole, shard by shard in order, hashing (in a second thread) each shard and the whole;
+        keep only the shard-local row ranges ``wanted[k]`` of shard k. A MangoError unless the whole has the
+        manifest's logical checksum and each shard its entry's; then each shard's checksum is ``pinned``."""
+        logical, ends = hashlib.sha256(), []
+        digests: list = []
+        kept: dict[int, list[np.ndarray]] = {k: [] for k in wanted}
+        with ThreadPoolExecutor(max_workers=1) as hasher:  # one thread: updates stay in row order
+            pending = []
+
+            def update(own, block, whole):
+                own.update(block.data)
+                if whole:
+                    logical.update(block.data)
+
+            for k, shard in enumerate(self.shards):
+                shape = self._entry(shard, name)["shape"]
+                rows = int(shape[0]) if shape else 0
+                step = READ_BLOCKS * (fmt.IMAGE_BLOCK_ROWS if is_image(name) else fmt.BLOCK_ROWS)
+                own = hashlib.sha256()
+                digests.append(own)
+                pieces: dict[tuple[int, int], list[np.ndarray]] = {r: [] for r in wanted.get(k, [])}
+                for lo in range(0, max(rows, 1), step):
+                    block = np.ascontiguousarray(self._read(shard, name, slice(lo, lo + step)))
+                    pending.append(hasher.submit(update, own, block, name != fmt.EPISODE_ENDS))
+                    if name == fmt.EPISODE_ENDS:
+                        ends.append(block + shard.row_offset)
+                    for (a, b), out in pieces.items():
+                        if a < lo + len(block) and b > lo:
+                            out.append(block[max(a - lo, 0) : b - lo])
+                for r in wanted.get(k, []):
+                    kept[k].append(pieces[r][0] if len(pieces[r]) == 1 else np.concatenate(pieces[r]))
+            for f in pending:
+                f.result()
+        if name == fmt.EPISODE_ENDS:
+            logical.update(np.ascontiguousarray(np.concatenate(ends)).data)
+        if logical.hexdigest() != self.manifest["arrays"][name]["sha256"]:
+            for shard, own in zip(self.shards, digests, strict=True):
+                if own.hexdigest() != shard.arrays[name]["sha256"]:
+                    raise MangoError(self._shard_mismatch(shard, name))
+            raise MangoError(self._whole_mismatch(name))
+        for k, (shard, own) in enumerate(zip(self.shards, digests, strict=True)):
+            if own.hexdigest() != shard.arrays[name]["sha256"]:
+                raise MangoError(f"{join(self.root, shard.path)}/{name}: the manifest's shard checksum is not the "
+                                 "one of its stored values, though the whole array is intact; run mango-data "
+                                 "validate --deep")  # fmt: skip
+            self.pinned[(k, name)] = own.hexdigest()
+        return kept
 
     def shard_episode_ends(self) -> list[np.ndarray]:
-        """Each shard's dataset-global episode ends (reads only ``meta/episode_ends``)."""
+        """Each shard's dataset-global episode ends (reads only ``meta/episode_ends``, verified)."""
         return [self.shard_array(s, fmt.EPISODE_ENDS) + s.row_offset for s in self.shards]
 
-    def episodes_array(self, name: str, episodes: np.ndarray) -> np.ndarray:
-        """The rows of ``episodes`` (in the order given) of the logical array ``name``, reading only the shards that
-        hold them and, in each, only the chunks their row ranges touch."""
+    def episodes_array(self, name: str, episodes: np.ndarray, verify: bool = True) -> np.ndarray:
+        """The rows of ``episodes`` (in the order given) of the logical array ``name``.
+
+        ``verify``: the whole array is read once, in order, hashed and refused unless it has the manifest's
+        checksum (as ``array``, but keeping only the rows wanted). ``verify=False`` reads only the shards that hold
+        the episodes and, in each, only the chunks their row ranges touch, and checks nothing."""
         if name not in self.manifest["arrays"]:
             raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
-        per_shard = self.shard_episode_ends()
+        if verify:
+            self.check_identity()
+        per_shard = self.shard_episode_ends() if verify else [
+            self.shard_array(s, fmt.EPISODE_ENDS, verify=False) + s.row_offset for s in self.shards]  # fmt: skip
         counts = np.cumsum([0] + [len(e) for e in per_shard])
-        parts = []
+        where = []
         for e in np.asarray(episodes, dtype=np.int64):
             if not 0 <= e < counts[-1]:
                 raise MangoError(f"{self.root}: episode {e} out of range (0..{counts[-1] - 1})")
             k = int(np.searchsorted(counts, e, side="right") - 1)
             shard, local = self.shards[k], int(e - counts[k])
             ends = per_shard[k] - shard.row_offset
-            lo, hi = (int(ends[local - 1]) if local else 0), int(ends[local])
-            parts.append(self._read(shard, name, slice(lo, hi)))
-        return np.concatenate(parts)
+            where.append((k, (int(ends[local - 1]) if local else 0, int(ends[local]))))
+        if not verify:
+            return np.concatenate([self._read(self.shards[k], name, slice(lo, hi)) for k, (lo, hi) in where])
+        wanted: dict[int, list[tuple[int, int]]] = {}
+        for k, r in where:
+            if r not in wanted.setdefault(k, []):
+                wanted[k].append(r)
+        kept = self._scan(name, wanted)
+        return np.concatenate([kept[k][wanted[k].index(r)] for k, r in where])
 
     def episode(self, index: int) -> dict[str, np.ndarray]:
-        """Every per-row array of episode ``index``, as a dict of numpy arrays."""
+        """Every per-row array of episode ``index``, as a dict of numpy arrays (each verified, ``episodes_array``)."""
         if not 0 <= index < self.num_episodes:
             raise MangoError(f"{self.root}: episode {index} out of range (0..{self.num_episodes - 1})")
-        first = 0
-        for shard in self.shards:
-            if index < first + shard.episodes:
-                ends = self.shard_array(shard, fmt.EPISODE_ENDS)
-                e = index - first
-                lo, hi = (int(ends[e - 1]) if e else 0), int(ends[e])
-                return {name: self._read(shard, name, slice(lo, hi)) for name in self.array_names
-                        if name != fmt.EPISODE_ENDS}  # fmt: skip
-            first += shard.episodes
-        raise AssertionError("episode counts in the manifest do not add up")
+        self.check_identity()
+        return {name: self.episodes_array(name, np.array([index])) for name in self.array_names
+                if name != fmt.EPISODE_ENDS}  # fmt: skip
 
 
 def _memory_bytes() -> int:
