@@ -288,3 +288,20 @@ def test_hostile_metadata_and_truncation(recordings, tmp_path):
     h5 = root / "bad-v0" / "data" / "main_data.hdf5"
     h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
     refuses(root, args, f"{h5}: ", out=tmp_path / "out")
+
+
+def test_convert_gives_the_same_bytes_wherever_it_runs(recordings, tmp_path):
+    """The same Minari dataset copied into two folders, converted (the ant factorized, and one agent) from two
+    working directories: every file of the two outputs is the same, and the manifest names no folder."""
+    from tests.test_reproducible import assert_same_tree, mango, ok
+
+    rec = recordings["antmaze"]
+    for where in ("a/in", "b/deeper/in"):
+        shutil.copytree(rec.path, tmp_path / where / rec.path.name)
+        (tmp_path / where / ".." / "work").mkdir()
+    for args in (["-f", "2x4"], []):
+        ok(mango("convert", f"../in/{rec.path.name}", *args, "--out", "../out/ds", "--force", cwd=tmp_path / "a/work"))
+        ok(mango("convert", tmp_path / "b/deeper/in" / rec.path.name, *args, "--out", tmp_path / "b/deeper/out/ds",
+                 "--force", cwd=tmp_path / "b/deeper/work"))  # fmt: skip
+        assert_same_tree(tmp_path / "a/out/ds", tmp_path / "b/deeper/out/ds")
+        assert str(tmp_path) not in (tmp_path / "a/out/ds/manifest.json").read_text()
