@@ -177,6 +177,29 @@ def test_export_round_trip(recordings, tmp_path):
     assert back.manifest["dataset"]["env"] == "AntMaze_UMaze-v5"  # the export records the env
 
 
+def test_export_of_an_ogbench_conversion(antmaze_npz, tmp_path):
+    """An OGBench .npz converted by Mango, exported to Minari and converted back with a factorization: the export
+    records OGBench's env and layout, so the ant comes back in its columns; each episode's last action (which has no
+    successor) is the one thing a Minari episode cannot hold."""
+    run("convert", antmaze_npz, "-f", "2x4d", "--out", tmp_path / "ds")
+    ds = open_dataset(str(tmp_path / "ds"))
+    out = tmp_path / "m" / "antmaze-medium-navigate-v0"
+    run("export", tmp_path / "ds", "--format", "minari", "--out", out)
+    episodes = iterate(out)
+    action, ends = ds.array("data/action"), ds.episode_ends
+    assert [len(e.observations) for e in episodes] == np.diff(ends, prepend=0).tolist()
+    run("convert", out, "-f", "2x4d", "--out", tmp_path / "back")
+    back = open_dataset(str(tmp_path / "back"))
+    assert back.manifest["dataset"]["env"] == "antmaze-medium-v0" and back.manifest["params"]["layout"] == "antmaze"
+    for name in ("data/state", "data/valid", "data/goal_index", "data/reward", "data/agents/0/obs",
+                 "meta/episode_ends"):
+        np.testing.assert_array_equal(back.array(name), ds.array(name))
+    last = np.zeros(len(action), bool)
+    last[ends - 1] = True
+    np.testing.assert_array_equal(back.array("data/action")[~last], action[~last])
+    assert not back.array("data/action")[last].any()
+
+
 def test_export_one_agent_keeps_terminations(recordings, tmp_path):
     """A one-agent dataset converted from Minari: a terminated last step comes back as a termination (Mango's
     success flag), every other end as a truncation; an episode subset; the same bytes wherever it is written."""
