@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,8 +101,9 @@ def sh(command: str, sandbox: Path, env: dict, check: bool = True) -> subprocess
 def run_page(title: str, sandbox: Path, env: dict, transcript: list[str]) -> list[Step]:
     steps = []
     for command in commands(section(title)):
+        start = time.perf_counter()
         output = sh(command, sandbox, env).stdout
-        transcript.append(f"$ {command}\n{output}")
+        transcript.append(f"$ {command}    # {time.perf_counter() - start:.1f} s\n{output}")
         steps.append(Step(command, output, snapshot(sandbox)))
     return steps
 
@@ -153,7 +155,11 @@ def test_the_dvc_project_reruns_only_what_changed(tmp_path, raw_input):
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     (bin_dir / "dvc").symlink_to(DVC)  # only dvc from its venv: not that venv's python or pip
+    config = tmp_path / "dvc-global"  # no analytics, no update check: nothing leaves the machine
+    config.mkdir()
+    (config / "config").write_text("[core]\n    analytics = false\n    check_update = false\n")
     env = {**os.environ, "PATH": tool_path(bin_dir), "MANGO_OFFLINE": "1", "DVC_NO_ANALYTICS": "1",
+           "DVC_GLOBAL_CONFIG_DIR": str(config), "DVC_SYSTEM_CONFIG_DIR": str(tmp_path / "dvc-system"),
            "DVC_SITE_CACHE_DIR": str(tmp_path / "dvc-site"), "GIT_CONFIG_NOSYSTEM": "1",
            "GIT_AUTHOR_NAME": "Mango", "GIT_AUTHOR_EMAIL": "mango@example.org",
            "GIT_COMMITTER_NAME": "Mango", "GIT_COMMITTER_EMAIL": "mango@example.org"}  # fmt: skip
@@ -228,9 +234,12 @@ def test_the_makefile_reruns_by_time(tmp_path, raw_input):
     (h1,) = converted_hashes(rerun.output)
     assert h1 != h0 and pinned(sandbox) == h1 and "trained ihiql to step 2" in rerun.output
 
-    # What the page says Make cannot do: an identical rebuild reruns lock and fit, the lock written the same
+    # What the page says Make cannot do: after an identical rebuild (the lock written the same) it would still
+    # verify and fit again (make -n: what it would run)
     lock = (sandbox / "mango.lock").read_bytes()
     (sandbox / "raw" / "antmaze-medium-navigate-v0.npz").touch()
-    again = sh("make", sandbox, env).stdout
-    assert converted_hashes(again) == [h1] and "mango-data lock" in again and "trained ihiql" in again, again
+    again = sh("make mango.lock", sandbox, env).stdout
+    assert converted_hashes(again) == [h1] and "mango-data lock data/ds > mango.lock" in again, again
     assert (sandbox / "mango.lock").read_bytes() == lock
+    would = sh("make -n", sandbox, env).stdout.splitlines()
+    assert [c.split(" data/ds")[0] for c in would] == ["mango-data verify", "mango-learn fit ihiql"], would
