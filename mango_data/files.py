@@ -81,20 +81,53 @@ def dir_mode() -> int:
     return 0o777 & ~_umask()
 
 
-def component(name: object, what: str, where: str | None = None) -> str:
-    """``name`` if it is a single path component (a file or directory name), else a MangoError naming ``what``."""
+MAX_NAME_BYTES = 255  # a file name's most bytes on Linux and macOS (NAME_MAX)
+MAX_LABEL = 256  # characters of a name that is printed or recorded but never a path (a joint, a topic)
+
+
+def _control(text: str) -> bool:
+    """Whether ``text`` holds a control character (C0, DEL or C1: what moves a terminal's cursor or cuts a line)."""
+    return any(ord(c) < 32 or 127 <= ord(c) < 160 for c in text)
+
+
+def label(name: object, what: str, where: str | None = None, limit: int = MAX_LABEL) -> str:
+    """``name`` if it can be printed on one line and recorded: a non-empty string of at most ``limit`` characters,
+    valid UTF-8, with no control character and no surrounding spaces (joint and feature names, MCAP topics and
+    fields: names that arrive inside foreign data and end up in messages, manifests and ``inspect``); a one-line
+    MangoError naming ``what`` otherwise. ``component`` adds the rules of a path component."""
     prefix = f"{where}: " if where else ""
     if not isinstance(name, str) or not name:
         raise MangoError(f"{prefix}{what} {name!r} is not a name")
-    bad = (name in (".", "..") or "/" in name or "\\" in name or "\0" in name or name != name.strip()
-           or any(ord(c) < 32 for c in name))  # fmt: skip
-    if bad:
-        raise MangoError(f"{prefix}{what} {name!r} must be a single name: no '/', '\\', '..', control characters or "
-                         "surrounding spaces")  # fmt: skip
+    if len(name) > limit:
+        raise MangoError(f"{prefix}{what} {name[:32]!r}... is {len(name):,} characters long, more than {limit}")
+    if _control(name) or name != name.strip():
+        raise MangoError(f"{prefix}{what} {name!r} has control characters or surrounding spaces")
     try:
         name.encode("utf-8")
     except UnicodeEncodeError:
         raise MangoError(f"{prefix}{what} {name!r} is not valid UTF-8") from None
+    return name
+
+
+def component(name: object, what: str, where: str | None = None) -> str:
+    """``name`` if it is a single path component (a file or directory name: at most 255 bytes), else a MangoError
+    naming ``what``. The one checker of names that become paths, zarr keys or agent names, from users or from the
+    files read (camera names, agent uids, LeRobot's feature keys and ``robot_type``)."""
+    prefix = f"{where}: " if where else ""
+    if not isinstance(name, str) or not name:
+        raise MangoError(f"{prefix}{what} {name!r} is not a name")
+    bad = (name in (".", "..") or "/" in name or "\\" in name or "\0" in name or name != name.strip()
+           or _control(name))  # fmt: skip
+    if bad:
+        raise MangoError(f"{prefix}{what} {name!r} must be a single name: no '/', '\\', '..', control characters or "
+                         "surrounding spaces")  # fmt: skip
+    try:
+        size = len(name.encode("utf-8"))
+    except UnicodeEncodeError:
+        raise MangoError(f"{prefix}{what} {name!r} is not valid UTF-8") from None
+    if size > MAX_NAME_BYTES:
+        raise MangoError(f"{prefix}{what} {name[:32]!r}... is {size:,} bytes long; a file name holds at most "
+                         f"{MAX_NAME_BYTES}")  # fmt: skip
     return name
 
 

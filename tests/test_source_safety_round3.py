@@ -163,3 +163,102 @@ def test_an_iso_start_time_keeps_its_nanoseconds(tmp_path):
     from mango_data.curation.start_time import iso, parse_start_time
 
     assert iso(parse_start_time("2026-01-02T03:04:05.25Z")) == "2026-01-02T03:04:05.250000Z"
+
+
+# ---- names that arrive inside foreign data: one checker (files.component for paths and agents, files.label) ----
+
+
+def _lerobot_info(root: Path, edit) -> Path:
+    src = root / "lr"
+    helpers.lerobot_dir(src, [6, 8, 5], state_dim=2, action_dim=2)
+    info = json.loads((src / "meta/info.json").read_text())
+    edit(info)
+    (src / "meta/info.json").write_text(json.dumps(info, indent=4))
+    return src
+
+
+def _robot_type(value):
+    return lambda info: info.update(robot_type=value)
+
+
+def _state_names(value):
+    return lambda info: info["features"]["observation.state"].update(names=value)
+
+
+def _mapping(root: Path, old: str, new: str) -> list:
+    log = helpers.robot_log_mcap(root / "log.mcap")
+    mapping = root / "map.toml"
+    text = helpers.ROBOT_MAPPING.format(by="topic")
+    assert old in text
+    mapping.write_text(text.replace(old, new, 1))
+    return [log, "--mapping", mapping]
+
+
+def _env_id(root: Path, value: str) -> list:
+    src = helpers.maniskill_h5(root / "LiftBarrier-rf.h5", [4, 5])
+    meta = json.loads(src.with_suffix(".json").read_text())
+    meta["env_info"]["env_id"] = value
+    src.with_suffix(".json").write_text(json.dumps(meta))
+    return [src]
+
+
+NAMES = {
+    "lerobot robot_type leaving the directory": (
+        lambda r: [_lerobot_info(r, _robot_type("../../etc"))],
+        "lr/meta/info.json: robot_type '../../etc' must be a single name: no '/', '\\', '..', control characters"),
+    "lerobot robot_type with a terminal escape": (
+        lambda r: [_lerobot_info(r, _robot_type("arm\x1b]0;owned\x07"))],
+        "lr/meta/info.json: robot_type 'arm\\x1b]0;owned\\x07' must be a single name"),
+    "lerobot robot_type longer than a file name": (
+        lambda r: [_lerobot_info(r, _robot_type("a" * 300))],
+        "lr/meta/info.json: robot_type 'aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa'... is 300 bytes long; a file name holds at "
+        "most 255"),
+    "lerobot state name with a newline": (
+        lambda r: [_lerobot_info(r, _state_names(["shoulder", "elbow\nError: forged"]))],
+        "lr/meta/info.json: state name 'elbow\\nError: forged' has control characters or surrounding spaces"),
+    "lerobot state name with a C1 control": (
+        lambda r: [_lerobot_info(r, _state_names(["shoulder", "elbow\x9b2J"]))],
+        "lr/meta/info.json: state name 'elbow\\x9b2J' has control characters"),
+    "mcap mapping topic with a newline": (
+        lambda r: _mapping(r, 'topic = "/left/command"', 'topic = "/left/command\\nError: forged"'),
+        "map.toml: agents[0].action[0].topic: topic '/left/command\\nError: forged' has control characters"),
+    "mcap mapping field with a DEL": (
+        lambda r: _mapping(r, 'field = "data"', 'field = "da\\u007fta"'),
+        "map.toml: agents[0].action[0].field: field 'da\\x7fta' has control characters"),
+    "mcap mapping episode topic with surrounding spaces": (
+        lambda r: _mapping(r, 'topic = "/episode_start"', 'topic = " /episode_start"'),
+        "map.toml: episodes.topic: topic ' /episode_start' has control characters or surrounding spaces"),
+    "mcap mapping env leaving the directory": (
+        lambda r: _mapping(r, "rate = 10.0", 'rate = 10.0\nenv = "../sim"'),
+        "map.toml: env '../sim' must be a single name"),
+    "maniskill env_id leaving the directory": (
+        lambda r: _env_id(r, "../../LiftBarrier-rf"),
+        "LiftBarrier-rf.json: env_info.env_id '../../LiftBarrier-rf' must be a single name"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(NAMES))
+def test_a_name_inside_foreign_data_is_checked_by_the_one_checker(tmp_path, case):
+    make, says = NAMES[case]
+    root = tmp_path / "in"
+    root.mkdir()
+    refuses(root, ["convert", *make(root), "--out", tmp_path / "ds"], says, out=tmp_path / "ds")
+
+
+def test_the_name_checkers_hold_one_rule():
+    from mango_data import files
+    from mango_data.errors import MangoError
+
+    for ok in ("so100", "Franka Emika Panda", "bras_gauche", "ロボット"):
+        assert files.component(ok, "robot_type") == ok and files.label(ok, "name") == ok
+    assert files.label("/left/joint_states", "topic") == "/left/joint_states"  # a label may hold '/'
+    for bad in ("", " arm", "arm\n", "a\x00b", "a\x7fb", "a\x85b", "\ud800", 5, None):
+        with pytest.raises(MangoError):
+            files.label(bad, "name")
+        with pytest.raises(MangoError):
+            files.component(bad, "name")
+    for bad in ("a/b", "..", ".", "a\\b", "é" * 128):  # 256 bytes in UTF-8
+        with pytest.raises(MangoError):
+            files.component(bad, "name")
+    with pytest.raises(MangoError, match=r"is 257 characters long, more than 256$"):
+        files.label("x" * 257, "name")

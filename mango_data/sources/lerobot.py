@@ -28,7 +28,7 @@ import numpy as np
 
 from mango_data import files, sizes
 from mango_data.dtypes import check_dtype
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.sources.base import Camera, MultiEntitySource, SourceFile, check_finite, open_regular
 from mango_data.sources.lerobot_video import LeRobotFrames
 
@@ -108,7 +108,7 @@ def _template(info: dict, key: str, where: str) -> str:
     try:
         parts = list(string.Formatter().parse(t))
     except ValueError as exc:
-        raise MangoError(f"{where}: '{key}' {t!r} is not a path template ({exc})") from None
+        raise MangoError(f"{where}: '{key}' {t!r} is not a path template ({one_line(exc)})") from None
     for _, field, spec, conversion in parts:
         if field is None:
             continue
@@ -197,7 +197,7 @@ def read_parquet(path: Path, wanted: dict[str, int], rows: int | None, what: str
             pf = pq.ParquetFile(f)
             md, schema = pf.metadata, pf.schema_arrow
         except (pa.ArrowException, OSError, ValueError) as exc:
-            raise MangoError(f"{path}: not a readable parquet file (truncated or corrupt?): {exc}") from None
+            raise MangoError(f"{path}: not a readable parquet file (truncated or corrupt?): {one_line(exc)}") from None
         if rows is not None and md.num_rows != rows:
             raise MangoError(f"{path}: holds {md.num_rows:,} rows; the episodes say {rows:,} ({what})")
         # the arrays the columns become, against what the file's bytes can give (its footer may lie about both)
@@ -207,9 +207,15 @@ def read_parquet(path: Path, wanted: dict[str, int], rows: int | None, what: str
         for field in schema:
             first[field.name] = (leaf, _leaves(field.type))
             leaf += first[field.name][1]
+        missing = [name for name in wanted if name not in first]
+        if missing:
+            raise MangoError(f"{path}: has no column {missing[0]!r} ({what})")
+        for g in range(md.num_row_groups):  # pyarrow's reader checks each column chunk's metadata (a damaged one
+            try:  # aborts the process when read through md.row_group(g).column(j) below, pyarrow 26), one page each
+                next(pf.iter_batches(batch_size=1, row_groups=[g], columns=list(wanted)), None)
+            except (pa.ArrowException, OSError, ValueError) as exc:
+                raise MangoError(f"{path}: cannot be read (truncated or corrupt?): {one_line(exc)}") from None
         for name, row_bytes in wanted.items():
-            if name not in first:
-                raise MangoError(f"{path}: has no column {name!r} ({what})")
             start, n = first[name]
             for g in range(md.num_row_groups):
                 rg = md.row_group(g)
@@ -220,7 +226,7 @@ def read_parquet(path: Path, wanted: dict[str, int], rows: int | None, what: str
         try:
             table = pf.read(columns=list(wanted))
         except (pa.ArrowException, OSError, ValueError) as exc:
-            raise MangoError(f"{path}: cannot be read (truncated or corrupt?): {exc}") from None
+            raise MangoError(f"{path}: cannot be read (truncated or corrupt?): {one_line(exc)}") from None
     return {name: table.column(name).combine_chunks() for name in wanted}
 
 
@@ -391,12 +397,14 @@ def frames_of(d: LeRobotDir, cameras: dict[str, str]) -> LeRobotFrames:
                          sizes)  # fmt: skip
 
 
-def _names(ft: dict, width: int, prefix: str) -> tuple[str, ...]:
+def _names(ft: dict, width: int, prefix: str, where: str) -> tuple[str, ...]:
+    """A vector feature's value names (``names``, a list or LeRobot's older ``{"motors": [...]}``), each one that
+    can be printed on one line (``files.label``); ``prefix[i]`` where it names none or not one per value."""
     names = ft.get("names")
     if isinstance(names, dict) and len(names) == 1:  # older ports: {"motors": [...]}
         names = next(iter(names.values()))
     if isinstance(names, list) and len(names) == width and all(isinstance(x, str) for x in names):
-        return tuple(names)
+        return tuple(files.label(x, f"{prefix} name", where) for x in names)
     return tuple(f"{prefix}[{i}]" for i in range(width))
 
 
@@ -439,12 +447,12 @@ def load_lerobot(path: str | os.PathLike) -> MultiEntitySource:
     if "next.success" in d.columns:  # the frame after t succeeds: the success flag of observation t + 1
         done[1:] = d.columns["next.success"].reshape(n)[:-1]
         done[np.concatenate([[0], ends[:-1]])] = False
-    robot = peek.get("robot_type")
-    agent = robot if isinstance(robot, str) and robot.strip() and "/" not in robot else "robot"
+    robot = peek.get("robot_type")  # null or "" in many datasets; else the agent's name, so one name
+    agent = files.component(robot, "robot_type", where) if isinstance(robot, str) and robot.strip() else "robot"
     frames = frames_of(d, cameras)
     return MultiEntitySource(
         files=(d.identity(),), agent_names=(agent,), obs=(state,),
-        obs_names=(_names(features["observation.state"], state.shape[1], "state"),), actions=(action,),
+        obs_names=(_names(features["observation.state"], state.shape[1], "state", where),), actions=(action,),
         valid=valid, success=done, episode_ends=ends,
         cameras=tuple(Camera(name, None, *frames.sizes[k]) for name, k in cameras.items()), frames=frames,
         env_id=None, name=d.root.name, format=FORMAT, where=str(given),

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.sources.base import FrameReader, open_regular
 
 TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s between a frame's timestamp and the query
@@ -58,7 +58,7 @@ def decode_frames(path: str, start_s: float, length: int, fps: float, size: tupl
         except MangoError:
             raise
         except (av.FFmpegError, OSError, ValueError) as exc:
-            detail = getattr(exc, "strerror", None) or str(exc)
+            detail = " ".join(str(getattr(exc, "strerror", None) or "").split()) or one_line(exc)
             raise MangoError(f"{path}: cannot be decoded (truncated or corrupt?): {detail}") from None
     if not got.all():
         raise MangoError(f"{path}: holds {int(got.sum())} of the {length} frames {what} needs from {start_s:.4g} s "

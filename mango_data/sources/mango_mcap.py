@@ -13,7 +13,7 @@ import numpy as np
 
 from mango_data import files, numbers, sizes
 from mango_data.dtypes import check_dtype
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.factorization import factorization_from_params
 from mango_data.format import spec as fmt
 from mango_data.format.derived import rebuild_derived
@@ -40,7 +40,7 @@ def mango_metadata(path: Path) -> dict | None:
         except MangoError:
             raise
         except Exception as exc:
-            raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
+            raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {one_line(exc)}") from None
     return None
 
 
@@ -209,7 +209,7 @@ def _check_export(path: Path, manifest: dict, arrays: dict[str, np.ndarray], end
     try:
         spec = RewardSpec(**{**reward, "columns": tuple(reward.get("columns", []))})
     except MangoError as exc:
-        raise MangoError(f"{where}: params.reward: {exc}") from None
+        raise MangoError(f"{where}: params.reward: {one_line(exc)}") from None
     if any(c >= d for c in spec.columns):
         raise MangoError(f"{where}: params.reward.columns go past data/state's {d}")
     if kind == "multi-entity":

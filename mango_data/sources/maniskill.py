@@ -22,7 +22,7 @@ import numpy as np
 
 from mango_data import files, sizes
 from mango_data.dtypes import check_dtype
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity
 
 FORMAT = "maniskill-h5"
@@ -51,7 +51,7 @@ def _dataset(group: h5py.Group, key: str, where: str) -> h5py.Dataset:
     except KeyError:
         raise MangoError(f"{where}: missing '{key}'") from None
     except (OSError, RuntimeError) as exc:
-        raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+        raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {one_line(exc)}") from None
     if not isinstance(item, h5py.Dataset):
         raise MangoError(f"{where}: '{key}' is a group, expected an array")
     return item
@@ -116,7 +116,7 @@ def _read(group: h5py.Group, key: str, where: str) -> np.ndarray:
     try:
         return ds[...]
     except (OSError, RuntimeError, ValueError) as exc:
-        raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+        raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {one_line(exc)}") from None
 
 
 def _agents(traj: h5py.Group, where: str) -> tuple[tuple[str, ...], bool]:
@@ -181,7 +181,7 @@ class H5Frames(FrameReader):
         except MangoError:
             raise
         except (*H5_ERRORS, zlib.error) as exc:
-            raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+            raise MangoError(f"{where}: '{key}' cannot be read (truncated or corrupt?): {one_line(exc)}") from None
 
 
 H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)  # what h5py raises for damaged structures
@@ -194,7 +194,7 @@ def load_h5(path: Path) -> MultiEntitySource:
     try:
         f = h5py.File(resolved, "r")
     except OSError as exc:
-        raise MangoError(f"{where}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+        raise MangoError(f"{where}: not a readable HDF5 file (truncated or corrupt?): {one_line(exc)}") from None
     try:
         with f:
             check_tree(f, where)
@@ -202,7 +202,8 @@ def load_h5(path: Path) -> MultiEntitySource:
     except MangoError:
         raise
     except H5_ERRORS as exc:  # a damaged group, link or object header anywhere in the file
-        raise MangoError(f"{where}: cannot be read (truncated or corrupt?): {type(exc).__name__}: {exc}") from None
+        raise MangoError(f"{where}: cannot be read (truncated or corrupt?): {type(exc).__name__}: "
+                         f"{one_line(exc)}") from None  # fmt: skip
 
 
 def _plan(f: h5py.File, groups: list[str], uids: tuple[str, ...], multi: bool, camera_names: list[str], where: str,
@@ -332,6 +333,8 @@ def _load(path: Path, resolved: Path, f: h5py.File, meta: dict | None) -> MultiE
         env_id = meta["env_info"].get("env_id")
         if env_id is not None and not isinstance(env_id, str):
             raise MangoError(f"{path.with_suffix('.json')}: env_info.env_id is {env_id!r}, not a name")
+        if env_id is not None:  # the dataset's env: printed, recorded, and the name of eval's output
+            files.component(env_id, "env_info.env_id", str(path.with_suffix(".json")))
     obs_names = tuple(
         tuple(f"{uid}/qpos_{i}" for i in range(widths[k][0])) + tuple(f"{uid}/qvel_{i}" for i in range(widths[k][1]))
         for k, uid in enumerate(uids)

@@ -48,7 +48,7 @@ import numpy as np
 
 from mango_data import files, numbers, sizes
 from mango_data.dtypes import check_dtype
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.format.codecs import ChunkTooLarge, zstd_header
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
 from mango_data.sources.mcap_decode import (
@@ -129,12 +129,12 @@ def open_reader(path: Path):
         raise
     except (OSError, struct.error) as exc:
         f.close()
-        raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
+        raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {one_line(exc)}") from None
     try:
         return f, make_reader(f, validate_crcs=True)
     except Exception as exc:
         f.close()
-        raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {exc}") from None
+        raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): {one_line(exc)}") from None
 
 
 def records(path: Path, topics: list[str] | None = None, between: tuple[int, int] | None = None,
@@ -161,7 +161,7 @@ def records(path: Path, topics: list[str] | None = None, between: tuple[int, int
             raise
         except Exception as exc:  # mcap's own errors: truncated records, bad CRCs, bad magic
             raise MangoError(f"{path}: not a readable MCAP file (truncated or corrupt?): "
-                             f"{type(exc).__name__}: {exc}") from None  # fmt: skip
+                             f"{type(exc).__name__}: {one_line(exc)}") from None  # fmt: skip
 
 
 def messages(path: Path, topics: list[str] | None = None, images: Collection[str] = (),
@@ -226,6 +226,7 @@ def _camera(c: object, key: str, path: Path, agent: int | None) -> MappedCamera:
         raise MangoError(f"{path}: {key} must be {{ name = ..., topic = ... }}")
     _known(c, "camera", f"{path}: {key}")
     files.component(c["name"], "camera name", f"{path}: {key}.name")
+    files.label(c["topic"], "topic", f"{path}: {key}.topic")
     if len(c["name"]) > MAX_MAPPING_NAME:
         raise MangoError(f"{path}: {key}.name is longer than {MAX_MAPPING_NAME} characters")
     return MappedCamera(c["name"], c["topic"], agent)
@@ -260,6 +261,9 @@ def load_mapping(path: str | Path) -> dict:
                     isinstance(s, dict) and isinstance(s.get("topic"), str) and isinstance(s.get("field"), str)
                     and s["field"] for s in streams):  # fmt: skip
                 raise MangoError(f"{path}: agents[{i}].{key} must be a list of {{ topic = ..., field = ... }}")
+            for j, s in enumerate(streams):  # printed in messages and recorded as the agent's value names
+                files.label(s["topic"], "topic", f"{path}: agents[{i}].{key}[{j}].topic")
+                files.label(s["field"], "field", f"{path}: agents[{i}].{key}[{j}].field")
         _known(a, "agents", f"{path}: agents[{i}]")
         if "name" in a:
             files.component(a["name"], "agent name", f"{path}: agents[{i}].name")
@@ -286,12 +290,16 @@ def load_mapping(path: str | Path) -> dict:
         raise MangoError(f"{path}: episodes.by must be 'file', 'topic' or 'gap', got {by!r}")
     if by == "topic" and not isinstance(episodes.get("topic"), str):
         raise MangoError(f"{path}: episodes.by = 'topic' needs episodes.topic")
+    if by == "topic":
+        files.label(episodes["topic"], "topic", f"{path}: episodes.topic")
     if by == "gap":
         if "gap" not in episodes:
             raise MangoError(f"{path}: episodes.by = 'gap' needs episodes.gap (seconds)")
         numbers.real(episodes["gap"], f"{path}: episodes.gap (seconds)", 0.0, lo_open=True)
     if mapping.get("env") is not None and not isinstance(mapping["env"], str):
         raise MangoError(f"{path}: 'env' must be a simulator name")
+    if mapping.get("env") is not None:
+        files.component(mapping["env"], "env", str(path))
     return mapping
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import contextlib
 import importlib
 import io
 import warnings
@@ -99,7 +100,8 @@ class Decoders:
         if encoding == "cdr":
             factory = self._factory("mcap_ros2.decoder", "mcap-ros2-support", f"{topic} (ROS 2 CDR)")
             try:
-                check_ros2_schema(schema.name, schema.data.decode("utf-8"), where)
+                with contextlib.redirect_stderr(io.StringIO()):  # rosidl's parser prints its error, then raises it
+                    check_ros2_schema(schema.name, schema.data.decode("utf-8"), where)
             except MangoError:
                 raise
             except Exception as exc:
@@ -107,7 +109,8 @@ class Decoders:
         else:
             factory = self._factory("mcap_protobuf.decoder", "mcap-protobuf-support", f"{topic} (protobuf)")
         try:
-            decode = factory.decoder_for(encoding, schema)
+            with contextlib.redirect_stderr(io.StringIO()):  # the error is the one line below, not a print too
+                decode = factory.decoder_for(encoding, schema)
         except Exception as exc:
             raise MangoError(f"{where} cannot be parsed ({_first_line(exc)})") from None
         if decode is None:

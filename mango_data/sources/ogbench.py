@@ -22,7 +22,7 @@ from numpy.lib import format as npy
 
 from mango_data import sizes
 from mango_data.dtypes import check_dtype
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.sources.base import JointControlSource, SourceFile, check_finite, file_identity, open_regular
 
 try:  # ISA-L's inflate, about 1.5x zlib's on simulator floats; the same bytes out
@@ -259,7 +259,7 @@ def load_npz(path: Path, on_episodes: Callable[[np.ndarray], None] | None = None
             identity.cancel()
             raise
         except NPZ_ERRORS as exc:
-            raise MangoError(f"{where}: not a readable .npz file (truncated or corrupt?): {exc}") from None
+            raise MangoError(f"{where}: not a readable .npz file (truncated or corrupt?): {one_line(exc)}") from None
         files = (identity.result(),)
     return _checked(observations, actions, episode_ends, files, where)
 

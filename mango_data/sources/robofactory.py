@@ -23,7 +23,7 @@ import zarr
 
 from mango_data import files, sizes
 from mango_data.dtypes import check_dtype
-from mango_data.errors import MangoError
+from mango_data.errors import MangoError, one_line
 from mango_data.format.codecs import ChunkTooLarge, check_zstd
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, SourceFile, check_finite, open_regular
 
@@ -189,7 +189,7 @@ def _open(path: Path) -> zarr.Group:
     try:
         return zarr.open_group(str(path), mode="r")
     except Exception as exc:  # zarr raises assorted errors for a damaged store's metadata
-        raise MangoError(f"{path}: not a readable zarr store: {type(exc).__name__}: {exc}") from None
+        raise MangoError(f"{path}: not a readable zarr store: {type(exc).__name__}: {one_line(exc)}") from None
 
 
 def _array(group: zarr.Group, key: str, where: str) -> zarr.Array:
@@ -198,7 +198,7 @@ def _array(group: zarr.Group, key: str, where: str) -> zarr.Array:
     except KeyError:
         raise MangoError(f"{where}: missing '{key}'") from None
     except Exception as exc:  # zarr surfaces broken metadata as assorted errors
-        raise MangoError(f"{where}: '{key}' cannot be opened ({type(exc).__name__}: {exc})") from None
+        raise MangoError(f"{where}: '{key}' cannot be opened ({type(exc).__name__}: {one_line(exc)})") from None
     if not isinstance(item, zarr.Array):
         raise MangoError(f"{where}: '{key}' is a group, expected an array")
     return item
@@ -210,7 +210,7 @@ def _read(group: zarr.Group, key: str, where: str) -> np.ndarray:
     except MangoError:
         raise
     except Exception as exc:  # a corrupt chunk surfaces as whatever the codec raises
-        raise MangoError(f"{where}: '{key}' cannot be decoded ({type(exc).__name__}: {exc})") from None
+        raise MangoError(f"{where}: '{key}' cannot be decoded ({type(exc).__name__}: {one_line(exc)})") from None
 
 
 @dataclass(frozen=True)
@@ -229,7 +229,7 @@ class DPZarrFrames(FrameReader):
             frames = z[lo:hi]
         except Exception as exc:
             raise MangoError(f"{self.paths[agent]}: 'data/head_camera' cannot be decoded "
-                             f"({type(exc).__name__}: {exc})") from None  # fmt: skip
+                             f"({type(exc).__name__}: {one_line(exc)})") from None  # fmt: skip
         return np.ascontiguousarray(frames.transpose(0, 2, 3, 1))
 
 
