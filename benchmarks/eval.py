@@ -9,7 +9,7 @@ What is measured:
   in the work directory. Such a policy practically never reaches a goal, so every episode runs until the time limit
   (1000 steps); the exact number of env steps the evaluation made (the sum over tasks of episodes x mean_length) is
   recorded as ``env_steps``.
-- The evaluation (``eval_s``): the wall time of ``mango_learn.evaluate.run_tasks(policy, env, tasks, episodes, seed)``
+- The evaluation (``eval_s``): the wall time of ``multi_goal.run_tasks(policy, env, tasks, episodes, seed)``
   (5 tasks x 50 episodes by default), construction of its env instances included. The policy is wrapped so that the
   time spent inside ``act_from_state`` (``policy_s``, its share of ``eval_s``) is summed as well.
 - The limit (``sim_s``): the simulator alone, in a plain Python loop: ``make_env`` the same number of env instances
@@ -65,7 +65,7 @@ def log(message: str) -> None:
 
 def trained_run(workdir: Path) -> Path:
     """A GCMBC run directory trained a few steps on a small 2x4 antmaze-medium dataset (everything cached)."""
-    from mango_learn.run import CHECKPOINT
+    from mango_learn.run_files import CHECKPOINT
 
     run = workdir / f"run-{ALGO}-{TRAIN_STEPS}"
     if (run / CHECKPOINT).exists():
@@ -134,7 +134,7 @@ def pure_simulator(env_id: str, tasks: tuple[int, ...], episodes: int, steps_per
                    seed: int) -> SimTiming:  # fmt: skip
     """``episodes`` env instances stepped ``steps_per_task[i]`` times in all on task ``tasks[i]``, fixed random
     actions, no policy; the time spent making, resetting and stepping them."""
-    from mango_learn.env_pool import make_env, numpy_seed
+    from mango_learn.evaluation.env_pool import make_env, numpy_seed
 
     start = time.perf_counter()
     envs = [make_env(env_id) for _ in range(episodes)]
@@ -185,7 +185,7 @@ class Sequential:
 def sequential(policy, env_id: str, tasks: tuple[int, ...], episodes: int, seed: int) -> Sequential:
     """OGBench's kind of loop (one env, one episode at a time, a batch of one per policy call), then the same resets
     and as many random-action steps on the same env, without the policy."""
-    from mango_learn.env_pool import make_env
+    from mango_learn.evaluation.env_pool import make_env
 
     env = make_env(env_id)
     timed = TimedPolicy(policy)
@@ -269,8 +269,8 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     from mango_learn import load_policy
-    from mango_learn.env_pool import make_env
-    from mango_learn.evaluate import run_tasks
+    from mango_learn.evaluation.env_pool import make_env
+    from mango_learn.evaluation.multi_goal import run_tasks
 
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
@@ -299,7 +299,7 @@ def main(argv: list[str] | None = None) -> None:
     eval_start = time.perf_counter()
     results = run_tasks(timed, args.env, args.tasks, args.episodes, SEED, progress)
     eval_s = time.perf_counter() - eval_start
-    parallel = []  # the same evaluation with the simulators in worker processes (mango_learn.env_pool)
+    parallel = []  # the same evaluation with the simulators in worker processes (mango_learn.evaluation.env_pool)
     for workers in args.workers:
         start = time.perf_counter()
         same = run_tasks(policy, args.env, args.tasks, args.episodes, SEED, workers=workers)

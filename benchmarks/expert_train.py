@@ -1,5 +1,5 @@
 """Where the time of `mango-learn expert train` goes: one SAC update (fp32 and bf16 hidden layers), eager and
-compiled (``mango_learn.compiled.CompiledSACUpdate``), one environment step, one policy call — each timed alone on
+compiled (``training.compiled.CompiledSACUpdate``), one environment step, one policy call — each timed alone on
 this CPU — and what that projects for OGBench's 400k steps, beside the matmul-FLOP limit of an update at this CPU's
 measured matmul rate. Eager and compiled updates are timed in interleaved rounds (medians); both sample their batch
 from a filled replay buffer, as the trainer does. One JSON object on stdout.
@@ -42,8 +42,9 @@ def update_flops(batch: int, obs: int = 29, act: int = 8, hidden: int = 256, cri
 
 def main(argv: list[str] | None = None) -> None:
     from mango_learn.agents.sac import SAC, SACConfig
-    from mango_learn.compiled import CompiledSACUpdate
-    from mango_learn.expert import DirectionalAnt, Replay
+    from mango_learn.expert.ant import DirectionalAnt
+    from mango_learn.expert.training import Replay
+    from mango_learn.training.compiled import CompiledSACUpdate
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=1)

@@ -7,9 +7,9 @@ the CPU on the same batch and parameters, then gradient steps/s on the GPU with 
   ``total_loss`` on both and then one ``gradient_step`` on both; the largest relative differences of the losses and of
   the updated parameters (TF32 off). GCOMAR draws its CQL/CEM noise from the device's generator, so only its
   deterministic parts can agree: its losses are compared with a loose tolerance.
-- Speed: ``mango_learn.train`` itself (sampling on the GPU, the loss, backward, Adam, targets) at batch 1024 with
+- Speed: ``training.loop`` itself (sampling on the GPU, the loss, backward, Adam, targets) at batch 1024 with
   OGBench's 3×512 networks, fp32 and bf16, eager, and for IHIQL and GCMBC with ``compile``: the whole step as one
-  graph (``mango_learn.compiled``, CUDA graphs); every algorithm's compiled step is first checked against
+  graph (``mango_learn.training.compiled``, CUDA graphs); every algorithm's compiled step is first checked against
   eager steps on the device.
 
 One JSON object on stdout (or ``--out``); progress on stderr.
@@ -65,7 +65,7 @@ def dataset(workdir: Path, episodes: int) -> Path:
 
 def correctness(algo: str, data: Path, workdir: Path, device: torch.device) -> dict[str, Any]:
     from mango_learn.config import TrainConfig
-    from mango_learn.train import gradient_step, start
+    from mango_learn.training.loop import gradient_step, start
 
     run = start(algo, str(data), workdir / f"check-{algo}", TrainConfig(steps=1, batch_size=64, device="cpu"),
                 {"hidden": "64,64"}, force=True)  # fmt: skip
@@ -90,11 +90,11 @@ def correctness(algo: str, data: Path, workdir: Path, device: torch.device) -> d
 
 
 def compiled_check(algo: str, data: Path, workdir: Path, device: torch.device) -> dict[str, Any]:
-    """Three compiled steps (``mango_learn.compiled``: one graph, CUDA graphs on the GPU) against three eager ones
+    """Three compiled steps (``training.compiled``: one graph, CUDA graphs on the GPU) against three eager ones
     from the same seed on the device: the largest relative difference of the parameters."""
-    from mango_learn.compiled import CompiledStep
     from mango_learn.config import TrainConfig
-    from mango_learn.train import gradient_step, start
+    from mango_learn.training.compiled import CompiledStep
+    from mango_learn.training.loop import gradient_step, start
 
     config = TrainConfig(steps=3, batch_size=64, device=device.type, compile="false", seed=1)
     runs = [start(algo, str(data), workdir / f"compiled-{algo}-{k}", config, {"hidden": "64,64"}, force=True)
@@ -117,7 +117,7 @@ def compiled_check(algo: str, data: Path, workdir: Path, device: torch.device) -
 def speed(algo: str, data: Path, workdir: Path, device: torch.device, precision: str, compiled: bool,
           steps: int) -> dict[str, Any]:  # fmt: skip
     from mango_learn.config import TrainConfig
-    from mango_learn.train import start, train
+    from mango_learn.training.loop import start, train
 
     config = TrainConfig(steps=5, batch_size=1024, device=device.type, precision=precision, compile=compiled,
                          log_every=10**9, checkpoint_every=10**9)  # fmt: skip

@@ -74,7 +74,7 @@ class RandomPolicy:
 
 def main(argv: list[str] | None = None) -> None:
     import mango_learn
-    from mango_learn.evaluate import run_tasks
+    from mango_learn.evaluation.multi_goal import run_tasks
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", choices=[*TASKS, "lift-barrier", "place-food"], default="pointmaze")

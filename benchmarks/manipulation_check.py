@@ -83,7 +83,7 @@ def run(args) -> dict:
     import mango_data
     import mango_learn
     from mango_data.convert.entities import EntityOptions, convert_entities
-    from mango_learn.evaluate_manipulation import run_manipulation
+    from mango_learn.evaluation.manipulation import run_manipulation
 
     env = ENVS[args.task]
     episodes = args.episodes or 100

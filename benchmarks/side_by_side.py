@@ -5,7 +5,7 @@ What is timed, per size (batch, hidden widths) and algorithm pair (OGBench GCBC/
 GCMBC/IGCIVL/IHIQL/ICRL):
 
 - Mango: one gradient step of the loop users run, sampling included (``Sampler.sample`` + ``train.gradient_step``
-  eager, or ``mango_learn.compiled.CompiledStep``, the whole step as one compiled graph), on an antmaze-shaped Mango
+  eager, or ``training.compiled.CompiledStep``, the whole step as one compiled graph), on an antmaze-shaped Mango
   dataset under each factorization: ``1x8`` (one agent seeing the whole ant: OGBench's problem), ``2x4``, ``4x2``.
 - OGBench: its agent's jitted ``update(batch)`` (networks from the checkout's ``impls/agents``, the widths set to the
   size's) on a fixed batch of the same shapes (29-d observations and goals, 8-d actions), in a separate process with
@@ -168,9 +168,9 @@ class MangoConfig:
 
     def __init__(self, algo: str, factorization: str, size: str, precision: str, compiled: bool, dataset: Path,
                  scratch: Path, samplers: dict, seconds: float) -> None:  # fmt: skip
-        from mango_learn.compiled import CompiledStep
         from mango_learn.config import TrainConfig
-        from mango_learn.train import start
+        from mango_learn.training.compiled import CompiledStep
+        from mango_learn.training.loop import start
 
         self.key = f"{algo}/{factorization}/{size}/{precision}/{'compiled' if compiled else 'eager'}"
         batch_size, hidden = SIZES[size]
@@ -196,7 +196,7 @@ class MangoConfig:
     def steps(self, n: int) -> None:
         import torch
 
-        from mango_learn.train import gradient_step
+        from mango_learn.training.loop import gradient_step
 
         run, kind = self.run, type(self.run.agent)
         if self.step is not None:

@@ -7,8 +7,8 @@ What is measured:
   with ``mango_data.convert.joint.convert`` into one Mango dataset per factorization (2x4 and 4x2 by default).
   Everything is cached in the work directory, so reruns skip building.
 - Gradient steps/s, for every algorithm of ``mango_learn.agents.AGENTS`` x factorization x precision (fp32, bf16):
-  a run made by ``mango_learn.train.start`` (batch 1024, default networks: hidden 512,512,512), warmed up with 3 steps
-  of ``mango_learn.train.train``, then ``--steps`` more steps of ``train`` itself (its total raised with
+  a run made by ``training.loop.start`` (batch 1024, default networks: hidden 512,512,512), warmed up with 3 steps
+  of ``mango_learn.training.loop.train``, then ``--steps`` more steps of ``train`` itself (its total raised with
   ``dataclasses.replace``), so the timed loop is exactly the one users run: sampling, the loss, backward, Adam, target
   updates and the metrics line at the last step. The time stops when ``train`` reports the last step, before it writes
   the final checkpoint (a 1M-step run writes one every 100k steps); ``wall_with_checkpoint_s`` includes it.
@@ -257,7 +257,7 @@ def time_training(algo: str, dataset: Path, factorization: str, precision: str, 
                   check_flops: bool) -> dict[str, Any]:  # fmt: skip
     """Steps/s of ``train`` for one algorithm, dataset and precision (see the module docstring)."""
     from mango_learn.config import TrainConfig
-    from mango_learn.train import start, train
+    from mango_learn.training.loop import start, train
 
     out = Path(tempfile.mkdtemp(prefix=f"run-{algo}-{factorization}-{precision}-", dir=scratch))
     try:
@@ -363,7 +363,7 @@ def time_sampler(dataset: Path, factorization: str, device: torch.device) -> lis
     import mango_data
     from mango_learn.agents import AGENTS
     from mango_learn.config import TrainConfig, build_config
-    from mango_learn.data import Sampler
+    from mango_learn.sampler import Sampler
 
     ds = mango_data.open(str(dataset))
     config = build_config("ihiql", AGENTS["ihiql"], ds.manifest, {}, TrainConfig()).sampler
@@ -450,7 +450,7 @@ def cpu_name() -> str:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from mango_learn.train import resolve_device
+    from mango_learn.training.loop import resolve_device
 
     device = resolve_device("auto")
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="mango-bench-train-step-"))

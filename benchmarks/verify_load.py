@@ -7,7 +7,7 @@ What is measured:
   observation columns, 8 actions, ``--episode-rows`` rows per episode; values do not change the cost of reading),
   converted with ``mango_data.convert.joint.convert`` under ``--factorization``. Both are cached in the work directory.
 - The load (``verify_s`` / ``plain_s``): ``Dataset.array(name, verify=...)`` of every array the learner's sampler
-  reads (``mango_learn.data.SAMPLER_ARRAYS``), on a freshly opened dataset, with verification on (what ``fit`` does:
+  reads (``mango_learn.sampler.SAMPLER_ARRAYS``), on a freshly opened dataset, with verification on (what ``fit`` does:
   each shard's decoded bytes and the whole logical array hashed against the manifest, in a second thread a block
   behind the decoder) and off. The two alternate within every round, the order swapped each round, after one
   warm-up read of each, so that the page cache and the CPU's clock treat them alike; medians over ``--rounds``.
@@ -79,7 +79,7 @@ def dataset(workdir: Path, rows: int, episode_rows: int, factorization: str) -> 
 def load(path: Path, verify: bool) -> tuple[float, float, int]:
     """Wall seconds and CPU seconds (all threads) to read every array the sampler reads, and the bytes read."""
     import mango_data
-    from mango_learn.data import SAMPLER_ARRAYS
+    from mango_learn.sampler import SAMPLER_ARRAYS
 
     start, cpu = time.perf_counter(), time.process_time()
     ds = mango_data.open(str(path))
@@ -92,7 +92,7 @@ def sampler_load(path: Path) -> float:
     import torch
 
     import mango_data
-    from mango_learn.data import Sampler, SamplerConfig
+    from mango_learn.sampler import Sampler, SamplerConfig
 
     start = time.perf_counter()
     ds = mango_data.open(str(path))

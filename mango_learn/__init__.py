@@ -1,16 +1,22 @@
 """mango_learn: goal-conditioned offline multi-agent RL baselines trained from Mango shards.
 
-- ``run``: the run directory — its file names, config and checkpoint I/O, lock and replacement rules, the algorithm
-  lookup and the run's dataset. ``train``, ``policy``, ``evaluate``, ``expert``, ``report`` and ``sweep`` use it.
-- ``checks``, ``config``: values and run configuration; ``data``: the batch sampler; ``nets``, ``agents``: networks
-  and algorithms.
-- ``train``: a run started or resumed, the training loop (its periodic evaluator is passed in) and checkpoints.
-- ``policy``: acting with a run; ``evaluate``: scoring a policy in the simulator (imports no training code).
-- ``fitting``: ``fit``, the training loop with ``evaluate`` as its evaluator (the one module that joins the two);
-  its settings are typed keyword arguments (``fit("gcmbc", ds, out, hidden=(512, 512), precision="bf16")``).
-  docs/python.md shows ``fit``, ``load_policy`` and the sampler in use.
-- ``expert``: the SAC ant expert (``mango_data.sim.actor`` reads its weights without this package).
-- ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line.
+The learner's rooms (docs/architecture.md draws their imports):
+
+- ``agents/``: one algorithm per file and the ``AGENTS`` registry; ``nets``: networks and image encoders; ``batch``:
+  what a batch holds and where each agent's columns sit; ``sampler``: the batch sampler over a dataset.
+- ``ranges``: what each config field may hold and the one check; ``config``: the run configuration (the algorithm's,
+  the sampler's and the training loop's configs, OGBench's per-dataset overrides, ``--set``).
+- ``run_files``: the run directory (its files, config and checkpoint I/O, lock and replacement rules, the algorithm
+  lookup, the run's dataset), shared by training, evaluation, the expert, ``report`` and ``sweep``.
+- ``training/``: ``loop`` (a run started or resumed, the loop, checkpoints), ``compiled`` (the step as one graph) and
+  ``fitting`` (``fit``: training with the simulator as its evaluator, where training meets evaluation); its settings
+  are typed keyword arguments (``fit("gcmbc", ds, out, hidden=(512, 512), precision="bf16")``).
+- ``evaluation/``: ``policy`` (acting with a run), ``multi_goal`` (``evaluate``, OGBench's protocol), ``env_pool``
+  (simulators in worker processes), ``manipulation`` (closed loop on held-out demonstrations); no training code.
+- ``expert/``: the SAC ant expert (``mango_data.sim.actor`` reads its weights without this package).
+- ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line; ``threads``.
+
+docs/python.md shows ``fit``, ``load_policy`` and the sampler in use.
 
 The learner needs the ``learn`` extra (PyTorch), and evaluation the ``sim`` extra (MuJoCo, OGBench); without them
 ``import mango_learn`` and ``mango-learn --help`` still work, and a command that needs one says which to install.
@@ -22,9 +28,9 @@ __all__ = ["Policy", "__version__", "agents", "evaluate", "fit", "load_policy"]
 
 try:
     from mango_learn import agents
-    from mango_learn.evaluate import evaluate
-    from mango_learn.fitting import fit
-    from mango_learn.policy import Policy, load_policy
+    from mango_learn.evaluation.multi_goal import evaluate
+    from mango_learn.evaluation.policy import Policy, load_policy
+    from mango_learn.training.fitting import fit
 except ModuleNotFoundError as exc:  # a data-only install: the CLI says which extra to install
     if exc.name != "torch":
         raise

@@ -8,9 +8,9 @@ from typing import Any, Literal
 
 from mango_data.errors import MangoError
 from mango_data.recipes import recipes
-from mango_learn import checks
-from mango_learn.checks import BatchSize, Count, NonNegativeInt, Seed
-from mango_learn.data import SamplerConfig
+from mango_learn import ranges
+from mango_learn.ranges import BatchSize, Count, NonNegativeInt, Seed
+from mango_learn.sampler import SamplerConfig
 
 COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's cache, a minute cold) doesn't pay
 COMPILE_MAX_WIDTH = 511  # auto compiles networks up to this wide: wider, compiled and eager steps are within ±11 %
@@ -37,9 +37,9 @@ class TrainConfig:
     eval_every: NonNegativeInt = 0  # evaluate in the simulator every this many steps (and at the last step); 0: never
     eval_episodes: Count = 10  # episodes per task in those evaluations
     eval_env: str = ""  # simulator for them [default: the dataset's]
-    # The whole step as one torch.compile'd graph (mango_learn.compiled): "auto" compiles when the run has at least
-    # COMPILE_MIN_STEPS steps and its networks are at most COMPILE_MAX_WIDTH wide (where benchmarks/side_by_side.py
-    # measures the gain); resolved to "true" or "false" when the run starts.
+    # The whole step as one torch.compile'd graph (mango_learn.training.compiled): "auto" compiles when the run has at
+    # least COMPILE_MIN_STEPS steps and its networks are at most COMPILE_MAX_WIDTH wide (where
+    # benchmarks/side_by_side.py measures the gain); resolved to "true" or "false" when the run starts.
     compile: CompileSetting = "auto"
     # torch's CPU threads; 0: one per CPU that other processes leave at least half free when the run starts
     # (mango_learn.threads), resolved and recorded, so a resumed run keeps the count it started with.
@@ -189,11 +189,11 @@ def _assign(cfg: RunConfig, key: str, value: Any, parse: bool = False) -> RunCon
     if section not in sections or name not in {f.name for f in fields(sections[section])}:
         raise MangoError(f"--set {key}: unknown setting for {cfg.algo}")
     obj = sections[section]
-    hint = checks.hints(type(obj))[name]
+    hint = ranges.hints(type(obj))[name]
     if parse and isinstance(value, str):
         value = parse_value(key, value, hint)
     else:
-        value = checks.check_value(f"--set {key}" if parse else key, value, hint)
+        value = ranges.check_value(f"--set {key}" if parse else key, value, hint)
     new = replace(obj, **{name: value})
     return RunConfig(cfg.algo, *(new if s == section else o for s, o in sections.items()), cfg.overrides)
 
@@ -201,4 +201,4 @@ def _assign(cfg: RunConfig, key: str, value: Any, parse: bool = False) -> RunCon
 def parse_value(key: str, text: str, hint: Any) -> Any:
     """A ``--set key=value`` text for a field annotated ``hint`` (bool, int, float, str, a Literal or a tuple of
     ints, with the range its annotation gives): the value, or a one-line MangoError naming the key."""
-    return checks.check_value(f"--set {key}={text}", text, hint, text=True)
+    return ranges.check_value(f"--set {key}={text}", text, hint, text=True)

@@ -13,7 +13,7 @@ import numpy as np
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn.run import EVAL_PREFIX
+from mango_learn.run_files import EVAL_PREFIX
 
 
 @dataclass(frozen=True)

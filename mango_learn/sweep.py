@@ -28,7 +28,7 @@ The spec is TOML, parsed as data (nothing in it is executed)::
 
 Every run is one Ray task with its CPU/GPU request. A run whose ``RESULT.json`` records the full number of steps is
 finished and skipped when the sweep is started again; a run with a checkpoint resumes from it (exactly: see
-``mango_learn.train``); any other run starts afresh. One run failing (a bad dataset, say) does not stop the
+``mango_learn.training.loop``); any other run starts afresh. One run failing (a bad dataset, say) does not stop the
 others: its one-line error is reported and the sweep exits non-zero at the end.
 """
 
@@ -45,8 +45,8 @@ from typing import Any
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import checks
-from mango_learn.run import CHECKPOINT, CONFIG, RESULT, get_agent_class
+from mango_learn import ranges
+from mango_learn.run_files import CHECKPOINT, CONFIG, RESULT, get_agent_class
 
 KEYS = {"out", "data_dir", "tasks", "datasets", "algos", "seeds", "steps", "eval_episodes", "eval_goals", "train",
         "set", "resources", "ray"}  # fmt: skip
@@ -110,14 +110,14 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise MangoError(f"{where}: missing 'out'")
     out = base / files.local_path(_text(where, raw["out"], "'out'"), f"{where}: 'out'")
 
-    train_types = checks.hints(TrainConfig)
+    train_types = ranges.hints(TrainConfig)
     allowed = set(train_types) - {"steps", "seed"}
     train = {}
     for key, value in _table(where, raw, "train").items():
         if key not in allowed:
             raise MangoError(f"{where}: [train] {key!r} is not a training setting; known: {', '.join(sorted(allowed))}"
                              + (" (steps and seeds are top-level keys)" if key in ("steps", "seed") else ""))
-        train[key] = checks.check_value(f"{where}: [train] {key}", value, train_types[key])
+        train[key] = ranges.check_value(f"{where}: [train] {key}", value, train_types[key])
     sets = {k: _set_text(where, k, v) for k, v in _table(where, raw, "set").items()}
     _check_sets(where, algos, sets)
     resources = _table(where, raw, "resources")
@@ -260,8 +260,8 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns its summary (never raises a MangoError: it is reported)."""
     import torch
 
-    from mango_learn.evaluate import evaluate
-    from mango_learn.fitting import fit
+    from mango_learn.evaluation.multi_goal import evaluate
+    from mango_learn.training.fitting import fit
 
     if threads:
         torch.set_num_threads(threads)
@@ -293,7 +293,7 @@ def execute(run: RunSpec, threads: int | None = None) -> dict[str, Any]:
 def _check_evaluable(run: RunSpec) -> None:
     """A MangoError unless ``run``'s dataset names a simulator that ``evaluate`` can make."""
     import mango_data
-    from mango_learn.env_pool import make_env
+    from mango_learn.evaluation.env_pool import make_env
 
     env_id = (mango_data.open(run.dataset).manifest.get("dataset") or {}).get("env")
     if not env_id:

@@ -237,7 +237,7 @@ def untrained_expert(path: Path, seed: int = 0) -> Path:
     import torch
 
     from mango_learn.agents.sac import SAC, SACConfig
-    from mango_learn.expert import expert_state
+    from mango_learn.expert.training import expert_state
 
     torch.manual_seed(seed)
     sac = SAC(SACConfig(hidden=(32, 32)), 29, 8)

@@ -11,8 +11,8 @@ import pytest
 import mango_learn
 from mango_data.errors import MangoError
 from mango_data.sim.examples import oracle_action
-from mango_learn.env_pool import EpisodeEnvs, make_env
-from mango_learn.evaluate import run_tasks
+from mango_learn.evaluation.env_pool import EpisodeEnvs, make_env
+from mango_learn.evaluation.multi_goal import run_tasks
 
 
 class Oracle:
@@ -164,7 +164,7 @@ def test_periodic_evaluation_is_logged_and_keeps_resume_exact(pointmaze_2x1, tmp
 def test_the_training_loop_calls_the_evaluator_it_is_given(pointmaze_2x1, tmp_path):
     from mango_data.errors import MangoError
     from mango_learn.config import TrainConfig
-    from mango_learn.train import start, train
+    from mango_learn.training.loop import start, train
 
     config = TrainConfig(steps=4, batch_size=16, eval_every=2, log_every=2)
     run = start("gcmbc", str(pointmaze_2x1), tmp_path / "a", config, {"hidden": "16"})
@@ -218,7 +218,7 @@ def test_report_aggregates_seeds(tmp_path):
 def test_video_of_one_episode_per_task(tmp_path):
     from PIL import Image
 
-    from mango_learn.evaluate import record_videos
+    from mango_learn.evaluation.multi_goal import record_videos
 
     try:
         paths = record_videos(Oracle("pointmaze-medium-v0"), "pointmaze-medium-v0", (2,), tmp_path / "v", size=48)

@@ -14,15 +14,8 @@ from click.testing import CliRunner
 from mango_data.errors import MangoError
 from mango_learn.agents.sac import SAC, SACConfig, Transitions
 from mango_learn.cli import cli
-from mango_learn.expert import (
-    DIRECTION_INTERVAL,
-    DirectionalAnt,
-    Expert,
-    ExpertConfig,
-    evaluate_expert,
-    shipped_expert_path,
-    train_expert,
-)
+from mango_learn.expert.ant import DIRECTION_INTERVAL, DirectionalAnt, Expert, evaluate_expert, shipped_expert_path
+from mango_learn.expert.training import ExpertConfig, train_expert
 
 
 def _batch(n: int = 32, seed: int = 0) -> Transitions:
@@ -161,8 +154,8 @@ def test_compiled_update_agrees_with_the_eager_one(backend):
     update and lands on the same parameters, Adam state and metrics, to rounding."""
     import copy
 
-    from mango_learn.compiled import CompiledSACUpdate
-    from mango_learn.expert import Replay
+    from mango_learn.expert.training import Replay
+    from mango_learn.training.compiled import CompiledSACUpdate
 
     rng = np.random.default_rng(0)
     replay = Replay(1000, 29, 8)
@@ -198,7 +191,7 @@ def test_compiled_update_agrees_with_the_eager_one(backend):
 
 
 def test_compiled_expert_training_resumes_exactly_and_records_its_mode(tmp_path, monkeypatch):
-    from mango_learn import expert as expert_module
+    from mango_learn.expert import training as expert_module
 
     monkeypatch.setattr(expert_module, "COMPILE_BACKEND", "aot_eager")
     whole = train_expert(tmp_path / "whole", _tiny(compile="true"))

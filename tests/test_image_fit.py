@@ -132,7 +132,7 @@ def test_robot_logs_are_fitted_too(tmp_path):
 def test_a_run_keeps_its_datasets_fit_for_evaluation(tmp_path):
     """The evaluation's frames are fitted as the training frames were: fit records the dataset's fit, and the
     held-out demonstrations' goal frames made with it are the converter's frames."""
-    from mango_learn.evaluate_manipulation import demo_goals
+    from mango_learn.evaluation.manipulation import demo_goals
 
     h5 = helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", steps=[5, 6], height=24, width=32)
     out = _converted(h5, tmp_path / "ds", "pad")

@@ -10,9 +10,9 @@ import torch
 import mango_data
 import mango_learn
 from mango_learn.agents import AGENTS
-from mango_learn.compiled import AVX2_COMPILE_MAX_WORK, CompiledStep, compile_gains, resolve_compile
 from mango_learn.config import TrainConfig
-from mango_learn.train import gradient_step, resume, save_checkpoint, start, train
+from mango_learn.training.compiled import AVX2_COMPILE_MAX_WORK, CompiledStep, compile_gains, resolve_compile
+from mango_learn.training.loop import gradient_step, resume, save_checkpoint, start, train
 
 SMALL = {"hidden": "32,32"}
 TRAIN = dict(batch_size=32, log_every=3, checkpoint_every=4, seed=3)

@@ -11,7 +11,7 @@ from mango_learn.agents.gcmbc import GCMBC, GCMBCConfig
 from mango_learn.agents.icrl import ICRL, ICRLConfig
 from mango_learn.agents.igcivl import IGCIVL, IGCIVLConfig
 from mango_learn.agents.ihiql import IHIQL, IHIQLConfig
-from mango_learn.data import AgentDims, Batch
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, length_normalize
 
 N, B, DO, DA = 2, 5, 3, 2

@@ -14,10 +14,11 @@ from mango_learn.agents import AGENTS
 from mango_learn.agents.base import clip_grad_norm, clip_grad_norm_per_agent
 from mango_learn.agents.gcomar import cem_search
 from mango_learn.agents.gcomiga import GCOMIGA, GCOMIGAConfig, Mixer
+from mango_learn.batch import AgentDims
 from mango_learn.config import TrainConfig
-from mango_learn.data import AgentDims, Sampler, SamplerConfig
 from mango_learn.nets import StackedMLP, TanhGaussianActor
-from mango_learn.train import gradient_step, start
+from mango_learn.sampler import Sampler, SamplerConfig
+from mango_learn.training.loop import gradient_step, start
 
 SMALL = {"hidden": "32,32"}
 
@@ -52,7 +53,7 @@ def test_omiga_value_loss_is_the_implicit_regularized_objective():
     def r(*shape):
         return torch.randn(*shape, generator=g)
 
-    from mango_learn.data import Batch
+    from mango_learn.batch import Batch
 
     batch = Batch(obs=r(2, b, 3), next_obs=r(2, b, 3), action=torch.tanh(r(2, b, 2)), value_goal=r(2, b, 3),
                   actor_goal=r(2, b, 3), reward=-torch.ones(b), mask=torch.ones(b), joint_action=r(b, 4),
@@ -274,7 +275,7 @@ def test_gcomar_gradients_are_in_omars_units_whatever_the_number_of_agents():
     gradient one of them gets alone (an average over agents would give a third of it, and the 0.5 clip would then
     mean 1.5 in OMAR's units). The losses without their random parts (cql_alpha 0, omar_coe 0) make it exact."""
     from mango_learn.agents.gcomar import GCOMAR, GCOMARConfig
-    from mango_learn.data import Batch
+    from mango_learn.batch import Batch
 
     config = GCOMARConfig(hidden=(8, 8), cql_alpha=0.0, omar_coe=0.0)
     torch.manual_seed(0)

@@ -6,7 +6,7 @@ import torch
 
 import mango_data
 from mango_data.errors import MangoError
-from mango_learn.data import Sampler, SamplerConfig
+from mango_learn.sampler import Sampler, SamplerConfig
 
 CPU = torch.device("cpu")
 

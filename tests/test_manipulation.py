@@ -406,7 +406,7 @@ def _rows_of(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
 def test_a_centralized_critics_batch_carries_the_global_camera_at_its_global_views(manipulation_ds):
     import torch
 
-    from mango_learn.data import Sampler, SamplerConfig
+    from mango_learn.sampler import Sampler, SamplerConfig
 
     ds = mango_data.open(str(manipulation_ds))
     state, camera = ds.array("data/state"), ds.array("data/images/head_camera_global")
@@ -506,7 +506,8 @@ def test_joint_position_targets_are_learned_in_unit_range_and_acted_in_theirs(tm
     import torch
 
     import mango_learn
-    from mango_learn.data import ActionScale, Sampler, SamplerConfig
+    from mango_learn.batch import ActionScale
+    from mango_learn.sampler import Sampler, SamplerConfig
 
     src = helpers.maniskill_h5(tmp_path / "LiftBarrier-rf.h5", [12, 15, 10], height=24, width=32, joint_targets=True)
     convert_entities([str(src)], tmp_path / "ds", EntityOptions(image_size=0, workers=1))

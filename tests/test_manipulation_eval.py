@@ -15,7 +15,7 @@ from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
 from mango_data.sim.maniskill_rollout import checked_env_kwargs
 from mango_data.sources.maniskill import read_resets
-from mango_learn.evaluate_manipulation import STAGE_TOLERANCE, DemoGoal, GoalClock, GoalFrame, demo_goals
+from mango_learn.evaluation.manipulation import STAGE_TOLERANCE, DemoGoal, GoalClock, GoalFrame, demo_goals
 from tests import helpers
 
 UIDS = ("panda-0", "panda-1")

@@ -229,7 +229,7 @@ def test_goal_stages_are_fed_one_after_another_and_reached(demos):
     """A policy that drives the arms to its goal's joint positions reaches each of the five stages in turn: it is
     given stage 1's goal, then stage 2's, …, in the demonstration's order, each until the arms got there."""
     from mango_data.relabel import GoalStages
-    from mango_learn.evaluate_manipulation import demo_goals, run_manipulation
+    from mango_learn.evaluation.manipulation import demo_goals, run_manipulation
 
     held = demos / "held.h5"
     (goal,), _ = demo_goals(held, tuple(UIDS), (None, None), 0, 1, GoalStages())

@@ -64,7 +64,7 @@ def test_fit_takes_typed_settings_by_name(antmaze_2x4, tmp_path):
 def test_fit_says_when_bf16_is_emulated_on_this_cpu(antmaze_2x4, tmp_path, monkeypatch):
     """A bf16 run on a CPU without native bf16 matmuls (no AMX or AVX512-BF16) trains slower than fp32: the
     announcement says so; where the CPU has them, or in fp32, it says nothing of it."""
-    from mango_learn import train
+    from mango_learn.training import loop as train
 
     said = {}
     for native, precision in ((False, "bf16"), (True, "bf16"), (False, "fp32")):

@@ -4,7 +4,7 @@ The fixtures in ``tests/reference/marl/`` hold what ``benchmarks/reference/marl_
 references on one batch (2 agents, local observations of 3 columns with a goal of 3 concatenated, 2 action columns,
 hidden width 16, batch 8): initial parameters, losses, gradients before and after clipping, the parameters after one
 step and, for OMAR, every random number it drew. Here the same parameters go into Mango's stacked networks, the same
-batch into a ``Batch``, and one ``mango_learn.train.gradient_step`` runs the agent's own ``updates()``,
+batch into a ``Batch``, and one ``mango_learn.training.loop.gradient_step`` runs the agent's own ``updates()``,
 ``clip_gradients()`` and Adam; OMAR's random numbers are replayed through ``gcomar.draw``.
 
 Tolerances (fp32): losses and gradients ``rtol=1e-5`` with ``atol = 1e-6 ×`` the largest entry of the tensor compared,
@@ -34,8 +34,8 @@ import torch
 from mango_learn.agents import gcomar
 from mango_learn.agents.gcomar import GCOMAR, GCOMARConfig
 from mango_learn.agents.gcomiga import GCOMIGA, GCOMIGAConfig
-from mango_learn.data import AgentDims, Batch
-from mango_learn.train import adam, gradient_step
+from mango_learn.batch import AgentDims, Batch
+from mango_learn.training.loop import adam, gradient_step
 
 FIXTURES = Path(__file__).parent / "reference" / "marl"
 RTOL = 1e-5

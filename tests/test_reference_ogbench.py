@@ -31,9 +31,10 @@ from mango_learn.agents.gcmbc import GCMBC
 from mango_learn.agents.icrl import ICRL
 from mango_learn.agents.igcivl import IGCIVL
 from mango_learn.agents.ihiql import IHIQL
-from mango_learn.data import AgentDims, Batch, SamplerConfig
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import ACTIVATIONS, GaussianActor, StackedLayerNorm, StackedMLP, length_normalize
-from mango_learn.train import adam, gradient_step
+from mango_learn.sampler import SamplerConfig
+from mango_learn.training.loop import adam, gradient_step
 
 FIXTURES = Path(__file__).parent / "reference" / "ogbench"
 

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from mango_learn.agents import sac as sac_module
 from mango_learn.agents.sac import SAC, SACConfig, SquashedGaussianActor, Transitions
-from mango_learn.expert import ExpertConfig
+from mango_learn.expert.training import ExpertConfig
 from mango_learn.nets import ACTIVATIONS, StackedMLP
 from tests.test_reference_ogbench import (
     PARAM_ULPS,

@@ -24,13 +24,13 @@ from click.testing import CliRunner
 import mango_data
 import mango_learn
 from mango_data.errors import MangoError
-from mango_learn import checks
+from mango_learn import ranges
 from mango_learn.agents import AGENTS
 from mango_learn.agents.sac import SACConfig
 from mango_learn.cli import cli
 from mango_learn.config import TrainConfig
-from mango_learn.data import SamplerConfig
-from mango_learn.expert import ExpertConfig
+from mango_learn.expert.training import ExpertConfig
+from mango_learn.sampler import SamplerConfig
 
 TINY = ["--steps", "2", "--batch-size", "8", "--hidden", "8", "--log-every", "1"]
 
@@ -191,7 +191,7 @@ def test_a_second_fit_into_the_same_out_fails_while_the_first_trains(antmaze_2x4
 
 
 def test_the_lock_is_released_when_fit_returns(antmaze_2x4, tmp_path):
-    from mango_learn.train import start
+    from mango_learn.training.loop import start
 
     out = tmp_path / "run"
     run = start("gcmbc", str(antmaze_2x4), out, TrainConfig(steps=1, batch_size=8), {"hidden": "8"})
@@ -266,21 +266,21 @@ CONFIGS = [*(cls.Config for cls in AGENTS.values()), SamplerConfig, TrainConfig,
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
 def test_every_config_field_has_a_checked_type_and_range(cls):
-    types = checks.hints(cls)
+    types = ranges.hints(cls)
     defaults = cls()
-    checks.check_config(defaults, cls.__name__)  # the defaults pass
+    ranges.check_config(defaults, cls.__name__)  # the defaults pass
     for f in dataclasses.fields(cls):
         hint = types[f.name]
-        base = checks._split(hint)[0]
+        base = ranges._split(hint)[0]
         assert base in (bool, int, float, str) or typing.get_origin(base) in (tuple, typing.Literal), f.name
         if base in (int, float) or typing.get_origin(base) is tuple:
             for bad in ("nan", "inf", "-1", "true", ""):
-                if bad == "-1" and checks._split(hint)[1].lo is None:
+                if bad == "-1" and ranges._split(hint)[1].lo is None:
                     continue
                 with pytest.raises(MangoError, match=f"--set {f.name}="):
-                    checks.check_value(f"--set {f.name}={bad}", bad, hint, text=True)
+                    ranges.check_value(f"--set {f.name}={bad}", bad, hint, text=True)
         text = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
-        assert checks.check_value(f.name, text, hint, text=True) == f.default
+        assert ranges.check_value(f.name, text, hint, text=True) == f.default
 
 
 @pytest.mark.parametrize(
@@ -391,7 +391,7 @@ def test_an_eval_whose_dataset_vanished_runs_from_the_run_record(dataset_copy, t
 
 def test_the_sampler_reads_only_through_the_verifying_array(antmaze_2x4, monkeypatch):
     from mango_data.format.reader import Dataset
-    from mango_learn.data import SAMPLER_ARRAYS, Sampler
+    from mango_learn.sampler import SAMPLER_ARRAYS, Sampler
 
     calls = []
     real = Dataset.array
@@ -419,7 +419,7 @@ def test_every_torch_load_is_weights_only():
                 calls += 1
                 kw = {k.arg: k.value for k in node.keywords}
                 assert "weights_only" in kw and ast.literal_eval(kw["weights_only"]) is True, f"{path}:{node.lineno}"
-    assert calls >= 2  # mango_learn.run.load_checkpoint and mango_data.sim.actor.read_expert_file
+    assert calls >= 2  # mango_learn.run_files.load_checkpoint and mango_data.sim.actor.read_expert_file
 
 
 # 8. Errors name the input -----------------------------------------------------------------------------------------

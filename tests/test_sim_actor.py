@@ -1,4 +1,4 @@
-"""`mango_data.sim.actor`: the ant expert loaded without the learner acts exactly as `mango_learn.expert.Expert`, and
+"""`mango_data.sim.actor`: the ant expert loaded without the learner acts exactly as `expert.ant.Expert`, and
 refuses a bad file in one line."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import torch
 
 from mango_data.errors import MangoError
 from mango_data.sim.actor import ExpertActor, shipped_expert_path
-from mango_learn.expert import Expert
-from mango_learn.expert import shipped_expert_path as learner_shipped_path
+from mango_learn.expert.ant import Expert
+from mango_learn.expert.ant import shipped_expert_path as learner_shipped_path
 from tests.helpers import untrained_expert
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from mango_data import numbers
 from mango_data.errors import MangoError
 
-WIDTH_MAX = 1 << 16  # as mango_learn.checks: a layer wider than this is a typo
+WIDTH_MAX = 1 << 16  # as mango_learn.ranges: a layer wider than this is a typo
 
 
 def shipped_expert_path() -> Path:

@@ -12,7 +12,7 @@ A failure in any worker, this process's included, is the caller's one-line Mango
 other exception's type and message on one line, prefixed with ``what``; a worker process that dies is one too. So an
 evaluation fails the same way whatever its number of workers.
 
-``mango_learn.env_pool`` (OGBench's locomotion envs, several episodes per worker) and
+``mango_learn.evaluation.env_pool`` (OGBench's locomotion envs, several episodes per worker) and
 ``mango_data.sim.maniskill_rollout`` (one ManiSkill env per worker) are built on it.
 """
 

@@ -12,7 +12,7 @@ from torch import nn
 from torch.func import functional_call
 
 from mango_data.errors import MangoError
-from mango_learn.data import AgentDims, Batch, BatchImages
+from mango_learn.batch import AgentDims, Batch, BatchImages
 from mango_learn.nets import GaussianActor, ImageEncoder
 
 # OGBench's value-goal mix for value-based agents (GCIVL, HIQL, GCIQL): 20 % current, 50 % future (geometric), 30 %
@@ -31,8 +31,8 @@ class Agent(nn.Module):
     group's own Adam (after ``clip_gradients`` may clip its gradients) before the next one is computed, so a later
     loss sees the parameters an earlier one just changed (OMAR's actor sees the critic it just updated). By default
     that is one group, ``all``, minimizing ``total_loss``. The plan is data (method names), so the eager trainer
-    (``updates``) and the compiled one (``mango_learn.compiled``, which reaches a loss through ``forward``) run the
-    same losses in the same order."""
+    (``updates``) and the compiled one (``mango_learn.training.compiled``, which reaches a loss through ``forward``)
+    run the same losses in the same order."""
 
     Config: ClassVar[type]
     sampler_defaults: ClassVar[dict[str, Any]] = {}  # the algorithm's own goal-sampling defaults (OGBench's)

@@ -35,9 +35,9 @@ from mango_learn.agents.base import (
     make_target,
     soft_update,
 )
-from mango_learn.checks import Discount, Expectile, NonNegative, Positive, Rate, Widths
-from mango_learn.data import AgentDims, Batch
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP
+from mango_learn.ranges import Discount, Expectile, NonNegative, Positive, Rate, Widths
 
 ENSEMBLE = 2
 

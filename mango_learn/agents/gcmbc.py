@@ -12,9 +12,9 @@ from typing import Any, ClassVar
 import torch
 
 from mango_learn.agents.base import Agent, Metrics, cat, combine
-from mango_learn.checks import Positive, Widths
-from mango_learn.data import AgentDims, Batch
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import GaussianActor
+from mango_learn.ranges import Positive, Widths
 
 
 @dataclass

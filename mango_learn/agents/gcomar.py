@@ -56,9 +56,9 @@ from mango_learn.agents.base import (
     soft_update,
     summed,
 )
-from mango_learn.checks import Count, Discount, Finite, NonNegative, Positive, Probability, Rate, Widths
-from mango_learn.data import AgentDims, Batch, Drawn
+from mango_learn.batch import AgentDims, Batch, Drawn
 from mango_learn.nets import StackedMLP, repeat_members
+from mango_learn.ranges import Count, Discount, Finite, NonNegative, Positive, Probability, Rate, Widths
 
 TWIN = 2
 

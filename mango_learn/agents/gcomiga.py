@@ -43,9 +43,9 @@ from mango_learn.agents.base import (
     soft_update,
     summed,
 )
-from mango_learn.checks import Discount, Positive, Rate, Width, Widths
-from mango_learn.data import AgentDims, Batch
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import StackedMLP, TanhGaussianActor
+from mango_learn.ranges import Discount, Positive, Rate, Width, Widths
 
 
 @dataclass

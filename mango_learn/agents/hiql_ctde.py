@@ -42,9 +42,9 @@ from mango_learn.agents.base import (
     make_target,
     soft_update,
 )
-from mango_learn.checks import Discount, Expectile, NonNegative, Positive, Rate, Width, Widths
-from mango_learn.data import AgentDims, Batch
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, length_normalize
+from mango_learn.ranges import Discount, Expectile, NonNegative, Positive, Rate, Width, Widths
 
 ENSEMBLE = 2
 

@@ -19,9 +19,9 @@ import torch
 import torch.nn.functional as F
 
 from mango_learn.agents.base import Agent, Metrics, cat, combine, frozen
-from mango_learn.checks import Discount, NonNegative, Positive, Width, Widths
-from mango_learn.data import AgentDims, Batch
+from mango_learn.batch import AgentDims, Batch
 from mango_learn.nets import GaussianActor, StackedMLP, repeat_members
+from mango_learn.ranges import Discount, NonNegative, Positive, Width, Widths
 
 ENSEMBLE = 2
 

@@ -26,8 +26,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from mango_learn.agents.base import Metrics, frozen, make_target, soft_update
-from mango_learn.checks import Count, Discount, Finite, Positive, Rate, Widths
 from mango_learn.nets import StackedLinear, StackedMLP, native_bf16
+from mango_learn.ranges import Count, Discount, Finite, Positive, Rate, Widths
 
 
 @dataclass

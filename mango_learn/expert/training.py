@@ -33,20 +33,16 @@ import torch
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_data.sim import actor as runtime_actor
-from mango_learn import checks
-from mango_learn import run as run_files
+from mango_learn import ranges, run_files
 from mango_learn import threads as torch_threads
 from mango_learn.agents.sac import SAC, SACConfig, Transitions, resolve_precision
-from mango_learn.checks import Count, NonNegativeInt, Seed
-from mango_learn.compiled import CompiledSACUpdate
 from mango_learn.config import COMPILE_MIN_STEPS, CompileSetting, compile_setting, parse_value
-from mango_learn.run import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
+from mango_learn.expert.ant import ENV, DirectionalAnt, env_rng, evaluate_expert
+from mango_learn.ranges import Count, NonNegativeInt, Seed
+from mango_learn.run_files import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
+from mango_learn.training.compiled import CompiledSACUpdate
 from mango_learn.version import __version__
 
-ENV = "online-ant-xy-v0"
-DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
-DT = 0.1  # seconds per environment step (frame_skip 5 × timestep 0.02)
 COMPILE_BACKEND = "inductor"  # torch.compile's backend for compile=true (the tests trace with "aot_eager")
 
 Progress = Callable[[int, int, dict[str, float]], None]
@@ -67,53 +63,13 @@ class ExpertConfig:
     # torch intra-op threads; 0: one per CPU that other processes leave at least half free when the run starts
     # (mango_learn.threads), resolved and recorded, so a resume keeps the count
     threads: NonNegativeInt = 0
-    # The update as one torch.compile'd graph (mango_learn.compiled.CompiledSACUpdate): "auto" compiles runs of at
-    # least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a resume
-    # keeps the mode.
+    # The update as one torch.compile'd graph (mango_learn.training.compiled.CompiledSACUpdate): "auto" compiles runs
+    # of at least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a
+    # resume keeps the mode.
     compile: CompileSetting = "auto"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "compile", compile_setting(self.compile))
-
-
-class DirectionalAnt:
-    """``online-ant-v0`` with OGBench's directional task, seeded: obs = [ant state (27), z (2)], reward = Δxy · z."""
-
-    def __init__(self, rng: np.random.Generator) -> None:
-        import gymnasium
-        import ogbench.online_locomotion  # noqa: F401  (registers online-ant-v0)
-
-        self.env = gymnasium.make("online-ant-v0")
-        self.rng = rng
-        self.z = np.zeros(2)
-        self.steps = 0
-
-    def reseed(self, rng: np.random.Generator) -> None:
-        self.rng = rng
-
-    def _direction(self) -> np.ndarray:
-        z = self.rng.standard_normal(2)
-        return z / np.linalg.norm(z)
-
-    def reset(self) -> np.ndarray:
-        ob, _ = self.env.reset(seed=int(self.rng.integers(2**31)))
-        self.z, self.steps = self._direction(), 0
-        return np.concatenate([ob, self.z])
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
-        """(next obs, reward, terminated, truncated)."""
-        data = self.env.unwrapped.data
-        xy = data.qpos[:2].copy()
-        ob, _, terminated, truncated, _ = self.env.step(action)
-        reward = float((data.qpos[:2] - xy) @ self.z)
-        self.steps += 1
-        if self.steps % DIRECTION_INTERVAL == 0:  # as the wrapper: the next observation already shows the new z
-            self.z = self._direction()
-        return np.concatenate([ob, self.z]), reward, terminated, truncated
-
-
-def _env_rng(seed: int, env: int, segment: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, env, segment]))
 
 
 class Replay:
@@ -186,12 +142,13 @@ def train_expert(
     progress: Progress | None = None,
 ) -> ExpertRun:
     """Train (or resume) the expert in ``out`` until ``config.steps``; writes ``expert.pt`` at every checkpoint. The
-    run directory is locked while it trains; ``force`` replaces only an expert or fit run (``mango_learn.run``)."""
+    run directory is locked while it trains; ``force`` replaces only an expert or fit run
+    (``mango_learn.run_files``)."""
     out = run_files.run_dir(out)
     if config is not None:
-        checks.check_config(config, "expert")
+        ranges.check_config(config, "expert")
     if sac_config is not None:
-        checks.check_config(sac_config, "sac")
+        ranges.check_config(sac_config, "sac")
     if resume:
         if not os.path.isdir(out):
             raise MangoError(f"{out}: no expert run to resume (no such directory)")
@@ -259,8 +216,8 @@ def _load(out: Path, override: ExpertConfig | None) -> ExpertRun:
     recorded = saved.get("expert")
     if isinstance(recorded, dict) and "compile" not in recorded:  # a run from before compile=: it ran eagerly
         recorded = {**recorded, "compile": "false"}
-    config = checks.build(ExpertConfig, recorded, f"{where}: expert")
-    sac_config = checks.build(SACConfig, saved.get("sac"), f"{where}: sac")
+    config = ranges.build(ExpertConfig, recorded, f"{where}: expert")
+    sac_config = ranges.build(SACConfig, saved.get("sac"), f"{where}: sac")
     state = run_files.load_checkpoint(out / CHECKPOINT, "cpu", ("step", "sac", "optimizer", "generator", "replay"))
     if override is not None and override.steps != config.steps:
         config = replace(config, steps=override.steps)
@@ -284,7 +241,7 @@ def _train(run: ExpertRun, progress: Progress | None) -> None:
     c, sac = run.config, run.sac
     torch.set_num_threads(c.threads or torch_threads.choose().threads)
     segment = run.step // c.checkpoint_every
-    envs = [DirectionalAnt(_env_rng(c.seed, k, segment)) for k in range(c.envs)]
+    envs = [DirectionalAnt(env_rng(c.seed, k, segment)) for k in range(c.envs)]
     obs = np.stack([e.reset() for e in envs]).astype(np.float32)
     action_rng = torch.Generator().manual_seed(c.seed * 1_000_003 + segment)
     last: dict[str, float] = {}
@@ -351,31 +308,10 @@ def _train(run: ExpertRun, progress: Progress | None) -> None:
                 save(run, last)
                 segment = run.step // c.checkpoint_every
                 for k, env in enumerate(envs):  # cut the episodes so a resumed run is the same run
-                    env.reseed(_env_rng(c.seed, k, segment))
+                    env.reseed(env_rng(c.seed, k, segment))
                 obs = np.stack([e.reset() for e in envs]).astype(np.float32)
                 episode_return[:] = 0.0
                 action_rng.manual_seed(c.seed * 1_000_003 + segment)
-
-
-@torch.no_grad()
-def evaluate_expert(sac: SAC, episodes: int, seed: int) -> dict[str, float]:
-    """The deterministic policy (tanh of the mean) on ``episodes`` full episodes: its mean speed along the commanded
-    direction (m/s), mean return, and the fraction of episodes in which the ant fell over."""
-    sac.eval()
-    env = DirectionalAnt(_env_rng(seed, 1_000_000, 0))
-    speeds, returns, falls = [], [], 0
-    for _ in range(episodes):
-        obs, total, steps, done, terminated = env.reset(), 0.0, 0, False, False
-        while not done:
-            action = sac.act(torch.from_numpy(obs.astype(np.float32))[None], deterministic=True)[0]
-            obs, reward, terminated, truncated = env.step(action.numpy().astype(np.float64))
-            total, steps, done = total + reward, steps + 1, terminated or truncated
-        speeds.append(total / (steps * DT))
-        returns.append(total)
-        falls += int(terminated)
-    sac.train()
-    return {"eval/speed": float(np.mean(speeds)), "eval/return": float(np.mean(returns)),
-            "eval/fell": falls / episodes}  # fmt: skip
 
 
 def save(run: ExpertRun, last: dict[str, float]) -> None:
@@ -407,31 +343,6 @@ def expert_state(sac: SAC, env: str, step: int, seed: int, eval_speed: float) ->
     }
 
 
-class Expert:
-    """The shipped (or a trained) expert's actor: ``act(obs)`` maps [B, 29] = [ant state without xy, unit direction]
-    to tanh(mean), OGBench's temperature-0 action."""
-
-    def __init__(self, path: str | Path) -> None:
-        path = Path(path)
-        state, hidden, obs_dim, action_dim = runtime_actor.read_expert_file(path)
-        self.info = {k: v for k, v in state.items() if k != "actor"}
-        sac = SAC(SACConfig(hidden=hidden, precision="fp32"), obs_dim, action_dim)
-        try:
-            sac.actor.load_state_dict(state["actor"])
-        except (RuntimeError, TypeError, AttributeError) as e:
-            raise MangoError(f"{path}: actor weights do not fit ({str(e).splitlines()[0]})") from None
-        self.actor = sac.actor.eval()
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.actor.deterministic(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-
-
-def shipped_expert_path() -> Path:
-    """The expert Mango ships: package data of ``mango_data.sim``, where ``mango-data collect`` finds it."""
-    return runtime_actor.shipped_expert_path()
-
-
 def parse_config(sets: dict[str, str], base: ExpertConfig) -> tuple[ExpertConfig, SACConfig]:
     """``--set key=value`` for any ExpertConfig or SACConfig field."""
     expert, sac = asdict(base), asdict(SACConfig())
@@ -439,5 +350,5 @@ def parse_config(sets: dict[str, str], base: ExpertConfig) -> tuple[ExpertConfig
         target = expert if key in expert else sac if key in sac else None
         if target is None:
             raise MangoError(f"--set {key}: unknown field; known: {', '.join([*expert, *sac])}")
-        target[key] = parse_value(key, raw, checks.hints(ExpertConfig if target is expert else SACConfig)[key])
+        target[key] = parse_value(key, raw, ranges.hints(ExpertConfig if target is expert else SACConfig)[key])
     return ExpertConfig(**expert), SACConfig(**sac)

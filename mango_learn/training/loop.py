@@ -1,7 +1,7 @@
-"""Training: a run started or resumed, the training loop, its checkpoints and exact resume (``mango_learn.fitting``
-puts them together as ``mango-learn fit``).
+"""Training: a run started or resumed, the training loop, its checkpoints and exact resume
+(``mango_learn.training.fitting`` puts them together as ``mango-learn fit``).
 
-A run directory (``mango_learn.run``) holds ``config.json`` (the resolved config, the dataset's name and
+A run directory (``mango_learn.run_files``) holds ``config.json`` (the resolved config, the dataset's name and
 ``content_sha256``), ``metrics.jsonl`` (one JSON object per logged step), ``checkpoint.pt`` (the latest: parameters,
 optimizer and RNG states; ``torch.load(weights_only=True)``) and ``checkpoints/step-N.pt`` every ``checkpoint_every``
 steps. On CPU a resumed run equals an uninterrupted one bit for bit: the batch generator's state is part of the
@@ -22,14 +22,12 @@ import torch
 import mango_data
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import run as run_files
+from mango_learn import run_files
 from mango_learn import threads as torch_threads
 from mango_learn.agents.base import Agent
-from mango_learn.compiled import CompiledStep, resolve_compile
 from mango_learn.config import RunConfig, TrainConfig, build_config
-from mango_learn.data import Sampler
 from mango_learn.nets import native_bf16
-from mango_learn.run import (
+from mango_learn.run_files import (
     CHECKPOINT,
     CONFIG,
     METRICS,
@@ -42,6 +40,8 @@ from mango_learn.run import (
     saved_config,
     write_json,
 )
+from mango_learn.sampler import Sampler
+from mango_learn.training.compiled import CompiledStep, resolve_compile
 from mango_learn.version import __version__
 
 Progress = Callable[[int, int, dict[str, float]], None]  # (step, total steps, latest metrics)
@@ -124,7 +124,7 @@ def start(
     force: bool = False,
 ) -> Run:
     """A new run at ``out``, locked until the run is released (``fit`` does). An existing run there is refused, or
-    with ``force`` replaced (``mango_learn.run.run_entries``: only a marked run holding only run files); anything
+    with ``force`` replaced (``mango_learn.run_files.run_entries``: only a marked run holding only run files); anything
     else that is not an empty directory is refused, and nothing in it is touched."""
     agent_cls = get_agent_class(algo)
     out = run_dir(out)
@@ -215,7 +215,7 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
 def train(run: Run, progress: Progress | None = None, evaluator: Evaluator | None = None) -> dict[str, float]:
     """Train ``run`` up to ``run.config.train.steps``; returns the last logged metrics. Every ``eval_every`` steps
     (and at the last) ``evaluator(run)`` scores the current networks and its scores are logged; it must leave the
-    training state as it found it (``mango_learn.fitting.evaluate_in_simulator`` does)."""
+    training state as it found it (``mango_learn.training.fitting.evaluate_in_simulator`` does)."""
     tc = run.config.train
     if tc.eval_every and evaluator is None:
         raise MangoError(f"train.eval_every {tc.eval_every}: give the training loop an evaluator "

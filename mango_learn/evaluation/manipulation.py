@@ -145,7 +145,7 @@ class GoalClock:
 def run_manipulation(policy, env_id: str, demos: str | Path, episodes: int = 20, workers: int = 1,
                      progress: Progress | None = None, max_steps: int | None = None,
                      goal_stages: GoalStages | None = None) -> list[EpisodeResult]:  # fmt: skip
-    """Evaluate ``policy`` (a ``mango_learn.policy.Policy`` of a manipulation run) on ``episodes`` held-out
+    """Evaluate ``policy`` (a ``mango_learn.evaluation.policy.Policy`` of a manipulation run) on ``episodes`` held-out
     demonstrations of ``demos`` in ``env_id``; ``max_steps`` caps every episode (default: twice its
     demonstration's length, at most the env's time limit); ``goal_stages`` feeds each demonstration's goal stages
     one after another instead of its success frame."""

@@ -4,8 +4,8 @@ For each task k of the env (1..5): ``reset(options=dict(task_id=k))``, goal = ``
 its own projection of the observation and of the goal (decentralized execution), deterministic actions clipped to
 [-1, 1], until the env terminates (goal reached) or truncates (1000 steps); the score is ``info['success']`` at the
 last step. All episodes of a task step together: one batched policy call per step for all episodes and agents,
-their simulators in ``workers`` processes (``mango_learn.env_pool``). Each episode's reset is seeded on its own
-(env seed and numpy's global generator), so the result is the same for any number of workers.
+their simulators in ``workers`` processes (``mango_learn.evaluation.env_pool``). Each episode's reset is seeded on
+its own (env seed and numpy's global generator), so the result is the same for any number of workers.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
 from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
 from mango_learn import threads as torch_threads
-from mango_learn.env_pool import EpisodeEnvs
-from mango_learn.policy import load_policy
-from mango_learn.run import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
+from mango_learn.evaluation.env_pool import EpisodeEnvs
+from mango_learn.evaluation.policy import load_policy
+from mango_learn.run_files import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
 
 Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
 PROTOCOL_TASKS = (1, 2, 3, 4, 5)  # every OGBench env's five evaluation goals
@@ -73,7 +73,7 @@ def run_tasks(
     workers: int = 1,
 ) -> list[TaskResult]:
     """Evaluate ``policy`` on ``tasks`` of ``env_id``, ``episodes`` episodes each, the simulators split over
-    ``workers`` processes (the same result for any number: ``mango_learn.env_pool``)."""
+    ``workers`` processes (the same result for any number: ``mango_learn.evaluation.env_pool``)."""
     episodes = numbers.count(episodes, "--episodes")
     seed = numbers.seed(seed, "--seed")
     workers = numbers.count(workers, "--workers")
@@ -180,7 +180,7 @@ def evaluate(
     The run's dataset, when it is still there, must be the one the run was trained on, with an intact manifest (its
     env is what the simulator is chosen by); a run whose dataset is gone is evaluated from its own ``config.json``.
     A manipulation run (a multi-entity dataset) is evaluated closed loop on the held-out demonstrations ``demos``
-    (``mango_learn.evaluate_manipulation``), on their success frames or, with ``goal_stages``, on their goal stages
+    (``mango_learn.evaluation.manipulation``), on their success frames or, with ``goal_stages``, on their goal stages
     one after another; ``tasks`` and ``video`` are for locomotion. Either way the simulators run in ``workers``
     processes. The policy runs on ``threads`` torch threads (0: one per CPU that other processes leave free,
     ``mango_learn.threads``), recorded in the result."""
@@ -204,7 +204,7 @@ def evaluate(
                              f"--only-success)")  # fmt: skip
         if video_dir is not None:
             raise MangoError("--video: only for locomotion runs")
-        from mango_learn.evaluate_manipulation import run_manipulation
+        from mango_learn.evaluation.manipulation import run_manipulation
 
         stages = GoalStages.parse(goal_stages) if goal_stages is not None else None
         episodes_run = run_manipulation(policy, env_id, demos, episodes, workers, progress, max_steps, stages)

@@ -33,8 +33,9 @@ from torch.func import functional_call, grad
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics, group_metrics
 from mango_learn.agents.sac import ActionNoise
+from mango_learn.batch import Drawn
 from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
-from mango_learn.data import Drawn, Sampler
+from mango_learn.sampler import Sampler
 
 
 @dataclass

@@ -37,11 +37,11 @@ from typing import Any
 import mango_data
 from mango_data import files
 from mango_data.errors import MangoError
-from mango_learn import checks
+from mango_learn import ranges
 from mango_learn.agents import AGENTS
 from mango_learn.agents.base import Agent
 from mango_learn.config import RunConfig, TrainConfig
-from mango_learn.data import SamplerConfig
+from mango_learn.sampler import SamplerConfig
 
 RUN_FORMAT = "mango-run"
 RUN_FORMAT_VERSION = 1
@@ -312,9 +312,9 @@ def saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
     sampler = saved.get("sampler")
     if isinstance(sampler, dict):  # a run made before these options: as it was trained
         sampler = {"global_images": False, "action_scaling": "none", **sampler}
-    cfg = RunConfig(algo, checks.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
-                    checks.build(SamplerConfig, sampler, f"{where}: sampler"),
-                    checks.build(TrainConfig, saved.get("train"), f"{where}: train"),
+    cfg = RunConfig(algo, ranges.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
+                    ranges.build(SamplerConfig, sampler, f"{where}: sampler"),
+                    ranges.build(TrainConfig, saved.get("train"), f"{where}: train"),
                     saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
     return algo, cfg, dataset
 

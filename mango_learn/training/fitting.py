@@ -1,12 +1,12 @@
 """`mango-learn fit` and ``mango_learn.fit``: a run started (or resumed), trained, and evaluated in the simulator along
 the way.
 
-This is where training meets evaluation: ``mango_learn.train`` runs the loop and calls the evaluator it is handed;
-``evaluate_in_simulator`` (``mango_learn.evaluate.run_tasks`` on the live networks) is the one ``fit`` hands it.
-Neither ``train`` nor ``evaluate`` imports the other.
+This is where training meets evaluation: ``mango_learn.training.loop`` runs the loop and calls the evaluator it is
+handed; ``evaluate_in_simulator`` (``mango_learn.evaluation.multi_goal.run_tasks`` on the live networks) is the one
+``fit`` hands it. Neither the loop nor the evaluation imports the other.
 
 ``fit`` is a Python function first: its settings are typed keyword arguments checked against the config fields'
-declared ranges (``mango_learn.checks``), and its errors name its arguments (``resume=True``, ``out``). The command
+declared ranges (``mango_learn.ranges``), and its errors name its arguments (``resume=True``, ``out``). The command
 line calls it with ``words="cli"``, so that the same errors name the command's flags (``--resume``, ``--out``).
 """
 
@@ -20,14 +20,14 @@ from typing import Any, Literal
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
-from mango_learn import checks
+from mango_learn import ranges
 from mango_learn.config import TrainConfig, parse_value
-from mango_learn.data import SamplerConfig
-from mango_learn.evaluate import run_tasks
-from mango_learn.policy import Policy
-from mango_learn.run import CONFIG, get_agent_class, open_dataset, read_config, run_dir, saved_config
-from mango_learn.train import Evaluator, Progress, Run, describe, start, train
-from mango_learn.train import resume as resume_run_at
+from mango_learn.evaluation.multi_goal import run_tasks
+from mango_learn.evaluation.policy import Policy
+from mango_learn.run_files import CONFIG, get_agent_class, open_dataset, read_config, run_dir, saved_config
+from mango_learn.sampler import SamplerConfig
+from mango_learn.training.loop import Evaluator, Progress, Run, describe, start, train
+from mango_learn.training.loop import resume as resume_run_at
 
 Words = Literal["python", "cli"]
 # What the library below ``fit`` says in the command line's words, and the same in fit's arguments.
@@ -95,7 +95,7 @@ def fit(
         resume_run: the former name of ``resume``.
 
     A setting left ``None`` keeps its default, after the algorithm's own defaults and OGBench's per-dataset
-    overrides. Every value is checked (type and range; ``mango_learn.checks``) before anything is written, and a
+    overrides. Every value is checked (type and range; ``mango_learn.ranges``) before anything is written, and a
     bad one is a ``MangoError`` naming the argument. The run directory is locked while it trains."""
     cli = _vocabulary(words) == "cli"
     given = dict(batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, device=device, precision=precision,
@@ -124,7 +124,7 @@ def fit(
                                  "fit: give the dataset to train on (or resume=True to continue the run at out)")
             tc = TrainConfig(**({"steps": steps} if steps is not None else {}),
                              **{**agent_cls.train_defaults, **train_values})  # fmt: skip
-            checks.check_config(tc, "train")
+            ranges.check_config(tc, "train")
             run = start(algo, os.fspath(dataset), out, tc, {**sets, **overrides}, force=force)
         try:
             if announce is not None:
@@ -151,8 +151,8 @@ def _check_sets(sets: object) -> dict[str, Any]:
 
 def _sections(agent_cls: type) -> dict[str, dict[str, Any]]:
     """Each config section's fields and their annotations (ranges included)."""
-    return {"agent": checks.hints(agent_cls.Config), "sampler": checks.hints(SamplerConfig),
-            "train": checks.hints(TrainConfig)}  # fmt: skip
+    return {"agent": ranges.hints(agent_cls.Config), "sampler": ranges.hints(SamplerConfig),
+            "train": ranges.hints(TrainConfig)}  # fmt: skip
 
 
 def _typed(algo: str, agent_cls: type, given: dict[str, Any], sets: dict[str, Any]) -> tuple[dict, dict]:
@@ -169,7 +169,7 @@ def _typed(algo: str, agent_cls: type, given: dict[str, Any], sets: dict[str, An
             raise MangoError(f"fit: unknown setting {name!r} for {algo}; known: {', '.join(known)}")
         if name in in_sets:
             raise MangoError(f"fit: {name} is given twice, as {name}= and in sets")
-        checked = checks.check_value(name, value, sections[owners[0]][name])
+        checked = ranges.check_value(name, value, sections[owners[0]][name])
         if owners == ["train"]:
             train_values[name] = checked
         else:
@@ -199,7 +199,7 @@ def _refuse_changes(out: Path, algo: str, dataset: object, train_values: dict, o
         if section not in sections or name not in sections[section]:
             raise MangoError(f"--set {key}: unknown setting for {algo}")
         hint = sections[section][name]
-        value = parse_value(key, value, hint) if isinstance(value, str) else checks.check_value(key, value, hint)
+        value = parse_value(key, value, hint) if isinstance(value, str) else ranges.check_value(key, value, hint)
         if getattr(objects[section], name) != value:
             differ.append(f"{name} (the run has {getattr(objects[section], name)!r}, given {value!r})")
     if dataset and open_dataset(os.fspath(dataset)).content_sha256 != record["content_sha256"]:
