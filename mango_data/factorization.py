@@ -32,6 +32,7 @@ class Layout:
     goal_xy: tuple[int, ...]  # columns a `distance` reward compares (torso xy or ball xy)
     envs: tuple[str, ...]  # simulator ids with this layout
     joint_columns: tuple[str, ...] = ("angle", "velocity")  # which per-joint columns an agent gets for its joints
+    qpos_offset: int = 0  # qpos addresses missing from the front (the torso's x, y): angle column = qpos - offset
 
 
 @dataclass(frozen=True)
@@ -104,13 +105,13 @@ class Factorization:
             cols = list(shared_cols)
             names = list(shared_names)
             if "angle" in layout.joint_columns:
-                cols += [joint[j].qpos for j in own]
+                cols += [joint[j].qpos - layout.qpos_offset for j in own]
                 names += [f"{j}.angle" for j in own]
             if "velocity" in layout.joint_columns:
                 cols += [layout.nq + joint[j].dof for j in own]
                 names += [f"{j}.velocity" for j in own]
             for j in self._neighbours(own) if "angle" in layout.joint_columns else ():
-                cols.append(joint[j].qpos)
+                cols.append(joint[j].qpos - layout.qpos_offset)
                 names.append(f"{j}.angle")
             actions = tuple(self.actuators.index(j) for j in own)
             out.append(AgentColumns(agent_name, own, tuple(cols), tuple(names), actions))
@@ -139,7 +140,7 @@ class Factorization:
 
 JOINT_COLUMNS = ("angle", "velocity")
 BODY_KEYS = {"body", "actuators", "joints", "edges", "layouts", "factorizations"}
-LAYOUT_KEYS = {"width", "nq", "shared", "goal_xy", "envs", "joint_columns"}
+LAYOUT_KEYS = {"width", "nq", "shared", "goal_xy", "envs", "joint_columns", "qpos_offset"}
 MAX_COLUMNS = 1 << 16
 
 
@@ -323,12 +324,13 @@ def build_factorization(body: object, name: str, where: str, neighbour_depth: in
         columns = tuple(array(lay.get("joint_columns", list(JOINT_COLUMNS)), f"{key}.joint_columns"))
         if any(c not in JOINT_COLUMNS for c in columns) or len(set(columns)) != len(columns):
             raise bad(f"{key}.joint_columns", f"expected some of {', '.join(JOINT_COLUMNS)}, got {list(columns)}")
+        offset = integer(lay.get("qpos_offset", 0), f"{key}.qpos_offset", 0, width)
         for j in joints:
-            if "angle" in columns and j.qpos >= nq:
-                raise bad(f"{key}", f"joint {j.name!r}'s angle column {j.qpos} is not a qpos column (nq {nq})")
+            if "angle" in columns and not 0 <= j.qpos - offset < nq:
+                raise bad(f"{key}", f"joint {j.name!r}'s angle column {j.qpos - offset} is not a qpos column (nq {nq})")
             if "velocity" in columns and nq + j.dof >= width:
                 raise bad(f"{key}", f"joint {j.name!r}'s velocity column {nq + j.dof} is beyond width {width}")
-        layouts.append(Layout(lname, width, nq, tuple(shared), goal_xy, envs, columns))
+        layouts.append(Layout(lname, width, nq, tuple(shared), goal_xy, envs, columns, offset))
     if not layouts:
         raise bad("layouts", "defines no layout")
     spec = table(facts[name], f"factorizations.{name}", {"description", "agents"}, ("agents",))

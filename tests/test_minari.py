@@ -100,20 +100,30 @@ def test_ogbench_env_recorded_by_minari(recordings, tmp_path):
     np.testing.assert_array_equal(ds.array("data/state"), rec.qpos_qvel.astype(np.float32))
 
 
-def test_ant_without_xy_is_one_agent_only(recordings, tmp_path):
-    """Ant-v5's default observation leaves the torso's x, y out: no factorization can be applied (refused, saying
-    why), and it converts as one agent holding every column Minari stored."""
+def test_ant_without_xy(recordings, tmp_path):
+    """Ant-v5's default observation (Minari's own mujoco/ant datasets) leaves the torso's x, y out: factorized, it is
+    the 27-column gymnasium_ant layout (qpos[2:] ‖ qvel, each joint's columns where the simulator has them), which
+    has no position for a distance reward; as one agent it holds every column Minari stored."""
     rec = recordings["ant"]
-    line = refused("convert", rec.path, "-f", "2x4", "--out", tmp_path / "ds")
-    assert "main_data.hdf5: Ant-v5 was recorded without the torso's x, y" in line
-    assert not (tmp_path / "ds").exists()
+    run("convert", rec.path, "-f", "4x2", "--out", tmp_path / "ds")
+    ds = open_dataset(str(tmp_path / "ds"))
+    assert ds.manifest["params"]["layout"] == "gymnasium_ant"
+    np.testing.assert_array_equal(ds.array("data/state"), rec.qpos_qvel[:, 2:].astype(np.float32))
+    leg = ds.array("data/agents/3/obs")  # leg 4: hip_4 qpos 13 / dof 12, ankle_4 qpos 14 / dof 13
+    names = ds.agents[3].obs_names
+    for column, simulator in (("hip_4.angle", 13), ("ankle_4.angle", 14), ("hip_4.velocity", 15 + 12),
+                              ("torso_z[0]", 2), ("torso_angvel[2]", 15 + 5)):  # fmt: skip
+        assert leg[:, names.index(column)].tolist() == rec.qpos_qvel[:, simulator].astype(np.float32).tolist()
+    np.testing.assert_array_equal(ds.array("data/agents/3/action"), joint_actions(rec)[:, [0, 1]])
+    line = refused("convert", rec.path, "-f", "2x4", "--reward", "distance", "--out", tmp_path / "d2")
+    assert "the gymnasium_ant layout has no position columns (goal_xy), so --reward distance does not apply" in line
     said = run("convert", rec.path, "--out", tmp_path / "one")
     assert "1 agent," in said
-    ds = open_dataset(str(tmp_path / "one"))
-    state = ds.array("data/state")
+    one = open_dataset(str(tmp_path / "one"))
+    state = one.array("data/state")
     assert state.shape == (int(rec.episode_ends[-1]), 105)
     np.testing.assert_array_equal(state[:, :27], rec.qpos_qvel[:, 2:].astype(np.float32))
-    np.testing.assert_array_equal(ds.array("data/action"), joint_actions(rec))
+    np.testing.assert_array_equal(one.array("data/action"), joint_actions(rec))
 
 
 def test_other_env_is_one_agent(recordings, tmp_path):

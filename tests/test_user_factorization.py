@@ -166,7 +166,8 @@ def test_a_user_file_may_name_a_shipped_body_and_give_only_its_partitions(antmaz
     shipped = tomllib.loads(ANT_TOML.read_text())
     assert definition == {**{k: v for k, v in shipped.items() if k != "factorizations"},
                           "factorizations": {"3p5": tomllib.loads(SHORT)["factorizations"]["3p5"]}}  # fmt: skip
-    assert definition["actuators"] == ACTUATORS and sorted(definition["layouts"]) == ["antmaze", "antsoccer"]
+    assert definition["actuators"] == ACTUATORS
+    assert sorted(definition["layouts"]) == ["antmaze", "antsoccer", "gymnasium_ant"]
     assert a["content_sha256"] == b["content_sha256"] and a["agents"] == b["agents"]
     assert [len(x["obs_columns"]) for x in a["agents"]] == [13 + 3 + 3, 13 + 5 + 5]
     short.unlink()  # the manifest's copy is complete: validated and inspected without the file

@@ -98,6 +98,9 @@ def _convert(
     agents = fact.agent_columns(layout)
     reward_spec = options.reward
     if reward_spec.kind == "distance" and not reward_spec.columns:
+        if not layout.goal_xy:
+            raise MangoError(f"{src.where}: the {layout.name} layout has no position columns (goal_xy), so --reward "
+                             "distance does not apply; use --reward index")  # fmt: skip
         reward_spec = replace(reward_spec, columns=layout.goal_xy)
     shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
 

@@ -11,14 +11,17 @@ Each episode becomes T+1 rows: the last has a zero action and no successor (``va
 rewards, terminations and truncations are not kept: Mango relabels goals and rewards itself
 (``mango_data.relabel``), as for OGBench; a last step that ``terminations`` ends is the episode's success flag.
 
-Ant environments map onto OGBench's ant layout (29 columns: qpos 15 ‖ qvel 14), so the ant factorizations apply:
+Ant environments map onto OGBench's ant layout (29 columns: qpos 15 ‖ qvel 14), so the ant factorizations apply
+(``manifests/factorizations/ant.toml``):
 
 - Gymnasium-Robotics' ``AntMaze_*`` (D4RL's antmaze): ``achieved_goal`` is the torso's x, y and ``observation``'s
   first 27 columns are the rest of qpos and qvel (its remaining columns, where there are any, are contact forces,
   which OGBench's layout does not hold and which are left out);
 - Gymnasium's ``Ant-v4`` / ``Ant-v5`` (Minari's ``mujoco/ant``): qpos 15 ‖ qvel 14 when it was recorded with
   ``exclude_current_positions_from_observation=False``; by default the x, y are left out of the observation, and
-  are then taken from the infos (``x_position``, ``y_position``) where the collector kept them, else refused;
+  are then taken from the infos (``x_position``, ``y_position``) where the collector kept them; where it did not
+  (Minari's own ``mujoco/ant`` datasets), the 27 columns qpos[2:] ‖ qvel are the ant's ``gymnasium_ant`` layout,
+  which the factorizations also apply to (without a position, so without a ``distance`` reward);
 - OGBench's own ant environments (``antmaze-*-v0``, ``antsoccer-*-v0``): their observation is already the layout.
 
 Every other environment is one agent whose observation is the observation's columns (a ``Dict``'s keys in order).
@@ -355,8 +358,8 @@ def ant_state(ep: MinariEpisodes) -> np.ndarray:
     (key, obs), = ep.fields if len(ep.fields) == 1 else ((None, None),)
     if obs is None or key != "":
         raise MangoError(f"{where}: {env} has a Dict observation; expected the ant's Box")
-    width = _ogbench_ant_width(env)
-    if width is not None:
+    if not GYM_ANT.match(env):
+        width = _ogbench_ant_width(env)
         if obs.shape[1] != width:
             raise MangoError(f"{where}: {env}'s observations have {obs.shape[1]} columns; OGBench's has {width}")
         return obs
@@ -368,11 +371,8 @@ def ant_state(ep: MinariEpisodes) -> np.ndarray:
                          f"{excluded}")  # fmt: skip
     if not excluded:
         return obs[:, :full]
-    if ep.infos_xy is None:
-        raise MangoError(f"{where}: {env} was recorded without the torso's x, y (exclude_current_positions_from_"
-                         "observation=True, and no infos x_position / y_position), which the ant factorizations "
-                         "need; convert without --factorization (one agent), or record with "
-                         "exclude_current_positions_from_observation=False")  # fmt: skip
+    if ep.infos_xy is None:  # the ant without its position: the 27-column gymnasium_ant layout
+        return obs[:, :ANT_QPOS_QVEL]
     return np.concatenate([ep.infos_xy, obs[:, :ANT_QPOS_QVEL]], axis=1)
 
 
