@@ -8,6 +8,7 @@ installs (``dvc==3.67.*``) in a virtual environment of its own; without it the D
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -203,6 +204,12 @@ def test_the_dvc_project_reruns_only_what_changed(tmp_path, raw_input):
     diff, _ = at(steps, "git diff mango.lock")
     assert f'-content_sha256 = "{h0}"' in diff.output and f'+content_sha256 = "{h1}"' in diff.output, diff.output
     assert "Data and pipelines are up to date." in sh("dvc status", sandbox, env).stdout
+
+    # A change to fit's parameters is a change to fit alone (its command interpolates them)
+    params = sandbox / "params.yaml"
+    params.write_text(params.read_text().replace("steps: 2\n", "steps: 3\n"))
+    status = json.loads(sh("dvc status --json", sandbox, env).stdout)
+    assert status == {"fit": [{"changed deps": {"params.yaml": {"fit": "modified"}}}, "changed command"]}, status
 
     # The gate: a lock pinning another version stops fit before it trains
     lock = sandbox / "mango.lock"
