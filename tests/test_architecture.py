@@ -80,6 +80,39 @@ def test_sources_only_read():
     assert not bad, bad
 
 
+WRITER = "mango_data.format.writer"
+WRITER_INTERNALS = ("mango_data.format.staging", "mango_data.format.publish", "mango_data.format.shards")
+
+
+def _publishes_an_export(name: str) -> bool:
+    """An export (``mango_data.curation.*_export``) publishes another format (a Diffusion Policy zarr, a LeRobot or
+    Minari directory) with publish's export helpers; it writes no Mango dataset."""
+    return _is(name, "mango_data.curation") and name.endswith("_export")
+
+
+def test_only_the_writer_stages_plans_shards_or_publishes():
+    """Every dataset is written by ``DatasetWriter``: nothing else imports staging, shard planning or publishing."""
+    bad = sorted((a, b) for a, deps in GRAPH.items() if a != WRITER and not _is(a, "mango_data.format.staging")
+                 for b in deps if b in WRITER_INTERNALS
+                 and not (b == "mango_data.format.publish" and _publishes_an_export(a)))  # fmt: skip
+    assert not bad, bad
+
+
+def _private_imports(path: Path) -> list[str]:
+    """``from module import _name`` in ``path``: a private name taken from another module."""
+    return [f"{node.module}.{a.name}" for node in ast.walk(ast.parse(path.read_text(), str(path)))
+            if isinstance(node, ast.ImportFrom) for a in node.names
+            if a.name.startswith("_") and not a.name.startswith("__")]  # fmt: skip
+
+
+def test_a_cli_imports_only_public_library_functions():
+    """A CLI takes public functions of the library: no private name, no writer internals."""
+    clis = [m for m in MODULES if any(_is(m, c) for c in CLI)]
+    bad = sorted((m, b) for m in clis for b in GRAPH[m] if b in WRITER_INTERNALS)
+    bad += sorted((m, b) for m in clis for b in _private_imports(MODULES[m]))
+    assert not bad, bad
+
+
 def test_no_library_module_imports_a_cli():
     bad = sorted((a, b) for a, deps in GRAPH.items() if not any(_is(a, c) for c in CLI)
                  for b in deps if any(_is(b, c) for c in CLI))  # fmt: skip

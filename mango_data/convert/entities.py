@@ -22,16 +22,13 @@ from mango_data.convert.images import DEFAULT_FIT, check_fit, resize_description
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats
-from mango_data.format.publish import RemoteTarget, finish
-from mango_data.format.staging import ShardEvent, Staging
 from mango_data.format.writer import (
     ArraySpec,
+    DatasetWriter,
     Progress,
-    conversion_record,
-    make_manifest,
-    plan_shards,
-    staged_output,
-    write_shards,
+    RowBlock,
+    ShardEvent,
+    agent_views,
     writer_workers,
 )
 from mango_data.recipes import Recipe
@@ -57,16 +54,6 @@ class EntityOptions:
     force: bool = False
     resume: bool = False  # reuse the verified shards an interrupted conversion to the same output finished
     env: str | None = None  # the simulator (None: the recipe's, else the one the source names)
-
-
-@dataclass(frozen=True)
-class _EntityBlock:
-    state: np.ndarray
-    action: np.ndarray
-    goal: np.ndarray
-    images: dict[str, np.ndarray]
-    lo: int
-    hi: int
 
 
 def _episode_frames(reader: FrameReader, cameras: tuple[str, ...], episode: int, size: int,
@@ -141,9 +128,9 @@ def convert_entities(
         raise MangoError(f"--image-size must lie in 0..1024, got {options.image_size}")
     check_fit(options.image_fit)
     options = replace(options, workers=workers)
-    with staged_output(out, options.force, options.resume, on_shard) as (local, target, staging):
+    with DatasetWriter.open(out, options.force, options.resume, on_shard) as writer:
         src = sources if isinstance(sources, MultiEntitySource) else load_entity_source(list(sources))
-        return _convert(src, local, options, recipe, progress, target, staging)
+        return _convert(src, writer, options, recipe, progress)
 
 
 def _agents_json(src: MultiEntitySource, image: bool) -> list[dict]:
@@ -165,12 +152,10 @@ def _agents_json(src: MultiEntitySource, image: bool) -> list[dict]:
 
 def _convert(
     src: MultiEntitySource,
-    out: Path,
+    writer: DatasetWriter,
     options: EntityOptions,
     recipe: Recipe | None,
     progress: Progress | None,
-    target: RemoteTarget | None,
-    staging: Staging,
 ) -> dict:
     size = options.image_size
     image = size > 0 and bool(src.cameras)
@@ -183,7 +168,6 @@ def _convert(
     goal_index = relabel_rows(src.episode_ends, options.goals, options.seed)
     reward = entity_rewards(state, goal_index, options.reward, agents)
     stages = options.goal_stages.rows(src.episode_ends, src.success) if options.goal_stages else None
-    shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
 
     f32, d, a = np.dtype(np.float32), state.shape[1], action.shape[1]
     arrays: dict[str, ArraySpec] = {
@@ -200,10 +184,7 @@ def _convert(
         arrays["data/stage_goal_index"] = ArraySpec(np.dtype(np.int64), (k_stages,), lambda b: stages[b.lo : b.hi])
     u8 = np.dtype(np.uint8)
     for k, agent in enumerate(agents):
-        oc, ac = np.array(agent["obs_columns"]), np.array(agent["action_columns"])
-        arrays[f"data/agents/{k}/obs"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
-        arrays[f"data/agents/{k}/action"] = ArraySpec(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
-        arrays[f"data/agents/{k}/goal"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
+        arrays |= agent_views(k, agent["obs_columns"], agent["action_columns"])
         if agent["camera"]:
             arrays[f"data/agents/{k}/image"] = ArraySpec(u8, (size, size, 3), lambda b, c=agent["camera"]: b.images[c])
     for cam in global_cameras:
@@ -225,30 +206,24 @@ def _convert(
     }
     sources = [f.to_json() for f in src.files]
     block_rows = fmt.IMAGE_BLOCK_ROWS if image else fmt.BLOCK_ROWS
-    staging.begin(conversion_record("multi-entity", sources, params, agents, arrays, block_rows, shards))
+    writer.begin("multi-entity", src.episode_ends, arrays, params, agents, sources, options.shard_rows, block_rows,
+                 src.where)  # fmt: skip
     pool: ThreadPoolExecutor | None = None
     if image and options.workers > 1:
         pool = ThreadPoolExecutor(options.workers)
     try:
         frames = _Frames(src, size, options.image_fit, pool, options.workers) if image else None
 
-        def block(lo: int, hi: int) -> _EntityBlock:
+        def block(lo: int, hi: int) -> RowBlock:
             images = frames.rows(lo, hi) if frames is not None else {}
-            return _EntityBlock(state[lo:hi], action[lo:hi], state[goal_index[lo:hi]], images, lo, hi)
+            return RowBlock(state[lo:hi], action[lo:hi], state[goal_index[lo:hi]], lo, hi, images)
 
         with ThreadPoolExecutor(max_workers=1) as background:
             stats = background.submit(derived_stats, state, action, goal_index, reward, agents)
-            shard_entries, logical = write_shards(staging.dataset, shards, src.episode_ends, arrays, block,
-                                                  block_rows, options.workers, progress, staging)  # fmt: skip
+            writer.append(block, options.workers, progress)
             stats_result = stats.result()
         dataset = {"name": src.name, "split": "train", "env": options.env or (recipe.env if recipe else src.env_id)}
-        manifest = make_manifest("multi-entity", recipe.name if recipe else out.name, params, agents, logical,
-                                 shard_entries, stats_result, len(src.episode_ends), dataset,
-                                 recipe.name if recipe else None, sources)  # fmt: skip
-        finish(staging.dataset, out, manifest, target, options.force)
+        return writer.close(stats_result, recipe.name if recipe else None, dataset, recipe.name if recipe else None)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
-    return manifest
-
-

@@ -13,16 +13,13 @@ from mango_data.errors import MangoError
 from mango_data.factorization import AgentColumns, Factorization, load_factorization
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats
-from mango_data.format.publish import RemoteTarget, finish
-from mango_data.format.staging import ShardEvent, Staging
 from mango_data.format.writer import (
     ArraySpec,
+    DatasetWriter,
     Progress,
-    conversion_record,
-    make_manifest,
-    plan_shards,
-    staged_output,
-    write_shards,
+    RowBlock,
+    ShardEvent,
+    agent_views,
     writer_workers,
 )
 from mango_data.recipes import Recipe
@@ -66,22 +63,20 @@ def convert(
     fact = load_factorization(options.factorization, options.neighbour_depth)
     background = ThreadPoolExecutor(max_workers=1)  # relabeling, then stats, overlap reading and writing
     try:
-        with staged_output(out, options.force, options.resume, on_shard) as (local, target, staging):
-            return _convert(source, local, options, fact, recipe, progress, target, background, staging)
+        with DatasetWriter.open(out, options.force, options.resume, on_shard) as writer:
+            return _convert(source, writer, options, fact, recipe, progress, background)
     finally:
         background.shutdown(wait=True, cancel_futures=True)
 
 
 def _convert(
     source: str | Path,
-    out: Path,
+    writer: DatasetWriter,
     options: ConvertOptions,
     fact: Factorization,
     recipe: Recipe | None,
     progress: Progress | None,
-    target: RemoteTarget | None,
     background: ThreadPoolExecutor,
-    staging: Staging,
 ) -> dict:
     relabeling: list[Future] = []
 
@@ -102,7 +97,6 @@ def _convert(
             raise MangoError(f"{src.where}: the {layout.name} layout has no position columns (goal_xy), so --reward "
                              "distance does not apply; use --reward index")  # fmt: skip
         reward_spec = replace(reward_spec, columns=layout.goal_xy)
-    shards = plan_shards(src.episode_ends, options.shard_rows, src.where)
 
     n = src.observations.shape[0]
     goal_index = relabeling[0].result()
@@ -123,34 +117,18 @@ def _convert(
     dataset_name, split = dataset_name_of(Path(source))
     agents_json = [a.to_json() for a in agents]
     sources = [f.to_json() for f in src.files]
-    staging.begin(conversion_record("joint-control", sources, params, agents_json, arrays, fmt.BLOCK_ROWS, shards))
+    writer.begin("joint-control", src.episode_ends, arrays, params, agents_json, sources, options.shard_rows,
+                 fmt.BLOCK_ROWS, src.where)  # fmt: skip
     stats = background.submit(derived_stats, src.observations, src.actions, goal_index, reward, agents)
     obs, act = src.observations, src.actions
 
-    def block(lo: int, hi: int) -> _RowBlock:
-        return _RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
+    def block(lo: int, hi: int) -> RowBlock:
+        return RowBlock(obs[lo:hi], act[lo:hi], obs[goal_index[lo:hi]], lo, hi)
 
-    shard_entries, logical = write_shards(
-        staging.dataset, shards, src.episode_ends, arrays, block, fmt.BLOCK_ROWS, options.workers, progress, staging
-    )
+    writer.append(block, options.workers, progress)
     env = options.env or (recipe.env if recipe else env_id_of(dataset_name))
-    dataset = {"name": dataset_name, "split": split, "env": env}
-    manifest = make_manifest("joint-control", recipe.name if recipe else out.name, params, agents_json, logical,
-                             shard_entries, stats.result(), len(src.episode_ends), dataset,
-                             recipe.name if recipe else None, sources)  # fmt: skip
-    finish(staging.dataset, out, manifest, target, options.force)
-    return manifest
-
-
-@dataclass(frozen=True)
-class _RowBlock:
-    """Global rows ``lo .. hi`` of a joint-control source, with the goal rows gathered once for every array."""
-
-    state: np.ndarray
-    action: np.ndarray
-    goal: np.ndarray
-    lo: int
-    hi: int
+    return writer.close(stats.result(), recipe.name if recipe else None, {"name": dataset_name, "split": split,
+                        "env": env}, recipe.name if recipe else None)  # fmt: skip
 
 
 def _joint_control_arrays(
@@ -171,9 +149,6 @@ def _joint_control_arrays(
         "data/reward": ArraySpec(f32, (), lambda b: reward[b.lo : b.hi]),
     }
     for k, agent in enumerate(agents):
-        oc, ac = np.array(agent.obs_columns), np.array(agent.action_columns)
-        arrays[f"data/agents/{k}/obs"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.state, c, axis=1))
-        arrays[f"data/agents/{k}/action"] = ArraySpec(f32, (len(ac),), lambda b, c=ac: np.take(b.action, c, axis=1))
-        arrays[f"data/agents/{k}/goal"] = ArraySpec(f32, (len(oc),), lambda b, c=oc: np.take(b.goal, c, axis=1))
+        arrays |= agent_views(k, agent.obs_columns, agent.action_columns)
     assert list(arrays) == names[1:]
     return arrays

@@ -11,7 +11,7 @@ values; what depends on row numbers is rebuilt:
 - ``data/stage_goal_index`` (manipulation) lies inside its own episode, so it only moves.
 - merged datasets keep every goal (each in its own parent's rows, shifted).
 
-Every result is written through ``mango_data.format.writer.write_arrays``, as the converters' shards are.
+Every result is written through ``mango_data.format.writer`` (``write_arrays``), as the converters' datasets are.
 """
 
 from __future__ import annotations
@@ -23,9 +23,8 @@ import numpy as np
 from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
-from mango_data.format.publish import check_output, publish
 from mango_data.format.reader import Dataset, open_dataset
-from mango_data.format.writer import removed_on_failure, write_arrays
+from mango_data.format.writer import dataset_folder, write_arrays
 
 
 def episode_rows(episode_ends: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -95,14 +94,10 @@ def split(path: str, fractions: list[float], out: str | Path, seed: int = 0, nam
         return [subset(ds, part, f"{str(out).rstrip('/')}/{name}",
                        lineage_of("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, force)
                 for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
-    check_output(out_path, force)
-    staging = files.temporary_dir(out_path.parent, f".{out_path.name}.tmp-")
-    with removed_on_failure(staging, out_path):  # a part that fails is named under --out, not in staging
-        manifests = [subset(ds, part, staging / name,
-                            lineage_of("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
-                     for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
-        publish(staging, out_path, force)
-    return manifests
+    with dataset_folder(out_path, force) as staging:  # a part that fails is named under --out, not in staging
+        return [subset(ds, part, staging / name,
+                       lineage_of("split", [ds], fractions=fractions, seed=seed, part=name), seed + i, False)
+                for i, (name, part) in enumerate(zip(names, parts, strict=True))]  # fmt: skip
 
 
 def subsample(path: str, out: str | Path, episodes: int | None = None, fraction: float | None = None,
