@@ -317,6 +317,10 @@ def test_hostile_metadata_and_truncation(recordings, tmp_path):
     refuses(root, args, f"{meta_path}: total_episodes 1000000000000 is not a count", out=tmp_path / "out")
     meta_path.write_text(json.dumps({**meta, "observation_space": json.dumps({"type": "Box", "shape": [4, 4]})}))
     refuses(root, args, "'observation_space' has shape [4, 4]; Mango reads vectors", out=tmp_path / "out")
+    meta_path.write_text(json.dumps({**meta, "action_space": json.dumps({"type": "Discrete", "n": 4})}))
+    refuses(root, args, "'action_space' is a Discrete space; Mango reads Box actions", out=tmp_path / "out")
+    meta_path.write_text(json.dumps({**meta, "data_format": "arrow"}))
+    refuses(root, args, f"{meta_path}: data_format 'arrow'; Mango reads Minari's hdf5 storage", out=tmp_path / "out")
     meta_path.write_text(json.dumps(meta))
     h5 = root / "bad-v0" / "data" / "main_data.hdf5"
     h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
