@@ -121,7 +121,7 @@ def test_a_dp_zarr_array_whose_chunks_are_honest_but_whose_whole_is_a_bomb_is_re
                          compressors=Blosc(cname="zstd", clevel=3, shuffle=1))  # fmt: skip
     ones = np.ones((1_000_000, 8), np.float32)  # not the fill value, so zarr writes every chunk
     for i in range(10):
-        big[i * 1_000_000:(i + 1) * 1_000_000] = ones
+        big[i * 1_000_000 : (i + 1) * 1_000_000] = ones
     stored = sum(p.stat().st_size for p in (zarrs[0] / "data/state").iterdir() if not p.name.startswith("."))
     refuses(root, ["convert", *zarrs, "--out", tmp_path / "ds"],
             f"LiftBarrier-rf_Agent0_2.zarr: 'data/state' of shape (10000000, 8) declares 320,000,000 bytes, more "
@@ -262,3 +262,141 @@ def test_the_name_checkers_hold_one_rule():
             files.component(bad, "name")
     with pytest.raises(MangoError, match=r"is 257 characters long, more than 256$"):
         files.label("x" * 257, "name")
+
+
+# ---- real data that is unusual converts ----
+
+
+def _one_joint_h5(path: Path, single_agent: bool) -> Path:
+    """A ManiSkill / RoboFactory trajectory file of one-joint robots: ``qpos``/``qvel`` (T+1, 1), ``actions`` (T, 1),
+    rewritten by h5py from ``helpers.maniskill_h5``'s layout."""
+    import h5py
+
+    cameras = ("base_camera",) if single_agent else ("head_camera_agent0", "head_camera_agent1")
+    src = helpers.maniskill_h5(path, [4, 5], single_agent=single_agent, cameras=cameras,
+                               env_id="PickCube-v1" if single_agent else "LiftBarrier-rf")  # fmt: skip
+    uids = [""] if single_agent else ["/panda-0", "/panda-1"]
+    keys = [key for u in uids for key in (f"actions{u}", f"obs/agent{u}/qpos", f"obs/agent{u}/qvel")]
+    with h5py.File(src, "r+") as f:
+        for g in ("traj_0", "traj_1"):
+            for key in keys:
+                x = f[f"{g}/{key}"][:, :1]
+                del f[f"{g}/{key}"]
+                f.create_dataset(f"{g}/{key}", data=x)
+    return src
+
+
+@pytest.mark.parametrize("single_agent", [False, True], ids=["two one-joint agents", "one one-joint robot"])
+def test_one_joint_maniskill_robots_convert_exactly(tmp_path, single_agent):
+    import h5py
+
+    src = _one_joint_h5(tmp_path / "in" / ("PickCube-v1.h5" if single_agent else "LiftBarrier-rf.h5"), single_agent)
+    run = mango("convert", src, "--out", tmp_path / "ds", cwd=tmp_path)
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
+    ds = mango_data.open(str(tmp_path / "ds"))
+    uids = ["agent"] if single_agent else ["panda-0", "panda-1"]
+    assert [a.name for a in ds.agents] == uids
+    with h5py.File(src) as f:
+        for k, uid in enumerate(uids):
+            u = "" if single_agent else f"/{uid}"
+            trajs = [f["traj_0"], f["traj_1"]]
+            obs = np.concatenate([np.hstack([t[f"obs/agent{u}/{q}"][...] for q in ("qpos", "qvel")]) for t in trajs])
+            act = np.concatenate([np.vstack([t[f"actions{u}"][...], np.zeros((1, 1))]) for t in trajs])  # none last
+            np.testing.assert_array_equal(ds.array(f"data/agents/{k}/obs"), obs)
+            np.testing.assert_array_equal(ds.array(f"data/agents/{k}/action"), act.astype(np.float32))
+            assert ds.agents[k].obs_names == (f"{uid}/qpos_0", f"{uid}/qvel_0")
+    assert ds.episode_ends.tolist() == [5, 11]
+    assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+def _rewrite_mcap(src: Path, dst: Path, edit=None, **writer) -> Path:
+    """``src`` written again by the mcap library's ``Writer`` (``writer``: its options, e.g. no index, no summary,
+    no chunks), each JSON message passed through ``edit``."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as o:
+        w = Writer(o, **writer)
+        w.start()
+        sid = w.register_schema("json", "jsonschema", json.dumps({"type": "object"}).encode())
+        channels: dict[str, int] = {}
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic not in channels:
+                channels[channel.topic] = w.register_channel(channel.topic, "json", sid)
+            data = message.data if edit is None else json.dumps(edit(json.loads(message.data))).encode()
+            w.add_message(channels[channel.topic], log_time=message.log_time, data=data,
+                          publish_time=message.publish_time)  # fmt: skip
+        w.finish()
+    return dst
+
+
+def test_mcap_one_value_fields_and_logs_without_index_or_summary_convert(tmp_path):
+    """A field holding one number (std_msgs/Float64's ``data``) is a one-value stream; a log written without
+    chunks, index, statistics or summary (all optional in MCAP) converts to the same dataset as the indexed one."""
+    from mcap.writer import CompressionType, IndexType
+
+    root = tmp_path / "in"
+    log = helpers.robot_log_mcap(root / "log.mcap")
+    mapping = root / "map.toml"
+    mapping.write_text(helpers.ROBOT_MAPPING.format(by="topic"))
+
+    def first(payload: dict) -> dict:
+        return {k: v[0] if isinstance(v, list) else v for k, v in payload.items()}
+
+    scalar = _rewrite_mcap(log, root / "scalar.mcap", first)
+    bare = _rewrite_mcap(log, root / "bare.mcap", use_chunking=False, use_statistics=False,
+                         use_summary_offsets=False, index_types=IndexType.NONE, repeat_channels=False,
+                         repeat_schemas=False, compression=CompressionType.NONE)  # fmt: skip
+    outs = {}
+    for name, path in (("log", log), ("scalar", scalar), ("bare", bare)):
+        run = mango("convert", path, "--mapping", mapping, "--out", tmp_path / name, cwd=tmp_path)
+        assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
+        outs[name] = mango_data.open(str(tmp_path / name))
+    assert outs["bare"].array_names == outs["log"].array_names
+    for name in outs["log"].array_names:
+        np.testing.assert_array_equal(outs["bare"].array(name), outs["log"].array(name))
+    full, one = outs["log"], outs["scalar"]
+    assert [a.obs_names for a in one.agents] == [("left/obs_0", "left/obs_1"), ("right/obs_0",)]
+    # each one-value stream is the first column of the full stream's values, row for row
+    np.testing.assert_array_equal(one.array("data/agents/0/obs"), full.array("data/agents/0/obs")[:, [0, 3]])
+    np.testing.assert_array_equal(one.array("data/agents/1/action"), full.array("data/agents/1/action")[:, :1])
+
+
+def test_unusual_lerobot_datasets_convert(tmp_path):
+    """A robot_type of null (common in LeRobot's hub datasets), state names of null, one-frame episodes, an empty
+    tasks table and no stats.json (Mango reads neither) are all valid LeRobot v3."""
+    src = tmp_path / "in" / "lr"
+    values = helpers.lerobot_dir(src, [1, 4, 1], state_dim=2, action_dim=2)
+    info = json.loads((src / "meta/info.json").read_text())
+    info["robot_type"] = None
+    info["features"]["observation.state"]["names"] = None
+    (src / "meta/info.json").write_text(json.dumps(info))
+    pq.write_table(pq.read_table(src / "meta/tasks.parquet").slice(0, 0), src / "meta/tasks.parquet")
+    (src / "meta/stats.json").unlink()
+    run = mango("convert", src, "--out", tmp_path / "ds", cwd=tmp_path)
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
+    ds = mango_data.open(str(tmp_path / "ds"))
+    assert [a.name for a in ds.agents] == ["robot"] and ds.agents[0].obs_names == ("state[0]", "state[1]")
+    np.testing.assert_array_equal(ds.array("data/state"), values["state"])
+    assert ds.episode_ends.tolist() == [1, 5, 6]
+
+
+def test_one_joint_dp_zarr_robots_convert_exactly(tmp_path):
+    import zarr
+    from numcodecs import Blosc
+
+    zarrs = helpers.robofactory_zarr(tmp_path / "in", [4, 5])
+    actions = []
+    for z in zarrs:  # as RoboFactory's parse_pkl_to_zarr_dp.py writes a one-joint robot: (N, 1) columns
+        g = zarr.open_group(str(z), mode="a", zarr_format=2)
+        for key in ("data/state", "data/action", "data/tcp_action"):
+            x = g[key][...][:, :1]
+            del g[key]
+            g.create_array(key, data=x, chunks=(100, 1), compressors=Blosc(cname="zstd", clevel=3, shuffle=1))
+        actions.append(x)
+    run = mango("convert", *zarrs, "--out", tmp_path / "ds", cwd=tmp_path)
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
+    ds = mango_data.open(str(tmp_path / "ds"))
+    for k in range(2):
+        assert ds.array(f"data/agents/{k}/obs").shape[1] == 1
+    assert mango_data.validate(str(tmp_path / "ds")).ok

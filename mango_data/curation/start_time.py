@@ -45,7 +45,7 @@ def parse_start_time(text: str, what: str = "--start-time") -> int:
             raise MangoError(f"{what}: {text!r} gives the time to {len(digits)} decimal places; MCAP log times keep "
                              "nanoseconds (9 places)")  # fmt: skip
         try:
-            when = dt.datetime.fromisoformat(text[:found.start()] + text[found.end():] if found else text)
+            when = dt.datetime.fromisoformat(text[: found.start()] + text[found.end() :] if found else text)
         except ValueError:
             raise MangoError(bad) from None
         if when.tzinfo is None:

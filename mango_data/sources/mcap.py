@@ -261,7 +261,7 @@ def load_mapping(path: str | Path) -> dict:
                     isinstance(s, dict) and isinstance(s.get("topic"), str) and isinstance(s.get("field"), str)
                     and s["field"] for s in streams):  # fmt: skip
                 raise MangoError(f"{path}: agents[{i}].{key} must be a list of {{ topic = ..., field = ... }}")
-            for j, s in enumerate(streams):  # printed in messages and recorded as the agent's value names
+            for j, s in enumerate(streams):  # printed in messages
                 files.label(s["topic"], "topic", f"{path}: agents[{i}].{key}[{j}].topic")
                 files.label(s["field"], "field", f"{path}: agents[{i}].{key}[{j}].field")
         _known(a, "agents", f"{path}: agents[{i}]")
