@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -400,3 +401,130 @@ def test_one_joint_dp_zarr_robots_convert_exactly(tmp_path):
     for k in range(2):
         assert ds.array(f"data/agents/{k}/obs").shape[1] == 1
     assert mango_data.validate(str(tmp_path / "ds")).ok
+
+
+# ---- the libraries' own exceptions: one line at the reader's edge ----
+
+
+def test_a_damaged_parquet_page_header_is_one_line(tmp_path):
+    """pyarrow's message for an unreadable page header spans two lines; it is folded into Mango's one."""
+    src = tmp_path / "in" / "lr"
+    helpers.lerobot_dir(src, [6, 8, 5], state_dim=2, action_dim=2)
+    data = src / "data/chunk-000/file-000.parquet"
+    md = pq.read_metadata(data)
+    index = next(md.row_group(0).column(j) for j in range(md.num_columns) if md.schema.column(j).path == "index")
+    at = index.dictionary_page_offset if index.dictionary_page_offset is not None else index.data_page_offset
+    raw = bytearray(data.read_bytes())
+    raw[at : at + 16] = b"\xff" * 16  # the column's first page header
+    data.write_bytes(bytes(raw))
+    refuses(tmp_path / "in", ["convert", src, "--out", tmp_path / "ds"],
+            "lr/data/chunk-000/file-000.parquet: cannot be read (truncated or corrupt?): Couldn't deserialize "
+            "thrift: ", out=tmp_path / "ds")  # fmt: skip
+
+
+def test_a_ros2_schema_rosidl_cannot_parse_is_one_line_and_nothing_else_on_stderr(tmp_path):
+    """mcap_ros2's vendored rosidl parser prints its error to stderr before raising it: only Mango's line shows."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from tests import robot_logs
+
+    root = tmp_path / "in"
+    root.mkdir()
+    (tmp_path / "src").mkdir()
+    log = robot_logs.ros2_log(tmp_path / "src" / "log.mcap").path
+    bad = root / "bad.mcap"
+    with open(log, "rb") as f, open(bad, "wb") as o:
+        w = Writer(o)
+        w.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema.id not in schemas:
+                text = schema.data
+                if schema.name == "sensor_msgs/msg/JointState":
+                    text = text.replace(b"float64[] position", b"float64[] Position__")  # not a ROS 2 field name
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, text)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+            w.add_message(channels[channel.id], log_time=message.log_time, data=message.data,
+                          publish_time=message.publish_time)  # fmt: skip
+        w.finish()
+    mapping = root / "map.toml"
+    mapping.write_text(robot_logs.ROS2_MAPPING.format(by="topic"))
+    err = refuses(root, ["convert", bad, "--mapping", mapping, "--out", tmp_path / "ds"],
+                  "bad.mcap: the ros2msg schema 'sensor_msgs/msg/JointState' of channel /arm/joint_states cannot be "
+                  "parsed", out=tmp_path / "ds")  # fmt: skip
+    assert "Error processing" not in err
+
+
+# ---- fuzzing the readers added since round 1 (LeRobot, mapped robot logs): tests/fuzz's mutations ----
+
+
+@pytest.fixture(scope="module")
+def robot_sources(tmp_path_factory):
+    from tests import robot_logs
+
+    root = tmp_path_factory.mktemp("round3-fuzz")
+    lerobot = root / "lr"
+    helpers.lerobot_dir(lerobot, [6, 8, 5], state_dim=3, action_dim=2, episodes_files=2)
+    logs = {"ros2": (robot_logs.ros2_log(root / "ros2.mcap").path, robot_logs.ROS2_MAPPING.format(by="topic")),
+            "protobuf": (robot_logs.protobuf_log(root / "pb.mcap").path, robot_logs.PROTOBUF_MAPPING),
+            "json": (helpers.robot_log_mcap(root / "json.mcap"), helpers.ROBOT_MAPPING.format(by="topic"))}  # fmt: skip
+    for name, (_, mapping) in logs.items():
+        (root / f"{name}.toml").write_text(mapping)
+    return {"lerobot": lerobot, "logs": {k: (v[0], root / f"{k}.toml") for k, v in logs.items()}}
+
+
+LEROBOT_FILES = ["data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                 "meta/episodes/chunk-000/file-001.parquet", "meta/info.json"]  # fmt: skip
+
+
+def _fuzz_settings():
+    from tests.fuzz.test_readers import FUZZ
+
+    return FUZZ
+
+
+def test_fuzzed_lerobot_directories_convert_or_are_one_line(robot_sources, tmp_path):
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    from mango_data.sources.lerobot import load_lerobot
+    from tests.fuzz.test_readers import clean_or_mango_error, mutate, mutations
+
+    @_fuzz_settings()
+    @given(st.sampled_from(LEROBOT_FILES), mutations())
+    def case(rel, edits):
+        work = tmp_path / "case"
+        if work.exists():
+            shutil.rmtree(work)
+        shutil.copytree(robot_sources["lerobot"], work)
+        (work / rel).write_bytes(mutate((work / rel).read_bytes(), edits))
+        clean_or_mango_error(load_lerobot, work)
+
+    case()
+
+
+def test_fuzzed_robot_logs_import_or_are_one_line(robot_sources, tmp_path):
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    from mango_data.sources.mcap import read_mapped_mcap
+    from tests.fuzz.test_readers import clean_or_mango_error, mutate, mutations
+
+    def read(path: Path, mapping: Path) -> None:
+        source = read_mapped_mcap([path], mapping)
+        for camera in source.cameras:  # the frames are decoded on demand: decode them all
+            for episode in range(len(source.episode_ends)):
+                source.frames.read(camera.name, episode)
+
+    @_fuzz_settings()
+    @given(st.sampled_from(sorted(robot_sources["logs"])), mutations())
+    def case(kind, edits):
+        log, mapping = robot_sources["logs"][kind]
+        work = tmp_path / "case.mcap"
+        work.write_bytes(mutate(log.read_bytes(), edits))
+        clean_or_mango_error(read, work, mapping)
+
+    case()
