@@ -180,7 +180,10 @@ def test_plots(uneven, tmp_path):
     assert p.returncode == 0 and "(frames)" in p.stdout and (tmp_path / "frames.png").exists()
 
 
-def test_a_subset_reads_only_the_shards_it_needs(tmp_path, monkeypatch):
+def test_a_subset_is_checked_against_the_whole_arrays_but_keeps_only_its_rows(tmp_path, monkeypatch):
+    """A subset's rows are verified (issue 32): each array is read once, every shard in order, hashed against the
+    whole array's checksum that content_sha256 covers (the shards' own checksums are not covered), and only the
+    rows of the episodes asked for are kept."""
     from mango_data.convert.joint import ConvertOptions, convert
     from mango_data.curation.curate import select
     from mango_data.format.reader import Dataset
@@ -189,7 +192,7 @@ def test_a_subset_reads_only_the_shards_it_needs(tmp_path, monkeypatch):
     convert(src, tmp_path / "ds", ConvertOptions("2x4", shard_rows=60))
     ds = mango_data.open(str(tmp_path / "ds"))
     assert len(ds.shards) == 3
-    expected = ds.array("data/state")[60:120]
+    expected = mango_data.open(str(tmp_path / "ds")).array("data/state")[60:120]
     read: list[tuple[str, str]] = []
     original = Dataset.group
 
@@ -204,8 +207,9 @@ def test_a_subset_reads_only_the_shards_it_needs(tmp_path, monkeypatch):
     monkeypatch.setattr(Dataset, "group", lambda self, shard: Recording(original(self, shard), shard.path))
     arrays, _ = select(ds, np.array([2, 3]), seed=0)  # both episodes live in the middle shard
     np.testing.assert_array_equal(arrays["data/state"], expected)
-    data = {path for path, name in read if name != "meta/episode_ends"}
-    assert data == {"shards/shard-00001.zarr"}  # the other shards: only their (tiny) episode ends
+    assert sorted(read) == sorted({(s.path, n) for s in ds.shards for n in ds.array_names})  # each opened once
+    assert ds.episodes_array("data/state", np.array([3, 2]), verify=False).tobytes() == np.concatenate(
+        [expected[30:], expected[:30]]).tobytes()  # unverified: only the chunks of the episodes' rows
 
 
 def test_hostile_datasets_are_refused_before_reading(uneven, tmp_path):

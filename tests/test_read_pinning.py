@@ -291,3 +291,13 @@ def test_an_env_that_would_import_a_module_is_refused(joint, tmp_path, monkeypat
     assert needle in refused(learn_cli, "fit", "gcmbc", ds, "--out", tmp_path / "run", *TINY)
     assert needle in refused(data_cli, "validate", ds, prefix="invalid:")
     assert "planted_module" not in sys.modules
+
+
+def test_a_camera_name_that_would_leave_the_output_is_refused(manipulation, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(manipulation, ds)
+    repinned(ds, lambda m: m["agents"][0].update(camera="../../outside"))
+    needle = "agents[0].camera '../../outside' must be a single name"
+    assert needle in refused(data_cli, "export", ds, "--format", "lerobot", "--out", tmp_path / "lr")
+    assert needle in refused(data_cli, "validate", ds, prefix="invalid:")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]

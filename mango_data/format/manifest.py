@@ -112,6 +112,11 @@ def _check_structure(m: dict, where: str) -> None:
         need(len(a["obs_names"]) == len(a["obs_columns"]), f"agents[{k}] has {len(a['obs_names'])} obs_names for "
              f"{len(a['obs_columns'])} obs_columns")  # fmt: skip
         need(a.get("camera") is None or isinstance(a["camera"], str), f"agents[{k}].camera is not a string")
+        if a.get("camera"):  # exports name files by it (LeRobot's videos/observation.images.<camera>/)
+            try:
+                files.component(a["camera"], f"agents[{k}].camera")
+            except MangoError as exc:
+                need(False, str(exc))
     _check_description(m, need)
     need(isinstance(m["shards"], list) and bool(m["shards"]), "shards is not a non-empty list")
     for i, shard in enumerate(m["shards"]):
