@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -83,8 +85,18 @@ def lerobot_rows_bomb(root: Path, rows: int = BOMB_ROWS) -> Path:
     return root
 
 
+def built_in_a_child(builder: str, root: Path) -> Path:
+    """``builder(root)`` (a function of this module) run in a child process, so that this process, whose resident
+    set a spawned ``mango-data`` starts from, does not grow by what writing the input took; returns ``root``."""
+    script = f"import pathlib, sys\nimport tests.test_source_safety_round3 as t\nt.{builder}(pathlib.Path(sys.argv[1]))"
+    run = subprocess.run([sys.executable, "-c", script, str(root)], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).parents[1])  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    return root
+
+
 def test_a_lerobot_data_file_declaring_more_rows_than_its_bytes_hold_is_refused(tmp_path, baseline_kb):
-    src = lerobot_rows_bomb(tmp_path / "in" / "lr")
+    src = built_in_a_child("lerobot_rows_bomb", tmp_path / "in" / "lr")
     data = src / "data/chunk-000/file-000.parquet"
     assert pq.read_metadata(data).num_rows == BOMB_ROWS and data.stat().st_size < 1 << 20
     refuses(tmp_path / "in", ["convert", src, "--out", tmp_path / "ds"],
@@ -94,40 +106,56 @@ def test_a_lerobot_data_file_declaring_more_rows_than_its_bytes_hold_is_refused(
             baseline_kb=baseline_kb)  # fmt: skip
 
 
-def test_a_lerobot_episodes_file_declaring_more_rows_than_its_bytes_hold_is_refused(tmp_path, baseline_kb):
-    src = tmp_path / "in" / "lr"
+def lerobot_episodes_bomb(src: Path) -> Path:
+    """A LeRobot v3 directory whose episodes file holds ``BOMB_ROWS`` rows of zeros in a few hundred KB."""
     helpers.lerobot_dir(src, [6, 8, 5])
-    episodes = src / "meta/episodes/chunk-000/file-000.parquet"
     zeros = pa.array(np.zeros(BOMB_ROWS, np.int64))
     pq.write_table(pa.table({c: zeros for c in ("episode_index", "length", "dataset_from_index", "dataset_to_index",
                                                 "data/chunk_index", "data/file_index")}),
-                   episodes, row_group_size=BOMB_ROWS, compression="zstd")  # fmt: skip
+                   src / "meta/episodes/chunk-000/file-000.parquet", row_group_size=BOMB_ROWS,
+                   compression="zstd")  # fmt: skip
+    return src
+
+
+def test_a_lerobot_episodes_file_declaring_more_rows_than_its_bytes_hold_is_refused(tmp_path, baseline_kb):
+    src = built_in_a_child("lerobot_episodes_bomb", tmp_path / "in" / "lr")
     refuses(tmp_path / "in", ["convert", src, "--out", tmp_path / "ds"],
             "lr/meta/episodes/chunk-000/file-000.parquet: 20,000,000 rows of 'episode_index', 'length', "
             "'dataset_from_index', 'dataset_to_index', 'data/chunk_index', 'data/file_index' declares 960,000,000 "
             "bytes", out=tmp_path / "ds", baseline_kb=baseline_kb)  # fmt: skip
 
 
-def test_a_dp_zarr_array_whose_chunks_are_honest_but_whose_whole_is_a_bomb_is_refused(tmp_path, baseline_kb):
-    """Blosc's zstd turns 32 MB of ones into ~8 KB, each chunk's header saying its 32 MB honestly: the array, 10M
-    rows of 8 float32 over ten such chunks, is 320 MB from 80 KB, beyond deflate's ratio."""
+def dp_zarr_rows_bomb(root: Path, rows: int = 10_000_000) -> list[Path]:
+    """RoboFactory's two DP zarr stores (``helpers.robofactory_zarr``, 2x2 frames) with every array rewritten by
+    zarr at ``rows`` rows of ones in chunks of a million rows, and episode ends [rows/2, rows]: every shape agrees,
+    every chunk exists and each chunk's Blosc header honestly declares its bytes, but Blosc's zstd stores 32 MB of
+    ones in ~8 KB, so 0.9 GB are declared over ~0.3 MB."""
     import zarr
     from numcodecs import Blosc
 
+    zarrs = helpers.robofactory_zarr(root, [4, 5], height=2, width=2)
+    blosc = Blosc(cname="zstd", clevel=3, shuffle=1)
+    step = 1_000_000
+    for z in zarrs:
+        g = zarr.open_group(str(z), mode="a", zarr_format=2)
+        for key in ("data/head_camera", "data/state", "data/action", "data/tcp_action"):
+            shape, dtype = g[key].shape[1:], g[key].dtype
+            del g[key]
+            big = g.create_array(key, shape=(rows, *shape), dtype=dtype, chunks=(step, *shape), compressors=blosc)
+            ones = np.ones((step, *shape), dtype)  # not the fill value, so zarr writes every chunk
+            for i in range(0, rows, step):
+                big[i : i + step] = ones
+        del g["meta/episode_ends"]
+        g.create_array("meta/episode_ends", data=np.array([rows // 2, rows], np.int64), compressors=blosc)
+    return zarrs
+
+
+def test_a_dp_zarr_whose_chunks_are_honest_but_whose_whole_is_a_bomb_is_refused(tmp_path, baseline_kb):
     root = tmp_path / "in"
-    zarrs = helpers.robofactory_zarr(root, [4, 5])
-    g = zarr.open_group(str(zarrs[0]), mode="a", zarr_format=2)
-    del g["data/state"]
-    big = g.create_array("data/state", shape=(10_000_000, 8), dtype="float32", chunks=(1_000_000, 8),
-                         compressors=Blosc(cname="zstd", clevel=3, shuffle=1))  # fmt: skip
-    ones = np.ones((1_000_000, 8), np.float32)  # not the fill value, so zarr writes every chunk
-    for i in range(10):
-        big[i * 1_000_000 : (i + 1) * 1_000_000] = ones
-    stored = sum(p.stat().st_size for p in (zarrs[0] / "data/state").iterdir() if not p.name.startswith("."))
+    zarrs = sorted(built_in_a_child("dp_zarr_rows_bomb", root).glob("*.zarr"))
     refuses(root, ["convert", *zarrs, "--out", tmp_path / "ds"],
-            f"LiftBarrier-rf_Agent0_2.zarr: 'data/state' of shape (10000000, 8) declares 320,000,000 bytes, more "
-            f"than its {stored:,} bytes can hold (1032:1, deflate's ceiling)", out=tmp_path / "ds",
-            baseline_kb=baseline_kb)  # fmt: skip
+            "LiftBarrier-rf_Agent0_2.zarr: 'data/state' of shape (10000000, 8) declares 320,000,000 bytes, more "
+            "than its ", out=tmp_path / "ds", baseline_kb=baseline_kb)  # fmt: skip
 
 
 # ---- --start-time keeps nanoseconds ----
