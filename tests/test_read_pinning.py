@@ -185,6 +185,9 @@ def test_validate_refuses_a_rewritten_shard(joint, tmp_path, whole):
     # the shard's values no longer hash to the whole array's checksum, or (every checksum rewritten) no longer
     # give the agents' observations derived from them
     assert "logical array data/state does not match" in problems[0] or "is not data/state[:, " in problems[0]
+    status, output = run(data_cli, "validate", "--deep", str(path))  # --deep names the first bad row
+    assert status == 1 and "Traceback" not in output, output
+    assert f"{TAMPERED}/data/agents/0/obs: first bad row 122 (row 0 of the shard)" in output, output
 
 
 def test_the_intact_copies_read_and_export(joint, manipulation, tmp_path):

@@ -196,8 +196,8 @@ class Dataset:
         ``verify``: refuse a manifest whose ``content_sha256`` is not its own (``check_identity``), hash the decoded
         bytes while reading (in a second thread, a block behind the decoder: one pass, since the logical checksum is
         over the shards' bytes in order) and refuse them unless they have the manifest's checksum, which
-        ``content_sha256`` covers. Only on a mismatch are the
-        shards' own checksums computed, from the values already read, to name the shard. A MangoError names it."""
+        ``content_sha256`` covers. Only on a mismatch are the shards' own checksums computed, from the values
+        already read, to name the shard. A MangoError names it."""
         if name not in self.manifest["arrays"]:
             raise MangoError(f"{self.root}: no array {name!r}; arrays: {', '.join(self.array_names)}")
         if verify:
@@ -303,8 +303,11 @@ class Dataset:
                     for (a, b), out in pieces.items():
                         if a < lo + len(block) and b > lo:
                             out.append(block[max(a - lo, 0) : b - lo])
-                for r in wanted.get(k, []):
-                    kept[k].append(pieces[r][0] if len(pieces[r]) == 1 else np.concatenate(pieces[r]))
+                for r, got in pieces.items():
+                    if sum(len(x) for x in got) != r[1] - r[0]:
+                        raise MangoError(f"{join(self.root, shard.path)}/{name}: holds {rows} rows, fewer than its "
+                                         f"episode ends say ({r[1]})")  # fmt: skip
+                    kept[k].append(got[0] if len(got) == 1 else np.concatenate(got))
             for f in pending:
                 f.result()
         if name == fmt.EPISODE_ENDS:
