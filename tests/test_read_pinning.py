@@ -304,3 +304,43 @@ def test_a_camera_name_that_would_leave_the_output_is_refused(manipulation, tmp_
     assert needle in refused(data_cli, "export", ds, "--format", "lerobot", "--out", tmp_path / "lr")
     assert needle in refused(data_cli, "validate", ds, prefix="invalid:")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def rewritten_mcap(src: Path, out: Path, edit) -> Path:
+    """``src`` (a Mango MCAP export) copied record by record with the mcap library, its embedded manifest edited."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f_in, open(out, "wb") as f_out:
+        reader, writer = make_reader(f_in), Writer(f_out)
+        writer.start(profile="", library="test")
+        schemas, channels = {}, {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                               schemas.get(channel.schema_id, 0), channel.metadata)
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
+                               message.sequence)  # fmt: skip
+        for record in reader.iter_metadata():
+            metadata = dict(record.metadata)
+            if record.name == "mango":
+                manifest = json.loads(metadata["manifest"])
+                edit(manifest)
+                metadata["manifest"] = json.dumps(manifest)
+            writer.add_metadata(record.name, metadata)
+        writer.finish()
+    return out
+
+
+def test_an_mcap_export_whose_manifest_names_a_factorization_file_is_refused(joint, tmp_path, no_file_opened):
+    assert run(data_cli, "export", joint, "--format", "mcap", "--out", tmp_path / "x.mcap")[0] == 0
+    toml = same_agents_file(tmp_path / "mine.toml", json.loads((joint / fmt.MANIFEST).read_text()))
+    intact = rewritten_mcap(tmp_path / "x.mcap", tmp_path / "intact.mcap", lambda m: None)
+    assert run(data_cli, "convert", intact, "--out", tmp_path / "back")[0] == 0  # the copy itself converts
+    forged = rewritten_mcap(tmp_path / "x.mcap", tmp_path / "forged.mcap",
+                            lambda m: m["params"].update(factorization=f"{toml.resolve()}:mine"))  # fmt: skip
+    line = refused(data_cli, "convert", forged, "--out", tmp_path / "forged-back")
+    assert "names a file and params.factorization_definition is missing" in line, line
+    assert not (tmp_path / "forged-back").exists() and no_file_opened == []
