@@ -342,3 +342,17 @@ def test_convert_gives_the_same_bytes_wherever_it_runs(recordings, tmp_path):
                  "--force", cwd=tmp_path / "b/deeper/work"))  # fmt: skip
         assert_same_tree(tmp_path / "a/out/ds", tmp_path / "b/deeper/out/ds")
         assert str(tmp_path) not in (tmp_path / "a/out/ds/manifest.json").read_text()
+
+
+def test_a_baseline_trains_on_converted_antmaze(recordings, tmp_path):
+    """What a Minari user gets: D4RL-style antmaze data, factorized, trains a MangoBench baseline (a few steps)."""
+    import subprocess
+    import sys
+
+    run("convert", recordings["antmaze"].path, "-f", "2x4", "--out", tmp_path / "ds")
+    args = ["fit", "ihiql", tmp_path / "ds", "--out", tmp_path / "run", "--steps", 4, "--batch-size", 16, "--hidden",
+            "16,16", "--log-every", 2, "--threads", 1]
+    p = subprocess.run([sys.executable, "-m", "mango_learn.cli", *map(str, args)], capture_output=True, text=True,
+                       timeout=600)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "trained ihiql to step 4" in p.stdout
