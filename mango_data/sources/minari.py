@@ -319,9 +319,9 @@ def _rows(plan: list[dict], ends: np.ndarray, keys: tuple[str, ...] | None, env_
                           where=where)  # fmt: skip
 
 
-def _ogbench_ant_width(env_id: str | None, layout: str | None = None) -> int | None:
-    """The width of OGBench's ant layout for one of its ant environments (``antmaze-medium-v0``...) or of the
-    layout named ``layout``, else None."""
+def _ant_layout_width(env_id: str | None, layout: str | None = None) -> int | None:
+    """The width of the ant's layout (``manifests/factorizations/ant.toml``) that lists ``env_id`` among its
+    environments (OGBench's ``antmaze-medium-v0``..., Gymnasium's ``Ant-v5``) or is named ``layout``, else None."""
     from mango_data.factorization import load_factorization
 
     for lay in load_factorization("2x4").layouts:
@@ -334,32 +334,33 @@ def is_ant(ep: MinariEpisodes) -> bool:
     """Whether the dataset's environment is the MuJoCo ant (see the module's docstring)."""
     env = ep.env_id or ""
     return (env.startswith("AntMaze_") or bool(GYM_ANT.match(env))
-            or _ogbench_ant_width(ep.env_id, ep.layout) is not None)  # fmt: skip
+            or _ant_layout_width(ep.env_id, ep.layout) is not None)  # fmt: skip
 
 
 def ant_state(ep: MinariEpisodes) -> np.ndarray:
-    """The episodes' observations in OGBench's ant layout (qpos 15 ‖ qvel 14, or OGBench's own wider layouts); a
-    one-line MangoError where the dataset does not hold the state that needs."""
+    """The episodes' observations in one of the ant's layouts (OGBench's qpos 15 ‖ qvel 14 or its wider antsoccer,
+    or the 27-column ``gymnasium_ant``); a one-line MangoError where the dataset does not hold the state that
+    needs."""
     env, where = ep.env_id or "", ep.where
-    if ep.layout is not None and _ogbench_ant_width(None, ep.layout) is not None:  # Mango's export: as it wrote
-        (key, obs), = ep.fields
-        width = _ogbench_ant_width(None, ep.layout)
-        if key != "" or obs.shape[1] != width:
-            raise MangoError(f"{where}: Mango's export in the {ep.layout} layout holds {obs.shape[1]} columns, "
-                             f"not {width}")  # fmt: skip
-        return obs
+    box = ep.fields[0][1] if len(ep.fields) == 1 and ep.fields[0][0] == "" else None
+    found = ", ".join(f"{k or 'obs'}: {a.shape[1]}" for k, a in ep.fields)
+    width = _ant_layout_width(None, ep.layout) if ep.layout is not None else None
+    if width is not None:  # Mango's export of a joint-control dataset: in the layout it records
+        if box is None or box.shape[1] != width:
+            raise MangoError(f"{where}: Mango's export in the {ep.layout} layout holds {found} columns, not a Box "
+                             f"of {width}")  # fmt: skip
+        return box
     if env.startswith("AntMaze_"):
         obs, xy = ep.field("observation"), ep.field("achieved_goal")
         if obs is None or xy is None or xy.shape[1] != 2 or obs.shape[1] - ANT_QPOS_QVEL not in ANT_EXTRA:
             raise MangoError(f"{where}: {env}'s observations are not AntMaze's (achieved_goal: 2 columns, "
-                             f"observation: {ANT_QPOS_QVEL} (+ contact forces)); found "
-                             f"{', '.join(f'{k or chr(39) * 2}: {a.shape[1]}' for k, a in ep.fields)}")  # fmt: skip
+                             f"observation: {ANT_QPOS_QVEL} (+ contact forces)); found {found}")  # fmt: skip
         return np.concatenate([xy, obs[:, :ANT_QPOS_QVEL]], axis=1)
-    (key, obs), = ep.fields if len(ep.fields) == 1 else ((None, None),)
-    if obs is None or key != "":
+    obs = box
+    if obs is None:
         raise MangoError(f"{where}: {env} has a Dict observation; expected the ant's Box")
     if not GYM_ANT.match(env):
-        width = _ogbench_ant_width(env)
+        width = _ant_layout_width(env)
         if obs.shape[1] != width:
             raise MangoError(f"{where}: {env}'s observations have {obs.shape[1]} columns; OGBench's has {width}")
         return obs
