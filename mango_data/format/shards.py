@@ -256,14 +256,22 @@ def _reuse(
 
 
 def _create(group: zarr.Group, name: str, spec: ArraySpec, rows: int, block_rows: int) -> zarr.Array:
-    """A time-chunked array: chunks of about ``TARGET_CHUNK_BYTES``, one zarr shard file per ``block_rows`` rows."""
+    """A time-chunked array: chunks of about ``TARGET_CHUNK_BYTES``, one zarr shard file per ``block_rows`` rows.
+
+    A shard of fewer rows than a chunk would hold is one chunk of exactly its rows: a chunk is stored whole, and the
+    floating-point arrays are not compressed, so a narrow array of a few rows padded to a full chunk would take up
+    to ``TARGET_CHUNK_BYTES`` on disk for a few bytes of data (2,000 agents of 60 rows: gigabytes). Otherwise the
+    last chunk's padding is less than the rows before it: the files never exceed about twice the data."""
     chunk = min(fmt.chunk_rows(spec.row_bytes()), block_rows)
+    shard = block_rows
+    if rows < chunk:
+        chunk = shard = max(rows, 1)
     return group.create_array(
         name,
         shape=(rows, *spec.tail),
         dtype=spec.dtype,
         chunks=(chunk, *spec.tail),
-        shards=(block_rows, *spec.tail),
+        shards=(shard, *spec.tail),
         compressors=fmt.array_compressors(name, spec.dtype),
         fill_value=0,
     )
