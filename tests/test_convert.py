@@ -260,11 +260,11 @@ def _bad_files(tmp_path: Path, good: Path) -> dict[str, tuple[Path, str]]:
         "width": (
             write_npz(
                 tmp_path / "width.npz",
-                observations=src["observations"][:, :27],
+                observations=src["observations"][:, :28],  # 27 is the gymnasium_ant layout (Ant-v5 without x, y)
                 actions=src["actions"],
                 terminals=src["terminals"],
             ),
-            "observations have 27 columns.*expected 29 \\(antmaze\\), 42",
+            "observations have 28 columns.*expected 29 \\(antmaze\\), 42 \\(antsoccer\\), 27 \\(gymnasium_ant\\)",
         ),
         "actions": (
             write_npz(
