@@ -450,6 +450,34 @@ def test_a_damaged_parquet_page_header_is_one_line(tmp_path):
             "thrift: ", out=tmp_path / "ds")  # fmt: skip
 
 
+ABORTS = """
+import sys
+import pyarrow.parquet as pq
+md = pq.ParquetFile(sys.argv[1]).metadata
+for g in range(md.num_row_groups):
+    for j in range(md.num_columns):
+        md.row_group(g).column(j).total_uncompressed_size
+"""
+
+
+def test_a_parquet_footer_that_makes_pyarrow_abort_is_one_line(tmp_path):
+    """One flipped bit in the footer (found by fuzzing: the first column's size statistics) makes pyarrow 26 abort
+    the process when the column's metadata is read from Python (``terminate called after throwing an instance of
+    'parquet::ParquetException'``); its reader raises the same problem as an OSError, and is asked first."""
+    src = tmp_path / "in" / "lr"
+    helpers.lerobot_dir(src, [6, 8, 5], state_dim=3, action_dim=2)
+    data = src / "data/chunk-000/file-000.parquet"
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) - 1808] ^= 1
+    data.write_bytes(bytes(raw))
+    probe = subprocess.run([sys.executable, "-c", ABORTS, str(data)], capture_output=True, text=True, timeout=60)
+    if probe.returncode >= 0:  # another pyarrow, or another writer's bytes: the bit lands elsewhere
+        pytest.skip(f"pyarrow {pa.__version__} does not abort on this file (exit {probe.returncode})")
+    assert "parquet::ParquetException" in probe.stderr
+    refuses(tmp_path / "in", ["convert", src, "--out", tmp_path / "ds"],
+            "lr/data/chunk-000/file-000.parquet: cannot be read (truncated or corrupt?): ", out=tmp_path / "ds")
+
+
 def test_a_ros2_schema_rosidl_cannot_parse_is_one_line_and_nothing_else_on_stderr(tmp_path):
     """mcap_ros2's vendored rosidl parser prints its error to stderr before raising it: only Mango's line shows."""
     from mcap.reader import make_reader
