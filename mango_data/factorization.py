@@ -138,6 +138,9 @@ class Factorization:
         return [j.name for j in self.joints if depth.get(j.name, 0) > 0]
 
 
+# The factorization of a multi-entity (manipulation) dataset: its agents are the source's robots, nothing is
+# factorized. The converter records it as params.factorization; the learner tells manipulation runs by it.
+PER_ROBOT = "per-robot"
 JOINT_COLUMNS = ("angle", "velocity")
 BODY_KEYS = {"body", "actuators", "joints", "edges", "layouts", "factorizations"}
 LAYOUT_KEYS = {"width", "nq", "shared", "goal_xy", "envs", "joint_columns", "qpos_offset"}

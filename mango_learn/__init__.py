@@ -5,9 +5,10 @@ The learner's rooms (docs/architecture.md draws their imports):
 - ``agents/``: one algorithm per file and the ``AGENTS`` registry; ``nets``: networks and image encoders; ``batch``:
   what a batch holds and where each agent's columns sit; ``sampler``: the batch sampler over a dataset.
 - ``ranges``: what each config field may hold and the one check; ``config``: the run configuration (the algorithm's,
-  the sampler's and the training loop's configs, OGBench's per-dataset overrides, ``--set``).
-- ``run_files``: the run directory (its files, config and checkpoint I/O, lock and replacement rules, the algorithm
-  lookup, the run's dataset), shared by training, evaluation, the expert, ``report`` and ``sweep``.
+  the sampler's and the training loop's configs, OGBench's per-dataset overrides, ``--set``, a run's config read
+  back with its algorithm and dataset).
+- ``run_files``: the run directory (its files, config and checkpoint I/O, lock and replacement rules, and how errors
+  name the caller's settings), shared by training, evaluation, the expert, ``report`` and ``sweep``.
 - ``training/``: ``loop`` (a run started or resumed, the loop, checkpoints), ``compiled`` (the step as one graph) and
   ``fitting`` (``fit``: training with the simulator as its evaluator, where training meets evaluation); its settings
   are typed keyword arguments (``fit("gcmbc", ds, out, hidden=(512, 512), precision="bf16")``).
@@ -16,7 +17,8 @@ The learner's rooms (docs/architecture.md draws their imports):
 - ``expert/``: the SAC ant expert (``mango_data.sim.actor`` reads its weights without this package).
 - ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line; ``threads``.
 
-docs/python.md shows ``fit``, ``load_policy`` and the sampler in use.
+docs/python.md shows ``fit``, ``load_policy`` and the sampler in use; ``parse_sets`` reads ``--set key=value``
+texts into the ``sets`` that ``fit`` takes. These are what the command line calls.
 
 The learner needs the ``learn`` extra (PyTorch), and evaluation the ``sim`` extra (MuJoCo, OGBench); without them
 ``import mango_learn`` and ``mango-learn --help`` still work, and a command that needs one says which to install.
@@ -24,10 +26,11 @@ The learner needs the ``learn`` extra (PyTorch), and evaluation the ``sim`` extr
 
 from mango_learn.version import __version__
 
-__all__ = ["Policy", "__version__", "agents", "evaluate", "fit", "load_policy"]
+__all__ = ["Policy", "__version__", "agents", "evaluate", "fit", "load_policy", "parse_sets"]
 
 try:
     from mango_learn import agents
+    from mango_learn.config import parse_sets
     from mango_learn.evaluation.multi_goal import evaluate
     from mango_learn.evaluation.policy import Policy, load_policy
     from mango_learn.training.fitting import fit

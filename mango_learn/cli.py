@@ -51,8 +51,8 @@ def fit(algo, dataset, out, steps, batch_size, hidden, lr, seed, device, precisi
 
     ALGO: gcmbc, icrl, ihiql, hiql-ctde, gcomiga, gcomar, igcivl or gcivl-ctde."""
     require("learn", *(("sim",) if eval_every else ()))
-    from mango_learn.config import parse_sets
-    from mango_learn.training.fitting import fit as run_fit
+    from mango_learn import fit as run_fit
+    from mango_learn import parse_sets
 
     overrides = parse_sets(sets)
     for key, value in (("hidden", hidden), ("lr", lr), ("goals", goals)):
@@ -100,7 +100,7 @@ def evaluate(run: str, env_id: str | None, tasks: str, episodes: int, seed: int,
     """Evaluate RUN in the simulator and print the success rates: a locomotion run on each task's goal (OGBench's
     protocol), a manipulation run closed loop on held-out demonstrations' goals (--demos; docs/evaluation.md)."""
     require("learn", "maniskill" if demos or _is_manipulation_run(run) else "sim")
-    from mango_learn.evaluation.multi_goal import evaluate as run_eval
+    from mango_learn import evaluate as run_eval
 
     task_ids = tuple(numbers.parse_int(t, f"--tasks {tasks!r}", 1, 1 << 20) for t in tasks.split(",") if t.strip())
     if not task_ids or len(set(task_ids)) != len(task_ids):
@@ -133,7 +133,7 @@ def _is_manipulation_run(run: str) -> bool:
     its evaluation needs ManiSkill (the maniskill extra), not OGBench's simulators; read without importing torch.
     False where the config cannot be read: ``eval`` then says why, once the extras are there."""
     from mango_data import files
-    from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
+    from mango_data.factorization import PER_ROBOT
 
     try:
         config = files.read_json(Path(run) / "config.json", "run config", limit=16 << 20)
@@ -204,8 +204,8 @@ def expert() -> None:
 def expert_train(env_id, steps, out, seed, envs, sets, resume, force, quiet) -> None:  # fmt: skip
     """Train the ant expert with SAC (OGBench's main_sac.py recipe) into --out."""
     require("learn", "sim")
-    from mango_learn.config import parse_sets
-    from mango_learn.expert.training import ExpertConfig, parse_config, train_expert
+    from mango_learn import parse_sets
+    from mango_learn.expert import ExpertConfig, parse_config, train_expert
 
     given = {k: v for k, v in dict(env=env_id, steps=steps, seed=seed, envs=envs).items() if v is not None}
     config, sac = parse_config(parse_sets(sets), ExpertConfig(**given))

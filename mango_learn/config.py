@@ -1,15 +1,22 @@
 """Run configuration: the algorithm's config, the sampler's, the training loop's; OGBench's per-dataset overrides;
-``--set key=value`` parsing."""
+``--set key=value`` parsing; a run's ``config.json`` read back (``saved_config``) into its algorithm
+(``get_agent_class``), its checked ``RunConfig`` and its dataset's record (``open_dataset`` opens it, identity
+checked)."""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any, Literal
 
+import mango_data
 from mango_data.errors import MangoError
 from mango_data.recipes import recipes
 from mango_learn import ranges
+from mango_learn.agents import AGENTS
+from mango_learn.agents.base import Agent
 from mango_learn.ranges import BatchSize, Count, NonNegativeInt, Seed
+from mango_learn.run_files import CONFIG
 from mango_learn.sampler import SamplerConfig
 
 COMPILE_MIN_STEPS = 5_000  # below this, a one-time compile (5 s from inductor's cache, a minute cold) doesn't pay
@@ -93,7 +100,8 @@ def dataset_overrides(algo: str, manifest: dict) -> dict[str, Any]:
 
 
 def build_config(algo: str, agent_cls: type, manifest: dict, sets: dict[str, str], train: TrainConfig) -> RunConfig:
-    """Defaults → the algorithm's sampler defaults → the dataset's overrides → the user's ``--set`` values."""
+    """Defaults → the algorithm's own goal sampling (its ``Config.sampler``) → the dataset's overrides → the user's
+    ``--set`` values."""
     base = RunConfig(algo, agent_cls.Config(), replace(SamplerConfig(), **agent_cls.sampler_defaults), train)
     overrides = dataset_overrides(algo, manifest)
     cfg = base
@@ -202,3 +210,39 @@ def parse_value(key: str, text: str, hint: Any) -> Any:
     """A ``--set key=value`` text for a field annotated ``hint`` (bool, int, float, str, a Literal or a tuple of
     ints, with the range its annotation gives): the value, or a one-line MangoError naming the key."""
     return ranges.check_value(f"--set {key}={text}", text, hint, text=True)
+
+
+def get_agent_class(algo: str) -> type[Agent]:
+    if algo not in AGENTS:
+        raise MangoError(f"unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
+    return AGENTS[algo]
+
+
+def saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
+    """A fit run's ``config.json`` (``saved``, as ``read_config`` returned it), every section checked: its algorithm,
+    its ``RunConfig`` and its dataset record (a one-line MangoError naming the file and the key)."""
+    where = str(out / CONFIG)
+    algo = saved.get("algo")
+    if not isinstance(algo, str):
+        raise MangoError(f"{where}: not a mango-learn run config (no algo)")
+    agent_cls = get_agent_class(algo)
+    dataset = saved.get("dataset")
+    if not (isinstance(dataset, dict) and isinstance(dataset.get("path"), str)
+            and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
+        raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
+    sampler = saved.get("sampler")
+    if isinstance(sampler, dict):  # a run made before these options: as it was trained
+        sampler = {"global_images": False, "action_scaling": "none", **sampler}
+    cfg = RunConfig(algo, ranges.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
+                    ranges.build(SamplerConfig, sampler, f"{where}: sampler"),
+                    ranges.build(TrainConfig, saved.get("train"), f"{where}: train"),
+                    saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
+    return algo, cfg, dataset
+
+
+def open_dataset(path: str) -> mango_data.Dataset:
+    """The dataset at ``path``, its manifest checked against its own ``content_sha256`` (an edited name, env or
+    recipe is refused before it can change the overrides or the simulator); its arrays are verified as they load."""
+    ds = mango_data.open(path)
+    ds.check_identity()
+    return ds

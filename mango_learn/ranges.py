@@ -48,8 +48,10 @@ _BOOLS = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no"
 
 
 def hints(cls: type) -> dict[str, Any]:
-    """The annotations of a dataclass's fields, their ranges included."""
-    return typing.get_type_hints(cls, include_extras=True)
+    """The annotations of a dataclass's fields, their ranges included (class variables, such as an algorithm
+    config's ``sampler`` and ``train`` settings, are not fields)."""
+    every = typing.get_type_hints(cls, include_extras=True)
+    return {f.name: every[f.name] for f in dataclasses.fields(cls)}
 
 
 def _split(hint: Any) -> tuple[Any, Range | None]:

@@ -17,8 +17,8 @@ A run directory (``mango-learn fit`` and ``mango-learn expert train``) holds exa
 - **Reads are bounded and named.** ``config.json`` and ``metrics.jsonl`` are read as regular files of bounded size,
   checkpoints with ``torch.load(weights_only=True)``; a damaged file is a one-line error naming it.
 
-A fit run's ``config.json`` is read back (``saved_config``) into its algorithm (``get_agent_class``), its checked
-``RunConfig`` and the record of its dataset, which ``open_dataset`` opens with its identity checked.
+A fit run's ``config.json`` is read back into its algorithm, its checked ``RunConfig`` and the record of its dataset
+by ``mango_learn.config.saved_config``: this module knows the files, not what the configs hold.
 """
 
 from __future__ import annotations
@@ -31,17 +31,13 @@ import json
 import os
 import re
 import stat
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import mango_data
 from mango_data import files
 from mango_data.errors import MangoError
-from mango_learn import ranges
-from mango_learn.agents import AGENTS
-from mango_learn.agents.base import Agent
-from mango_learn.config import RunConfig, TrainConfig
-from mango_learn.sampler import SamplerConfig
 
 RUN_FORMAT = "mango-run"
 RUN_FORMAT_VERSION = 1
@@ -66,6 +62,30 @@ def _names(*patterns: str) -> re.Pattern:
 RUN_FILES = _names(re.escape(CONFIG), re.escape(METRICS), re.escape(CHECKPOINT), re.escape(EXPERT),
                    re.escape(RESULT), rf"{EVAL_PREFIX}[0-9]+(-[A-Za-z0-9._-]+)?\.json")  # fmt: skip
 RUN_DIRS = {CHECKPOINTS: _names(r"step-[0-9]+\.pt")}
+
+
+@dataclass(frozen=True)
+class Terms:
+    """How the caller spells what an error asks of it: the command line's flags (``--resume``, ``--out``) or ``fit``'s
+    arguments (``resume=True``, ``out``). The code that raises an error words it with these, once."""
+
+    cli: bool = True
+
+    def name(self, arg: str) -> str:
+        """A setting's name: ``--out`` or ``out``."""
+        return f"--{arg.replace('_', '-')}" if self.cli else arg
+
+    def flag(self, arg: str) -> str:
+        """A switch to pass: ``--resume`` or ``resume=True``."""
+        return f"--{arg.replace('_', '-')}" if self.cli else f"{arg}=True"
+
+    def value(self, arg: str, value: object) -> str:
+        """A setting and its value: ``--device cuda`` or ``device='cuda'``."""
+        return f"--{arg.replace('_', '-')} {value}" if self.cli else f"{arg}={value!r}"
+
+
+CLI_TERMS = Terms(cli=True)
+PYTHON_TERMS = Terms(cli=False)
 
 
 def periodic_checkpoint(out: Path, step: int) -> Path:
@@ -118,21 +138,22 @@ def entries(out: Path) -> list[str]:
         raise MangoError(f"{out}: cannot be listed ({exc.strerror})") from None
 
 
-def run_entries(out: Path) -> list[Path]:
+def run_entries(out: Path, terms: Terms = CLI_TERMS) -> list[Path]:
     """Every path in the run directory ``out``, checked to be one a run writes, deepest first and ``config.json``
     last (the order to delete them in: the marker goes last). A MangoError naming the first foreign entry, a
     symbolic link or a missing/unmarked ``config.json``."""
+    another = f"choose another {terms.name('out')}"
     config = out / CONFIG
     if not files.exists(config):
         raise MangoError(f"{out}: holds no mango-learn run (no {CONFIG}); refusing to replace it")
     if not is_marked(read_config(out)):
         raise MangoError(f"{config}: not a mango-learn run config (no \"format\": \"{RUN_FORMAT}\" marker); refusing "
-                         f"to replace {out}: move it away or choose another --out")  # fmt: skip
+                         f"to replace {out}: move it away or {another}")  # fmt: skip
     found: list[Path] = []
 
     def foreign(path: Path, why: str) -> MangoError:
         return MangoError(f"{path}: {why}; refusing to replace the run in {out} (nothing was deleted): move it away "
-                          "or choose another --out")  # fmt: skip
+                          f"or {another}")  # fmt: skip
 
     for name in entries(out):
         path = out / name
@@ -180,7 +201,7 @@ def clear_run(paths: list[Path]) -> None:
 class RunLock:
     """An exclusive ``flock`` on a run directory, held until ``release`` (or until this object is collected)."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, terms: Terms = CLI_TERMS) -> None:
         self.path = out
         try:
             self.fd: int | None = os.open(out, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
@@ -193,7 +214,7 @@ class RunLock:
             self.fd = None
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise MangoError(f"{out}: another mango-learn process is writing this run; wait for it to finish "
-                                 "or choose another --out") from None  # fmt: skip
+                                 f"or choose another {terms.name('out')}") from None  # fmt: skip
             raise MangoError(f"{out}: cannot be locked ({exc.strerror})") from None
 
     def release(self) -> None:
@@ -203,6 +224,54 @@ class RunLock:
 
     def __del__(self) -> None:
         self.release()
+
+
+@dataclass
+class NewRun:
+    """A run directory claimed for a new run (``new_run``): locked, and empty or holding the run it replaces."""
+
+    path: Path
+    lock: RunLock
+    terms: Terms
+    replaces: bool = False  # it holds a run (checked by ``run_entries``) that ``clear`` deletes
+
+    def clear(self) -> None:
+        """Delete the run being replaced, listed and checked again (what is there now), just before the new run
+        writes its first file."""
+        if self.replaces:
+            clear_run(run_entries(self.path, self.terms))
+            self.replaces = False
+
+
+@contextlib.contextmanager
+def new_run(out: Path, force: bool, terms: Terms = CLI_TERMS) -> Iterator[NewRun]:
+    """``out`` claimed for a new run (``mango-learn fit`` and ``expert train`` alike): made if missing and locked. A
+    run already there is refused, or with ``force`` replaced once the caller calls ``clear`` (only a marked run that
+    holds nothing but run files: ``run_entries``); anything else that is not an empty directory is refused and left
+    untouched. If the block fails, the lock is released and a directory made here is removed; otherwise the lock
+    stays held for the caller (``NewRun.lock``) to release when the run is written."""
+    if files.exists(out) and not os.path.isdir(out):
+        raise MangoError(f"{out}: exists and is not a directory; choose another {terms.name('out')}")
+    created = not files.exists(out)
+    files.make_dirs(out)
+    claim = NewRun(out, RunLock(out, terms), terms)
+    try:
+        if entries(out):
+            if not force:
+                if marked_run(out):
+                    raise MangoError(f"{out}: already holds a run; pass {terms.flag('resume')} to continue it, "
+                                     f"{terms.flag('force')} to replace it, or choose another {terms.name('out')}")
+                raise MangoError(f"{out}: is not empty and holds no mango-learn run; choose another "
+                                 f"{terms.name('out')}")  # fmt: skip
+            run_entries(out, terms)  # refuses anything that is not a run's own file, before any work
+            claim.replaces = True
+        yield claim
+    except BaseException:
+        claim.lock.release()
+        if created:
+            with contextlib.suppress(OSError):
+                os.rmdir(out)  # only ever the empty directory made above
+        raise
 
 
 def write_json(path: Path, obj: dict) -> None:
@@ -289,39 +358,3 @@ def truncate_metrics(path: Path, step: int) -> None:
     new = "".join(line + "\n" for line in keep)
     if new != text:
         files.write_atomic(path, new.encode())
-
-
-def get_agent_class(algo: str) -> type[Agent]:
-    if algo not in AGENTS:
-        raise MangoError(f"unknown algorithm {algo!r}; known: {', '.join(AGENTS)}")
-    return AGENTS[algo]
-
-
-def saved_config(out: Path, saved: dict) -> tuple[str, RunConfig, dict]:
-    """A fit run's ``config.json`` (``saved``, as ``read_config`` returned it), every section checked: its algorithm,
-    its ``RunConfig`` and its dataset record (a one-line MangoError naming the file and the key)."""
-    where = str(out / CONFIG)
-    algo = saved.get("algo")
-    if not isinstance(algo, str):
-        raise MangoError(f"{where}: not a mango-learn run config (no algo)")
-    agent_cls = get_agent_class(algo)
-    dataset = saved.get("dataset")
-    if not (isinstance(dataset, dict) and isinstance(dataset.get("path"), str)
-            and isinstance(dataset.get("content_sha256"), str)):  # fmt: skip
-        raise MangoError(f"{where}: not a mango-learn run config (no dataset path and content_sha256)")
-    sampler = saved.get("sampler")
-    if isinstance(sampler, dict):  # a run made before these options: as it was trained
-        sampler = {"global_images": False, "action_scaling": "none", **sampler}
-    cfg = RunConfig(algo, ranges.build(agent_cls.Config, saved.get("agent"), f"{where}: agent"),
-                    ranges.build(SamplerConfig, sampler, f"{where}: sampler"),
-                    ranges.build(TrainConfig, saved.get("train"), f"{where}: train"),
-                    saved.get("overrides") if isinstance(saved.get("overrides"), dict) else {})  # fmt: skip
-    return algo, cfg, dataset
-
-
-def open_dataset(path: str) -> mango_data.Dataset:
-    """The dataset at ``path``, its manifest checked against its own ``content_sha256`` (an edited name, env or
-    recipe is refused before it can change the overrides or the simulator); its arrays are verified as they load."""
-    ds = mango_data.open(path)
-    ds.check_identity()
-    return ds

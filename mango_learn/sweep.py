@@ -46,7 +46,8 @@ from typing import Any
 from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import ranges
-from mango_learn.run_files import CHECKPOINT, CONFIG, RESULT, get_agent_class
+from mango_learn.config import get_agent_class
+from mango_learn.run_files import CHECKPOINT, CONFIG, RESULT
 
 KEYS = {"out", "data_dir", "tasks", "datasets", "algos", "seeds", "steps", "eval_episodes", "eval_goals", "train",
         "set", "resources", "ray"}  # fmt: skip

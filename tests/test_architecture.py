@@ -164,3 +164,72 @@ def test_a_cycle_would_be_found():
 def test_no_file_is_over_about_450_lines():
     long = {name: n for name, path in MODULES.items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
     assert not long, long
+
+
+# The learner's rooms (docs/architecture.md, "The learner's rooms"): issue 30, items 1 and 5.
+TRAINING, EVALUATION, AGENTS = "mango_learn.training", "mango_learn.evaluation", "mango_learn.agents"
+FITTING = "mango_learn.training.fitting"  # the one module where training meets evaluation
+# What mango_learn.cli may import: the learner's public functions and the data side's public helpers.
+LEARNER_CLI_MAY_IMPORT = ("mango_learn", "mango_learn.version", "mango_learn.expert", "mango_learn.sweep",
+                          "mango_learn.report", "mango_data.cli_support", "mango_data.errors", "mango_data.numbers",
+                          "mango_data.files", "mango_data.factorization")  # fmt: skip
+LEARNER_MAX_LINES = 400
+
+
+def _learner_violations() -> list[tuple[str, str, str]]:
+    """(rule, importer, imported) for every import the learner's rooms forbid."""
+    agents_must_not = (TRAINING, EVALUATION, "mango_learn.expert", "mango_learn.run_files", "mango_learn.sweep",
+                       "mango_learn.report", *CLI)  # fmt: skip
+    evaluation_must_not = (TRAINING, "mango_learn.expert", "mango_learn.sweep", "mango_learn.report", *CLI)
+    out = []
+    for a, deps in GRAPH.items():
+        for b in deps:
+            if _is(a, AGENTS) and any(_is(b, f) for f in agents_must_not):
+                out.append(("agents import no training, evaluation, run directory or CLI", a, b))
+            if _is(a, EVALUATION) and any(_is(b, f) for f in evaluation_must_not):
+                out.append(("evaluation imports no training", a, b))
+            if _is(a, TRAINING) and a != FITTING and _is(b, EVALUATION):
+                out.append(("only fitting joins training and evaluation", a, b))
+            if a == "mango_learn.cli" and b not in LEARNER_CLI_MAY_IMPORT:
+                out.append(("mango_learn.cli imports only public functions", a, b))
+    return sorted(out)
+
+
+def test_the_learners_rooms_import_only_what_they_may():
+    assert {TRAINING, EVALUATION, AGENTS, FITTING, "mango_learn.sampler", "mango_learn.run_files"} <= set(MODULES)
+    bad = _learner_violations()
+    assert not bad, bad
+
+
+def test_a_forbidden_learner_import_would_be_found():
+    """Each rule above fails on a made-up import that breaks it."""
+    made_up = [("mango_learn.agents.base", "mango_learn.training.loop"),
+               ("mango_learn.evaluation.policy", "mango_learn.training.loop"),
+               ("mango_learn.training.loop", "mango_learn.evaluation.multi_goal"),
+               ("mango_learn.cli", "mango_learn.training.fitting"), ("mango_learn.cli", "mango_data.convert.entities")]
+    for a, b in made_up:
+        GRAPH[a].add(b)
+    try:
+        found = {(a, b) for _, a, b in _learner_violations()}
+    finally:
+        for a, b in made_up:
+            GRAPH[a].discard(b)
+    assert found == set(made_up)
+    assert not _learner_violations()
+
+
+def test_the_learner_cli_takes_only_exported_names():
+    """``from mango_learn import x`` in the CLI takes only a name ``mango_learn.__all__`` exports (so a room's
+    function reaches the command line only through the public API)."""
+    tree = ast.parse((ROOT / "mango_learn" / "__init__.py").read_text())
+    exported = next(ast.literal_eval(node.value) for node in tree.body
+                    if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "__all__" for t in node.targets))
+    taken = {a.name for node in ast.walk(ast.parse(MODULES["mango_learn.cli"].read_text()))
+             if isinstance(node, ast.ImportFrom) and node.module == "mango_learn" for a in node.names}  # fmt: skip
+    assert {"fit", "evaluate", "parse_sets"} <= taken <= set(exported), (taken, exported)
+
+
+def test_no_learner_file_is_over_400_lines():
+    long = {name: n for name, path in MODULES.items()
+            if _is(name, "mango_learn") and (n := len(path.read_text().splitlines())) > LEARNER_MAX_LINES}  # fmt: skip
+    assert not long, long

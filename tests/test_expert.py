@@ -123,7 +123,8 @@ def test_expert_cli_errors(tmp_path):
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "file").write_text("mine")
     r = runner.invoke(cli, ["expert", "train", "--out", str(tmp_path / "busy")])
-    assert r.exit_code == 1 and "already exists" in r.output and (tmp_path / "busy" / "file").exists()
+    assert r.exit_code == 1 and "is not empty and holds no mango-learn run; choose another --out" in r.output
+    assert (tmp_path / "busy" / "file").read_text() == "mine"
 
 
 def test_expert_file_errors(tmp_path):

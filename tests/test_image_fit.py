@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 import mango_data
-from mango_data.convert.images import RESIZE
+from mango_data.images import RESIZE
 from tests import helpers
 from tests import robot_logs as logs
 

@@ -9,7 +9,7 @@ import torch
 
 import mango_data
 import mango_learn
-from mango_learn.agents import AGENTS
+from mango_learn.agents import AGENTS, ONLINE_AGENTS
 from mango_learn.config import TrainConfig
 from mango_learn.training.compiled import AVX2_COMPILE_MAX_WORK, CompiledStep, compile_gains, resolve_compile
 from mango_learn.training.loop import gradient_step, resume, save_checkpoint, start, train
@@ -259,3 +259,98 @@ def test_compile_auto_compiles_only_where_it_is_measured_to_gain(monkeypatch, an
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
     assert resolve_compile("auto", 10_000, 256, "cpu", 10**12) == "true"
     assert resolve_compile("auto", 10_000, 512, "cpu", 10**12) == "false"
+
+
+# The online learners (``ONLINE_AGENTS``: SAC, the ant expert's) meet the same contract on transitions of their own
+# environment, the real online-ant-xy-v0 (``mango_learn.expert``), stepped with uniform random actions.
+def _online_setup(algo, seed=0):
+    from mango_learn.expert.ant import DirectionalAnt, env_rng
+    from mango_learn.expert.training import Replay
+
+    agent_cls = ONLINE_AGENTS[algo]
+    torch.manual_seed(seed)
+    agent = agent_cls(agent_cls.Config(hidden=(32, 32), precision="fp32"), obs_dim=29, action_dim=8)
+    env, actions = DirectionalAnt(env_rng(seed, 0, 0)), np.random.default_rng(seed)
+    replay, obs = Replay(64, 29, 8), env.reset()
+    for _ in range(64):
+        action = actions.uniform(-1, 1, 8)
+        nxt, reward, terminated, truncated = env.step(action)
+        replay.add(obs[None].astype(np.float32), action[None].astype(np.float32), np.float32([reward]),
+                   np.float32([0.0 if terminated else 1.0]), nxt[None].astype(np.float32))  # fmt: skip
+        obs = env.reset() if terminated or truncated else nxt
+    optimizer = torch.optim.Adam(agent.trainable_parameters(), lr=agent.config.lr, foreach=True)
+    return agent, optimizer, replay, torch.Generator().manual_seed(seed)
+
+
+def _online_steps(agent, optimizer, replay, generator, n):
+    out = []
+    for _ in range(n):
+        loss, metrics = agent.total_loss(replay.sample(16, generator), generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        agent.after_step()
+        out.append((loss.detach(), metrics))
+    return out
+
+
+@pytest.mark.parametrize("algo", sorted(ONLINE_AGENTS))
+def test_online_losses_shapes_and_learning(algo):
+    agent, optimizer, replay, generator = _online_setup(algo)
+    batch = replay.sample(16, generator)
+    loss, metrics = agent.total_loss(batch, generator)
+    assert loss.ndim == 0 and math.isfinite(float(loss.detach()))
+    assert metrics and all(v.ndim == 0 and math.isfinite(float(v)) for v in metrics.values())
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    steps = _online_steps(agent, optimizer, replay, generator, 3)
+    assert all(math.isfinite(float(loss)) for loss, _ in steps)
+    changed = {k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])}
+    assert any(k.startswith("actor.") for k in changed) and any(k.startswith("critic.") for k in changed)
+    assert any(k.startswith("target_") for k in changed) and "log_alpha" in changed  # soft updates, temperature
+    sampled, greedy = agent.act(batch.obs, generator), agent.act(batch.obs, deterministic=True)
+    assert sampled.shape == greedy.shape == (16, 8) and float(sampled.abs().max()) <= 1.0
+    assert torch.equal(greedy, agent.act(batch.obs, deterministic=True))
+
+
+@pytest.mark.parametrize("algo", sorted(ONLINE_AGENTS))
+def test_online_save_load_gives_the_same_actions(algo, tmp_path):
+    from mango_learn.expert.ant import Expert
+    from mango_learn.expert.training import expert_state
+    from mango_learn.run_files import atomic_save, load_checkpoint
+
+    agent, optimizer, replay, generator = _online_setup(algo)
+    _online_steps(agent, optimizer, replay, generator, 2)
+    atomic_save({"agent": agent.state_dict()}, tmp_path / "checkpoint.pt")
+    again, *_ = _online_setup(algo, seed=1)  # other initial weights
+    again.load_state_dict(load_checkpoint(tmp_path / "checkpoint.pt", "cpu", ("agent",))["agent"])
+    obs = replay.sample(16, generator).obs
+    assert torch.equal(again.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+    # and through expert.pt, the file `mango-data collect` reads
+    atomic_save(expert_state(agent, "online-ant-xy-v0", 2, 0, 0.0), tmp_path / "expert.pt")
+    np.testing.assert_array_equal(Expert(tmp_path / "expert.pt").act(obs.numpy()),
+                                  agent.act(obs, deterministic=True).numpy().astype(np.float64))  # fmt: skip
+
+
+@pytest.mark.parametrize("algo", sorted(ONLINE_AGENTS))
+def test_online_resume_equals_an_uninterrupted_run(algo, tmp_path):
+    """Networks, Adam and the batch generator saved after 3 of 6 updates and loaded into a fresh learner continue
+    exactly as the uninterrupted learner (``mango-learn expert train --resume`` checkpoints these, with its
+    replay)."""
+    from mango_learn.run_files import atomic_save, load_checkpoint
+
+    straight = _online_setup(algo)
+    _online_steps(*straight, 6)
+    first = _online_setup(algo)
+    _online_steps(*first, 3)
+    agent, optimizer, _, generator = first
+    atomic_save({"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "rng": generator.get_state()},
+                tmp_path / "checkpoint.pt")  # fmt: skip
+    state = load_checkpoint(tmp_path / "checkpoint.pt", "cpu", ("agent", "optimizer", "rng"))
+    agent, optimizer, replay, generator = _online_setup(algo, seed=1)
+    agent.load_state_dict(state["agent"])
+    optimizer.load_state_dict(state["optimizer"])
+    generator.set_state(state["rng"])
+    replay.load(first[2].state())
+    _online_steps(agent, optimizer, replay, generator, 3)
+    a, b = straight[0].state_dict(), agent.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -13,8 +13,8 @@ from PIL import Image
 
 import mango_data
 from mango_data.convert.entities import EntityOptions, convert_entities
-from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
+from mango_data.images import resize_frames
 from mango_data.recipes import find_source, get_recipe, recipes
 from mango_data.relabel import GoalStages
 from tests import helpers

@@ -10,8 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
-from mango_data.convert.images import resize_frames
 from mango_data.errors import MangoError
+from mango_data.images import resize_frames
 from mango_data.relabel import GoalStages
 from mango_data.sim.maniskill_rollout import checked_env_kwargs
 from mango_data.sources.maniskill import read_resets

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 import mango_data
 from mango_data.cli import cli
 from mango_data.convert.entities import EntityOptions, convert_entities
-from mango_data.convert.images import resize_frames
+from mango_data.images import resize_frames
 from mango_data.sim.maniskill_example import ENV_ID, make_maniskill_example
 from tests.helpers import require_maniskill_simulator
 

@@ -50,7 +50,7 @@ def test_a_ros2_log_converts_exactly(tmp_path, by):
         np.testing.assert_array_equal(ds.array("data/agents/0/action")[lo:hi],
                                       logs.hold(log.values["/arm/command"], clock).astype(np.float32))
         # 6x8 frames at --image-size 8 are resized, so compare with the same resize of what was written
-        from mango_data.convert.images import resize_frames
+        from mango_data.images import resize_frames
 
         for name, topic in (("data/agents/0/image", "/arm/wrist/image_raw"),
                             ("data/images/overhead", "/overhead/image/compressed")):  # fmt: skip

@@ -15,12 +15,13 @@ from pathlib import Path
 
 from mango_data import files
 from mango_data.convert.batch import convert_pattern
-from mango_data.convert.entities import FACTORIZATION, EntityOptions, convert_entities
-from mango_data.convert.images import DEFAULT_FIT
+from mango_data.convert.entities import EntityOptions, convert_entities
 from mango_data.convert.joint import ConvertOptions, convert
 from mango_data.errors import MangoError
+from mango_data.factorization import PER_ROBOT
 from mango_data.format import spec as fmt
 from mango_data.format.writer import Progress, write_arrays
+from mango_data.images import DEFAULT_FIT
 from mango_data.recipes import Recipe, find_source, get_recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec
 from mango_data.sources import is_manipulation_source
@@ -129,7 +130,7 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
             done.manifest = convert_entities(read_mapped_mcap(paths, r.mapping), r.out, options, progress=progress,
                                              on_shard=on_shard)  # fmt: skip
     elif (rec is not None and rec.kind == "manipulation") or any(is_manipulation_source(s) for s in sources):
-        if factorization not in (None, FACTORIZATION):
+        if factorization not in (None, PER_ROBOT):
             raise MangoError(f"manipulation sources have one agent per robot; drop --factorization {factorization}")
         done.manifest = convert_entities(list(sources), r.out, _entity_options(r, rec, goals, reward), recipe=rec,
                                          progress=progress, on_shard=on_shard)  # fmt: skip
@@ -166,7 +167,7 @@ def _convert_lerobot(r: ConvertRequest, sources, options: EntityOptions, rec: Re
     other is converted as one robot with its cameras (``mango_data.sources.lerobot``)."""
     if len(sources) != 1:
         raise MangoError(f"{', '.join(map(str, sources))}: convert one LeRobot dataset directory at a time")
-    if r.factorization not in (None, FACTORIZATION) or r.mapping:
+    if r.factorization not in (None, PER_ROBOT) or r.mapping:
         raise MangoError("--factorization and --mapping do not apply to a LeRobot dataset (one agent per robot)")
     if export_mark(sources[0]) is None:
         return convert_entities(load_lerobot(sources[0]), r.out, options, recipe=rec, progress=progress,
@@ -188,7 +189,7 @@ def _convert_minari(r: ConvertRequest, sources, factorization: str | None, goals
     if r.mapping or r.image_size is not None or r.image_fit or r.goal_stages:
         raise MangoError("--mapping, --image-size, --image-fit and --goal-stages do not apply to a Minari dataset")
     root = minari_dataset_dir(sources[0])
-    if factorization in (None, FACTORIZATION):
+    if factorization in (None, PER_ROBOT):
         return convert_entities(load_minari_entity(root), r.out, _entity_options(r, rec, goals, reward), recipe=rec,
                                 progress=progress, on_shard=on_shard)  # fmt: skip
     env = r.env or minari_env_id(root)

@@ -4,7 +4,7 @@
 One row per observation: a ManiSkill trajectory of T actions gives T+1 rows, the last with a zero action and
 ``data/valid`` false, so the final state (where a successful demo reaches its goal) can be a goal. Per agent k:
 ``data/agents/k/obs`` its proprioception (qpos ‖ qvel), ``action``, ``goal`` (its obs at ``goal_index``) and
-``image`` (its camera at ``--image-size``, fitted by ``--image-fit``, see ``mango_data.convert.images``); global
+``image`` (its camera at ``--image-size``, fitted by ``--image-fit``, see ``mango_data.images``); global
 cameras go to ``data/images/<name>``; ``data/reward`` is [R, N], one goal reward per agent
 (``mango_data.relabel.entity_rewards``; ``distance``: within the threshold on the agent's own observation columns).
 Image goals are given by ``goal_index``, not copied. See docs/format.md.
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mango_data.convert.images import DEFAULT_FIT, check_fit, resize_description, resize_frames
 from mango_data.errors import MangoError
+from mango_data.factorization import PER_ROBOT
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats
 from mango_data.format.writer import (
@@ -31,12 +31,11 @@ from mango_data.format.writer import (
     agent_views,
     writer_workers,
 )
+from mango_data.images import DEFAULT_FIT, check_fit, resize_description, resize_frames
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, entity_rewards, relabel_rows
 from mango_data.sources import load_entity_source
 from mango_data.sources.base import FrameReader, MultiEntitySource
-
-FACTORIZATION = "per-robot"  # the agents are the source's robots; nothing to factorize
 
 
 @dataclass(frozen=True)
@@ -192,7 +191,7 @@ def _convert(
     assert list(arrays) == fmt.multi_entity_array_names(agents, global_cameras, stages is not None)[1:]
 
     params = {
-        "factorization": FACTORIZATION,
+        "factorization": PER_ROBOT,
         "neighbour_depth": 0,
         "layout": src.format,
         "seed": options.seed,

@@ -30,7 +30,7 @@ TARGET_CHUNK_BYTES = 2 << 20
 BLOCK_ROWS = 1 << 16  # rows per zarr shard file (and per write) in every array
 ZSTD_LEVEL = -1  # zstd's fast mode: float states barely compress at any level; see docs/format.md
 
-IMAGE_FITS = ("crop", "pad", "stretch")  # how a non-square camera frame becomes S×S (mango_data.convert.images)
+IMAGE_FITS = ("crop", "pad", "stretch")  # how a non-square camera frame becomes S×S (mango_data.images)
 EPISODE_ENDS = "meta/episode_ends"
 SHARD_PATH_RE = re.compile(r"^shards/shard-\d{5,}\.zarr$")
 

@@ -4,7 +4,7 @@ A :class:`RolloutPool` holds ``workers`` envs. Each step the caller sends every 
 ``{uid: action}``), all envs step at once, and each answers with what the agents see: every arm's proprioception
 (``qpos ‖ qvel``, as :mod:`mango_data.sources.maniskill` reads it from a trajectory file) and, when the run sees
 images, each arm's own camera frame resized exactly as the converter resizes them
-(:func:`mango_data.convert.images.resize_frames`), plus the task's ``success``. Actions are clipped to the env's
+(:func:`mango_data.images.resize_frames`), plus the task's ``success``. Actions are clipped to the env's
 action space. Slot 0's env lives in this process, the others' in spawned workers
 (:mod:`mango_data.sim.lockstep`); with one worker everything stays here.
 
@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from mango_data import files
-from mango_data.convert.images import DEFAULT_FIT, resize_frames
 from mango_data.errors import MangoError
+from mango_data.images import DEFAULT_FIT, resize_frames
 from mango_data.sim import maniskill_record as record
 from mango_data.sim.lockstep import Lockstep
 

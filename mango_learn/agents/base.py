@@ -15,10 +15,6 @@ from mango_data.errors import MangoError
 from mango_learn.batch import AgentDims, Batch, BatchImages
 from mango_learn.nets import GaussianActor, ImageEncoder
 
-# OGBench's value-goal mix for value-based agents (GCIVL, HIQL, GCIQL): 20 % current, 50 % future (geometric), 30 %
-# random states.
-VALUE_GOAL_MIX: dict[str, Any] = {"value_p_cur": 0.2, "value_p_traj": 0.5, "value_p_rand": 0.3, "value_geometric": True}
-
 Metrics = dict[str, torch.Tensor]  # scalar tensors, detached by the trainer only when it logs
 Update = tuple[str, torch.Tensor, Metrics]  # (optimizer group, loss, metrics): one optimizer step
 
@@ -35,8 +31,10 @@ class Agent(nn.Module):
     run the same losses in the same order."""
 
     Config: ClassVar[type]
-    sampler_defaults: ClassVar[dict[str, Any]] = {}  # the algorithm's own goal-sampling defaults (OGBench's)
-    train_defaults: ClassVar[dict[str, Any]] = {}  # TrainConfig fields of the reference code (e.g. its batch size)
+    # Read from the Config (``Config.sampler``, ``Config.train``) by ``__init_subclass__``: the algorithm's goal
+    # sampling and training settings, where its whole configuration lives.
+    sampler_defaults: ClassVar[dict[str, Any]] = {}
+    train_defaults: ClassVar[dict[str, Any]] = {}
     hierarchical: ClassVar[bool] = False  # needs HIQL's subgoals and high-level targets in its batches
     global_views: ClassVar[bool] = False  # needs the global state of every row in its batches (centralized critics)
     takes_images: ClassVar[bool] = True  # can learn from camera images (through the shared per-agent encoder)
@@ -44,6 +42,11 @@ class Agent(nn.Module):
     # left out here is not read at all: tests/test_manipulation.py). Every view by default; the global cameras'
     # views (centralized critics) are all encoded.
     image_views: ClassVar[tuple[str, ...]] = ("obs", "next_obs", "value_goal", "actor_goal", "low_goal", "high_target")
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.sampler_defaults = dict(getattr(cls.Config, "sampler", {}))
+        cls.train_defaults = dict(getattr(cls.Config, "train", {}))
 
     def __init__(self, config: Any, dims: AgentDims) -> None:
         super().__init__()

@@ -22,10 +22,14 @@ class GCMBCConfig:
     lr: Positive = 3e-4  # Adam learning rate
     hidden: Widths = (512, 512, 512)  # actor MLP widths
 
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's GCBC actor goals
+    sampler: ClassVar[dict[str, Any]] = dict(actor_p_traj=1.0, actor_p_rand=0.0, actor_geometric=False)
+
 
 class GCMBC(Agent):
     Config = GCMBCConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = {"actor_p_traj": 1.0, "actor_p_rand": 0.0, "actor_geometric": False}
     image_views: ClassVar[tuple[str, ...]] = ("obs", "actor_goal")  # its only loss reads these two
 
     def __init__(self, config: GCMBCConfig, dims: AgentDims) -> None:

@@ -46,7 +46,6 @@ from torch import nn
 
 from mango_data.errors import MangoError
 from mango_learn.agents.base import (
-    VALUE_GOAL_MIX,
     Agent,
     Metrics,
     cat,
@@ -81,6 +80,12 @@ class GCOMARConfig:
     cem_mu: Finite = 0.0  # CEM initial mean of every action dimension
     cem_sigma: Positive = 2.0  # CEM initial std of every action dimension
     grad_clip: Positive = 0.5  # max gradient norm of each agent's critic and actor
+
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's value goals
+    sampler: ClassVar[dict[str, Any]] = dict(value_p_cur=0.2, value_p_traj=0.5, value_p_rand=0.3, value_geometric=True)
+    train: ClassVar[dict[str, Any]] = dict(batch_size=256)  # OMAR's MaMuJoCo setting
 
 
 def draw(kind: str, shape: tuple[int, ...], generator: torch.Generator | Drawn | None,
@@ -131,9 +136,7 @@ def cem_search(
 
 class GCOMAR(Agent):
     Config = GCOMARConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
-    train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 256}  # OMAR's MaMuJoCo setting
 
     def __init__(self, config: GCOMARConfig, dims: AgentDims) -> None:
         if config.cem_elites > config.cem_samples:

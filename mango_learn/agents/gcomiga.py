@@ -34,7 +34,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from mango_learn.agents.base import (
-    VALUE_GOAL_MIX,
     Agent,
     Metrics,
     cat,
@@ -58,6 +57,12 @@ class GCOMIGAConfig:
     alpha: Positive = 10.0  # α, the strength of the value regularization (OMIGA hard-codes 10)
     grad_clip: Positive = 1.0  # max gradient norm of each optimizer's parameters
 
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's value goals
+    sampler: ClassVar[dict[str, Any]] = dict(value_p_cur=0.2, value_p_traj=0.5, value_p_rand=0.3, value_geometric=True)
+    train: ClassVar[dict[str, Any]] = dict(batch_size=128)  # OMIGA's
+
 
 class Mixer(nn.Module):
     """OMIGA's mixing network on (s, g): h = Linear(s, g); w = |Linear(relu h)| ∈ ℝ^N_{≥0}; b = Linear(relu h)."""
@@ -76,9 +81,7 @@ class Mixer(nn.Module):
 
 class GCOMIGA(Agent):
     Config = GCOMIGAConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     takes_images = False  # the paper leaves the offline-MARL baselines out of the image (manipulation) tasks
-    train_defaults: ClassVar[dict[str, Any]] = {"batch_size": 128}  # OMIGA's
     global_views = True
 
     def __init__(self, config: GCOMIGAConfig, dims: AgentDims) -> None:

@@ -32,7 +32,6 @@ from typing import Any, ClassVar
 import torch
 
 from mango_learn.agents.base import (
-    VALUE_GOAL_MIX,
     Agent,
     Metrics,
     awr_actor_loss,
@@ -61,10 +60,14 @@ class HIQLCTDEConfig:
     high_alpha: NonNegative = 3.0  # AWR inverse temperature of the high actors
     rep_dim: Width = 10  # width of both goal representations
 
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's value goals
+    sampler: ClassVar[dict[str, Any]] = dict(value_p_cur=0.2, value_p_traj=0.5, value_p_rand=0.3, value_geometric=True)
+
 
 class HIQLCTDE(Agent):
     Config = HIQLCTDEConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     hierarchical = True
     global_views = True
     # Its agents' own views that its actors read (the critics read the global views, through the global encoder).

@@ -35,15 +35,14 @@ class ICRLConfig:
     alpha: NonNegative = 0.1  # weight of the BC term in the actor loss
     discount: Discount = 0.99  # (sets the geometric goal offsets; the critic has no TD target)
 
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's CRL: future states only
+    sampler: ClassVar[dict[str, Any]] = dict(value_p_cur=0.0, value_p_traj=1.0, value_p_rand=0.0, value_geometric=True)
+
 
 class ICRL(Agent):
     Config = ICRLConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = {
-        "value_p_cur": 0.0,
-        "value_p_traj": 1.0,
-        "value_p_rand": 0.0,
-        "value_geometric": True,
-    }
     image_views: ClassVar[tuple[str, ...]] = ("obs", "value_goal", "actor_goal")  # no loss reads next_obs
 
     def __init__(self, config: ICRLConfig, dims: AgentDims) -> None:

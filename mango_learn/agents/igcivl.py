@@ -19,7 +19,6 @@ from typing import Any, ClassVar
 import torch
 
 from mango_learn.agents.base import (
-    VALUE_GOAL_MIX,
     Agent,
     Metrics,
     awr_actor_loss,
@@ -46,10 +45,14 @@ class IGCIVLConfig:
     expectile: Expectile = 0.9  # expectile of the value loss
     alpha: NonNegative = 10.0  # AWR inverse temperature
 
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's value goals
+    sampler: ClassVar[dict[str, Any]] = dict(value_p_cur=0.2, value_p_traj=0.5, value_p_rand=0.3, value_geometric=True)
+
 
 class IGCIVL(Agent):
     Config = IGCIVLConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
 
     def __init__(self, config: IGCIVLConfig, dims: AgentDims) -> None:
         super().__init__(config, dims)

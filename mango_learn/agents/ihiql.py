@@ -19,7 +19,6 @@ from typing import Any, ClassVar
 import torch
 
 from mango_learn.agents.base import (
-    VALUE_GOAL_MIX,
     Agent,
     Metrics,
     awr_actor_loss,
@@ -49,10 +48,14 @@ class IHIQLConfig:
     rep_dim: Width = 10  # goal representation width
     low_actor_rep_grad: bool = False  # let the low actor's loss train φ too (OGBench: only for pixels)
 
+    # The goal sampling (SamplerConfig fields) and training (TrainConfig fields) it is trained with: with the
+    # fields above, the algorithm's whole configuration (OGBench's get_config holds them together).
+    # OGBench's value goals
+    sampler: ClassVar[dict[str, Any]] = dict(value_p_cur=0.2, value_p_traj=0.5, value_p_rand=0.3, value_geometric=True)
+
 
 class IHIQL(Agent):
     Config = IHIQLConfig
-    sampler_defaults: ClassVar[dict[str, Any]] = VALUE_GOAL_MIX
     hierarchical = True
 
     def __init__(self, config: IHIQLConfig, dims: AgentDims) -> None:

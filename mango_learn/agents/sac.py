@@ -2,8 +2,9 @@
 (``impls/agents/sac.py``, trained by ``data_gen_scripts/main_sac.py --env_name=online-ant-xy-v0``).
 
 This is the online, single-agent learner behind ``mango-learn expert train`` (``mango_learn.expert``), not one of the
-offline goal-conditioned baselines, so it is not in ``AGENTS``. With twin critics Q_1, Q_2 (targets Q'_k), a
-tanh-squashed Gaussian actor π with a state-dependent std, and a learned temperature α = exp(log α):
+offline goal-conditioned baselines, so it is in ``ONLINE_AGENTS``, not ``AGENTS``. With twin critics Q_1, Q_2
+(targets Q'_k), a tanh-squashed Gaussian actor π with a state-dependent std, and a learned temperature
+α = exp(log α):
 
     a' ~ π(·|s'),   y = r + γ m ( min_k Q'_k(s', a') − α log π(a'|s') )
     L_Q = mean_k E[ (Q_k(s, a) − y)² ]                   (m = 0 only when the ant fell over, not at a time limit)

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files, numbers
-from mango_data.convert.images import DEFAULT_FIT, check_fit, resize_frames
 from mango_data.errors import MangoError
+from mango_data.images import DEFAULT_FIT, check_fit, resize_frames
 from mango_data.relabel import GoalStages
 from mango_data.sim.maniskill_rollout import RolloutPool, RolloutSpec, checked_env_kwargs
 from mango_data.sources.maniskill import load_h5, read_resets

@@ -22,13 +22,14 @@ from typing import Protocol
 import numpy as np
 
 from mango_data import files, numbers
-from mango_data.convert.entities import FACTORIZATION as PER_ROBOT
 from mango_data.errors import MangoError
+from mango_data.factorization import PER_ROBOT
 from mango_data.relabel import GoalStages
 from mango_learn import threads as torch_threads
+from mango_learn.config import open_dataset
 from mango_learn.evaluation.env_pool import EpisodeEnvs
 from mango_learn.evaluation.policy import load_policy
-from mango_learn.run_files import CHECKPOINT, EVAL_PREFIX, open_dataset, run_dir
+from mango_learn.run_files import CHECKPOINT, EVAL_PREFIX, run_dir
 
 Progress = Callable[[int, int], None]  # (episodes done, episodes in all)
 PROTOCOL_TASKS = (1, 2, 3, 4, 5)  # every OGBench env's five evaluation goals

@@ -11,15 +11,8 @@ from mango_data import numbers
 from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent
 from mango_learn.batch import ActionScale, AgentLayout
-from mango_learn.run_files import (
-    CHECKPOINT,
-    CONFIG,
-    get_agent_class,
-    load_checkpoint,
-    read_config,
-    run_dir,
-    saved_config,
-)
+from mango_learn.config import get_agent_class, saved_config
+from mango_learn.run_files import CHECKPOINT, CONFIG, load_checkpoint, read_config, run_dir
 
 
 class Policy:

@@ -20,7 +20,6 @@ env, checkpoint index), so a run resumed from a checkpoint is the same, bit for 
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
 from collections.abc import Callable
@@ -164,23 +163,10 @@ def train_expert(
             raise MangoError(f"--env {config.env!r}: only {ENV} is known")
         if config.checkpoint_every % config.envs or config.eval_every % config.envs:
             raise MangoError(f"--envs {config.envs}: must divide checkpoint_every and eval_every")
-        if files.exists(out) and not os.path.isdir(out):
-            raise MangoError(f"{out}: exists and is not a directory; choose another --out")
-        created = not files.exists(out)
-        files.make_dirs(out)
-        lock = run_files.RunLock(out)
-        try:
-            if run_files.entries(out):
-                if not force:
-                    raise MangoError(f"{out}: already exists (use --resume to continue it or --force to replace it)")
-                run_files.clear_run(run_files.run_entries(out))
+        with run_files.new_run(out, force) as claim:
+            claim.clear()
             run = _new(out, config, sac_config or SACConfig())
-        except BaseException:
-            lock.release()
-            if created:
-                with contextlib.suppress(OSError):
-                    os.rmdir(out)
-            raise
+        lock = claim.lock
     try:
         _train(run, progress)
     finally:

@@ -5,38 +5,31 @@ This is where training meets evaluation: ``mango_learn.training.loop`` runs the 
 handed; ``evaluate_in_simulator`` (``mango_learn.evaluation.multi_goal.run_tasks`` on the live networks) is the one
 ``fit`` hands it. Neither the loop nor the evaluation imports the other.
 
-``fit`` is a Python function first: its settings are typed keyword arguments checked against the config fields'
-declared ranges (``mango_learn.ranges``), and its errors name its arguments (``resume=True``, ``out``). The command
-line calls it with ``words="cli"``, so that the same errors name the command's flags (``--resume``, ``--out``).
+``fit`` is a Python function first: its settings are typed keyword arguments checked here, once, against the config
+fields' declared ranges (``mango_learn.ranges``), and its errors name its arguments (``resume=True``, ``out``). The
+command line calls it with ``words="cli"``: the code below is handed those terms (``run_files.Terms``) and words
+its errors with the command's flags (``--resume``, ``--out``) instead, so no message is rewritten on its way up.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 from mango_data import files, numbers
 from mango_data.errors import MangoError
 from mango_learn import ranges
-from mango_learn.config import TrainConfig, parse_value
+from mango_learn.config import TrainConfig, get_agent_class, open_dataset, parse_value, saved_config
 from mango_learn.evaluation.multi_goal import run_tasks
 from mango_learn.evaluation.policy import Policy
-from mango_learn.run_files import CONFIG, get_agent_class, open_dataset, read_config, run_dir, saved_config
+from mango_learn.run_files import CLI_TERMS, CONFIG, PYTHON_TERMS, read_config, run_dir
 from mango_learn.sampler import SamplerConfig
 from mango_learn.training.loop import Evaluator, Progress, Run, describe, start, train
 from mango_learn.training.loop import resume as resume_run_at
 
 Words = Literal["python", "cli"]
-# What the library below ``fit`` says in the command line's words, and the same in fit's arguments.
-_PYTHON_TERMS = (
-    ("pass --resume to continue it, --force to replace it",
-     "pass resume=True to continue it, force=True to replace it"),
-    ("choose another --out", "choose another out"),
-    ("--device cuda:", "device='cuda':"),
-)
 
 
 def fit(
@@ -97,7 +90,8 @@ def fit(
     A setting left ``None`` keeps its default, after the algorithm's own defaults and OGBench's per-dataset
     overrides. Every value is checked (type and range; ``mango_learn.ranges``) before anything is written, and a
     bad one is a ``MangoError`` naming the argument. The run directory is locked while it trains."""
-    cli = _vocabulary(words) == "cli"
+    terms = CLI_TERMS if _vocabulary(words) == "cli" else PYTHON_TERMS
+    cli = terms.cli
     given = dict(batch_size=batch_size, lr=lr, hidden=hidden, seed=seed, device=device, precision=precision,
                  discount=discount, goals=goals, log_every=log_every, checkpoint_every=checkpoint_every,
                  eval_every=eval_every, eval_episodes=eval_episodes, eval_env=eval_env, compile=compile)  # fmt: skip
@@ -108,30 +102,29 @@ def fit(
         raise MangoError(f"fit: dataset must be a path or URL, got {dataset!r}")
     if out is None:
         raise MangoError("fit: give out, the run directory")
-    out = run_dir(out, "--out" if cli else "out")
+    out = run_dir(out, terms.name("out"))
     if steps is not None:
-        steps = numbers.count(steps, "--steps" if cli else "steps")
+        steps = numbers.count(steps, terms.name("steps"))
     sets = _check_sets(sets)
     agent_cls = get_agent_class(algo)
     train_values, overrides = _typed(algo, agent_cls, given, sets)
-    with _worded(cli):
-        if resume or resume_run:
-            _refuse_changes(out, algo, dataset, train_values, {**sets, **overrides}, cli)
-            run = resume_run_at(out, steps, algo=algo)
-        else:
-            if not dataset:
-                raise MangoError("give the DATASET to train on (or --resume an existing run)" if cli else
-                                 "fit: give the dataset to train on (or resume=True to continue the run at out)")
-            tc = TrainConfig(**({"steps": steps} if steps is not None else {}),
-                             **{**agent_cls.train_defaults, **train_values})  # fmt: skip
-            ranges.check_config(tc, "train")
-            run = start(algo, os.fspath(dataset), out, tc, {**sets, **overrides}, force=force)
-        try:
-            if announce is not None:
-                announce(describe(run))
-            train(run, progress, evaluator or evaluate_in_simulator)
-        finally:
-            run.release()
+    if resume or resume_run:
+        _refuse_changes(out, algo, dataset, train_values, {**sets, **overrides}, cli)
+        run = resume_run_at(out, steps, algo=algo, terms=terms)
+    else:
+        if not dataset:
+            raise MangoError("give the DATASET to train on (or --resume an existing run)" if cli else
+                             "fit: give the dataset to train on (or resume=True to continue the run at out)")
+        # every value is checked: steps above, the rest by _typed, the algorithm's own defaults are in range
+        tc = TrainConfig(**({"steps": steps} if steps is not None else {}),
+                         **{**agent_cls.train_defaults, **train_values})  # fmt: skip
+        run = start(algo, os.fspath(dataset), out, tc, {**sets, **overrides}, force=force, terms=terms)
+    try:
+        if announce is not None:
+            announce(describe(run))
+        train(run, progress, evaluator or evaluate_in_simulator)
+    finally:
+        run.release()
     return run
 
 
@@ -208,22 +201,6 @@ def _refuse_changes(out: Path, algo: str, dataset: object, train_values: dict, o
         resume, steps = ("--resume", "--steps") if cli else ("resume=True", "steps")
         raise MangoError(f"{out}: {resume} continues the run with its own config, and these differ from it: "
                          f"{'; '.join(differ)}; only {steps} may change")  # fmt: skip
-
-
-@contextlib.contextmanager
-def _worded(cli: bool) -> Iterator[None]:
-    """MangoErrors from the library below in fit's argument names (unless ``cli``)."""
-    try:
-        yield
-    except MangoError as exc:
-        if cli:
-            raise
-        message = str(exc)
-        for flag, argument in _PYTHON_TERMS:
-            message = message.replace(flag, argument)
-        if message == str(exc):
-            raise
-        raise MangoError(message) from None
 
 
 def evaluate_in_simulator(run: Run) -> dict[str, float]:

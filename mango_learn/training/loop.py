@@ -25,19 +25,18 @@ from mango_data.errors import MangoError
 from mango_learn import run_files
 from mango_learn import threads as torch_threads
 from mango_learn.agents.base import Agent
-from mango_learn.config import RunConfig, TrainConfig, build_config
+from mango_learn.config import RunConfig, TrainConfig, build_config, get_agent_class, open_dataset, saved_config
 from mango_learn.nets import native_bf16
 from mango_learn.run_files import (
     CHECKPOINT,
+    CLI_TERMS,
     CONFIG,
     METRICS,
     MetricsLog,
     RunLock,
+    Terms,
     atomic_save,
-    get_agent_class,
-    open_dataset,
     run_dir,
-    saved_config,
     write_json,
 )
 from mango_learn.sampler import Sampler
@@ -68,18 +67,18 @@ class Run:
 Evaluator = Callable[[Run], dict[str, float]]  # scores of the run's current networks, e.g. {"eval/overall_success": …}
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str, terms: Terms = CLI_TERMS) -> torch.device:
+    """``train.device`` (auto, cpu or cuda; checked where it entered) as a torch device."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise MangoError("--device cuda: no CUDA device is available (torch.cuda.is_available() is false)")
-    if name not in ("cpu", "cuda"):
-        raise MangoError(f"--device {name!r}: expected auto, cpu or cuda")
+        raise MangoError(f"{terms.value('device', 'cuda')}: no CUDA device is available (torch.cuda.is_available() "
+                         "is false)")  # fmt: skip
     return torch.device(name)
 
 
-def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path) -> Run:
-    device = resolve_device(cfg.train.device)
+def _build(algo: str, ds: mango_data.Dataset, cfg: RunConfig, out: Path, terms: Terms = CLI_TERMS) -> Run:
+    device = resolve_device(cfg.train.device, terms)
     # resolved by start and recorded: a resume keeps the run's own (a run recorded before threads existed: auto)
     torch.set_num_threads(cfg.train.threads or torch_threads.choose().threads)
     torch.manual_seed(cfg.train.seed)
@@ -122,59 +121,39 @@ def start(
     train: TrainConfig,
     sets: dict[str, str] | None = None,
     force: bool = False,
+    terms: Terms = CLI_TERMS,
 ) -> Run:
     """A new run at ``out``, locked until the run is released (``fit`` does). An existing run there is refused, or
-    with ``force`` replaced (``mango_learn.run_files.run_entries``: only a marked run holding only run files); anything
-    else that is not an empty directory is refused, and nothing in it is touched."""
+    with ``force`` replaced (``mango_learn.run_files.new_run``: only a marked run holding only run files); anything
+    else that is not an empty directory is refused, and nothing in it is touched. ``terms``: how errors name the
+    caller's settings (the command's flags or ``fit``'s arguments)."""
     agent_cls = get_agent_class(algo)
-    out = run_dir(out)
-    if files.exists(out) and not os.path.isdir(out):
-        raise MangoError(f"{out}: exists and is not a directory; choose another --out")
-    created = not files.exists(out)
-    files.make_dirs(out)
-    lock = RunLock(out)
-    try:
-        old = run_files.entries(out)
-        replace_paths: list[Path] = []
-        if old:
-            if not force:
-                if run_files.marked_run(out):
-                    raise MangoError(f"{out}: already holds a run; pass --resume to continue it, --force to replace "
-                                     "it, or choose another --out")  # fmt: skip
-                raise MangoError(f"{out}: is not empty and holds no mango-learn run; choose another --out")
-            replace_paths = run_files.run_entries(out)  # refuses anything that is not a run's own file
+    out = run_dir(out, terms.name("out"))
+    with run_files.new_run(out, force, terms) as claim:
         ds = open_dataset(dataset)
         cfg = build_config(algo, agent_cls, ds.manifest, sets or {}, train)
         cfg.train = replace(cfg.train, threads=torch_threads.choose(cfg.train.threads).threads)
-        run = _build(algo, ds, cfg, out)
+        run = _build(algo, ds, cfg, out, terms)
         widest = max(getattr(cfg.agent, "hidden", ()) or (0,))
         work = cfg.train.batch_size * sum(p.numel() for p in run.agent.trainable_parameters())
         cfg.train = replace(cfg.train, compile=resolve_compile(cfg.train.compile, cfg.train.steps, widest,
                                                                run.sampler.device.type, work))  # fmt: skip
-        if replace_paths:
-            run_files.clear_run(run_files.run_entries(out))  # listed again: what is there now, checked again
+        claim.clear()
         write_json(out / CONFIG, {**run_files.marker("fit"), "mango_learn": __version__, "dataset": run.dataset,
                                   **cfg.to_json()})  # fmt: skip
-    except BaseException:
-        lock.release()
-        if created:
-            with contextlib.suppress(OSError):
-                os.rmdir(out)  # only ever the empty directory made above
-        raise
-    run.lock = lock
+    run.lock = claim.lock
     return run
 
 
-def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -> Run:
-    """Reopen the run at ``out`` from its latest checkpoint, optionally with a new total of ``steps``."""
-    out = run_dir(out)
+def resume(out: str | Path, steps: int | None = None, algo: str | None = None, terms: Terms = CLI_TERMS) -> Run:
+    """Reopen the run at ``out`` from its latest checkpoint, optionally with a new total of ``steps`` (a count,
+    checked where it entered: ``fit`` or the command line)."""
+    out = run_dir(out, terms.name("out"))
     if not files.exists(out / CONFIG) and os.path.isdir(out):
         raise MangoError(f"{out}: no run to resume (no {CONFIG})")
     if not os.path.isdir(out):
         raise MangoError(f"{out}: no run to resume (no such directory)")
-    if steps is not None:
-        steps = numbers.count(steps, "--steps")
-    lock = RunLock(out)
+    lock = RunLock(out, terms)
     try:
         saved = run_files.read_config(out)
         saved_algo, cfg, record = saved_config(out, saved)
@@ -187,7 +166,7 @@ def resume(out: str | Path, steps: int | None = None, algo: str | None = None) -
                              f"trained on ({record['content_sha256'][:12]}…)")  # fmt: skip
         if steps is not None:
             cfg.train = replace(cfg.train, steps=steps)
-        run = _build(algo, ds, cfg, out)
+        run = _build(algo, ds, cfg, out, terms)
         ckpt_path = out / CHECKPOINT
         if files.exists(ckpt_path):
             ckpt = run_files.load_checkpoint(ckpt_path, run.sampler.device,

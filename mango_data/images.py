@@ -1,4 +1,6 @@
-"""Camera frames at the dataset's image size, S×S.
+"""Camera frames at the dataset's image size, S×S: one home for the converter (``convert.entities``), ManiSkill's
+closed-loop rollouts (``sim.maniskill_rollout``) and the learner's manipulation evaluation, which must all fit a
+frame the same way.
 
 A frame that is not square is fitted to the square one of three ways (``--image-fit``, ``params.image_fit``):
 
