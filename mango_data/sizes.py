@@ -17,9 +17,15 @@ Where it is called: ``sources/ogbench.py`` (each npz member's zip sizes), ``sour
 ``sources/mcap.py`` (each chunk record) and ``sources/mango_mcap.py`` (an export's row count against the file),
 ``sources/lerobot.py`` (``read_parquet``: a parquet file's rows times the bytes a row of the read columns takes,
 against the file's bytes).
+
+Camera frames are decoded an episode at a time into an array of the episode's declared frames, which a video codec
+or a held image can fill far beyond any ratio of its bytes; ``check_memory`` refuses in one line, before it is
+allocated, an episode that could not fit in this machine's memory (``sources/lerobot_video.py``, ``sources/mcap.py``).
 """
 
 from __future__ import annotations
+
+import os
 
 from mango_data.errors import MangoError
 
@@ -45,3 +51,19 @@ def check(declared: int, stored: int, where: str, what: str, compressed: bool = 
         how = f"{MAX_RATIO}:1, deflate's ceiling" if compressed else "stored plainly"
         raise MangoError(f"{where}: {what} declares {declared:,} bytes, more than its {stored:,} bytes can hold "
                          f"({how}); refusing to allocate them (a size bomb or a damaged file)")  # fmt: skip
+
+
+def memory_bytes() -> int:
+    """This machine's physical memory (1 TiB where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 1 << 40
+
+
+def check_memory(declared: int, where: str, what: str) -> None:
+    """A one-line MangoError naming ``where`` if ``declared`` bytes (``what`` says what they are) would not fit in this
+    machine's memory, raised before they are allocated (numpy's MemoryError, or the OOM killer, otherwise)."""
+    if declared > memory_bytes():
+        raise MangoError(f"{where}: {what} would take {declared:,} bytes, more than this machine's "
+                         f"{memory_bytes():,}; refusing to allocate them")  # fmt: skip

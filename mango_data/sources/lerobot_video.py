@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mango_data import sizes
 from mango_data.errors import MangoError, one_line
 from mango_data.sources.base import FrameReader, open_regular
 
@@ -39,6 +40,7 @@ def decode_frames(path: str, start_s: float, length: int, fps: float, size: tupl
                 declared = (stream.codec_context.height, stream.codec_context.width)
                 if declared != (h, w):  # before a frame is decoded: a header may declare a huge frame
                     raise MangoError(f"{path}: its video is {declared[0]}x{declared[1]}; info.json says {h}x{w}")
+                sizes.check_memory(length * h * w * 3, path, f"{what}: {length:,} frames of {h}x{w}")
                 out = np.empty((length, h, w, 3), dtype=np.uint8)
                 if start_s > 0:
                     container.seek(int(start_s / stream.time_base), stream=stream, backward=True, any_frame=False)

@@ -334,6 +334,9 @@ class McapFrames(FrameReader):
         if missing or len({f.shape for f in frames.values()}) != 1:
             raise MangoError(f"{path}: {topic} changed since it was read (a frame at log time "
                              f"{min(missing) if missing else wanted[0]} ns is gone or resized)")  # fmt: skip
+        first = next(iter(frames.values()))  # each distinct frame is decoded once, then held on every tick
+        sizes.check_memory(len(times) * first.nbytes, str(path), f"{topic}: {len(times):,} ticks of {first.shape} "
+                           "frames")  # fmt: skip
         return np.stack([frames[t] for t in wanted.tolist()])[np.searchsorted(wanted, times)]
 
 
