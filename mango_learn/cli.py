@@ -12,7 +12,14 @@ from mango_data import numbers
 from mango_data.cli_support import MangoGroup, ProgressBar, TrainingBar, quiet_option, require
 from mango_data.errors import MangoError
 from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
+from mango_learn import TrainConfig
 from mango_learn.version import __version__
+
+
+def _default(name: str) -> str:
+    """``TrainConfig``'s default for a help text (1,000,000 for 1000000)."""
+    value = TrainConfig.default(name)
+    return f"{value:,}" if isinstance(value, int) and value >= 10_000 else str(value)
 
 
 @click.group(cls=MangoGroup)
@@ -25,19 +32,23 @@ def cli() -> None:
 @click.argument("algo")
 @click.argument("dataset", required=False)
 @click.option("--out", "-o", required=True, help="Run directory.")
-@click.option("--steps", type=COUNT, help="Gradient steps in all [default: 1,000,000].")
-@click.option("--batch-size", type=COUNT, help="Rows per batch [default: 1024].")
+@click.option("--steps", type=COUNT, help=f"Gradient steps in all [default: {_default('steps')}].")
+@click.option("--batch-size", type=COUNT,
+              help=f"Rows per batch [default: {_default('batch_size')}, or the algorithm's own: its Config.train].")
 @click.option("--hidden", help="MLP widths, e.g. 512,512,512.")
 @click.option("--lr", type=POSITIVE,
               help="Adam learning rate [default: the algorithm's config's lr: 3e-4, gcomiga 5e-4].")
-@click.option("--seed", type=SEED, help="Seed [default: 0].")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="[default: auto]")
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="bf16 autocast [default: fp32].")
+@click.option("--seed", type=SEED, help=f"Seed [default: {_default('seed')}].")
+@click.option("--device", type=click.Choice(TrainConfig.choices("device")), help=f"[default: {_default('device')}]")
+@click.option("--precision", type=click.Choice(TrainConfig.choices("precision")),
+              help=f"bf16 autocast [default: {_default('precision')}].")
 @click.option("--goals", type=click.Choice(["relabel", "stored"]), help="Relabel each batch, or the shards' goals.")
-@click.option("--log-every", type=COUNT, help="Log metrics every N steps [default: 1000].")
-@click.option("--checkpoint-every", type=COUNT, help="Keep a checkpoint every N steps [default: 100,000].")
+@click.option("--log-every", type=COUNT, help=f"Log metrics every N steps [default: {_default('log_every')}].")
+@click.option("--checkpoint-every", type=COUNT,
+              help=f"Keep a checkpoint every N steps [default: {_default('checkpoint_every')}].")
 @click.option("--eval-every", type=NON_NEGATIVE, help="Evaluate in the simulator every N steps [default: never].")
-@click.option("--eval-episodes", type=COUNT, help="Episodes per task in those evaluations [default: 10].")
+@click.option("--eval-episodes", type=COUNT,
+              help=f"Episodes per task in those evaluations [default: {_default('eval_episodes')}].")
 @click.option("--threads", type=numbers.Integer(0, 4096),
               help="torch threads [default: 0, one per CPU that other processes leave free when the run starts; "
                    "recorded, a resume keeps it].")

@@ -35,10 +35,11 @@ from mango_data.errors import MangoError
 from mango_learn import ranges, run_files
 from mango_learn import threads as torch_threads
 from mango_learn.agents.sac import SAC, SACConfig, Transitions, resolve_precision
-from mango_learn.config import COMPILE_MIN_STEPS, CompileSetting, compile_setting, parse_value
+from mango_learn.config import parse_value
 from mango_learn.expert.ant import ENV, DirectionalAnt, env_rng, evaluate_expert
 from mango_learn.ranges import Count, NonNegativeInt, Seed
 from mango_learn.run_files import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
+from mango_learn.settings import COMPILE_MIN_STEPS, CompileSetting, compile_setting
 from mango_learn.training.compiled import CompiledSACUpdate
 from mango_learn.version import __version__
 

@@ -34,8 +34,8 @@ from mango_data.errors import MangoError
 from mango_learn.agents.base import Agent, Metrics, group_metrics
 from mango_learn.agents.sac import ActionNoise
 from mango_learn.batch import Drawn
-from mango_learn.config import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
 from mango_learn.sampler import Sampler
+from mango_learn.settings import COMPILE_MAX_WIDTH, COMPILE_MIN_STEPS
 
 
 @dataclass
