@@ -10,10 +10,12 @@ import click
 
 from mango_data import files, numbers
 from mango_data.cli.collect import collect
+from mango_data.cli.curate import COMMANDS as CURATION
 from mango_data.cli_support import MangoGroup, ProgressBar, quiet_option, require
 from mango_data.curation.start_time import START_TIME
 from mango_data.errors import MangoError
 from mango_data.factorization import factorization_names, load_factorization
+from mango_data.relabel import GoalSampling, RewardSpec
 from mango_data.sim.examples import EXAMPLES, MANISKILL_EXAMPLE
 from mango_data.version import __version__
 
@@ -30,6 +32,7 @@ def _factorization_help() -> str:
 
 _FACTORIZATIONS = _factorization_help()
 _EXAMPLE_NAMES = [*EXAMPLES, MANISKILL_EXAMPLE]
+_GOALS, _REWARD = GoalSampling(), RewardSpec()  # the defaults of goal relabeling and rewards live there, once
 
 
 @click.group(cls=MangoGroup)
@@ -66,32 +69,32 @@ def cli() -> None:
               help="Continue an interrupted conversion to --out: reuse the shards it finished, once verified.")
 @click.option("--neighbour-depth", default=0, show_default=True, type=numbers.Integer(0, 16),
               help="Add joint angles this many edges away.")
-@click.option("--p-cur", default=0.2, show_default=True, type=numbers.PROBABILITY,
+@click.option("--p-cur", default=_GOALS.p_cur, show_default=True, type=numbers.PROBABILITY,
               help="Probability the goal is the current state.")
-@click.option("--p-traj", default=0.5, show_default=True, type=numbers.PROBABILITY,
+@click.option("--p-traj", default=_GOALS.p_traj, show_default=True, type=numbers.PROBABILITY,
               help="Probability of a future state of the episode.")
-@click.option("--p-rand", default=0.3, show_default=True, type=numbers.PROBABILITY,
+@click.option("--p-rand", default=_GOALS.p_rand, show_default=True, type=numbers.PROBABILITY,
               help="Probability of a random dataset state.")
 @click.option(
     "--offsets",
     type=click.Choice(["geometric", "uniform"]),
-    default="geometric",
+    default="geometric" if _GOALS.geometric else "uniform",
     show_default=True,
     help="How far ahead future goals lie.",
 )
 @click.option("--discount", type=numbers.DISCOUNT,
-              help="Discount of geometric offsets [default: 0.99, or the recipe's].")
+              help=f"Discount of geometric offsets [default: {_GOALS.discount}, or the recipe's].")
 @click.option(
     "--reward",
     "reward_kind",
     type=click.Choice(["index", "distance"]),
-    default="index",
+    default=_REWARD.kind,
     show_default=True,
     help="index: hit when the goal is the current row; distance: goal xy within --reward-threshold.",
 )
-@click.option("--reward-hit", default=0.0, show_default=True, type=numbers.REWARD)
-@click.option("--reward-miss", default=-1.0, show_default=True, type=numbers.REWARD)
-@click.option("--reward-threshold", default=0.5, show_default=True, type=numbers.Real(0.0, lo_open=True))
+@click.option("--reward-hit", default=_REWARD.hit, show_default=True, type=numbers.REWARD)
+@click.option("--reward-miss", default=_REWARD.miss, show_default=True, type=numbers.REWARD)
+@click.option("--reward-threshold", default=_REWARD.threshold, show_default=True, type=numbers.Real(0.0, lo_open=True))
 @click.option("--image-size", type=numbers.Integer(1, 4096),
               help="Manipulation: camera frames become SxS [default: 64, or the recipe's].")
 @click.option("--image-fit", type=click.Choice(["crop", "pad", "stretch"]),
@@ -261,76 +264,6 @@ def _resume_hint(out: str) -> None:
                    "would reuse them (without it they are discarded and the conversion starts over)", err=True)
 
 
-def _floats(text: str, option: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise MangoError(f"{option} {text!r}: expected comma-separated numbers, e.g. 0.9,0.1") from None
-
-
-def _wrote(manifest: dict, where: str) -> None:
-    parent = manifest["params"]["derived_from"]["parents"]
-    click.echo(f"wrote {where}: {manifest['rows']:,} rows, {manifest['episodes']:,} episodes, content_sha256 "
-               f"{manifest['content_sha256'][:16]}… (from {', '.join(x['content_sha256'][:12] for x in parent)})")
-
-
-@cli.command()
-@click.argument("path")
-@click.option("--fractions", required=True, help="Parts' shares of the episodes, e.g. 0.9,0.1.")
-@click.option("--out", "-o", required=True, help="Directory for the parts (one dataset each).")
-@click.option("--names", help="The parts' names, e.g. train,val [default: part-0, part-1, …].")
-@click.option("--seed", default=0, show_default=True, type=numbers.SEED, help="Which episodes go where.")
-@click.option("--force", is_flag=True, help="Replace an existing directory of Mango datasets at --out.")
-def split(path: str, fractions: str, out: str, names: str | None, seed: int, force: bool) -> None:
-    """Split the dataset at PATH by episode into parts, each a valid dataset of its own."""
-    from mango_data.curation.curate import split as run
-
-    parts = names.split(",") if names else None
-    for m, name in zip(run(path, _floats(fractions, "--fractions"), out, seed, parts, force),
-                       parts or [f"part-{i}" for i in range(len(fractions.split(",")))], strict=True):  # fmt: skip
-        _wrote(m, f"{out.rstrip('/')}/{name}")
-
-
-@cli.command()
-@click.argument("paths", nargs=-1, required=True)
-@click.option("--out", "-o", required=True, help="Dataset directory (or fsspec URL) to write.")
-@click.option("--force", is_flag=True, help="Replace an existing Mango dataset at --out.")
-@click.option("--allow-mixed", is_flag=True, help="Merge datasets of different tasks (each parent's is recorded).")
-def merge(paths: tuple[str, ...], out: str, force: bool, allow_mixed: bool) -> None:
-    """Merge the episodes of PATHS (same factorization, layout, reward and task) into one dataset."""
-    from mango_data.curation.curate import merge as run
-
-    _wrote(run(list(paths), out, force, allow_mixed), out)
-
-
-@cli.command()
-@click.argument("path")
-@click.option("--out", "-o", required=True)
-@click.option("--episodes", type=numbers.COUNT, help="Keep this many episodes.")
-@click.option("--fraction", type=numbers.FRACTION, help="Keep this share of the episodes.")
-@click.option("--seed", default=0, show_default=True, type=numbers.SEED)
-@click.option("--force", is_flag=True)
-def subsample(path: str, out: str, episodes: int | None, fraction: float | None, seed: int, force: bool) -> None:
-    """Keep a random subset of the episodes of PATH."""
-    from mango_data.curation.curate import subsample as run
-
-    _wrote(run(path, out, episodes, fraction, seed, force), out)
-
-
-@cli.command(name="filter")
-@click.argument("path")
-@click.option("--out", "-o", required=True)
-@click.option("--success-only", is_flag=True, help="Keep episodes that reach success (manipulation datasets).")
-@click.option("--min-length", type=numbers.COUNT, help="Keep episodes of at least this many rows.")
-@click.option("--seed", default=0, show_default=True, type=numbers.SEED, help="Seed of the goals that must be redrawn.")
-@click.option("--force", is_flag=True)
-def filter_command(path: str, out: str, success_only: bool, min_length: int | None, seed: int, force: bool) -> None:
-    """Keep the episodes of PATH that succeed and/or are long enough."""
-    from mango_data.curation.curate import filter_episodes
-
-    _wrote(filter_episodes(path, out, success_only, min_length, seed, force), out)
-
-
 @cli.command()
 @click.argument("path")
 @click.option("--out", "-o", required=True, help="PNG file to write.")
@@ -451,6 +384,8 @@ def verify(path: str, lock_file: str, name: str | None) -> None:
 
 
 cli.add_command(collect)
+for _command in CURATION:
+    cli.add_command(_command)
 
 
 def main() -> None:

@@ -50,15 +50,15 @@ class ConvertRequest:
     force: bool = False
     resume: bool = False
     neighbour_depth: int = 0
-    p_cur: float = 0.2
-    p_traj: float = 0.5
-    p_rand: float = 0.3
-    offsets: str = "geometric"
+    p_cur: float = GoalSampling.p_cur  # the relabeling and reward defaults are GoalSampling's and RewardSpec's
+    p_traj: float = GoalSampling.p_traj
+    p_rand: float = GoalSampling.p_rand
+    offsets: str = "geometric" if GoalSampling.geometric else "uniform"
     discount: float | None = None
-    reward_kind: str = "index"
-    reward_hit: float = 0.0
-    reward_miss: float = -1.0
-    reward_threshold: float = 0.5
+    reward_kind: str = RewardSpec.kind
+    reward_hit: float = RewardSpec.hit
+    reward_miss: float = RewardSpec.miss
+    reward_threshold: float = RewardSpec.threshold
     image_size: int | None = None
     image_fit: str | None = None  # crop, pad or stretch [default: crop]
     goal_stages: str | None = None
@@ -102,8 +102,8 @@ def convert_sources(request: ConvertRequest, progress: Progress | None = None,
             sources = (find_source(rec, r.source_dir, r.split),)
     if not sources:
         raise MangoError("give a SOURCE file or --recipe NAME")
-    goals = GoalSampling(r.p_cur, r.p_traj, r.p_rand, r.offsets == "geometric",
-                         r.discount if r.discount is not None else (rec.discount if rec else 0.99))  # fmt: skip
+    discount = r.discount if r.discount is not None else (rec.discount if rec else GoalSampling.discount)
+    goals = GoalSampling(r.p_cur, r.p_traj, r.p_rand, r.offsets == "geometric", discount)
     reward = RewardSpec(r.reward_kind, r.reward_hit, r.reward_miss, r.reward_threshold)
     done = Converted()
 
@@ -211,11 +211,13 @@ def _entity_options(r: ConvertRequest, rec: Recipe | None, goals: GoalSampling, 
 
 def _refuse_per_recipe_options(r: ConvertRequest) -> None:
     """A recipe pattern converts each recipe with its own settings: options that would override them are refused."""
+    d = ConvertRequest()  # the defaults
     given = dict(sources=r.sources, factorization=r.factorization, neighbour_depth=r.neighbour_depth,
-                 p_cur=r.p_cur != 0.2, p_traj=r.p_traj != 0.5, p_rand=r.p_rand != 0.3, offsets=r.offsets != "geometric",
-                 discount=r.discount, reward=r.reward_kind != "index", reward_hit=r.reward_hit != 0.0,
-                 reward_miss=r.reward_miss != -1.0, image_size=r.image_size, image_fit=r.image_fit,
-                 goal_stages=r.goal_stages, mapping=r.mapping, env=r.env)  # fmt: skip
+                 p_cur=r.p_cur != d.p_cur, p_traj=r.p_traj != d.p_traj, p_rand=r.p_rand != d.p_rand,
+                 offsets=r.offsets != d.offsets, discount=r.discount, reward=r.reward_kind != d.reward_kind,
+                 reward_hit=r.reward_hit != d.reward_hit, reward_miss=r.reward_miss != d.reward_miss,
+                 image_size=r.image_size, image_fit=r.image_fit, goal_stages=r.goal_stages, mapping=r.mapping,
+                 env=r.env)  # fmt: skip
     extra = [k for k, v in given.items() if v]
     if extra:
         raise MangoError(f"--recipe {r.recipe!r} converts each recipe with its own settings; drop "
