@@ -92,7 +92,7 @@ def _publishes_an_export(name: str) -> bool:
 
 def test_only_the_writer_stages_plans_shards_or_publishes():
     """Every dataset is written by ``DatasetWriter``: nothing else imports staging, shard planning or publishing."""
-    bad = sorted((a, b) for a, deps in GRAPH.items() if a != WRITER and not _is(a, "mango_data.format.staging")
+    bad = sorted((a, b) for a, deps in GRAPH.items() if a not in (WRITER, *WRITER_INTERNALS)
                  for b in deps if b in WRITER_INTERNALS
                  and not (b == "mango_data.format.publish" and _publishes_an_export(a)))  # fmt: skip
     assert not bad, bad
