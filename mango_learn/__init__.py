@@ -18,17 +18,18 @@ The learner's rooms (docs/architecture.md draws their imports):
 - ``report``, ``sweep``: aggregated evaluations and grids of runs; ``cli``: the thin command line; ``threads``.
 
 docs/python.md shows ``fit``, ``load_policy`` and the sampler in use; ``parse_sets`` reads ``--set key=value``
-texts into the ``sets`` that ``fit`` takes; ``TrainConfig`` (``settings``, importable without torch) holds the
-training loop's settings. These are what the command line uses.
+texts into the ``sets`` that ``fit`` takes; ``TrainConfig`` and ``ExpertConfig`` (``settings``, importable without
+torch) hold the training loop's and the expert's settings. These are what the command line uses.
 
 The learner needs the ``learn`` extra (PyTorch), and evaluation the ``sim`` extra (MuJoCo, OGBench); without them
 ``import mango_learn`` and ``mango-learn --help`` still work, and a command that needs one says which to install.
 """
 
-from mango_learn.settings import TrainConfig  # torch-free: the command line's defaults and help
+from mango_learn.settings import ExpertConfig, TrainConfig  # torch-free: the command line's defaults and help
 from mango_learn.version import __version__
 
-__all__ = ["Policy", "TrainConfig", "__version__", "agents", "evaluate", "fit", "load_policy", "parse_sets"]
+__all__ = ["ExpertConfig", "Policy", "TrainConfig", "__version__", "agents", "evaluate", "fit", "load_policy",
+           "parse_sets"]  # fmt: skip
 
 try:
     from mango_learn import agents

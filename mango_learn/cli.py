@@ -12,13 +12,14 @@ from mango_data import numbers
 from mango_data.cli_support import MangoGroup, ProgressBar, TrainingBar, quiet_option, require
 from mango_data.errors import MangoError
 from mango_data.numbers import COUNT, NON_NEGATIVE, POSITIVE, SEED
-from mango_learn import TrainConfig
+from mango_learn import ExpertConfig, TrainConfig
 from mango_learn.version import __version__
 
 
-def _default(name: str) -> str:
-    """``TrainConfig``'s default for a help text (1,000,000 for 1000000)."""
-    value = TrainConfig.default(name)
+def _default(name: str, settings: type = TrainConfig) -> str:
+    """The default of a settings field (``TrainConfig``'s, or ``settings``'s) for a help text (1,000,000 for
+    1000000)."""
+    value = settings.default(name)
     return f"{value:,}" if isinstance(value, int) and value >= 10_000 else str(value)
 
 
@@ -203,11 +204,12 @@ def expert() -> None:
 
 
 @expert.command("train")
-@click.option("--env", "env_id", default="online-ant-xy-v0", show_default=True, help="Online environment.")
-@click.option("--steps", type=COUNT, help="Environment steps, one SAC update each [default: 400,000].")
+@click.option("--env", "env_id", default=ExpertConfig.default("env"), show_default=True, help="Online environment.")
+@click.option("--steps", type=COUNT,
+              help=f"Environment steps, one SAC update each [default: {_default('steps', ExpertConfig)}].")
 @click.option("--out", "-o", required=True, help="Run directory (expert.pt is written there).")
-@click.option("--seed", type=SEED, help="Seed [default: 0].")
-@click.option("--envs", type=COUNT, help="Environments stepped together [default: 1].")
+@click.option("--seed", type=SEED, help=f"Seed [default: {_default('seed', ExpertConfig)}].")
+@click.option("--envs", type=COUNT, help=f"Environments stepped together [default: {_default('envs', ExpertConfig)}].")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Any expert or SAC config field.")
 @click.option("--resume", is_flag=True, help="Continue the run at --out from its checkpoint (to --steps).")
 @click.option("--force", is_flag=True, help="Replace an existing run at --out.")
@@ -216,7 +218,7 @@ def expert_train(env_id, steps, out, seed, envs, sets, resume, force, quiet) -> 
     """Train the ant expert with SAC (OGBench's main_sac.py recipe) into --out."""
     require("learn", "sim")
     from mango_learn import parse_sets
-    from mango_learn.expert import ExpertConfig, parse_config, train_expert
+    from mango_learn.expert import parse_config, train_expert
 
     given = {k: v for k, v in dict(env=env_id, steps=steps, seed=seed, envs=envs).items() if v is not None}
     config, sac = parse_config(parse_sets(sets), ExpertConfig(**given))

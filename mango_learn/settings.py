@@ -1,5 +1,6 @@
-"""The training loop's settings (``TrainConfig``) and the compile setting, without torch: ``fit`` and the command line
-read their defaults, choices and help from here (``mango-learn fit --help`` works on a data-only install)."""
+"""The training loop's settings (``TrainConfig``), the ant expert's (``ExpertConfig``) and the compile setting,
+without torch: ``fit``, ``expert train`` and the command line read their defaults, choices and help from here
+(``mango-learn fit --help`` works on a data-only install)."""
 
 from __future__ import annotations
 
@@ -23,8 +24,22 @@ def compile_setting(value: Any) -> Any:
     return ("true" if value else "false") if isinstance(value, bool) else value
 
 
+class Defaults:
+    """What the command line asks of a settings class: a field's default and a ``Literal`` field's choices."""
+
+    @classmethod
+    def default(cls, name: str) -> Any:
+        """The default of the field ``name`` (what the command line's help states)."""
+        return next(f.default for f in dataclasses.fields(cls) if f.name == name)
+
+    @classmethod
+    def choices(cls, name: str) -> tuple[str, ...]:
+        """The values the ``Literal`` field ``name`` may take (the command line's choices)."""
+        return typing.get_args(typing.get_type_hints(cls)[name])
+
+
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Defaults):
     steps: Count = 1_000_000  # gradient steps
     batch_size: BatchSize = 1024  # rows per batch (for every agent)
     seed: Seed = 0  # network initialization and batch sampling
@@ -46,13 +61,29 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "compile", compile_setting(self.compile))
 
-    @classmethod
-    def default(cls, name: str) -> Any:
-        """The default of the field ``name`` (what the command line's help states)."""
-        return next(f.default for f in dataclasses.fields(cls) if f.name == name)
 
-    @classmethod
-    def choices(cls, name: str) -> tuple[str, ...]:
-        """The values the ``Literal`` field ``name`` may take (the command line's choices)."""
-        return typing.get_args(typing.get_type_hints(cls)[name])
+EXPERT_ENV = "online-ant-xy-v0"  # the expert's online environment (mango_learn.expert.ant.DirectionalAnt)
 
+
+@dataclass(frozen=True)
+class ExpertConfig(Defaults):
+    env: str = EXPERT_ENV  # the online environment (only online-ant-xy-v0 is known)
+    steps: Count = 400_000  # environment steps, one SAC update each after the seed steps (OGBench's 400k)
+    seed_steps: NonNegativeInt = 10_000  # uniform random actions before learning starts
+    batch_size: Count = 256  # replay rows per update
+    envs: Count = 1  # environments stepped in lockstep
+    seed: Seed = 0  # networks, replay sampling, environments
+    checkpoint_every: Count = 50_000  # keep checkpoint.pt every this many steps (episodes are cut there)
+    eval_every: Count = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
+    eval_episodes: Count = 5  # 1000-step episodes per evaluation
+    log_every: Count = 1000  # write training metrics every this many steps
+    # torch intra-op threads; 0: one per CPU that other processes leave at least half free when the run starts
+    # (mango_learn.threads), resolved and recorded, so a resume keeps the count
+    threads: NonNegativeInt = 0
+    # The update as one torch.compile'd graph (mango_learn.training.compiled.CompiledSACUpdate): "auto" compiles runs
+    # of at least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a
+    # resume keeps the mode.
+    compile: CompileSetting = "auto"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "compile", compile_setting(self.compile))

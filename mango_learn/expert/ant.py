@@ -14,7 +14,6 @@ from mango_data.errors import MangoError
 from mango_data.sim import actor as runtime_actor
 from mango_learn.agents.sac import SAC, SACConfig
 
-ENV = "online-ant-xy-v0"
 DIRECTION_INTERVAL = 100  # steps between direction changes (OGBench's GymXYWrapper resample_interval)
 DT = 0.1  # seconds per environment step (frame_skip 5 × timestep 0.02)
 

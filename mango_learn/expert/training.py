@@ -36,40 +36,15 @@ from mango_learn import ranges, run_files
 from mango_learn import threads as torch_threads
 from mango_learn.agents.sac import SAC, SACConfig, Transitions, resolve_precision
 from mango_learn.config import parse_value
-from mango_learn.expert.ant import ENV, DirectionalAnt, env_rng, evaluate_expert
-from mango_learn.ranges import Count, NonNegativeInt, Seed
+from mango_learn.expert.ant import DirectionalAnt, env_rng, evaluate_expert
 from mango_learn.run_files import CHECKPOINT, CONFIG, EXPERT, METRICS, atomic_save, truncate_metrics, write_json
-from mango_learn.settings import COMPILE_MIN_STEPS, CompileSetting, compile_setting
+from mango_learn.settings import COMPILE_MIN_STEPS, EXPERT_ENV, ExpertConfig
 from mango_learn.training.compiled import CompiledSACUpdate
 from mango_learn.version import __version__
 
 COMPILE_BACKEND = "inductor"  # torch.compile's backend for compile=true (the tests trace with "aot_eager")
 
 Progress = Callable[[int, int, dict[str, float]], None]
-
-
-@dataclass(frozen=True)
-class ExpertConfig:
-    env: str = ENV  # the online environment (only online-ant-xy-v0 is known)
-    steps: Count = 400_000  # environment steps, one SAC update each after the seed steps (OGBench's 400k)
-    seed_steps: NonNegativeInt = 10_000  # uniform random actions before learning starts
-    batch_size: Count = 256  # replay rows per update
-    envs: Count = 1  # environments stepped in lockstep
-    seed: Seed = 0  # networks, replay sampling, environments
-    checkpoint_every: Count = 50_000  # keep checkpoint.pt every this many steps (episodes are cut there)
-    eval_every: Count = 50_000  # evaluate the deterministic policy every this many steps (and at the end)
-    eval_episodes: Count = 5  # 1000-step episodes per evaluation
-    log_every: Count = 1000  # write training metrics every this many steps
-    # torch intra-op threads; 0: one per CPU that other processes leave at least half free when the run starts
-    # (mango_learn.threads), resolved and recorded, so a resume keeps the count
-    threads: NonNegativeInt = 0
-    # The update as one torch.compile'd graph (mango_learn.training.compiled.CompiledSACUpdate): "auto" compiles runs
-    # of at least COMPILE_MIN_STEPS steps; resolved to "true" / "false" when the run starts and recorded, so a
-    # resume keeps the mode.
-    compile: CompileSetting = "auto"
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "compile", compile_setting(self.compile))
 
 
 class Replay:
@@ -160,8 +135,8 @@ def train_expert(
             raise
     else:
         config = config or ExpertConfig()
-        if config.env != ENV:
-            raise MangoError(f"--env {config.env!r}: only {ENV} is known")
+        if config.env != EXPERT_ENV:
+            raise MangoError(f"--env {config.env!r}: only {EXPERT_ENV} is known")
         if config.checkpoint_every % config.envs or config.eval_every % config.envs:
             raise MangoError(f"--envs {config.envs}: must divide checkpoint_every and eval_every")
         with run_files.new_run(out, force) as claim:
