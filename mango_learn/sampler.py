@@ -2,7 +2,8 @@
 
 Goal relabeling and rewards come from ``mango_data.relabel`` (the same code the converter used), evaluated on
 tensors: every draw is vectorized over the batch, and every agent's local view is one gather through a column index
-``[N, D_agent]`` (agents with fewer columns are padded with a constant-zero column).
+``[N, D_agent]`` (agents with fewer columns are padded with a constant-zero column). What a batch holds, and the
+column indices, are ``mango_learn.batch``'s.
 """
 
 from __future__ import annotations
