@@ -449,7 +449,7 @@ def test_a_zstd_bomb_chunk_is_refused_by_validate(small_dataset, tmp_path, basel
 
 @pytest.mark.parametrize("frame,pattern", [
     (lambda: zstd_bomb(8 << 20, content_size=False), "does not declare its size"),
-    (lambda: zstd_bomb(64 << 10) + zstd_bomb(64 << 10), "bytes follow the zstd frame"),
+    (lambda: zstd_bomb(64) + zstd_bomb(64), "bytes follow the zstd frame"),  # a first frame within the chunk
     (lambda: b"\x50\x2a\x4d\x18" + bytes(12), "skippable frame"),
 ])  # fmt: skip
 def test_zstd_frames_that_cannot_be_bounded_are_refused(small_dataset, monkeypatch, frame, pattern):
