@@ -35,6 +35,17 @@ def episode_rows(episode_ends: np.ndarray, episodes: np.ndarray) -> tuple[np.nda
     return rows.astype(np.int64), np.cumsum(lengths).astype(np.int64)
 
 
+def chosen_episodes(ds: Dataset, episodes: list[int] | None) -> list[int]:
+    """The distinct episodes of ``episodes`` in order (None: all of ``ds``'s); one line for an index out of range or
+    an empty choice. What every export's ``--episodes`` goes through."""
+    n_all = ds.num_episodes
+    chosen = list(range(n_all)) if episodes is None else sorted(set(episodes))
+    bad = [e for e in chosen if not 0 <= e < n_all]
+    if bad or not chosen:
+        raise MangoError(f"--episodes: {ds.root} has episodes 0..{n_all - 1} (got {bad or 'none'})")
+    return chosen
+
+
 def select(ds: Dataset, episodes: np.ndarray, seed: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The arrays of ``episodes`` (in order) of ``ds``, goal rows remapped (see the module docstring)."""
     ends = ds.episode_ends

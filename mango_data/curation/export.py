@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files
-from mango_data.curation.curate import lineage_of, select
+from mango_data.curation.curate import chosen_episodes, lineage_of, select
 from mango_data.curation.start_time import MAX_NS, iso
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
@@ -89,11 +89,9 @@ def export_mcap(ds: Dataset, out: str | Path, episodes: list[int] | None = None,
         arrays = {name: ds.array(name) for name in ds.array_names if name != fmt.EPISODE_ENDS}
         ends = ds.episode_ends
     else:
-        bad = [e for e in episodes if not 0 <= e < ds.num_episodes]
-        if bad or not episodes:
-            raise MangoError(f"--episodes: {ds.root} has episodes 0..{ds.num_episodes - 1} (got {bad or 'none'})")
-        arrays, ends = select(ds, np.asarray(sorted(set(episodes)), dtype=np.int64), seed=0)
-        lineage = lineage_of("export", [ds], episodes=sorted(set(episodes)))
+        chosen = chosen_episodes(ds, episodes)
+        arrays, ends = select(ds, np.asarray(chosen, dtype=np.int64), seed=0)
+        lineage = lineage_of("export", [ds], episodes=chosen)
         manifest["params"] = {**manifest["params"], "derived_from": lineage}
         rebuild_derived(arrays, manifest["kind"], manifest["params"], manifest["agents"])
     n = int(ends[-1])

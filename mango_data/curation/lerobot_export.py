@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files, numbers
-from mango_data.curation.curate import lineage_of, select
+from mango_data.curation.curate import chosen_episodes, lineage_of, select
 from mango_data.errors import MangoError
 from mango_data.format.derived import rebuild_derived
 from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
@@ -331,11 +331,7 @@ def export_lerobot(ds: Dataset, out: str | Path, episodes: list[int] | None = No
         raise MangoError(f"{ds.root}: its frames have an odd side, which H.264 in yuv420p cannot hold; convert with "
                          f"an even --image-size of at least {AV1_MIN_SIDE} (AV1)")  # fmt: skip
     ds.check_identity()
-    n_all = ds.num_episodes
-    chosen = list(range(n_all)) if episodes is None else sorted(set(episodes))
-    bad = [e for e in chosen if not 0 <= e < n_all]
-    if bad or not chosen:
-        raise MangoError(f"--episodes: {ds.root} has episodes 0..{n_all - 1} (got {bad or 'none'})")
+    chosen = chosen_episodes(ds, episodes)
     check_output(out, force, owned=check_is_export)
     manifest = dict(ds.manifest)
     keys = feature_keys(manifest)

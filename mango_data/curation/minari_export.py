@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from mango_data import files
+from mango_data.curation.curate import chosen_episodes
 from mango_data.errors import MangoError
 from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
 from mango_data.format.reader import Dataset
@@ -87,11 +88,7 @@ def export_minari(ds: Dataset, out: str | Path, episodes: list[int] | None = Non
                          f"{example}-v0)")  # fmt: skip
     _rewards(ds)
     ds.check_identity()
-    n_all = ds.num_episodes
-    chosen = list(range(n_all)) if episodes is None else sorted(set(episodes))
-    bad = [e for e in chosen if not 0 <= e < n_all]
-    if bad or not chosen:
-        raise MangoError(f"--episodes: {ds.root} has episodes 0..{n_all - 1} (got {bad or 'none'})")
+    chosen = chosen_episodes(ds, episodes)
     ends = ds.episode_ends
     starts = np.concatenate([[0], ends[:-1]])
     if ((ends - starts)[chosen] < 2).any():
