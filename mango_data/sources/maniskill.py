@@ -14,6 +14,8 @@ from __future__ import annotations
 import itertools
 import re
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -191,6 +193,14 @@ def load_h5(path: Path) -> MultiEntitySource:
     where = str(path)
     resolved = files.regular_file(path, "a ManiSkill trajectory .h5")
     meta = _read_json(path.with_suffix(".json"))
+    with opened_h5(resolved, where) as f:
+        return _load(path, resolved, f, meta)
+
+
+@contextmanager
+def opened_h5(resolved: str | Path, where: str) -> Iterator[h5py.File]:
+    """The HDF5 file at ``resolved`` open for reading, its tree checked (``check_tree``); h5py's errors, at the open
+    or anywhere in the ``with`` body, become one line naming ``where``."""
     try:
         f = h5py.File(resolved, "r")
     except OSError as exc:
@@ -198,7 +208,7 @@ def load_h5(path: Path) -> MultiEntitySource:
     try:
         with f:
             check_tree(f, where)
-            return _load(path, resolved, f, meta)
+            yield f
     except MangoError:
         raise
     except H5_ERRORS as exc:  # a damaged group, link or object header anywhere in the file

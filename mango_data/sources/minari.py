@@ -47,7 +47,7 @@ from mango_data.sources.base import (
     check_finite,
     file_identity,
 )
-from mango_data.sources.maniskill import H5_ERRORS, check_declared, check_tree
+from mango_data.sources.maniskill import H5_ERRORS, check_declared, opened_h5
 
 FORMAT = "minari-hdf5"
 METADATA = "metadata.json"
@@ -270,26 +270,16 @@ def read_minari(path: str | Path, on_episodes: Callable[[np.ndarray], None] | No
     identity = [file_identity(data / METADATA, FORMAT), file_identity(h5, FORMAT)]
     resolved = files.regular_file(h5, "a Minari main_data.hdf5")
     file_bytes = identity[1].bytes
-    try:
-        f = h5py.File(resolved, "r")
-    except OSError as exc:
-        raise MangoError(f"{where}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
-    try:
-        with f:
-            check_tree(f, where)
-            plan = _episode_plan(f, meta["total_episodes"], keys, where, file_bytes)
-            total = meta.get("total_steps")
-            steps = sum(p["steps"] for p in plan)
-            if total is not None and total != steps:
-                raise MangoError(f"{data / METADATA}: total_steps is {total!r} but the episodes hold {steps} steps")
-            ends = np.cumsum([p["steps"] + 1 for p in plan], dtype=np.int64)
-            if on_episodes is not None:
-                on_episodes(ends)
-            return _rows(plan, ends, keys, env_id, kwargs, layout, tuple(identity), root.name, where)
-    except MangoError:
-        raise
-    except H5_ERRORS as exc:
-        raise MangoError(f"{where}: cannot be read (truncated or corrupt?): {type(exc).__name__}: {exc}") from None
+    with opened_h5(resolved, where) as f:
+        plan = _episode_plan(f, meta["total_episodes"], keys, where, file_bytes)
+        total = meta.get("total_steps")
+        steps = sum(p["steps"] for p in plan)
+        if total is not None and total != steps:
+            raise MangoError(f"{data / METADATA}: total_steps is {total!r} but the episodes hold {steps} steps")
+        ends = np.cumsum([p["steps"] + 1 for p in plan], dtype=np.int64)
+        if on_episodes is not None:
+            on_episodes(ends)
+        return _rows(plan, ends, keys, env_id, kwargs, layout, tuple(identity), root.name, where)
 
 
 def _rows(plan: list[dict], ends: np.ndarray, keys: tuple[str, ...] | None, env_id: str | None, kwargs: dict,
