@@ -89,6 +89,7 @@ def test_fit_records_its_threads(tmp_path, antmaze_2x4):
     result = runner.invoke(cli, [*args, "--threads", "1"])
     assert result.exit_code == 0, result.output
     assert "batch 16, 1 torch thread\n" in result.output
+    assert "(2 agents, " in result.output
     assert json.loads((out / "config.json").read_text())["train"]["threads"] == 1
     result = runner.invoke(cli, ["fit", "gcmbc", "--out", str(out), "--steps", "6", "--resume"])
     assert result.exit_code == 0, result.output
@@ -99,3 +100,17 @@ def test_fit_records_its_threads(tmp_path, antmaze_2x4):
     assert 1 <= recorded <= threads.usable_cpus()
     result = runner.invoke(cli, [*args, "--force", "--threads", "-1"])
     assert result.exit_code == 2 and "--threads" in result.output and "Traceback" not in result.output
+
+
+def test_fit_names_one_agent_in_the_singular(tmp_path, sim_root, antmaze_npz):
+    """A one-agent (1x8) dataset's first line says `1 agent`, as convert's does."""
+    from click.testing import CliRunner
+
+    from mango_learn.cli import cli
+    from tests.conftest import _converted
+
+    data = _converted(sim_root, antmaze_npz, "1x8")
+    result = CliRunner().invoke(cli, ["fit", "gcmbc", str(data), "--out", str(tmp_path / "run"), "--steps", "2",
+                                      "--batch-size", "16", "--hidden", "8,8", "--threads", "1"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "(1 agent, " in result.output

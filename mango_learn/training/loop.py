@@ -284,8 +284,9 @@ def describe(run: Run) -> str:
     second line)."""
     c = run.config
     overrides = ", ".join(f"{k}={v}" for k, v in c.overrides.items())
+    agents = run.sampler.dims.n_agents
     return (
-        f"{c.algo} on {run.dataset['name']} ({run.sampler.dims.n_agents} agents, {run.sampler.n_rows:,} rows) "
+        f"{c.algo} on {run.dataset['name']} ({agents} agent{'s' * (agents != 1)}, {run.sampler.n_rows:,} rows) "
         f"on {run.sampler.device}, {c.train.precision}{', compiled step' if c.train.compile == 'true' else ''}, "
         f"step {run.step} → {c.train.steps:,}, batch {c.train.batch_size}, "
         f"{c.train.threads} torch thread{'s' * (c.train.threads != 1)}"
