@@ -84,17 +84,11 @@ WRITER = "mango_data.format.writer"
 WRITER_INTERNALS = ("mango_data.format.staging", "mango_data.format.publish", "mango_data.format.shards")
 
 
-def _publishes_an_export(name: str) -> bool:
-    """An export (``mango_data.curation.*_export``) publishes another format (a Diffusion Policy zarr, a LeRobot or
-    Minari directory) with publish's export helpers; it writes no Mango dataset."""
-    return _is(name, "mango_data.curation") and name.endswith("_export")
-
-
 def test_only_the_writer_stages_plans_shards_or_publishes():
-    """Every dataset is written by ``DatasetWriter``: nothing else imports staging, shard planning or publishing."""
+    """Every dataset is written by ``DatasetWriter``, every export of another format by ``ExportWriter``: nothing else
+    imports staging, shard planning or publishing."""
     bad = sorted((a, b) for a, deps in GRAPH.items() if a not in (WRITER, *WRITER_INTERNALS)
-                 for b in deps if b in WRITER_INTERNALS
-                 and not (b == "mango_data.format.publish" and _publishes_an_export(a)))  # fmt: skip
+                 for b in deps if b in WRITER_INTERNALS)  # fmt: skip
     assert not bad, bad
 
 

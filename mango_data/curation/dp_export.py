@@ -36,8 +36,8 @@ import numpy as np
 from mango_data import files
 from mango_data.curation.curate import chosen_episodes
 from mango_data.errors import MangoError
-from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
 from mango_data.format.reader import Dataset
+from mango_data.format.writer import REFUSE, ExportWriter, export_entries
 from mango_data.sources.robofactory import AGENT_FILE
 from mango_data.version import __version__
 
@@ -158,9 +158,9 @@ def export_dp_zarr(ds: Dataset, out: str | Path, episodes: list[int] | None = No
     for e in chosen:
         keep[starts[e] : ends[e] - int(drop_final)] = True
     n_out = int(lengths.sum())
-    check_output(out, force, owned=check_is_export)
+    export = ExportWriter.checked(out, force, check_is_export)
     names = [f"{task}_Agent{k}_{len(chosen)}.zarr" for k in range(len(ds.agents))]
-    with built_export(out, force, check_is_export) as tmp:
+    with export.build() as tmp:
         columns, hashes = [], {}
         for k, (agent, name) in enumerate(zip(ds.agents, names, strict=True)):
             root = zarr.open_group(str(tmp / name), mode="w-", zarr_format=2)

@@ -19,61 +19,36 @@ rebuilds the dataset:
 the same arrays bit for bit, except camera frames (lossy video), and for a whole dataset without cameras the same
 ``content_sha256``.
 
-Video: AV1 (PyAV's libsvtav1) in yuv420p with a keyframe every 2 frames, preset 12: LeRobot's own defaults, so LeRobot
-(torchcodec or PyAV, with dav1d) and browsers decode it, but crf 23 rather than 30, as Mango's frames are small
-(64x64: at most 10/255 off a pixel, 1.5 on average, where crf 30 gives 18 and 1.7). H.264 (libx264, crf 23) where
-PyAV lacks SVT-AV1 or the frames are smaller than 32 pixels (SVT-AV1 3.x crashes on them; H.264 needs even sides).
-Frame i of an episode is at ``from_timestamp + i / fps`` exactly. Every row of the dataset is a frame; a ManiSkill
-episode's final observation keeps its zero action.
+Videos: AV1, or H.264 where PyAV lacks SVT-AV1 or the frames are small (``mango_data.curation.lerobot_videos``
+says why); frame i of an episode is at ``from_timestamp + i / fps`` exactly. Every row of the dataset is a frame; a
+ManiSkill episode's final observation keeps its zero action.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import re
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
 from mango_data import files, numbers
 from mango_data.curation.curate import chosen_episodes, lineage_of, select
+from mango_data.curation.lerobot_videos import AV1_MIN_SIDE, PIX_FMT, file_location, video_codec, write_video
 from mango_data.errors import MangoError
 from mango_data.format.derived import rebuild_derived
-from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
 from mango_data.format.reader import Dataset, is_image
+from mango_data.format.writer import REFUSE, ExportWriter, export_entries
 from mango_data.sources import lerobot as layout
 from mango_data.sources.lerobot_parquet import pyarrow_modules
-from mango_data.sources.lerobot_video import av_module
 from mango_data.sources.mango_lerobot import EXPORT, feature_keys, find_mark
 from mango_data.version import __version__
 
 DATA_FILE_BYTES = 100 << 20  # LeRobot's data_files_size_in_mb: a data file holds whole episodes up to about this
 ROW_GROUP_ROWS = 1 << 16
-CODECS = (("libsvtav1", "av1", {"g": "2", "crf": "23", "preset": "12"}), ("libx264", "h264", {"g": "2", "crf": "23"}))
-PIX_FMT = "yuv420p"
-AV1_MIN_SIDE = 32
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's DEFAULT_QUANTILES
 META = ("info.json", "mango.json", "stats.json", "tasks.parquet", "episodes")
 CHUNK, FILE = re.compile(r"^chunk-\d{3,}$"), re.compile(r"^file-\d{3,}\.(parquet|mp4)$")
-
-
-def video_codec(side: int | None) -> tuple[str, str, dict]:
-    """(PyAV encoder, codec name LeRobot records, options) for frames whose smaller side is ``side``: SVT-AV1 where
-    PyAV has it and the frames are at least ``AV1_MIN_SIDE`` (SVT-AV1 3.x, which PyAV 15 bundles, dies of SIGFPE on
-    smaller ones), else H.264."""
-    av = av_module()
-    for encoder, name, options in CODECS:
-        if encoder == "libsvtav1" and side is not None and side < AV1_MIN_SIDE:
-            continue
-        try:
-            av.codec.Codec(encoder, "w")
-        except Exception:  # PyAV raises assorted errors for an encoder its FFmpeg lacks
-            continue
-        return encoder, name, dict(options)
-    raise MangoError("PyAV's FFmpeg has neither libsvtav1 nor libx264; cannot write LeRobot videos")
 
 
 def check_is_export(root: Path) -> None:
@@ -204,73 +179,6 @@ def _plan(ends: np.ndarray, row_bytes: int) -> list[tuple[int, int]]:
     return [*plan, (first, len(ends))]
 
 
-def _location(j: int) -> dict:
-    return {"chunk_index": j // layout.CHUNKS_SIZE, "file_index": j % layout.CHUNKS_SIZE}
-
-
-def _image_blocks(ds: Dataset, name: str, keep: np.ndarray):
-    """The kept rows of image array ``name``, shard by shard; its checksum is verified once all are read."""
-    digest = hashlib.sha256()
-    for shard in ds.shards:
-        data = np.ascontiguousarray(ds.shard_array(shard, name, verify=False))  # hashed whole below
-        digest.update(data.data)
-        yield data[keep[shard.row_offset : shard.row_offset + shard.rows]]
-    if digest.hexdigest() != ds.manifest["arrays"][name]["sha256"]:
-        raise MangoError(f"{ds.root}: array {name} does not match the manifest's checksum; run mango-data validate "
-                         "--deep (nothing was exported)")  # fmt: skip
-
-
-def _write_video(ds: Dataset, name: str, key: str, keep: np.ndarray, ends: np.ndarray, plan, fps: int, tmp: Path,
-                 codec: tuple[str, str, dict]) -> list[np.ndarray]:  # fmt: skip
-    """Encode image array ``name``'s kept rows into one mp4 per data file; returns each episode's pixel histogram
-    [3, 256]."""
-    av = av_module()
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its configuration at every encoder start otherwise
-    file_of = np.repeat(np.arange(len(plan)), [ends[b - 1] - (ends[a - 1] if a else 0) for a, b in plan])
-    episode_of = np.repeat(np.arange(len(ends)), np.diff(ends, prepend=0))
-    starts = np.array([ends[a - 1] if a else 0 for a, _ in plan])
-    hists = [np.zeros((3, 256), dtype=np.int64) for _ in ends]
-    container = stream = None
-    current, row = -1, 0
-
-    def close() -> None:
-        if container is not None:
-            for packet in stream.encode():
-                container.mux(packet)
-            container.close()
-
-    try:
-        for block in _image_blocks(ds, name, keep):
-            for img in block:
-                j = int(file_of[row])
-                if j != current:
-                    close()
-                    path = tmp / layout.VIDEO_PATH.format(video_key=key, **_location(j))
-                    files.make_dirs(path.parent)
-                    container = av.open(str(path), "w")
-                    stream = container.add_stream(codec[0], rate=fps, options=codec[2])
-                    stream.pix_fmt, stream.width, stream.height = PIX_FMT, img.shape[1], img.shape[0]
-                    stream.time_base = Fraction(1, fps)
-                    current = j
-                frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-                frame.pts = row - int(starts[j])
-                for packet in stream.encode(frame):
-                    container.mux(packet)
-                h = hists[int(episode_of[row])]
-                for c in range(3):
-                    h[c] += np.bincount(img[..., c].ravel(), minlength=256)
-                row += 1
-        close()
-        container = None
-    except av.FFmpegError as exc:
-        raise MangoError(f"{tmp}: cannot encode {key} with {codec[0]} ({exc}); nothing was exported") from None
-    finally:
-        if container is not None:
-            container.close()
-    assert row == int(ends[-1])
-    return hists
-
-
 def _columns(pa, keys: dict[str, str], features: dict, arrays: dict, lo: int, hi: int, defaults: dict):
     types = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}
     cols = {}
@@ -333,7 +241,7 @@ def export_lerobot(ds: Dataset, out: str | Path, episodes: list[int] | None = No
                          f"an even --image-size of at least {AV1_MIN_SIDE} (AV1)")  # fmt: skip
     ds.check_identity()
     chosen = chosen_episodes(ds, episodes)
-    check_output(out, force, owned=check_is_export)
+    export = ExportWriter.checked(out, force, check_is_export)
     manifest = dict(ds.manifest)
     keys = feature_keys(manifest)
     plain = [n for n in keys if not is_image(n)]
@@ -359,24 +267,24 @@ def export_lerobot(ds: Dataset, out: str | Path, episodes: list[int] | None = No
     plan = _plan(ends, row_bytes)
     d = manifest.get("dataset") or {}
     task = d.get("env") or d.get("name") or manifest.get("name") or "task"
-    with built_export(out, force, check_is_export) as tmp:
+    with export.build() as tmp:
         schema_md = {b"huggingface": _hf_metadata(features)}
         episode_rows: dict[str, list] = {"episode_index": list(range(len(ends))), "tasks": [[task]] * len(ends),
                                          "length": lengths.tolist()}  # fmt: skip
         file_of = [j for j, (a, b) in enumerate(plan) for _ in range(a, b)]
-        episode_rows["data/chunk_index"] = [_location(j)["chunk_index"] for j in file_of]
-        episode_rows["data/file_index"] = [_location(j)["file_index"] for j in file_of]
+        episode_rows["data/chunk_index"] = [file_location(j)["chunk_index"] for j in file_of]
+        episode_rows["data/file_index"] = [file_location(j)["file_index"] for j in file_of]
         episode_rows["dataset_from_index"], episode_rows["dataset_to_index"] = starts.tolist(), ends.tolist()
         for j, (a, b) in enumerate(plan):
             lo, hi = int(starts[a]), int(ends[b - 1])
             table = pa.table(_columns(pa, keys, features, arrays, lo, hi, defaults)).replace_schema_metadata(schema_md)
-            path = tmp / layout.DATA_PATH.format(**_location(j))
+            path = tmp / layout.DATA_PATH.format(**file_location(j))
             files.make_dirs(path.parent)
             pq.write_table(table, path, compression="snappy", use_dictionary=True, row_group_size=ROW_GROUP_ROWS)
         per_episode: dict[str, list[dict]] = {}
         for name, key in keys.items():
             if is_image(name):
-                hists = _write_video(ds, name, key, keep, ends, plan, fps, tmp, codec)
+                hists = write_video(ds, name, key, keep, ends, plan, fps, tmp, codec)
                 file_start = {j: int(starts[a]) for j, (a, _) in enumerate(plan)}
                 for col, values in (("chunk_index", episode_rows["data/chunk_index"]),
                                     ("file_index", episode_rows["data/file_index"])):  # fmt: skip

@@ -33,8 +33,8 @@ import numpy as np
 from mango_data import files
 from mango_data.curation.curate import chosen_episodes
 from mango_data.errors import MangoError
-from mango_data.format.publish import REFUSE, built_export, check_output, export_entries
 from mango_data.format.reader import Dataset
+from mango_data.format.writer import REFUSE, ExportWriter, export_entries
 from mango_data.sources.minari import EXPORT_MARK, MAIN, METADATA, METADATA_BYTES
 from mango_data.version import __version__
 
@@ -95,11 +95,11 @@ def export_minari(ds: Dataset, out: str | Path, episodes: list[int] | None = Non
         e = chosen[int(np.argmax((ends - starts)[chosen] < 2))]
         raise MangoError(f"{ds.root}: episode {e} has one row, so no step a Minari episode could hold; leave it out "
                          "with --episodes")  # fmt: skip
-    check_output(out, force, owned=check_is_export)
+    export = ExportWriter.checked(out, force, check_is_export)
     names = set(ds.array_names)
     wanted = set(chosen)
     steps = 0
-    with built_export(out, force, check_is_export) as tmp:
+    with export.build() as tmp:
         (tmp / "data").mkdir()
         with h5py.File(tmp / "data" / MAIN, "w", track_order=False) as f:
             written = 0

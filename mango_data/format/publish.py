@@ -19,8 +19,7 @@ import json
 import os
 import stat
 import sys
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 
 from mango_data import files
@@ -240,32 +239,3 @@ def publish(tmp: Path, out: Path, replace: bool = False, owned: Callable[[Path],
         raise MangoError(f"{out}: another writer finished first ({exc.strerror}); it was left alone") from None
     if old is not None:
         files.remove_tree(old)
-
-
-def export_entries(root: Path, kind: str) -> Iterator[tuple[Path, tuple[str, ...], bool]]:
-    """Every entry under ``root`` (sorted, links never followed) as (path, its parts below ``root``, is a directory),
-    for an export's ownership check to judge; a symbolic link is refused at once, as no ``kind`` export holds one."""
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
-        for name in sorted(dirnames) + sorted(filenames):
-            p = Path(dirpath) / name
-            if p.is_symlink():
-                raise MangoError(f"{p}: is a symbolic link, which no {kind} export holds; {REFUSE}")
-            yield p, p.relative_to(root).parts, files.is_real_dir(p)
-
-
-@contextmanager
-def built_export(out: Path, force: bool, owned: Callable[[Path], None]) -> Iterator[Path]:
-    """A staging directory beside ``out`` for an export to build in: published to ``out`` (``publish`` with the
-    export's ownership check ``owned``) when the block finishes, removed if it fails; a write the system refuses
-    (a full disk, a read-only directory) is one MangoError naming the file, and nothing is exported."""
-    tmp = files.temporary_dir(out.parent, f".{out.name}.tmp-")
-    try:
-        yield tmp
-        publish(tmp, out, force, owned=owned)
-    except OSError as exc:
-        files.remove_tree(tmp)
-        raise MangoError(f"{exc.filename or out}: cannot be written ({exc.strerror or exc}); nothing was "
-                         "exported") from None  # fmt: skip
-    except BaseException:
-        files.remove_tree(tmp)
-        raise

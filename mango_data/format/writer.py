@@ -15,6 +15,14 @@ The whole life of a dataset::
 a failure removes the staging, an interruption leaves it for ``--resume``. ``write_arrays`` is the same life for
 arrays already in memory (curation, the import of a Mango export); ``dataset_folder`` publishes a directory of
 datasets (``split``) as one. ``interrupted_shards`` says what ``--resume`` would reuse. See docs/format.md.
+
+Another format's export (a Diffusion Policy zarr, a LeRobot or Minari directory) is no Mango dataset, but is
+created or replaced on the same terms, through ``ExportWriter``::
+
+    export = ExportWriter.checked(out, force, check_is_export)   # --out checked: --force replaces only what the
+                                                                 # export's own check accepts (``export_entries``)
+    with export.build() as tmp:                                  # staged beside --out, published when the block
+        ...                                                      # ends, removed if it fails
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,14 +39,14 @@ from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats, rebuild_derived
-from mango_data.format.publish import RemoteTarget, check_output, finish, prepare_output, publish
+from mango_data.format.publish import REFUSE, RemoteTarget, check_output, finish, prepare_output, publish
 from mango_data.format.shards import ArraySpec, Progress, RowBlock, RowRange, Shard, agent_views, plan_shards
 from mango_data.format.shards import write_shards as _write_shards
 from mango_data.format.staging import ShardEvent, Staging, finished_shards, staging_dir
 from mango_data.version import __version__
 
-__all__ = ["ArraySpec", "DatasetWriter", "Progress", "RowBlock", "ShardEvent", "agent_views", "dataset_folder",
-           "interrupted_shards", "write_arrays", "writer_workers"]  # fmt: skip
+__all__ = ["REFUSE", "ArraySpec", "DatasetWriter", "ExportWriter", "Progress", "RowBlock", "ShardEvent", "agent_views",
+           "dataset_folder", "export_entries", "interrupted_shards", "write_arrays", "writer_workers"]  # fmt: skip
 
 
 class DatasetWriter:
@@ -167,6 +176,52 @@ def dataset_folder(out: str | Path, force: bool) -> Iterator[Path]:
         yield tmp
         publish(tmp, out, force)
 
+
+
+@dataclass(frozen=True)
+class ExportWriter:
+    """An export of another format being written to the local directory ``out``. ``owned(root)`` is the export's
+    ownership check: a MangoError naming the first entry of ``root`` that is not its own (``export_entries`` walks
+    them, ``REFUSE`` ends the message), as ``--force`` requires before it replaces a directory."""
+
+    out: Path
+    force: bool
+    owned: Callable[[Path], None]
+
+    @classmethod
+    def checked(cls, out: Path, force: bool, owned: Callable[[Path], None]) -> ExportWriter:
+        """A writer for ``out``, once ``out`` is checked: nothing there, or ``force`` and what ``owned`` accepts."""
+        check_output(out, force, owned=owned)
+        return cls(out, force, owned)
+
+    @contextmanager
+    def build(self) -> Iterator[Path]:
+        """A staging directory beside ``out`` to build the export in: published to ``out`` (``publish`` with the
+        export's ownership check) when the block finishes, removed if it fails; a write the system refuses (a full
+        disk, a read-only directory) is one MangoError naming the file, and nothing is exported."""
+        out = self.out
+        tmp = files.temporary_dir(out.parent, f".{out.name}.tmp-")
+        try:
+            yield tmp
+            publish(tmp, out, self.force, owned=self.owned)
+        except OSError as exc:
+            files.remove_tree(tmp)
+            raise MangoError(f"{exc.filename or out}: cannot be written ({exc.strerror or exc}); nothing was "
+                             "exported") from None  # fmt: skip
+        except BaseException:
+            files.remove_tree(tmp)
+            raise
+
+
+def export_entries(root: Path, kind: str) -> Iterator[tuple[Path, tuple[str, ...], bool]]:
+    """Every entry under ``root`` (sorted, links never followed) as (path, its parts below ``root``, is a directory),
+    for an export's ownership check to judge; a symbolic link is refused at once, as no ``kind`` export holds one."""
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for name in sorted(dirnames) + sorted(filenames):
+            p = Path(dirpath) / name
+            if p.is_symlink():
+                raise MangoError(f"{p}: is a symbolic link, which no {kind} export holds; {REFUSE}")
+            yield p, p.relative_to(root).parts, files.is_real_dir(p)
 
 @contextmanager
 def _staged(out: str | Path, local: Path, target: RemoteTarget | None, resume: bool, on_shard: ShardEvent | None,
