@@ -15,8 +15,8 @@ Where it is called: ``sources/ogbench.py`` (each npz member's zip sizes), ``sour
 (``check_declared``: every HDF5 dataset of ManiSkill and RoboFactory files against ``get_storage_size()``),
 ``sources/robofactory.py`` (each DP zarr chunk, and each array's declared bytes against its chunk files),
 ``sources/mcap.py`` (each chunk record) and ``sources/mango_mcap.py`` (an export's row count against the file),
-``sources/lerobot.py`` (``read_parquet``: a parquet file's rows times the bytes a row of the read columns takes,
-against the file's bytes).
+``sources/lerobot_parquet.py`` (``read_parquet``: a parquet file's rows times the bytes a row of the read columns
+takes, against the file's bytes).
 
 Camera frames are decoded an episode at a time into an array of the episode's declared frames, which a video codec
 or a held image can fill far beyond any ratio of its bytes; ``check_memory`` refuses in one line, before it is
