@@ -11,8 +11,8 @@ is allocated, every reader compares what the file declares with what its bytes c
   frames stay far below it, so a file claiming more is refused as a size bomb rather than inflated;
 - plus ``SLACK`` bytes, so that tiny arrays (headers, fill values, one last block) are never refused.
 
-Where it is called: ``sources/ogbench.py`` (each npz member's zip sizes), ``sources/maniskill.py``
-(``check_declared``: every HDF5 dataset of ManiSkill and RoboFactory files against ``get_storage_size()``),
+Where it is called: ``sources/ogbench.py`` (each npz member's zip sizes), ``sources/hdf5.py``
+(``check_declared``: every HDF5 dataset of ManiSkill, RoboFactory and Minari files against ``get_storage_size()``),
 ``sources/robofactory.py`` (each DP zarr chunk, and each array's declared bytes against its chunk files),
 ``sources/mcap.py`` (each chunk record) and ``sources/mango_mcap.py`` (an export's row count against the file),
 ``sources/lerobot_parquet.py`` (``read_parquet``: a parquet file's rows times the bytes a row of the read columns

@@ -30,7 +30,8 @@ from torch.utils.data import IterableDataset, get_worker_info
 from mango_data import numbers
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
-from mango_data.format.reader import Dataset, ShardInfo, open_dataset
+from mango_data.format.reader import Dataset, open_dataset
+from mango_data.format.shard_files import ShardInfo
 from mango_data.relabel import GoalSampling, RewardSpec, entity_rewards, goal_reward, relabel_rows
 
 View = Literal["agents", "joint"]

@@ -29,8 +29,9 @@ from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.derived import derived_stats, stats_match
 from mango_data.format.manifest import join
-from mango_data.format.reader import Dataset, ShardInfo, check_declared_size, is_image, metadata_problems
+from mango_data.format.reader import Dataset, is_image
 from mango_data.format.relations import Deep, Finding, check_agents, check_relations
+from mango_data.format.shard_files import ShardInfo, check_declared_size, metadata_problems
 
 
 def check_deep(ds: Dataset, problems: list[str]) -> int:
@@ -81,7 +82,7 @@ def _check_shards(d: Deep, names: list[str]) -> bool:
             d.problems.append(str(exc))
             ok = False
             continue
-        metadata = metadata_problems(ds, shard)
+        metadata = metadata_problems(ds.root, shard)
         if metadata:
             d.problems.extend(metadata)
             ok = False

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 import zarr
 
-from mango_data import files
 from mango_data.errors import MangoError
 from mango_data.format import spec as fmt
 from mango_data.format.manifest import is_url, join, load_manifest, safe_relative
+from mango_data.format.shard_files import ShardInfo, check_declared_size, refuse_links_out
 
 
 @dataclass(frozen=True)
@@ -25,16 +25,6 @@ class AgentInfo:
     obs_names: tuple[str, ...]
     action_columns: tuple[int, ...]  # columns of data/action this agent controls
     camera: str | None = None  # multi-entity: the camera whose frames are data/agents/<k>/image
-
-
-@dataclass(frozen=True)
-class ShardInfo:
-    path: str
-    rows: int
-    episodes: int
-    row_offset: int  # dataset-global row of the shard's first row
-    arrays: dict  # name -> {shape, dtype, sha256}
-
 
 
 Identity = tuple[int, ...]
@@ -112,7 +102,7 @@ class Dataset:
         if shard.path not in self._groups:
             where = join(self.root, shard.path)
             if not is_url(self.root):
-                _refuse_links_out(self.root, where)
+                refuse_links_out(self.root, where)
             try:
                 self._groups[shard.path] = zarr.open_group(where, mode="r", zarr_format=3)
             except FileNotFoundError:
@@ -366,78 +356,6 @@ class Dataset:
         self.check_identity()
         return {name: self.episodes_array(name, np.array([index])) for name in self.array_names
                 if name != fmt.EPISODE_ENDS}  # fmt: skip
-
-
-def _memory_bytes() -> int:
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return 1 << 40
-
-
-def check_declared_size(array: zarr.Array, shard: ShardInfo, name: str, where: str) -> None:
-    """Refuse, before allocating, an array whose stored shape is not the one the manifest records for it, or whose
-    size would not fit in this machine's memory (hostile or damaged metadata)."""
-    entry = shard.arrays.get(name)
-    if entry is not None and list(array.shape) != list(entry["shape"]):
-        raise MangoError(f"{where}: stored shape {list(array.shape)} differs from the manifest's {entry['shape']}")
-    size = int(np.prod(array.shape, dtype=np.float64) * array.dtype.itemsize)
-    if size > _memory_bytes():
-        raise MangoError(f"{where}: declares {size / 2**30:.1f} GiB, more than this machine's memory; refusing "
-                         "to read it")  # fmt: skip
-
-
-def _read_metadata(root: str, rel: str) -> object:
-    where = join(root, rel)
-    if is_url(root):
-        return files.parse_json(files.read_url_bytes(where, "zarr metadata", files.MAX_JSON_BYTES), where)
-    return files.read_json(where, "zarr metadata")
-
-
-def metadata_problems(ds: Dataset, shard: ShardInfo) -> list[str]:
-    """Where a shard's per-array ``zarr.json`` disagrees with its consolidated metadata (Mango reads the latter,
-    plain zarr readers the former, so both must say the same), or cannot be read."""
-    base = join(ds.root, shard.path)
-    try:
-        root = _read_metadata(ds.root, f"{shard.path}/zarr.json")
-        consolidated = root["consolidated_metadata"]["metadata"]
-        if not isinstance(consolidated, dict):
-            raise TypeError("not an object")
-    except MangoError as exc:
-        return [str(exc)]
-    except (OSError, KeyError, TypeError) as exc:
-        return [f"{base}/zarr.json: has no usable consolidated metadata ({type(exc).__name__}: {exc})"]
-    problems = []
-    for name, entry in consolidated.items():
-        if not isinstance(entry, dict):
-            problems.append(f"{base}/zarr.json: consolidated metadata of {name!r} is not an object")
-            continue
-        try:
-            files.component(name.replace("/", "_"), "consolidated metadata name", base)
-            own = _read_metadata(ds.root, f"{shard.path}/{name}/zarr.json")
-        except MangoError as exc:
-            problems.append(str(exc))
-            continue
-        except OSError as exc:
-            problems.append(f"{base}/{name}/zarr.json: cannot be read ({exc})")
-            continue
-        expected = {k: v for k, v in entry.items() if k != "consolidated_metadata"}
-        if isinstance(own, dict):
-            own = {k: v for k, v in own.items() if k != "consolidated_metadata"}
-        if own != expected:
-            problems.append(f"{base}/{name}/zarr.json: differs from the shard's consolidated metadata (which Mango "
-                            "reads); plain zarr readers would see other shapes or codecs")  # fmt: skip
-    return problems
-
-
-def _refuse_links_out(root: str, shard_dir: str) -> None:
-    """A shard (or any file in it) that is a symbolic link leading outside the dataset directory is refused."""
-    base = os.path.realpath(root)
-    for where in [shard_dir, *(os.path.join(d, f) for d, dirs, names in os.walk(shard_dir) for f in names + dirs)]:
-        if os.path.islink(where) or where == shard_dir:
-            real = os.path.realpath(where)
-            if real != base and not real.startswith(base + os.sep):
-                raise MangoError(f"{where}: leads outside the dataset ({real}); refusing to read it")
 
 
 def open_dataset(path: str) -> Dataset:

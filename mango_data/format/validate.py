@@ -14,7 +14,8 @@ from mango_data.format import spec as fmt
 from mango_data.format.deep import check_deep
 from mango_data.format.derived import derived_stats, stats_match
 from mango_data.format.manifest import join
-from mango_data.format.reader import Dataset, check_declared_size, is_image, metadata_problems, open_dataset
+from mango_data.format.reader import Dataset, is_image, open_dataset
+from mango_data.format.shard_files import check_declared_size, metadata_problems
 from mango_data.relabel import RewardSpec, entity_rewards, goal_reward
 
 
@@ -85,7 +86,7 @@ def _check(ds: Dataset, report: ValidationReport) -> None:
         problems.extend(unreadable)
         return
     for shard in ds.shards:
-        problems.extend(metadata_problems(ds, shard))
+        problems.extend(metadata_problems(ds.root, shard))
 
     logical = {name: hashlib.sha256() for name in names}
     full: dict[str, np.ndarray] = {}

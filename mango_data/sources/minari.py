@@ -47,7 +47,7 @@ from mango_data.sources.base import (
     check_finite,
     file_identity,
 )
-from mango_data.sources.maniskill import H5_ERRORS, check_declared, opened_h5
+from mango_data.sources.hdf5 import H5_ERRORS, check_declared, opened_h5
 
 FORMAT = "minari-hdf5"
 METADATA = "metadata.json"
