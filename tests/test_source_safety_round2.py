@@ -33,9 +33,11 @@ def snapshot(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def refuses(root: Path, args: list, says: str, *, out: Path | None = None) -> str:
+def refuses(root: Path, args: list, says: str, *, out: Path | None = None, baseline_kb: int | None = None,
+            margin_mb: int = 150) -> str:  # fmt: skip
     """``mango-data ARGS`` fails with exit 1 and one ``Error:`` line holding ``says`` (the file and the problem),
-    no traceback, no output written, and nothing under ``root`` changed."""
+    no traceback, no output written, nothing under ``root`` (the inputs and their neighbours) changed, and
+    (``baseline_kb`` given) a peak RSS within ``margin_mb`` of the baseline."""
     before = snapshot(root)
     cwd = root.parent / f"{root.name}.cwd"
     cwd.mkdir(exist_ok=True)
@@ -47,6 +49,9 @@ def refuses(root: Path, args: list, says: str, *, out: Path | None = None) -> st
     assert says in run.stderr, run.stderr
     if out is not None:
         assert not out.exists()
+    if baseline_kb is not None:
+        print(f"peak RSS {run.rss_kb / 1024:.1f} MB (baseline {baseline_kb / 1024:.1f} MB): {run.stderr.strip()}")
+        assert run.rss_kb < baseline_kb + margin_mb * 1024, f"peak RSS {run.rss_kb} KB"
     assert snapshot(root) == before, "a file outside the output changed"
     return run.stderr
 

@@ -7,8 +7,8 @@ outside the output byte for byte as it was."""
 
 from __future__ import annotations
 
+import functools
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -19,8 +19,8 @@ import pytest
 
 import mango_data
 from tests import helpers
-from tests.test_source_safety import ONE_LINE_ERROR, mango
-from tests.test_source_safety_round2 import snapshot
+from tests import test_source_safety_round2 as round2
+from tests.test_source_safety import mango
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
@@ -36,26 +36,7 @@ def baseline_kb(tmp_path_factory) -> int:
     return mango("--version", cwd=tmp_path_factory.mktemp("baseline")).rss_kb
 
 
-def refuses(root: Path, args: list, says: str, *, out: Path | None = None, baseline_kb: int | None = None) -> str:
-    """``mango-data ARGS`` fails with exit 1 and one ``Error:`` line holding ``says``, no traceback, no output, no
-    file under ``root`` (the inputs and their neighbours) changed, and (``baseline_kb`` given) a peak RSS within
-    ``RSS_MARGIN_MB`` of the baseline."""
-    before = snapshot(root)
-    cwd = root.parent / f"{root.name}.cwd"
-    cwd.mkdir(exist_ok=True)
-    run = mango(*args, cwd=cwd)
-    assert not run.timed_out, "hung"
-    assert run.returncode == 1, (run.returncode, run.stderr)
-    assert "Traceback" not in run.stderr + run.stdout, run.stderr
-    assert re.match(ONE_LINE_ERROR, run.stderr), run.stderr
-    assert says in run.stderr, run.stderr
-    if out is not None:
-        assert not out.exists()
-    if baseline_kb is not None:
-        print(f"peak RSS {run.rss_kb / 1024:.1f} MB (baseline {baseline_kb / 1024:.1f} MB): {run.stderr.strip()}")
-        assert run.rss_kb < baseline_kb + RSS_MARGIN_MB * 1024, f"peak RSS {run.rss_kb} KB"
-    assert snapshot(root) == before, "a file outside the output changed"
-    return run.stderr
+refuses = functools.partial(round2.refuses, margin_mb=RSS_MARGIN_MB)
 
 
 # ---- declared sizes: checked against the bytes present before anything is allocated ----
