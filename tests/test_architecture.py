@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("mango_data", "mango_learn")
 CLI = ("mango_data.cli", "mango_learn.cli", "mango_data.cli_support")  # and their submodules
-MAX_LINES = 480  # "about 450": split by responsibility, not by count
+MAX_LINES = 400  # split by responsibility, not by count (issue 30, item 5)
 
 
 def _modules() -> dict[str, Path]:
@@ -155,7 +155,7 @@ def test_a_cycle_would_be_found():
     assert "mango_data.files" not in GRAPH["mango_data.errors"]
 
 
-def test_no_file_is_over_about_450_lines():
+def test_no_file_is_over_400_lines():
     long = {name: n for name, path in MODULES.items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
     assert not long, long
 
@@ -167,7 +167,6 @@ FITTING = "mango_learn.training.fitting"  # the one module where training meets 
 LEARNER_CLI_MAY_IMPORT = ("mango_learn", "mango_learn.version", "mango_learn.expert", "mango_learn.sweep",
                           "mango_learn.report", "mango_data.cli_support", "mango_data.errors", "mango_data.numbers",
                           "mango_data.files", "mango_data.factorization")  # fmt: skip
-LEARNER_MAX_LINES = 400
 
 
 def _learner_violations() -> list[tuple[str, str, str]]:
@@ -222,8 +221,3 @@ def test_the_learner_cli_takes_only_exported_names():
              if isinstance(node, ast.ImportFrom) and node.module == "mango_learn" for a in node.names}  # fmt: skip
     assert {"fit", "evaluate", "parse_sets"} <= taken <= set(exported), (taken, exported)
 
-
-def test_no_learner_file_is_over_400_lines():
-    long = {name: n for name, path in MODULES.items()
-            if _is(name, "mango_learn") and (n := len(path.read_text().splitlines())) > LEARNER_MAX_LINES}  # fmt: skip
-    assert not long, long
