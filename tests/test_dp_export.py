@@ -260,7 +260,8 @@ def test_cli(maniskill_ds, tmp_path):
     assert p.stdout.startswith(f"wrote {tmp_path / 'dp'}: LiftBarrier-rf_Agent0_2.zarr, LiftBarrier-rf_Agent1_2.zarr "
                                "(12 rows of 2 episode(s); each episode's final observation")  # fmt: skip
     p = mango("export", maniskill_ds, "--format", "dp-zarr", "--out", tmp_path / "dp2", "--rate", "5")
-    assert p.returncode == 1 and "--rate applies to --format mcap only" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 1 and "--rate applies to --format mcap and lerobot; a dp-zarr export has no clock" \
+        in p.stderr and "Traceback" not in p.stderr
     p = mango("export", maniskill_ds, "--format", "dp-zarr", "--out", tmp_path / "dp")
     assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1 and "pass --force" in p.stderr
     assert "dp-zarr" in mango("export", "--help").stdout

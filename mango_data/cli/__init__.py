@@ -280,9 +280,15 @@ def plot(path: str, out: str, kind: str, episode: int) -> None:
     click.echo(f"wrote {out} ({drawn})")
 
 
+# The clock options each export format takes, and why a format without one has none.
+EXPORT_CLOCK = {"mcap": ("--rate", "--start-time"), "dp-zarr": (), "lerobot": ("--rate",), "minari": ()}
+NO_CLOCK = {"mcap": "", "lerobot": "a LeRobot dataset's frames start at 0 s",
+            "dp-zarr": "a dp-zarr export has no clock", "minari": "a Minari dataset has no clock"}  # fmt: skip
+
+
 @cli.command()
 @click.argument("path")
-@click.option("--format", "fmt_name", type=click.Choice(["mcap", "dp-zarr", "lerobot", "minari"]), default="mcap",
+@click.option("--format", "fmt_name", type=click.Choice(list(EXPORT_CLOCK)), default="mcap",
               show_default=True, help="mcap: one MCAP file for Foxglove; dp-zarr: RoboFactory's Diffusion Policy "
               "zarr, one per agent; lerobot: a LeRobotDataset v3 directory; minari: a Minari dataset directory.")
 @click.option("--out", "-o", required=True, help="FILE.mcap to write, or (dp-zarr) the directory of per-agent zarrs, "
@@ -304,6 +310,12 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
     from mango_data.curation.export import export_mcap
     from mango_data.format.reader import open_dataset
 
+    rate_given = click.get_current_context().get_parameter_source("rate") != click.core.ParameterSource.DEFAULT
+    for flag, given in (("--rate", rate_given), ("--start-time", start_time is not None)):
+        if given and flag not in EXPORT_CLOCK[fmt_name]:
+            takes = " and ".join(f for f, flags in EXPORT_CLOCK.items() if flag in flags)
+            raise MangoError(f"{flag} applies to --format {takes}{' only' if ' and ' not in takes else ''}; "
+                             f"{NO_CLOCK[fmt_name]}")  # fmt: skip
     chosen = None
     if episodes:
         try:
@@ -314,8 +326,6 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
         from mango_data.curation.lerobot_export import export_lerobot
 
         require("lerobot")
-        if start_time is not None:
-            raise MangoError("--start-time applies to --format mcap only; a LeRobot dataset's frames start at 0 s")
         result = export_lerobot(open_dataset(path), files.local_path(out, "--out"), chosen, force, fps=rate)
         videos = f", {len(result['videos'])} video(s) ({result['codec']})" if result["videos"] else ""
         click.echo(f"wrote {out}: {result['rows']:,} frames of {result['episodes']} episode(s) at {result['fps']} "
@@ -324,10 +334,6 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
     if fmt_name == "minari":
         from mango_data.curation.minari_export import export_minari
 
-        if click.get_current_context().get_parameter_source("rate") != click.core.ParameterSource.DEFAULT:
-            raise MangoError("--rate applies to --format mcap and lerobot; a Minari dataset has no clock")
-        if start_time is not None:
-            raise MangoError("--start-time applies to --format mcap only; a Minari dataset has no clock")
         result = export_minari(open_dataset(path), files.local_path(out, "--out"), chosen, force)
         click.echo(f"wrote {out}: {result['episodes']} episode(s), {result['steps']:,} steps; open it with "
                    f"MINARI_DATASETS_PATH={Path(out).parent} and minari.load_dataset({Path(out).name!r})")  # fmt: skip
@@ -335,10 +341,6 @@ def export(path: str, fmt_name: str, out: str, episodes: str | None, rate: float
     if fmt_name == "dp-zarr":
         from mango_data.curation.dp_export import export_dp_zarr
 
-        if click.get_current_context().get_parameter_source("rate") != click.core.ParameterSource.DEFAULT:
-            raise MangoError("--rate applies to --format mcap only; a dp-zarr export has no clock")
-        if start_time is not None:
-            raise MangoError("--start-time applies to --format mcap only; a dp-zarr export has no clock")
         result = export_dp_zarr(open_dataset(path), files.local_path(out, "--out"), chosen, force)
         dropped = ("; each episode's final observation (no action) left out, as RoboFactory's pipeline does"
                    if result["dropped_rows"] else "")  # fmt: skip
