@@ -218,6 +218,25 @@ def make_data(args: argparse.Namespace) -> tuple[Path, dict[str, Path]]:
     return npz, converted
 
 
+def reuse_runs(previous: Path, runs_dir: Path, only: set[str] | None) -> set[str]:
+    """Write the per-seed results of ``previous`` (a result JSON of this script) for every label not in ``only`` as
+    ``runs_dir``'s result files, where none exists: those runs are then aggregated as recorded, not rerun. Returns
+    the labels reused."""
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    reused = set()
+    for name, entry in json.loads(previous.read_text())["runs"].items():
+        if only and name in only:
+            continue
+        reused.add(name)
+        for record in entry["runs"]:
+            record = dict(record)
+            res = runs_dir / f"{name}-s{record.pop('seed')}.json"
+            if not res.exists():
+                res.write_text(json.dumps(record))
+                log(f"{name}: reusing {previous.name}'s seed result ({res.name})")
+    return reused
+
+
 def welch(a: list[float], b: list[float]) -> dict:
     import numpy as np
     from scipy import stats
@@ -301,6 +320,9 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="launch nothing: aggregate the run results already in WORKDIR/runs (missing seeds left out)",
     )
+    p.add_argument("--reuse-runs", type=Path, metavar="JSON",
+                   help="a result JSON of this script: its runs of labels not in --only become WORKDIR/runs' result "
+                   "files (where none exists), so one side can be rerun against the other's recorded seeds")
     p.add_argument("--json", type=Path, help="also write the result here")
     p.add_argument("--png", type=Path, help="learning curves")
     # worker modes (internal)
@@ -337,10 +359,11 @@ def main(argv: list[str] | None = None) -> None:
                   "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
                   "JAX_PLATFORMS": "cpu"}  # fmt: skip
     only = set(args.only.split(",")) if args.only else None
+    reused = reuse_runs(args.reuse_runs, args.workdir / "runs", only) if args.reuse_runs else set()
     jobs = []
     for framework, algo, fact in spec["runs"]:
         name = label(framework, algo, fact)
-        if only and name not in only:
+        if only and name not in only and name not in reused:
             continue
         for seed in seeds:
             res = args.workdir / "runs" / f"{name}-s{seed}.json"
@@ -355,7 +378,7 @@ def main(argv: list[str] | None = None) -> None:
     def work(job):
         name, seed, res, cmd = job
         if not res.exists():
-            if args.no_train:
+            if args.no_train or name in reused:
                 log(f"{name} seed {seed}: no result, left out")
                 return None
             run(cmd, env=one_thread)

@@ -128,3 +128,22 @@ def test_side_by_side_sees_another_process_on_its_cpus():
         spinner.wait()
     assert loaded.share >= 0.7 / len(os.sched_getaffinity(0)), (quiet, loaded.share)
     assert loaded.share > quiet
+
+
+def test_reference_learning_reuses_one_sides_recorded_seeds(tmp_path):
+    """``--reuse-runs``: the recorded seeds of every label not rerun become result files (an existing file is kept,
+    a label being rerun is not written), so one side can be rerun against the other's recorded runs."""
+    from benchmarks.reference_learning import reuse_runs
+
+    previous = tmp_path / "previous.json"
+    runs = {"ogbench-hiql": {"runs": [{"seed": 0, "final_success": 0.48}, {"seed": 1, "final_success": 0.04}]},
+            "mango-ihiql-1x2": {"runs": [{"seed": 0, "final_success": 0.4}]}}  # fmt: skip
+    previous.write_text(json.dumps({"runs": runs}))
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    (runs_dir / "ogbench-hiql-s1.json").write_text('{"final_success": 0.5}')
+    reused = reuse_runs(previous, runs_dir, {"mango-ihiql-1x2"})
+    assert reused == {"ogbench-hiql"}
+    assert json.loads((runs_dir / "ogbench-hiql-s0.json").read_text()) == {"final_success": 0.48}
+    assert json.loads((runs_dir / "ogbench-hiql-s1.json").read_text()) == {"final_success": 0.5}
+    assert sorted(p.name for p in runs_dir.iterdir()) == ["ogbench-hiql-s0.json", "ogbench-hiql-s1.json"]
