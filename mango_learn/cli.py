@@ -23,6 +23,35 @@ def _default(name: str, settings: type = TrainConfig) -> str:
     return f"{value:,}" if isinstance(value, int) and value >= 10_000 else str(value)
 
 
+def per_algorithm_default(field: str) -> str:
+    """Each algorithm's default of its Config ``field``, grouped: ``3e-4 (gcmbc, icrl, ...), 5e-4 (gcomiga)``. Read
+    from the agents' Configs, so it imports torch: only when a help text is shown (``AlgorithmDefaultOption``)."""
+    try:
+        from mango_learn.agents import AGENTS
+    except ImportError:  # a data-only install: no torch, so no agents to ask
+        return "its Config's"
+    by_value: dict[str, list[str]] = {}
+    for name, agent in AGENTS.items():
+        by_value.setdefault(f"{getattr(agent.Config, field):g}", []).append(name)
+    return ", ".join(f"{value} ({', '.join(names)})" for value, names in by_value.items())
+
+
+class AlgorithmDefaultOption(click.Option):
+    """An option whose default is the algorithm's own (a field of its Config): the help text ends with each
+    algorithm's value, read from the Configs when the help is shown, never restated here."""
+
+    def __init__(self, *args, config_field: str, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.config_field = config_field
+
+    def get_help_record(self, ctx: click.Context) -> tuple[str, str] | None:
+        record = super().get_help_record(ctx)
+        if record is None:
+            return None
+        defaults = per_algorithm_default(self.config_field)
+        return record[0], f"{record[1]} [default: the algorithm's Config.{self.config_field}: {defaults}]"
+
+
 @click.group(cls=MangoGroup)
 @click.version_option(__version__, prog_name="mango-learn")
 def cli() -> None:
@@ -37,8 +66,7 @@ def cli() -> None:
 @click.option("--batch-size", type=COUNT,
               help=f"Rows per batch [default: {_default('batch_size')}, or the algorithm's own: its Config.train].")
 @click.option("--hidden", help="MLP widths, e.g. 512,512,512.")
-@click.option("--lr", type=POSITIVE,
-              help="Adam learning rate [default: the algorithm's config's lr: 3e-4, gcomiga 5e-4].")
+@click.option("--lr", type=POSITIVE, cls=AlgorithmDefaultOption, config_field="lr", help="Adam learning rate.")
 @click.option("--seed", type=SEED, help=f"Seed [default: {_default('seed')}].")
 @click.option("--device", type=click.Choice(TrainConfig.choices("device")), help=f"[default: {_default('device')}]")
 @click.option("--precision", type=click.Choice(TrainConfig.choices("precision")),

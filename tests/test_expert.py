@@ -117,7 +117,14 @@ def test_expert_cli_errors(tmp_path):
     r = runner.invoke(cli, ["expert", "train", "--out", str(tmp_path / "none"), "--resume"])
     assert r.exit_code == 1 and "no expert run to resume" in r.output
     r = runner.invoke(cli, ["expert", "train", "--out", str(tmp_path / "x"), "--env", "online-humanoid-xy-v0"])
-    assert r.exit_code == 1 and "only online-ant-xy-v0" in r.output
+    assert r.exit_code == 1
+    assert r.output == "Error: expert.env 'online-humanoid-xy-v0': only online-ant-xy-v0 is known\n"
+    r = runner.invoke(cli, ["expert", "train", "--out", str(tmp_path / "x"), "--envs", "3"])
+    assert r.exit_code == 1 and r.output.startswith("Error: expert.envs 3: must divide expert.checkpoint_every (")
+    with pytest.raises(MangoError, match=r"^expert\.envs 3: must divide expert\.checkpoint_every \(100\) and "
+                                         r"expert\.eval_every \(300\)$"):
+        train_expert(tmp_path / "x", _tiny(envs=3))
+    assert not (tmp_path / "x").exists()
     r = runner.invoke(cli, ["expert", "train", "--out", str(tmp_path / "x"), "--set", "nope=1"])
     assert r.exit_code == 1 and "--set nope: unknown field" in r.output
     (tmp_path / "busy").mkdir()

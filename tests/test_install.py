@@ -128,6 +128,9 @@ def test_a_command_that_needs_an_extra_names_it(data_only, cli, args, needs, tmp
 def test_the_learners_help_works_without_torch(data_only):
     assert "fit" in ok(data_only("mango_learn.cli", "--help"))
     assert "mango-learn" in ok(data_only("mango_learn.cli", "--version"))
+    # --lr's per-algorithm defaults come from the agents' Configs, which need torch: without it, the help says so
+    assert "[default: the algorithm's Config.lr: its Config's]" in " ".join(ok(data_only("mango_learn.cli", "fit",
+                                                                                           "--help")).split())
 
 
 SIM = ("mujoco", "ogbench", "dm_control")  # the sim extra's own packages (ManiSkill brings Gymnasium itself)

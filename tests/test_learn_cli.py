@@ -50,6 +50,18 @@ def test_fit_writes_a_run_directory(antmaze_4x2, tmp_path):
     assert not (run / "checkpoints").exists() or not any((run / "checkpoints").iterdir())
 
 
+def test_fit_help_reads_each_algorithms_learning_rate_from_its_config(monkeypatch):
+    """``--lr``'s default is the algorithm's Config.lr; the help shows each algorithm's, read when it is shown."""
+
+    def help_text() -> str:  # without the spaces and line breaks of click's wrapping (which breaks at hyphens)
+        return "".join(CliRunner().invoke(cli, ["fit", "--help"]).output.split())
+
+    assert ("[default:thealgorithm'sConfig.lr:0.0003(gcmbc,icrl,ihiql,hiql-ctde,gcomar,igcivl,gcivl-ctde),"
+            "0.0005(gcomiga)]") in help_text()
+    monkeypatch.setattr(AGENTS["gcmbc"].Config, "lr", 1e-3)
+    assert "Config.lr:0.001(gcmbc),0.0003(icrl," in help_text()
+
+
 def test_errors_are_one_line(antmaze_2x4, tmp_path):
     cases = [
         (["fit", "hiql", str(antmaze_2x4), "--out", tmp_path / "a"], "unknown algorithm 'hiql'; known: gcmbc"),

@@ -136,9 +136,10 @@ def train_expert(
     else:
         config = config or ExpertConfig()
         if config.env != EXPERT_ENV:
-            raise MangoError(f"--env {config.env!r}: only {EXPERT_ENV} is known")
+            raise MangoError(f"expert.env {config.env!r}: only {EXPERT_ENV} is known")
         if config.checkpoint_every % config.envs or config.eval_every % config.envs:
-            raise MangoError(f"--envs {config.envs}: must divide checkpoint_every and eval_every")
+            raise MangoError(f"expert.envs {config.envs}: must divide expert.checkpoint_every "
+                             f"({config.checkpoint_every}) and expert.eval_every ({config.eval_every})")
         with run_files.new_run(out, force) as claim:
             claim.clear()
             run = _new(out, config, sac_config or SACConfig())
