@@ -3,8 +3,9 @@
 The rules, built once:
 
 - **Inputs are regular files.** A FIFO, a device or a socket is refused without being opened for reading (it could
-  block forever or stream without end); a symbolic link is followed (provenance records the file's name as
-  given, its size and its sha256, never a path).
+  block forever or stream without end); a symbolic link given by the user is followed (provenance records the
+  file's name as given, its size and its sha256, never a path); a file a dataset declares as its own regular file
+  is opened with ``follow_links=False``, so no link swapped in after a check is followed either.
 - **Structured inputs are bounded.** JSON and TOML files are refused past a size and a nesting depth before they are
   parsed.
 - **Names from users or files are single path components** (``split --names``, camera and topic names, …): no
@@ -20,6 +21,7 @@ The rules, built once:
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -158,26 +160,35 @@ def _kind(mode: int) -> str:
     return "special file"
 
 
-def open_regular(path: str | os.PathLike, what: str):
+def open_regular(path: str | os.PathLike, what: str, follow_links: bool = True):
     """``path`` opened for binary reading if it is a regular file: ``regular_file`` refuses a FIFO, a device or a
     socket without opening it, the open itself does not block (``O_NONBLOCK``) and the open descriptor is checked
-    again, so a FIFO swapped in meanwhile is refused too. The caller closes the file."""
-    resolved = regular_file(path, what)
+    again, so a FIFO swapped in meanwhile is refused too. With ``follow_links=False`` a symbolic link in ``path``'s
+    place is refused by the open itself (``O_NOFOLLOW``), so one swapped in after a caller's check is refused too.
+    The caller closes the file."""
+    opened = regular_file(path, what) if follow_links else Path(path)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | (0 if follow_links else getattr(os, "O_NOFOLLOW", 0))
     try:
-        fd = os.open(resolved, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        fd = os.open(opened, flags)
     except OSError as exc:
+        if exc.errno == errno.ELOOP and not follow_links:
+            raise MangoError(f"{path}: is a symbolic link; refusing to read it as {what}") from None
+        if exc.errno == errno.ENOENT:
+            raise MangoError(f"{path}: no such file") from None
         raise MangoError(f"{path}: cannot be read ({exc.strerror})") from None
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
         os.close(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise MangoError(f"{path}: is a directory; expected a file ({what})")
         raise MangoError(f"{path}: is not a regular file (a {_kind(st.st_mode)}); refusing to read it as {what}")
     return os.fdopen(fd, "rb")
 
 
-def read_bytes(path: str | os.PathLike, what: str, limit: int) -> bytes:
+def read_bytes(path: str | os.PathLike, what: str, limit: int, follow_links: bool = True) -> bytes:
     """The bytes of the regular file ``path`` (``open_regular``), refused past ``limit`` bytes without reading
     them."""
-    with open_regular(path, what) as f:
+    with open_regular(path, what, follow_links) as f:
         size = os.fstat(f.fileno()).st_size
         if size > limit:
             raise MangoError(f"{path}: {size:,} bytes, more than the {limit:,} a {what} may have")
@@ -228,8 +239,9 @@ def parse_json(text: str | bytes, where: str, limit: int = MAX_JSON_BYTES) -> ob
     return obj
 
 
-def read_json(path: str | os.PathLike, what: str = "JSON file", limit: int = MAX_JSON_BYTES) -> object:
-    return parse_json(read_bytes(path, what, limit), str(path), limit)
+def read_json(path: str | os.PathLike, what: str = "JSON file", limit: int = MAX_JSON_BYTES,
+              follow_links: bool = True) -> object:  # fmt: skip
+    return parse_json(read_bytes(path, what, limit, follow_links), str(path), limit)
 
 
 def parse_toml(text: str, where: str, limit: int = MAX_TOML_BYTES) -> dict:

@@ -21,6 +21,7 @@ import mango_data
 from mango_data.cli import cli
 from mango_data.convert.entities import EntityOptions, convert_entities
 from mango_data.curation import lerobot_export
+from mango_data.errors import MangoError
 from mango_data.relabel import GoalStages
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, SourceFile
 
@@ -419,6 +420,19 @@ def test_bad_input_is_refused_in_one_line(entity_export, tmp_path, case):
     edit(tmp_path / "lr")
     fails(says, "convert", tmp_path / "lr", "--out", tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
+
+
+def test_a_mark_swapped_for_a_link_after_the_check_is_refused(entity_export, tmp_path, monkeypatch):
+    """The race: meta/mango.json is a regular file when find_mark looks, and a link to a file outside when it is
+    read (simulated by the look answering 'not a link'). The read itself refuses to follow it (O_NOFOLLOW)."""
+    shutil.copytree(entity_export, tmp_path / "lr")
+    _mark_as(_linked_mark)(tmp_path / "lr")
+    monkeypatch.setattr(Path, "is_symlink", lambda self: False)
+    from mango_data.sources.mango_lerobot import find_mark
+
+    with pytest.raises(MangoError, match=r"meta/mango\.json: is a symbolic link; refusing to read it as Mango "
+                                         r"meta/mango\.json$"):
+        find_mark(tmp_path / "lr")
 
 
 def test_the_mark_is_bounded_in_size(entity_export, tmp_path, monkeypatch):

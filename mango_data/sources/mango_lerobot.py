@@ -110,7 +110,8 @@ def find_mark(path: str | os.PathLike) -> ExportMark | None:
         if own.is_symlink():
             raise MangoError(f"{own}: is a symbolic link; a Mango export's {MANGO_META} is a regular file, refusing "
                              "to read it")  # fmt: skip
-        mark, where = files.read_json(own, f"Mango {MANGO_META}", MARK_BYTES), str(own)
+        # no links followed by the read itself either: a link swapped in after the check above is refused too
+        mark, where = files.read_json(own, f"Mango {MANGO_META}", MARK_BYTES, follow_links=False), str(own)
     elif legacy is None:
         return None
     else:
