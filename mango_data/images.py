@@ -47,13 +47,11 @@ def resize_description(fit: str) -> str:
     return _RESIZE[check_fit(fit)]
 
 
-def resize_frames(frames: np.ndarray, size: int, fit: str = DEFAULT_FIT) -> np.ndarray:
-    """uint8 [L, H, W, 3] → uint8 [L, size, size, 3], a non-square frame fitted by ``fit`` (crop, pad, stretch)."""
-    check_fit(fit, "image fit")
-    h, w = frames.shape[1:3]
+def fit_frame(frame: np.ndarray, size: int, fit: str = DEFAULT_FIT) -> np.ndarray:
+    """One uint8 [H, W, 3] frame → uint8 [size, size, 3], fitted by ``fit`` (``fit`` already checked)."""
+    h, w = frame.shape[:2]
     if (h, w) == (size, size):
-        return np.ascontiguousarray(frames)
-    out = np.zeros((frames.shape[0], size, size, 3), dtype=np.uint8)
+        return np.array(frame, dtype=np.uint8, order="C")
     box, target, at = None, (size, size), (0, 0)
     if h != w and fit == "crop":
         side = min(h, w)
@@ -63,7 +61,20 @@ def resize_frames(frames: np.ndarray, size: int, fit: str = DEFAULT_FIT) -> np.n
         scale = size / max(h, w)
         target = (max(1, round(w * scale)), max(1, round(h * scale)))
         at = ((size - target[1]) // 2, (size - target[0]) // 2)  # (row, column) of the frame's top-left corner
+    img = np.asarray(Image.fromarray(frame).resize(target, Image.Resampling.BOX, box=box))
+    if target == (size, size):
+        return np.ascontiguousarray(img)
+    out = np.zeros((size, size, 3), dtype=np.uint8)
+    out[at[0] : at[0] + target[1], at[1] : at[1] + target[0]] = img
+    return out
+
+
+def resize_frames(frames: np.ndarray, size: int, fit: str = DEFAULT_FIT) -> np.ndarray:
+    """uint8 [L, H, W, 3] → uint8 [L, size, size, 3], a non-square frame fitted by ``fit`` (crop, pad, stretch)."""
+    check_fit(fit, "image fit")
+    if frames.shape[1:3] == (size, size):
+        return np.ascontiguousarray(frames)
+    out = np.empty((frames.shape[0], size, size, 3), dtype=np.uint8)
     for i, frame in enumerate(frames):
-        img = np.asarray(Image.fromarray(frame).resize(target, Image.Resampling.BOX, box=box))
-        out[i, at[0] : at[0] + target[1], at[1] : at[1] + target[0]] = img
+        out[i] = fit_frame(frame, size, fit)
     return out

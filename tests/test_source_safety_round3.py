@@ -600,3 +600,38 @@ def test_an_episode_of_frames_beyond_this_machines_memory_is_refused_before_it_i
     with pytest.raises(MangoError, match=r"log\.mcap: /arm/wrist/image_raw: \d+ ticks of \(6, 8, 3\) frames would take "
                                          r"[\d,]+ bytes, more than this machine's 1,000"):  # fmt: skip
         mapped.frames.read("wrist", 0)
+
+
+def test_frames_are_fitted_as_they_are_decoded_so_memory_is_bounded_by_the_output(tmp_path, monkeypatch):
+    """Videos and MCAP logs give each frame to the converter fitted to --image-size as it is decoded
+    (``FrameReader.read_fitted``): the same bytes as fitting the whole episode afterwards, every fit, but an episode is
+    never held at its source resolution, so one that fits in memory only at the output's size still converts."""
+    from mango_data import sizes
+    from mango_data.errors import MangoError
+    from mango_data.images import resize_frames
+    from mango_data.sources.lerobot import load_lerobot
+    from mango_data.sources.mcap import read_mapped_mcap
+    from tests import robot_logs
+
+    h5 = helpers.maniskill_h5(tmp_path / "src" / "LiftBarrier-rf.h5", [4, 5], height=64, width=64)
+    assert mango("convert", h5, "--out", tmp_path / "ds", "--image-size", 64, cwd=tmp_path).returncode == 0
+    run = mango("export", tmp_path / "ds", "--format", "lerobot", "--out", tmp_path / "lr", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    (tmp_path / "lr/meta/mango.json").unlink()  # a LeRobot dataset Mango did not make
+    lerobot = load_lerobot(tmp_path / "lr")
+    log = robot_logs.ros2_log(tmp_path / "log.mcap").path
+    (tmp_path / "map.toml").write_text(robot_logs.ROS2_MAPPING.format(by="topic"))
+    mapped = read_mapped_mcap([log], tmp_path / "map.toml")
+    camera = lerobot.cameras[0].name
+    for frames, name, size in ((lerobot.frames, camera, 16), (mapped.frames, "wrist", 4)):
+        whole = frames.read(name, 0)
+        assert whole.shape[1:3] != (size, size)
+        for fit in ("crop", "pad", "stretch"):
+            fitted = frames.read_fitted(name, 0, size, fit)
+            assert fitted.shape == (len(whole), size, size, 3)
+            np.testing.assert_array_equal(fitted, resize_frames(whole, size, fit))
+        with monkeypatch.context() as m:  # room for the fitted episode, not for the one at the source's size
+            m.setattr(sizes, "memory_bytes", lambda limit=whole.nbytes - 1: limit)
+            with pytest.raises(MangoError, match=r"refusing to allocate them$"):
+                frames.read(name, 0)
+            assert frames.read_fitted(name, 0, size, "crop").shape == (len(whole), size, size, 3)

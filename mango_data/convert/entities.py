@@ -31,7 +31,7 @@ from mango_data.format.writer import (
     agent_views,
     writer_workers,
 )
-from mango_data.images import DEFAULT_FIT, check_fit, resize_description, resize_frames
+from mango_data.images import DEFAULT_FIT, check_fit, resize_description
 from mango_data.recipes import Recipe
 from mango_data.relabel import GoalSampling, GoalStages, RewardSpec, entity_rewards, relabel_rows
 from mango_data.sources import load_entity_source
@@ -59,7 +59,7 @@ def _episode_frames(reader: FrameReader, cameras: tuple[str, ...], episode: int,
                     fit: str) -> dict[str, np.ndarray]:  # fmt: skip
     """One episode's frames of every camera at ``size``, fitted by ``fit`` (run in a worker thread: PIL and the zarr
     codecs release the GIL)."""
-    return {c: resize_frames(reader.read(c, episode), size, fit) for c in cameras}
+    return {c: reader.read_fitted(c, episode, size, fit) for c in cameras}
 
 
 class _Frames:

@@ -11,6 +11,7 @@ import numpy as np
 
 from mango_data import files
 from mango_data.errors import MangoError
+from mango_data.images import resize_frames
 from mango_data.numbers import FLOAT32_MAX
 
 
@@ -60,6 +61,12 @@ class FrameReader:
 
     def read(self, camera: str, episode: int) -> np.ndarray:
         raise NotImplementedError
+
+    def read_fitted(self, camera: str, episode: int, size: int, fit: str) -> np.ndarray:
+        """The same frames fitted to uint8 [rows, size, size, 3] (``mango_data.images``). Readers that decode frame
+        by frame (videos, MCAP logs) override it to fit each frame as it is decoded, so an episode is never held at
+        its source resolution: memory is bounded by the output's size, not by what the source declares."""
+        return resize_frames(self.read(camera, episode), size, fit)
 
 
 @dataclass(frozen=True)

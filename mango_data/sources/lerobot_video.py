@@ -11,6 +11,7 @@ import numpy as np
 
 from mango_data import sizes
 from mango_data.errors import MangoError, one_line
+from mango_data.images import check_fit, fit_frame
 from mango_data.sources.base import FrameReader, open_regular
 
 TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s between a frame's timestamp and the query
@@ -25,11 +26,14 @@ def av_module():
     return av
 
 
-def decode_frames(path: str, start_s: float, length: int, fps: float, size: tuple[int, int], what: str) -> np.ndarray:
+def decode_frames(path: str, start_s: float, length: int, fps: float, size: tuple[int, int], what: str,
+                  fitted: tuple[int, str] | None = None) -> np.ndarray:  # fmt: skip
     """``length`` RGB frames [length, H, W, 3] of the mp4 ``path`` from ``start_s`` seconds, one every 1/fps s (each
-    within ``TOLERANCE_S`` of its time), or a MangoError naming the file."""
+    within ``TOLERANCE_S`` of its time), or a MangoError naming the file. With ``fitted`` (S, fit) each frame is
+    fitted to S×S as it is decoded (``mango_data.images.fit_frame``), and only [length, S, S, 3] is held."""
     av = av_module()
     h, w = size
+    oh, ow = (fitted[0], fitted[0]) if fitted else (h, w)
     got = np.zeros(length, dtype=bool)
     with open_regular(path, "a LeRobot video file") as f:
         try:
@@ -40,8 +44,8 @@ def decode_frames(path: str, start_s: float, length: int, fps: float, size: tupl
                 declared = (stream.codec_context.height, stream.codec_context.width)
                 if declared != (h, w):  # before a frame is decoded: a header may declare a huge frame
                     raise MangoError(f"{path}: its video is {declared[0]}x{declared[1]}; info.json says {h}x{w}")
-                sizes.check_memory(length * h * w * 3, path, f"{what}: {length:,} frames of {h}x{w}")
-                out = np.empty((length, h, w, 3), dtype=np.uint8)
+                sizes.check_memory(length * oh * ow * 3, path, f"{what}: {length:,} frames of {oh}x{ow}")
+                out = np.empty((length, oh, ow, 3), dtype=np.uint8)
                 if start_s > 0:
                     container.seek(int(start_s / stream.time_base), stream=stream, backward=True, any_frame=False)
                 for frame in container.decode(stream):
@@ -55,7 +59,8 @@ def decode_frames(path: str, start_s: float, length: int, fps: float, size: tupl
                         continue
                     if (frame.height, frame.width) != (h, w):
                         raise MangoError(f"{path}: frames are {frame.height}x{frame.width}; info.json says {h}x{w}")
-                    out[k] = frame.to_ndarray(format="rgb24")
+                    pixels = frame.to_ndarray(format="rgb24")
+                    out[k] = pixels if fitted is None else fit_frame(pixels, *fitted)
                     got[k] = True
         except MangoError:
             raise
@@ -83,3 +88,10 @@ class LeRobotFrames(FrameReader):
         paths, starts = self.videos[key]
         return decode_frames(paths[episode], starts[episode], self.lengths[episode], self.fps, self.sizes[key],
                              f"episode {episode} of {key!r}")  # fmt: skip
+
+    def read_fitted(self, camera: str, episode: int, size: int, fit: str) -> np.ndarray:
+        check_fit(fit, "image fit")
+        key = self.keys[camera]
+        paths, starts = self.videos[key]
+        return decode_frames(paths[episode], starts[episode], self.lengths[episode], self.fps, self.sizes[key],
+                             f"episode {episode} of {key!r}", (size, fit))  # fmt: skip

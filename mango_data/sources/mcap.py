@@ -51,6 +51,7 @@ from mango_data import sizes
 from mango_data.dtypes import check_dtype
 from mango_data.errors import MangoError, one_line
 from mango_data.format.codecs import ChunkTooLarge, zstd_header
+from mango_data.images import check_fit, fit_frame
 from mango_data.sources.base import Camera, FrameReader, MultiEntitySource, check_finite, file_identity, open_regular
 from mango_data.sources.mcap_decode import (
     MAX_IMAGE_MESSAGE_BYTES,
@@ -220,19 +221,29 @@ class McapFrames(FrameReader):
     episodes: tuple[tuple[Path, dict[str, np.ndarray]], ...]
 
     def read(self, camera: str, episode: int) -> np.ndarray:
+        return self._held(camera, episode, None)
+
+    def read_fitted(self, camera: str, episode: int, size: int, fit: str) -> np.ndarray:
+        check_fit(fit, "image fit")
+        return self._held(camera, episode, (size, fit))
+
+    def _held(self, camera: str, episode: int, fitted: tuple[int, str] | None) -> np.ndarray:
+        """The episode's frames, each distinct frame decoded once (and fitted to ``fitted``'s size as it is
+        decoded, so only one is held at the log's resolution), then held on every tick that shows it."""
         path, ticks = self.episodes[episode]
         times, topic = ticks[camera], self.topics[camera]
         wanted = np.unique(times)
-        keep, frames = set(wanted.tolist()), {}
+        keep, frames, shapes = set(wanted.tolist()), {}, set()
         decoders = Decoders(path)
         for schema, channel, message in records(path, [topic], (int(wanted[0]), int(wanted[-1]))):
             if message.log_time in keep:  # of equal times the file's last, as the clock's hold took
                 where = f"{path}: the message on {topic} at log time {message.log_time} ns"
                 payload = decoders.decode(schema, channel, message, MAX_IMAGE_MESSAGE_BYTES)
-                frames[message.log_time] = frame_pixels(payload, image_kind(schema.name if schema else "", where),
-                                                        where)  # fmt: skip
+                frame = frame_pixels(payload, image_kind(schema.name if schema else "", where), where)
+                shapes.add(frame.shape)
+                frames[message.log_time] = frame if fitted is None else fit_frame(frame, *fitted)
         missing = keep - set(frames)
-        if missing or len({f.shape for f in frames.values()}) != 1:
+        if missing or len(shapes) != 1:
             raise MangoError(f"{path}: {topic} changed since it was read (a frame at log time "
                              f"{min(missing) if missing else wanted[0]} ns is gone or resized)")  # fmt: skip
         first = next(iter(frames.values()))  # each distinct frame is decoded once, then held on every tick
