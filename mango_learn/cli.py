@@ -24,14 +24,16 @@ def _default(name: str, settings: type = TrainConfig) -> str:
 
 
 def per_algorithm_default(field: str) -> str:
-    """Each algorithm's default of its Config ``field``, grouped: ``3e-4 (gcmbc, icrl, ...), 5e-4 (gcomiga)``. Read
-    from the agents' Configs, so it imports torch: only when a help text is shown (``AlgorithmDefaultOption``)."""
+    """Each algorithm's default of its Config ``field``, grouped: ``3e-4 (gcmbc, icrl, ...), 5e-4 (gcomiga)``, read
+    from the agents' Configs (``AlgorithmDefaultOption``, when a help text is shown)."""
+    import mango_learn
+
     try:
-        from mango_learn.agents import AGENTS
+        registry = mango_learn.agents.AGENTS
     except ImportError:  # a data-only install: no torch, so no agents to ask
         return "its Config's"
     by_value: dict[str, list[str]] = {}
-    for name, agent in AGENTS.items():
+    for name, agent in registry.items():
         by_value.setdefault(f"{getattr(agent.Config, field):g}", []).append(name)
     return ", ".join(f"{value} ({', '.join(names)})" for value, names in by_value.items())
 
