@@ -570,12 +570,9 @@ def test_fuzzed_robot_logs_import_or_are_one_line(robot_sources, tmp_path):
 # ---- frames: an episode that could not fit in memory is refused before it is allocated ----
 
 
-def test_an_episode_of_frames_beyond_this_machines_memory_is_refused_before_it_is_allocated(tmp_path, monkeypatch):
-    """A video codec, or an image held on every tick of a fast clock, fills an episode's frames far beyond any ratio
-    of its bytes, so the bound there is this machine's memory (here pretended to be 1,000 bytes): one line naming the
-    file instead of numpy's MemoryError or the OOM killer. Python API: a CLI's machine cannot be made smaller."""
-    from mango_data import sizes
-    from mango_data.errors import MangoError
+def _video_and_log_sources(tmp_path: Path):
+    """A LeRobot dataset Mango did not make (64x64 AV1 videos, 5 frames in episode 0) and a ROS 2 log mapped with a
+    6x8 wrist camera: (the LeRobot source, the MCAP source, the LeRobot camera's name)."""
     from mango_data.sources.lerobot import load_lerobot
     from mango_data.sources.mcap import read_mapped_mcap
     from tests import robot_logs
@@ -588,8 +585,17 @@ def test_an_episode_of_frames_beyond_this_machines_memory_is_refused_before_it_i
     lerobot = load_lerobot(tmp_path / "lr")
     log = robot_logs.ros2_log(tmp_path / "log.mcap").path
     (tmp_path / "map.toml").write_text(robot_logs.ROS2_MAPPING.format(by="topic"))
-    mapped = read_mapped_mcap([log], tmp_path / "map.toml")
-    camera = lerobot.cameras[0].name
+    return lerobot, read_mapped_mcap([log], tmp_path / "map.toml"), lerobot.cameras[0].name
+
+
+def test_an_episode_of_frames_beyond_this_machines_memory_is_refused_before_it_is_allocated(tmp_path, monkeypatch):
+    """A video codec, or an image held on every tick of a fast clock, fills an episode's frames far beyond any ratio
+    of its bytes, so the bound there is this machine's memory (here pretended to be 1,000 bytes): one line naming the
+    file instead of numpy's MemoryError or the OOM killer. Python API: a CLI's machine cannot be made smaller."""
+    from mango_data import sizes
+    from mango_data.errors import MangoError
+
+    lerobot, mapped, camera = _video_and_log_sources(tmp_path)
     assert lerobot.frames.read(camera, 0).shape == (5, 64, 64, 3)  # as it is
     assert mapped.frames.read("wrist", 0).ndim == 4
     monkeypatch.setattr(sizes, "memory_bytes", lambda: 1000)
@@ -609,20 +615,8 @@ def test_frames_are_fitted_as_they_are_decoded_so_memory_is_bounded_by_the_outpu
     from mango_data import sizes
     from mango_data.errors import MangoError
     from mango_data.images import resize_frames
-    from mango_data.sources.lerobot import load_lerobot
-    from mango_data.sources.mcap import read_mapped_mcap
-    from tests import robot_logs
 
-    h5 = helpers.maniskill_h5(tmp_path / "src" / "LiftBarrier-rf.h5", [4, 5], height=64, width=64)
-    assert mango("convert", h5, "--out", tmp_path / "ds", "--image-size", 64, cwd=tmp_path).returncode == 0
-    run = mango("export", tmp_path / "ds", "--format", "lerobot", "--out", tmp_path / "lr", cwd=tmp_path)
-    assert run.returncode == 0, run.stderr
-    (tmp_path / "lr/meta/mango.json").unlink()  # a LeRobot dataset Mango did not make
-    lerobot = load_lerobot(tmp_path / "lr")
-    log = robot_logs.ros2_log(tmp_path / "log.mcap").path
-    (tmp_path / "map.toml").write_text(robot_logs.ROS2_MAPPING.format(by="topic"))
-    mapped = read_mapped_mcap([log], tmp_path / "map.toml")
-    camera = lerobot.cameras[0].name
+    lerobot, mapped, camera = _video_and_log_sources(tmp_path)
     for frames, name, size in ((lerobot.frames, camera, 16), (mapped.frames, "wrist", 4)):
         whole = frames.read(name, 0)
         assert whole.shape[1:3] != (size, size)
