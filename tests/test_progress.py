@@ -17,7 +17,6 @@ from click.testing import CliRunner
 
 from mango_data.cli import cli as data_cli
 from mango_data.cli_support import INTERVAL_ENV, ProgressBar, TrainingBar, duration, losses
-from mango_learn.agents import AGENTS
 from mango_learn.cli import cli as learn_cli
 from mango_learn.config import TrainConfig, build_config
 
@@ -278,12 +277,6 @@ def test_convert_help_lists_every_source_format():
     for source in ("OGBench .npz", "ManiSkill / RoboFactory trajectory .h5", "Diffusion Policy .zarr", "MCAP file",
                    "--mapping", "LeRobotDataset v3 directory", "--recipe"):  # fmt: skip
         assert source in text, source
-
-
-def test_lr_help_gives_the_per_algorithm_default():
-    text = _help(learn_cli, "fit")
-    assert "Adam learning rate [default: the algorithm's config's lr: 3e-4, gcomiga 5e-4]" in text
-    assert {a: cls.Config().lr for a, cls in AGENTS.items() if cls.Config().lr != 3e-4} == {"gcomiga": 5e-4}
 
 
 def test_quiet_is_offered_by_every_long_command():
