@@ -24,8 +24,8 @@ def _default(name: str, settings: type = TrainConfig) -> str:
 
 
 def per_algorithm_default(field: str) -> str:
-    """Each algorithm's default of its Config ``field``, grouped: ``3e-4 (gcmbc, icrl, ...), 5e-4 (gcomiga)``, read
-    from the agents' Configs (``AlgorithmDefaultOption``, when a help text is shown)."""
+    """Each algorithm's default of its Config ``field``, grouped by value: ``0.0003 (gcmbc, icrl, ...), 0.0005
+    (gcomiga)``, read from the agents' Configs (``AlgorithmDefaultOption``, when a help text is shown)."""
     import mango_learn
 
     try:

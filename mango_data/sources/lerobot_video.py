@@ -84,14 +84,13 @@ class LeRobotFrames(FrameReader):
     sizes: dict[str, tuple[int, int]]  # key -> (height, width)
 
     def read(self, camera: str, episode: int) -> np.ndarray:
-        key = self.keys[camera]
-        paths, starts = self.videos[key]
-        return decode_frames(paths[episode], starts[episode], self.lengths[episode], self.fps, self.sizes[key],
-                             f"episode {episode} of {key!r}")  # fmt: skip
+        return self._decoded(camera, episode, None)
 
     def read_fitted(self, camera: str, episode: int, size: int, fit: str) -> np.ndarray:
-        check_fit(fit, "image fit")
+        return self._decoded(camera, episode, (size, check_fit(fit, "image fit")))
+
+    def _decoded(self, camera: str, episode: int, fitted: tuple[int, str] | None) -> np.ndarray:
         key = self.keys[camera]
         paths, starts = self.videos[key]
         return decode_frames(paths[episode], starts[episode], self.lengths[episode], self.fps, self.sizes[key],
-                             f"episode {episode} of {key!r}", (size, fit))  # fmt: skip
+                             f"episode {episode} of {key!r}", fitted)  # fmt: skip
