@@ -35,7 +35,16 @@ def variance_scaling_(weight: torch.Tensor, scale: float = 1.0) -> None:
         weight.uniform_(-limit, limit)
 
 
+NARROW_OUT = 16  # output widths below this are computed transposed on a CPU (StackedLinear)
+
+
 class StackedLinear(nn.Module):
+    """Every member's ``x @ W + b`` as one batched matmul. A layer narrower than ``NARROW_OUT`` outputs (a value
+    head of 1, a goal representation of 10, an ant's 8 actions) is computed transposed on a CPU, as
+    ``(Wᵀ xᵀ + bᵀ)ᵀ``: the same products, but MKL's fp32 gemm with fewer than 16 output columns takes a slow path
+    there (on an AVX2 AMD EPYC, one thread, forward and backward: [2, 256, 256] → 1, 641 → 326 µs; [1, 1024, 512]
+    → 10, 3.0 → 0.9 ms; ``python -m benchmarks.narrow_matmul``), while a narrow *row* count is fast."""
+
     def __init__(self, members: int, fan_in: int, fan_out: int, init_scale: float = 1.0) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.empty(members, fan_in, fan_out))
@@ -43,7 +52,16 @@ class StackedLinear(nn.Module):
         variance_scaling_(self.weight, init_scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.transposed and x.device.type == "cpu":
+            return torch.baddbmm(self.bias.mT, self.weight.mT, x.mT).mT.contiguous()  # a few columns: cheap
         return torch.baddbmm(self.bias, x, self.weight)
+
+    @property
+    def transposed(self) -> bool:
+        """Computed with the outputs as rows on a CPU: narrower than NARROW_OUT, except one member's single output
+        (a matrix-vector product, as fast either way: 114 µs forward and backward as columns, 139 as rows)."""
+        members, _, fan_out = self.weight.shape
+        return fan_out < NARROW_OUT and (members, fan_out) != (1, 1)
 
 
 class StackedLayerNorm(nn.Module):

@@ -147,3 +147,19 @@ def test_reference_learning_reuses_one_sides_recorded_seeds(tmp_path):
     assert json.loads((runs_dir / "ogbench-hiql-s0.json").read_text()) == {"final_success": 0.48}
     assert json.loads((runs_dir / "ogbench-hiql-s1.json").read_text()) == {"final_success": 0.5}
     assert sorted(p.name for p in runs_dir.iterdir()) == ["ogbench-hiql-s0.json", "ogbench-hiql-s1.json"]
+
+
+def test_narrow_matmul_times_both_orientations_of_each_head(capsys):
+    """``benchmarks/narrow_matmul.py``: each head shape timed as columns and as rows (forward, and forward +
+    backward), with the ratio the StackedLinear rule is read from; one JSON object naming the CPU and threads."""
+    from benchmarks import narrow_matmul
+
+    narrow_matmul.main(["--threads", "1", "--rounds", "1", "--calls", "1", "--outputs", "1,10"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["benchmark"] == "narrow_matmul" and result["threads"] == 1 and result["cpu"] and result["isa"]
+    assert [(r["members"], r["batch"], r["fan_in"], r["fan_out"]) for r in result["rows"]] == [
+        (m, b, k, n) for m in (1, 2) for b, k in ((256, 256), (1024, 512)) for n in (1, 10)]
+    for r in result["rows"]:
+        assert min(r[f"{o}_{p}_us"] for o in ("columns", "rows") for p in ("forward", "forward_backward")) > 0
+        assert r["rows_over_columns_forward_backward"] == round(
+            r["rows_forward_backward_us"] / r["columns_forward_backward_us"], 2)

@@ -242,16 +242,17 @@ def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, hidd
 
 
 def test_compile_auto_compiles_only_where_it_is_measured_to_gain(monkeypatch, antmaze_2x4, tmp_path):
-    """An AVX2-only CPU compiles small steps only (batch × parameters up to AVX2_COMPILE_MAX_WORK: inductor's kernels
-    lose to ATen's where the kernels are the time); AVX-512 and CUDA compile any step of narrow networks."""
+    """An AVX2-only CPU compiles steps up to the largest measured to gain (batch × parameters up to
+    AVX2_COMPILE_MAX_WORK; larger ones are bound by their matmuls); AVX-512 and CUDA compile any step of narrow
+    networks."""
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
     assert resolve_compile("auto", 10_000, 256, "cpu", AVX2_COMPILE_MAX_WORK) == "true"
     assert resolve_compile("auto", 10_000, 256, "cpu", AVX2_COMPILE_MAX_WORK + 1) == "false"
     assert resolve_compile("auto", 10_000, 256, "cuda", 10**12) == "true"
     assert resolve_compile("true", 10, 512, "cpu", 10**12) == "true"
     assert not compile_gains("cpu", 0)
-    # through start(): GCMBC at (256, 2×256) compiles, IHIQL at the same size does not
-    for algo, recorded in (("gcmbc", "true"), ("ihiql", "false")):
+    # through start(), 2x4 at (256, 2×256): GCMBC (42 M) and IHIQL (205 M) compile, ICRL (465 M) does not
+    for algo, recorded in (("gcmbc", "true"), ("ihiql", "true"), ("icrl", "false")):
         config = TrainConfig(steps=10_000, batch_size=256, compile="auto", seed=0)
         run = start(algo, str(antmaze_2x4), tmp_path / algo, config, {"hidden": "256,256"})
         run.release()

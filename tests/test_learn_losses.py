@@ -12,7 +12,7 @@ from mango_learn.agents.icrl import ICRL, ICRLConfig
 from mango_learn.agents.igcivl import IGCIVL, IGCIVLConfig
 from mango_learn.agents.ihiql import IHIQL, IHIQLConfig
 from mango_learn.batch import AgentDims, Batch
-from mango_learn.nets import GaussianActor, StackedMLP, length_normalize
+from mango_learn.nets import NARROW_OUT, GaussianActor, StackedLinear, StackedMLP, length_normalize
 
 N, B, DO, DA = 2, 5, 3, 2
 DIMS = AgentDims(N, DO, DA, 7, 4, torch.tensor([[[1.0, 1.0]], [[1.0, 0.0]]]))  # agent 1 has one action column
@@ -62,6 +62,32 @@ def test_stacked_members_are_independent_networks():
     out = mlp(x)
     for m in range(3):
         torch.testing.assert_close(out[m], member_forward(mlp, m, x[m]))
+
+
+@pytest.mark.parametrize("members,fan_out", [(1, 1), (2, 1), (1, 10), (2, 8), (2, 15), (2, 16)])
+def test_narrow_layers_are_computed_transposed_with_the_same_values_and_gradients(monkeypatch, members, fan_out):
+    """A layer with fewer than NARROW_OUT outputs runs as (Wᵀ xᵀ + bᵀ)ᵀ on a CPU (MKL's gemm is slow with few output
+    columns; one member's single output is a matrix-vector product either way): the matmul it calls has the
+    outputs as rows, and its values and all three gradients are x @ W + b's."""
+    layer = StackedLinear(members, 64, fan_out)
+    with torch.no_grad():
+        layer.bias.normal_()
+    x = torch.randn(members, 32, 64, requires_grad=True)
+    calls = []
+    baddbmm = torch.baddbmm
+    monkeypatch.setattr(torch, "baddbmm", lambda *a: calls.append(a[1].shape) or baddbmm(*a))
+    out = layer(x)
+    narrow = fan_out < NARROW_OUT and (members, fan_out) != (1, 1)
+    assert layer.transposed == narrow
+    assert calls == [(members, fan_out, 64) if narrow else (members, 32, 64)]
+    upstream = torch.randn(members, 32, fan_out)
+    got = torch.autograd.grad(out, (x, layer.weight, layer.bias), upstream)
+    expected_out = x @ layer.weight + layer.bias
+    expected = torch.autograd.grad(expected_out, (x, layer.weight, layer.bias), upstream)
+    assert out.shape == (members, 32, fan_out)
+    torch.testing.assert_close(out, expected_out, rtol=1e-5, atol=1e-5)
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-5)
 
 
 def test_gcmbc_loss_is_the_gaussian_nll():

@@ -197,11 +197,13 @@ def clip_grad_norm_per_agent(grads: list[torch.Tensor], n_agents: int, max_norm:
     also for ensemble copies). Returns the agents' norms before clipping, [N]."""
     if not grads:
         return torch.zeros(n_agents)
-    flat = [g.view(n_agents, -1) for g in grads]
-    norms = torch.stack([g.pow(2).sum(1) for g in flat]).sum(0).sqrt()
+    norms = torch.stack([g.reshape(n_agents, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
     scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for g in flat:
-        g.mul_(scale[:, None])
+    for g in grads:  # in place, whatever a gradient's strides (a narrow layer's is transposed in a compiled step)
+        if g.is_contiguous():
+            g.view(n_agents, -1).mul_(scale[:, None])
+        else:
+            g.copy_((g.reshape(n_agents, -1) * scale[:, None]).view(g.shape))
     return norms
 
 

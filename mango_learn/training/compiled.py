@@ -109,17 +109,18 @@ def adam_step(group: AdamGroup, grads: list[torch.Tensor], scalars: torch.Tensor
     torch._foreach_add_(group.params, update)
 
 
-AVX2_COMPILE_MAX_WORK = 50_000_000  # batch rows × trainable parameters up to which compiling gains on an AVX2 CPU
+AVX2_COMPILE_MAX_WORK = 250_000_000  # batch rows × trainable parameters up to which compiling gains on an AVX2 CPU
 
 
 def compile_gains(device_type: str = "cpu", work: int = 0) -> bool:
     """Whether a compiled step of networks narrower than ``COMPILE_MAX_WIDTH`` is measured faster than eager on this
     machine, for a step of ``work`` = batch rows × trainable parameters (proportional to its matmul FLOPs): on CUDA,
     and on a CPU whose torch kernels use AVX-512 (the Xeon with AMX: 5–48 % faster at 2×256 for every algorithm). On
-    an AVX2-only CPU only for small steps, whose time is Python and dispatch: there inductor's generated LayerNorm and
-    GELU kernels are slower than ATen's, so a step bound by its kernels loses. On a 2-core AMD EPYC at one thread,
-    (256, 2×256): GCMBC 1x8 / 2x4 (21 M / 40 M) 1.75× / 1.80× faster compiled; IGCIVL 1x8 (63 M) 0.96×; IHIQL 1x8 /
-    2x4 (103 M / 197 M) 0.92× / 0.82× (docs/performance.md)."""
+    an AVX2-only CPU up to the largest step measured to gain, with ``CPU_INDUCTOR_OPTIONS``: on a 2-core AMD EPYC at
+    one thread, (256, 2×256), compiled against eager in one process: GCMBC 1x8 (21 M) 3.0 against 4.4 ms, IGCIVL 1x8
+    (63 M) 16.2 / 19.7, IHIQL 1x8 (103 M) 31.4 / 39.8, IHIQL 2x4 (205 M) 61.4 / 72.9, ICRL 1x8 (233 M) 44.3 / 51.4
+    (docs/performance.md). Larger steps are bound by their matmuls, where compiling gains nothing (IHIQL 1x8 at
+    (1024, 3×512): 627 against 606 ms)."""
     if device_type != "cpu":
         return True
     if torch.backends.cpu.get_cpu_capability().startswith("AVX512"):
@@ -148,6 +149,26 @@ def _own_code(method: Any) -> Any:
     return types.MethodType(copy, method.__self__)
 
 
+# Inductor's CPU code generation, set for these steps. By default inductor inlines an elementwise result into every
+# kernel that reads it when that is cheap by its count (fewer than 50 ops, at most 4 reads): each LayerNorm then
+# recomputed the GELU before it in each of its three passes (mean, variance, normalization), and the next layer's
+# kernels recomputed both again. erf and tanh are the costly ops on an AVX2 CPU, so an IHIQL 1x8 step (256, 2×256, one
+# thread, AMD EPYC) spent 19.2 ms in generated kernels; with a result kept in memory once it is read twice or costs
+# more than 4 ops, 10.7 ms, and the step 43.1 → 28.7 ms (docs/performance.md, "Inductor's recomputation").
+CPU_INDUCTOR_OPTIONS = {"realize_reads_threshold": 1, "realize_cpu_acc_reads_threshold": 1,
+                        "realize_cpu_opcount_threshold": 4}  # fmt: skip
+
+
+def compile_function(function: Any, device_type: str, backend: str = "inductor", cuda_graphs: bool = False) -> Any:
+    """``torch.compile`` of a whole step, one graph of fixed shapes: on a CPU with ``CPU_INDUCTOR_OPTIONS``; on
+    CUDA with inductor's defaults, replayed as a CUDA graph (``reduce-overhead``) when ``cuda_graphs``."""
+    if backend != "inductor" or (device_type == "cuda" and not cuda_graphs):
+        return torch.compile(function, fullgraph=True, dynamic=False, backend=backend)
+    if device_type == "cuda":
+        return torch.compile(function, fullgraph=True, dynamic=False, mode="reduce-overhead")
+    return torch.compile(function, fullgraph=True, dynamic=False, options=dict(CPU_INDUCTOR_OPTIONS))
+
+
 class CompiledStep:
     """``step()``: one gradient step of ``agent`` on a fresh batch, compiled on its first call. Returns the summed
     loss and the metrics, as ``train.gradient_step`` does."""
@@ -163,9 +184,7 @@ class CompiledStep:
         self.bf16 = precision == "bf16"
         # backend "aot_eager" traces the same graph (forward and backward) but runs it with eager kernels: the
         # tests check every algorithm's graph that way in seconds, and inductor's code for a few.
-        mode = "reduce-overhead" if self.device_type == "cuda" and backend == "inductor" else None
-        self._compiled = torch.compile(_own_code(self._step), fullgraph=True, dynamic=False, mode=mode,
-                                       backend=backend)  # fmt: skip
+        self._compiled = compile_function(_own_code(self._step), self.device_type, backend, cuda_graphs=True)
         self.compile_seconds: float | None = None  # the first call's time (tracing, compiling or cache loading)
 
     def _autocast(self) -> Any:
@@ -223,7 +242,8 @@ class CompiledSACUpdate:
                  generator: torch.Generator, backend: str = "inductor") -> None:  # fmt: skip
         self.sac, self.replay, self.batch_size, self.generator = sac, replay, batch_size, generator
         self.adam = adam_state(sac, sac.trainable_parameters(), optimizer, "the expert's optimizer")
-        self._compiled = torch.compile(_own_code(self._update), fullgraph=True, dynamic=False, backend=backend)
+        device_type = next(sac.parameters()).device.type
+        self._compiled = compile_function(_own_code(self._update), device_type, backend)
         self.compile_seconds: float | None = None
 
     def _update(self, stored: tuple[torch.Tensor, ...], index: torch.Tensor, noise_next: torch.Tensor,
