@@ -241,6 +241,27 @@ def test_compile_auto_is_resolved_when_the_run_starts(algo, steps, setting, hidd
     assert again.config.train.compile == recorded
 
 
+def test_a_cpu_step_is_compiled_with_mangos_inductor_options(monkeypatch):
+    """On a CPU inductor gets CPU_INDUCTOR_OPTIONS (results kept in memory, not recomputed in every LayerNorm pass);
+    every option names a setting this torch's inductor has; other backends and CUDA get none of them."""
+    import torch._inductor.config as inductor_config
+
+    from mango_learn.training import compiled as compiled_module
+
+    for name, value in compiled_module.CPU_INDUCTOR_OPTIONS.items():
+        assert isinstance(getattr(inductor_config, name), int) and value >= 1, name
+    calls = []
+    monkeypatch.setattr(compiled_module.torch, "compile", lambda fn, **kwargs: calls.append(kwargs) or fn)
+    compiled_module.compile_function(len, "cpu")
+    compiled_module.compile_function(len, "cpu", "aot_eager")
+    compiled_module.compile_function(len, "cuda", cuda_graphs=True)
+    compiled_module.compile_function(len, "cuda")
+    assert [c.get("options") for c in calls] == [compiled_module.CPU_INDUCTOR_OPTIONS, None, None, None]
+    assert [c.get("mode") for c in calls] == [None, None, "reduce-overhead", None]
+    assert [c.get("backend", "inductor") for c in calls] == ["inductor", "aot_eager", "inductor", "inductor"]
+    assert all(c["fullgraph"] and c["dynamic"] is False for c in calls)
+
+
 def test_compile_auto_compiles_only_where_it_is_measured_to_gain(monkeypatch, antmaze_2x4, tmp_path):
     """An AVX2-only CPU compiles steps up to the largest measured to gain (batch × parameters up to
     AVX2_COMPILE_MAX_WORK; larger ones are bound by their matmuls); AVX-512 and CUDA compile any step of narrow
