@@ -45,10 +45,12 @@ class StackedLinear(nn.Module):
     there (on an AVX2 AMD EPYC, one thread, forward and backward: [2, 256, 256] → 1, 641 → 326 µs; [1, 1024, 512]
     → 10, 3.0 → 0.9 ms; ``python -m benchmarks.narrow_matmul``), while a narrow *row* count is fast."""
 
-    def __init__(self, members: int, fan_in: int, fan_out: int, init_scale: float = 1.0) -> None:
+    def __init__(self, members: int, fan_in: int, fan_out: int, init_scale: float = 1.0,
+                 narrow_as_rows: bool = True) -> None:  # fmt: skip
         super().__init__()
         self.weight = nn.Parameter(torch.empty(members, fan_in, fan_out))
         self.bias = nn.Parameter(torch.zeros(members, 1, fan_out))
+        self.narrow_as_rows = narrow_as_rows  # False: always as columns (a layer another module must match bit for bit)
         variance_scaling_(self.weight, init_scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -61,7 +63,7 @@ class StackedLinear(nn.Module):
         """Computed with the outputs as rows on a CPU: narrower than NARROW_OUT, except one member's single output
         (a matrix-vector product, as fast either way: 114 µs forward and backward as columns, 139 as rows)."""
         members, _, fan_out = self.weight.shape
-        return fan_out < NARROW_OUT and (members, fan_out) != (1, 1)
+        return self.narrow_as_rows and fan_out < NARROW_OUT and (members, fan_out) != (1, 1)
 
 
 class StackedLayerNorm(nn.Module):

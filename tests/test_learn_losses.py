@@ -90,6 +90,15 @@ def test_narrow_layers_are_computed_transposed_with_the_same_values_and_gradient
         torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-5)
 
 
+def test_a_layer_kept_as_columns_is_never_transposed():
+    """narrow_as_rows=False (the expert's mean head, which mango_data.sim.actor matches bit for bit): x @ W + b as
+    columns whatever the width."""
+    layer = StackedLinear(1, 16, 8, narrow_as_rows=False)
+    x = torch.randn(1, 4, 16)
+    assert not layer.transposed and StackedLinear(1, 16, 8).transposed
+    assert torch.equal(layer(x), torch.baddbmm(layer.bias, x, layer.weight))
+
+
 def test_gcmbc_loss_is_the_gaussian_nll():
     torch.manual_seed(0)
     agent = GCMBC(GCMBCConfig(hidden=(8,)), DIMS)

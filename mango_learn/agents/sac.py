@@ -91,7 +91,8 @@ class SquashedGaussianActor(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], init_scale: float) -> None:
         super().__init__()
         self.trunk = StackedMLP(1, obs_dim, hidden, None, activation="gelu_erf")  # as the shipped expert was trained
-        self.mean = StackedLinear(1, hidden[-1], action_dim, init_scale)
+        # As columns: mango_data.sim.actor computes the expert's action so, and it is the learner's bit for bit.
+        self.mean = StackedLinear(1, hidden[-1], action_dim, init_scale, narrow_as_rows=False)
         self.log_std = StackedLinear(1, hidden[-1], action_dim, init_scale)
         self.action_dim = action_dim
         self.bf16 = False
