@@ -50,20 +50,16 @@ class StackedLinear(nn.Module):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(members, fan_in, fan_out))
         self.bias = nn.Parameter(torch.zeros(members, 1, fan_out))
-        self.narrow_as_rows = narrow_as_rows  # False: always as columns (a layer another module must match bit for bit)
+        # With the outputs as rows on a CPU: narrower than NARROW_OUT, except one member's single output (a
+        # matrix-vector product, as fast either way: 114 µs forward and backward as columns, 139 as rows), and
+        # unless narrow_as_rows is False (a layer another module must match bit for bit).
+        self.transposed = narrow_as_rows and fan_out < NARROW_OUT and (members, fan_out) != (1, 1)
         variance_scaling_(self.weight, init_scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.transposed and x.device.type == "cpu":
             return torch.baddbmm(self.bias.mT, self.weight.mT, x.mT).mT.contiguous()  # a few columns: cheap
         return torch.baddbmm(self.bias, x, self.weight)
-
-    @property
-    def transposed(self) -> bool:
-        """Computed with the outputs as rows on a CPU: narrower than NARROW_OUT, except one member's single output
-        (a matrix-vector product, as fast either way: 114 µs forward and backward as columns, 139 as rows)."""
-        members, _, fan_out = self.weight.shape
-        return self.narrow_as_rows and fan_out < NARROW_OUT and (members, fan_out) != (1, 1)
 
 
 class StackedLayerNorm(nn.Module):
