@@ -64,6 +64,35 @@ def test_stacked_members_are_independent_networks():
         torch.testing.assert_close(out[m], member_forward(mlp, m, x[m]))
 
 
+@pytest.mark.parametrize("members,activate_final", [(1, False), (3, False), (3, True)])
+def test_layer_norm_affine_applied_to_the_next_weights_gives_the_same_values_and_gradients(
+    monkeypatch, members, activate_final
+):
+    """Several members' hidden LayerNorm leaves its scale and shift to the next layer, which applies them to its
+    weights (x @ (scaleᵀ·W) + (shift @ W + b)): values and every parameter's gradient are those of normalizing,
+    scaling and shifting the rows (by hand, per member), and no addcmul runs over the rows, except for a final
+    LayerNorm that no layer follows."""
+    mlp = StackedMLP(members, 4, (8, 8), None if activate_final else 2, layer_norm=True, activate_final=activate_final)
+    with torch.no_grad():
+        for norm in mlp.norms:
+            norm.scale.uniform_(0.5, 1.5)
+            norm.shift.normal_()
+    x = torch.randn(members, 6, 4)
+    addcmul, calls = torch.addcmul, []
+    monkeypatch.setattr(torch, "addcmul", lambda *a, **k: calls.append(a[1].shape) or addcmul(*a, **k))
+    out = mlp(x)
+    monkeypatch.setattr(torch, "addcmul", addcmul)
+    assert calls == ([(members, 6, 8)] if activate_final and members > 1 else [])
+    expected = torch.stack([member_forward(mlp, m, x[m]) for m in range(members)])
+    torch.testing.assert_close(out, expected)
+    weights = torch.randn_like(out)
+    params = list(mlp.parameters())
+    got = torch.autograd.grad((out * weights).sum(), params)
+    want = torch.autograd.grad((expected * weights).sum(), params)
+    for (name, _), a, b in zip(mlp.named_parameters(), got, want, strict=True):
+        torch.testing.assert_close(a, b, msg=lambda m, name=name: f"{name}: {m}")
+
+
 @pytest.mark.parametrize("members,fan_out", [(1, 1), (2, 1), (1, 10), (2, 8), (2, 15), (2, 16)])
 def test_narrow_layers_are_computed_transposed_with_the_same_values_and_gradients(monkeypatch, members, fan_out):
     """A layer with fewer than NARROW_OUT outputs runs as (Wᵀ xᵀ + bᵀ)ᵀ on a CPU (MKL's gemm is slow with few output
