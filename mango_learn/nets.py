@@ -77,9 +77,10 @@ class StackedLayerNorm(nn.Module):
     normalization with a weight of ones, then each member's affine (``addcmul``); ATen's kernel without a weight
     takes a slower path (forward 1.5x slower) for the same numbers. Inside a ``StackedMLP`` several members' affine
     is applied by the next layer to its weights instead, ``x @ (scaleᵀ·W) + (shift @ W + b)``: the same function,
-    without the ``addcmul`` pass over every row and its backward (an ensemble of 2 value MLPs, forward and backward,
-    one thread on an AVX2 AMD EPYC: (1024, 3×512) 140 → 120 ms, (256, 2×256) 9.7 → 8.3 ms, 4 members 279 → 248;
-    with one member ATen's fused affine is as fast, so it stays)."""
+    without the ``addcmul`` pass over every row and its backward (a value MLP of 2 or 4 members, forward and
+    backward, on an AVX2 AMD EPYC: 0.80–0.88× the time at one thread, 0.82–0.94× at two, at (256, 2×256) and
+    (1024, 3×512); ``python -m benchmarks.layer_norm_affine``; with one member ATen's fused affine is as fast, so
+    it stays)."""
 
     def __init__(self, members: int, dim: int) -> None:
         super().__init__()

@@ -163,3 +163,27 @@ def test_narrow_matmul_times_both_orientations_of_each_head(capsys):
         assert min(r[f"{o}_{p}_us"] for o in ("columns", "rows") for p in ("forward", "forward_backward")) > 0
         assert r["rows_over_columns_forward_backward"] == round(
             r["rows_forward_backward_us"] / r["columns_forward_backward_us"], 2)
+
+
+def test_layer_norm_affine_times_both_placements_on_the_same_parameters(capsys):
+    """``benchmarks/layer_norm_affine.py``: a stacked value MLP timed with its LayerNorm affine on the next weights
+    and on the rows, the two built with the same parameters (and checked to agree); one JSON object naming the CPU
+    and threads, with the ratio the docs quote."""
+    import torch
+
+    from benchmarks import layer_norm_affine
+
+    deferred, rows = layer_norm_affine.mlp_pair(2, (8, 8))
+    assert [n.defers_affine for n in deferred.norms] == [True, True]
+    assert [n.defers_affine for n in rows.norms] == [False, False]
+    for (name, a), (_, b) in zip(deferred.state_dict().items(), rows.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    assert not torch.equal(deferred.norms[0].scale, torch.ones_like(deferred.norms[0].scale))
+
+    layer_norm_affine.main(["--threads", "1", "--rounds", "1", "--calls", "1", "--sizes", "small", "--members", "2"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["benchmark"] == "layer_norm_affine" and result["threads"] == 1 and result["cpu"] and result["isa"]
+    (row,) = result["rows"]
+    assert (row["size"], row["batch"], row["hidden"], row["members"]) == ("small", 256, [256, 256], 2)
+    assert min(row["affine_on_rows_ms"], row["affine_on_weights_ms"]) > 0
+    assert row["weights_over_rows"] == round(row["affine_on_weights_ms"] / row["affine_on_rows_ms"], 3)
