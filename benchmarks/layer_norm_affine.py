@@ -55,7 +55,7 @@ def timed_steps(mlp: StackedMLP, x: torch.Tensor, calls: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from benchmarks.train_step import cpu_name
+    from benchmarks.train_step import micro_header
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=1)
@@ -65,8 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--members", default="2,4")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    result: dict = {"benchmark": "layer_norm_affine", "cpu": cpu_name(), "isa": torch.backends.cpu.get_cpu_capability(),
-                    "threads": args.threads, "torch": torch.__version__, "rounds": args.rounds, "rows": []}  # fmt: skip
+    result = micro_header("layer_norm_affine", args.threads, args.rounds)
     for size in args.sizes.split(","):
         batch, hidden = SIZES[size]
         for members in (int(m) for m in args.members.split(",")):

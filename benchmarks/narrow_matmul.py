@@ -42,7 +42,7 @@ def passes(f: Callable, b: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
 
 
 def main(argv: list[str] | None = None) -> None:
-    from benchmarks.train_step import cpu_name
+    from benchmarks.train_step import micro_header
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=1)
@@ -53,8 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     shapes = [(m, b, k, n) for m in (1, 2) for b, k in ((256, 256), (1024, 512))
               for n in (int(v) for v in args.outputs.split(","))]  # fmt: skip
-    result: dict = {"benchmark": "narrow_matmul", "cpu": cpu_name(), "isa": torch.backends.cpu.get_cpu_capability(),
-                    "threads": args.threads, "torch": torch.__version__, "rounds": args.rounds, "rows": []}  # fmt: skip
+    result = micro_header("narrow_matmul", args.threads, args.rounds)
     for members, batch, fan_in, fan_out in shapes:
         g = torch.Generator().manual_seed(0)
         x = torch.randn(members, batch, fan_in, generator=g, requires_grad=True)

@@ -447,6 +447,13 @@ def cpu_name() -> str:
     return platform.processor()
 
 
+def micro_header(benchmark: str, threads: int, rounds: int) -> dict:
+    """The opening fields of a micro-benchmark's JSON (``narrow_matmul``, ``layer_norm_affine``): what ran, on which
+    CPU and vector ISA, at how many threads, with which torch, over how many rounds; its rows follow."""
+    return {"benchmark": benchmark, "cpu": cpu_name(), "isa": torch.backends.cpu.get_cpu_capability(),
+            "threads": threads, "torch": torch.__version__, "rounds": rounds, "rows": []}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
