@@ -14,7 +14,6 @@ import argparse
 import json
 import statistics
 import sys
-import time
 
 import torch
 
@@ -41,17 +40,11 @@ def mlp_pair(members: int, hidden: tuple[int, ...]) -> tuple[StackedMLP, Stacked
 
 
 def timed_steps(mlp: StackedMLP, x: torch.Tensor, calls: int) -> float:
-    """ms per forward + backward of every parameter, after one untimed call."""
+    """ms per forward + backward of every parameter, after one untimed call (``narrow_matmul.timed``)."""
+    from benchmarks.narrow_matmul import timed
+
     params = list(mlp.parameters())
-
-    def step() -> None:
-        torch.autograd.grad(mlp(x).sum(), params)
-
-    step()
-    start = time.perf_counter()
-    for _ in range(calls):
-        step()
-    return (time.perf_counter() - start) / calls * 1e3
+    return timed(lambda: torch.autograd.grad(mlp(x).sum(), params), calls) / 1e3
 
 
 def main(argv: list[str] | None = None) -> None:
