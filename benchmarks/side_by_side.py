@@ -26,10 +26,13 @@ goes to stdout, progress to stderr.
 The harness checks itself. After the interleaved rounds of an algorithm, every configuration is timed again alone,
 in a fresh process (``--solo``: a new JAX worker with only that configuration, or a new Mango process with only that
 step), and its median is compared with the harness's. While the rounds run, the other processes' work on the pinned
-CPUs is read from ``/proc/stat`` (all work there less this process's and the JAX worker's own). Where a figure and
-its solo figure differ by more than ``TOLERANCE`` (10 %), or other processes took more than ``TOLERANCE`` of the
-pinned CPUs, the run says so, marks its JSON ``"trusted": false`` and writes no table (``--table FILE``: a Markdown
-table of the rows, written only when trusted). Every row names the CPU (model and ISA) and the thread count.
+CPUs is read from ``/proc/stat`` (all work there less this process's and the JAX worker's own), and before every
+timed round, on either side and alone, a fixed matmul is timed (the speed probe, ``benchmarks/trust.py``): a
+virtual machine's own speed can move with its host's load while nothing in the guest is busy. Where a figure and
+its solo figure differ by more than ``TOLERANCE`` (10 %), other processes took more than ``TOLERANCE`` of the
+pinned CPUs, or the probe ranged more than ``TOLERANCE`` over the run, the run says so, marks its JSON
+``"trusted": false`` and writes no table (``--table FILE``: a Markdown table of the rows, written only when
+trusted). Every row names the CPU (model and ISA) and the thread count.
 ``--threads 1,2`` runs each thread count in a fresh process of its own and merges their rows.
 """
 
@@ -48,9 +51,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.trust import PROBE_SHAPE, TOLERANCE, LoadWatch, SpeedProbe, self_check, spread
+
 PAIRS = {"gcbc": "gcmbc", "gcivl": "igcivl", "hiql": "ihiql", "crl": "icrl"}  # OGBench agent → Mango algorithm
 SIZES = {"small": (256, (256, 256)), "large": (1024, (512, 512, 512))}
-TOLERANCE = 0.10  # largest allowed solo-vs-harness difference, and share of the pinned CPUs other processes may use
 OBS_DIM, ACTION_DIM = 29, 8  # antmaze's observation and action widths
 
 
@@ -234,53 +238,9 @@ def cpu_isa() -> str:
     return f"{isa}+AMX" if amx is not None and amx() else isa
 
 
-class LoadWatch:
-    """Other processes' work on the pinned CPUs while rounds run: the CPUs' busy time (``/proc/stat``: user, nice,
-    system, irq, softirq, steal) less this process's and the JAX worker's own CPU time."""
-
-    def __init__(self) -> None:
-        self.cpus = os.sched_getaffinity(0)
-        self.other_s = 0.0  # CPU-seconds of other processes
-        self.wall_s = 0.0
-        self._start: tuple[float, float, float] | None = None
-        self.pids: list[int] = []
-
-    def _ticks(self) -> float:
-        from mango_learn.threads import cpu_ticks
-
-        ticks = cpu_ticks(self.cpus)
-        if ticks is None:
-            raise SystemExit("side_by_side: /proc/stat is not readable here, so the machine's load cannot be watched")
-        return ticks[0] / os.sysconf("SC_CLK_TCK")
-
-    def _ours(self) -> float:
-        t = os.times()
-        total = t.user + t.system
-        for pid in self.pids:
-            with contextlib.suppress(OSError, IndexError, ValueError):
-                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        return total
-
-    def __enter__(self) -> LoadWatch:
-        self._start = (self._ticks(), self._ours(), time.perf_counter())
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        assert self._start is not None
-        ticks, ours, wall = self._start
-        self.other_s += max(0.0, (self._ticks() - ticks) - (self._ours() - ours))
-        self.wall_s += time.perf_counter() - wall
-
-    @property
-    def share(self) -> float:
-        """Other processes' work as a share of the pinned CPUs' time."""
-        return self.other_s / max(self.wall_s * len(self.cpus), 1e-9)
-
-
 def solo_mango(args: argparse.Namespace) -> None:
     """``--solo KEY`` (a Mango configuration): that configuration alone in this fresh process, ``--rounds`` rounds;
-    prints {"ms": [...]}."""
+    prints {"ms": [...], "probe_ms": [...]} (the speed probe before each round)."""
     pin(args.threads)
     import torch
 
@@ -289,20 +249,27 @@ def solo_mango(args: argparse.Namespace) -> None:
     data = datasets(args.workdir, [factorization], args.episodes)
     config = MangoConfig(algo, factorization, size, precision, mode == "compiled", data[factorization],
                          args.workdir / "runs-solo", {}, args.seconds)  # fmt: skip
-    ms = [config.time(config.n) for _ in range(args.rounds)]
+    probe, ms, probe_ms = SpeedProbe(), [], []
+    for _ in range(args.rounds):
+        probe_ms.append(probe())
+        ms.append(config.time(config.n))
     config.run.release()
-    print(json.dumps({"ms": ms}), flush=True)
+    print(json.dumps({"ms": ms, "probe_ms": probe_ms}), flush=True)
 
 
-def solo_figures(args: argparse.Namespace, workdir: Path, keys: list[str]) -> dict[str, float]:
+def solo_figures(args: argparse.Namespace, workdir: Path, keys: list[str], probe: SpeedProbe
+                 ) -> dict[str, tuple[float, list[float]]]:  # fmt: skip
     """Each key's median step time measured alone in a fresh process (``mango/…``: a new Mango process;
-    ``ogbench/…``: a new JAX worker with only that configuration)."""
+    ``ogbench/…``: a new JAX worker with only that configuration), with the speed probe's figures beside it (taken
+    in that process before each round, or in this one while the JAX worker waits)."""
     out = {}
     for key in keys:
         side, _, config = key.partition("/")
         if side == "ogbench":
-            jax_side = JaxSide(args, [config])
-            values = [jax_side.round()[config] for _ in range(args.rounds)]
+            jax_side, values, probes = JaxSide(args, [config]), [], []
+            for _ in range(args.rounds):
+                probes.append(probe())
+                values.append(jax_side.round()[config])
             jax_side.close()
         else:
             cmd = [sys.executable, "-m", "benchmarks.side_by_side", "--solo", config, "--workdir", str(workdir),
@@ -310,24 +277,11 @@ def solo_figures(args: argparse.Namespace, workdir: Path, keys: list[str]) -> di
                    "--episodes", str(args.episodes)]  # fmt: skip
             done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True,
                                   cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
-            values = json.loads(done.stdout.strip().splitlines()[-1])["ms"]
-        out[key] = round(statistics.median(values), 3)
-        log(f"alone: {key} {out[key]:.2f} ms")
+            reply = json.loads(done.stdout.strip().splitlines()[-1])
+            values, probes = reply["ms"], reply["probe_ms"]
+        out[key] = (round(statistics.median(values), 3), probes)
+        log(f"alone: {key} {out[key][0]:.2f} ms (speed probe {statistics.median(probes):.2f} ms)")
     return out
-
-
-def self_check(harness_ms: dict[str, float], alone_ms: dict[str, float], other_share: float,
-               checked: bool = True) -> list[str]:  # fmt: skip
-    """Why a run's figures are not to be published (none: trusted): a figure more than ``TOLERANCE`` away from the
-    same configuration timed alone, other processes above ``TOLERANCE`` of the pinned CPUs, or no check made."""
-    why = [] if checked else ["--no-self-check: no figure was checked alone"]
-    for key, alone in alone_ms.items():
-        off = abs(harness_ms[key] - alone) / alone
-        if off > TOLERANCE:
-            why.append(f"{key}: {harness_ms[key]:.2f} ms in the harness, {alone:.2f} ms alone ({off:.0%} apart)")
-    if other_share > TOLERANCE:
-        why.append(f"other processes used {other_share:.0%} of the pinned CPUs during the rounds")
-    return why
 
 
 def markdown_table(result: dict) -> str:
@@ -387,6 +341,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+PER_THREAD_COUNT = ("load", "speed_probe", "all_rounds_ms", "solo_ms")  # a merged run's figures kept per thread count
+
+
 def several_thread_counts(args: argparse.Namespace, argv: list[str]) -> dict:
     """Every thread count of ``--threads`` in a fresh process of its own (``--threads N``), rows merged."""
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="mango-bench-side-by-side-"))
@@ -402,9 +359,9 @@ def several_thread_counts(args: argparse.Namespace, argv: list[str]) -> dict:
     merged = {**parts[0], "threads": args.thread_counts, "rows": [r for part in parts for r in part["rows"]],
               "trusted": all(part["trusted"] for part in parts), "untrusted_because":
               [f"threads {part['threads']}: {why}" for part in parts for why in part["untrusted_because"]],
-              "by_threads": {str(part["threads"]): {k: part[k] for k in ("load", "all_rounds_ms", "solo_ms")}
+              "by_threads": {str(part["threads"]): {k: part[k] for k in PER_THREAD_COUNT}
                              for part in parts}}  # fmt: skip
-    for key in ("load", "all_rounds_ms", "solo_ms"):
+    for key in PER_THREAD_COUNT:
         merged.pop(key, None)
     return merged
 
@@ -449,9 +406,11 @@ def harness(args: argparse.Namespace) -> dict:
     times: dict[str, list[float]] = {}
     ready: dict[str, float] = {}
     flops: dict[str, int | None] = {}
+    probes: dict[str, list[float]] = {}  # the speed probe before each of a key's rounds
     solo: dict[str, float] = {}
+    solo_probes: dict[str, list[float]] = {}
     ogbench_info = []
-    watch = LoadWatch()
+    watch, probe = LoadWatch(), SpeedProbe()
     loadavg_before = Path("/proc/loadavg").read_text().split()[:3]
     for algo in algos:  # one algorithm at a time: its configurations alive together, rounds interleaved
         jax_side = None
@@ -476,9 +435,12 @@ def harness(args: argparse.Namespace) -> dict:
         for r in range(args.rounds):
             with watch:
                 if jax_side is not None:
+                    before = probe()  # the JAX worker is stopped while the probe runs
                     for key, ms in jax_side.round().items():
                         times.setdefault(f"ogbench/{key}", []).append(ms)
+                        probes.setdefault(f"ogbench/{key}", []).append(before)
                 for config in mango:
+                    probes.setdefault(f"mango/{config.key}", []).append(probe())
                     times.setdefault(f"mango/{config.key}", []).append(config.time(config.n))
             log(f"{algo}: round {r + 1}/{args.rounds} done (other processes: {watch.share:.1%} of the CPUs so far)")
         if jax_side is not None:
@@ -489,7 +451,8 @@ def harness(args: argparse.Namespace) -> dict:
         del mango, samplers
         if not args.no_self_check:
             keys += [f"ogbench/{algo}/{size}" for size in sizes] if args.ogbench else []
-            solo.update(solo_figures(args, workdir, keys))
+            for key, (ms, key_probes) in solo_figures(args, workdir, keys, probe).items():
+                solo[key], solo_probes[key] = ms, key_probes
     median = {key: round(statistics.median(v), 3) for key, v in times.items()}
     isa, cpu, rows = cpu_isa(), cpu_name(), []
     for key in (k.removeprefix("mango/") for k in times if k.startswith("mango/")):
@@ -512,14 +475,21 @@ def harness(args: argparse.Namespace) -> dict:
                      "ogbench_alone_ms": solo.get(f"ogbench/{ogbench_algo}/{size}")})  # fmt: skip
         log(f"{key}: {ms:.2f} ms" + (f" vs OGBench {reference:.2f} ms: {ms / reference:.2f}×" if reference
                                             else ""))  # fmt: skip
-    untrusted = self_check(median, solo, watch.share, not args.no_self_check)
-    if untrusted and watch.share > TOLERANCE:
-        untrusted[-1] += f" (load average {' '.join(loadavg_before)} before)"
+    probe_medians = {key: (round(statistics.median(probes[key]), 3), round(statistics.median(solo_probes[key]), 3))
+                     for key in solo_probes}  # fmt: skip
+    every_probe = [ms for values in (*probes.values(), *solo_probes.values()) for ms in values]
+    untrusted = self_check(median, solo, watch.share, not args.no_self_check, probe_medians, spread(every_probe))
+    if watch.share > TOLERANCE:
+        untrusted = [why + (f" (load average {' '.join(loadavg_before)} before)" if why.startswith("other") else "")
+                     for why in untrusted]  # fmt: skip
     return {"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
             "seconds_per_round": args.seconds, "torch": torch.__version__, "cpu": cpu, "isa": isa,
             "ogbench": ogbench_info or None, "rows": rows, "trusted": not untrusted, "untrusted_because": untrusted,
             "load": {"other_processes_share": round(watch.share, 4), "loadavg_before": loadavg_before,
                      "loadavg_after": Path("/proc/loadavg").read_text().split()[:3]},
+            "speed_probe": {"matmul": list(PROBE_SHAPE), "spread": round(spread(every_probe), 4),
+                            "ms_before_rounds": {k: [round(x, 3) for x in v] for k, v in probes.items()},
+                            "ms_before_solo_rounds": {k: [round(x, 3) for x in v] for k, v in solo_probes.items()}},
             "solo_ms": solo, "all_rounds_ms": {k: [round(x, 3) for x in v] for k, v in times.items()}}  # fmt: skip
 
 

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+
+import pytest
 
 from benchmarks.__main__ import _figure, main, table
 
@@ -87,7 +90,8 @@ def test_sampler_gather_limits_read_new_rows_every_call(monkeypatch):
 
 
 def test_side_by_side_publishes_only_what_reproduces_on_a_quiet_machine():
-    from benchmarks.side_by_side import markdown_table, self_check
+    from benchmarks.side_by_side import markdown_table
+    from benchmarks.trust import self_check
 
     harness = {"mango/ihiql/1x8/small/fp32/eager": 30.0, "ogbench/hiql/small": 26.0}
     assert self_check(harness, {"mango/ihiql/1x8/small/fp32/eager": 28.0, "ogbench/hiql/small": 25.0}, 0.02) == []
@@ -103,13 +107,56 @@ def test_side_by_side_publishes_only_what_reproduces_on_a_quiet_machine():
                     "| 54.4 / 43.7 |")  # fmt: skip
 
 
+def test_side_by_side_refuses_a_run_whose_machine_changed_speed():
+    from benchmarks.trust import self_check, spread
+
+    assert spread([]) == 0.0 and spread([6.5]) == 0.0 and spread([6.5, 6.5, 6.5]) == 0.0
+    # inclusive deciles of 1..10: 1.9 and 9.1, median 5.5
+    assert spread([float(v) for v in range(10, 0, -1)]) == pytest.approx((9.1 - 1.9) / 5.5)
+    harness = {"mango/ihiql/1x8/small/fp32/eager": 30.0, "ogbench/hiql/small": 26.0}
+    alone = {"mango/ihiql/1x8/small/fp32/eager": 40.0, "ogbench/hiql/small": 25.0}
+    probes = {"mango/ihiql/1x8/small/fp32/eager": (6.5, 9.0), "ogbench/hiql/small": (6.6, 6.4)}
+    assert self_check(harness, alone, 0.0, True, probes, 0.38) == [
+        "mango/ihiql/1x8/small/fp32/eager: 30.00 ms in the harness, 40.00 ms alone (25% apart); the speed probe "
+        "6.50 ms beside the one, 9.00 beside the other",
+        "the machine's own speed moved: the speed probe (a fixed [1024, 512] × [512, 512] fp32 matmul, timed before "
+        "every round) ranged 38% (10th to 90th percentile over its median), so figures taken at different moments "
+        "do not compare",
+    ]
+    assert self_check(harness, {"ogbench/hiql/small": 25.0}, 0.0, True, probes, 0.09) == []
+
+
+def test_side_by_side_times_the_speed_probe_before_every_round_on_both_sides_of_its_check(tmp_path):
+    """Mango's side alone (no OGBench checkout here): the probe's figures of the harness's rounds and of the fresh
+    solo process's come back in the JSON, and the published spread is theirs."""
+    import subprocess
+    import sys
+
+    from benchmarks.trust import spread
+
+    key = "mango/gcmbc/1x8/small/fp32/eager"
+    cmd = [sys.executable, "-m", "benchmarks.side_by_side", "--algos", "gcbc", "--factorizations", "1x8", "--sizes",
+           "small", "--modes", "eager", "--precisions", "fp32", "--threads", "1", "--rounds", "2", "--seconds",
+           "0.02", "--episodes", "2", "--workdir", str(tmp_path)]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parent.parent)
+    out = json.loads(done.stdout)
+    probe = out["speed_probe"]
+    assert probe["matmul"] == [1024, 512, 512]
+    assert list(probe["ms_before_rounds"]) == [key] and list(probe["ms_before_solo_rounds"]) == [key]
+    every = probe["ms_before_rounds"][key] + probe["ms_before_solo_rounds"][key]
+    assert len(every) == 4 and all(0 < ms < 1e4 for ms in every)
+    assert probe["spread"] == pytest.approx(spread(every), abs=1e-4)
+    assert list(out["solo_ms"]) == [key] and out["rows"][0]["mango_alone_ms"] == out["solo_ms"][key]
+    assert out["trusted"] == (not out["untrusted_because"])
+
+
 def test_side_by_side_sees_another_process_on_its_cpus():
     import os
     import subprocess
     import sys
     import time
 
-    from benchmarks.side_by_side import LoadWatch
+    from benchmarks.trust import LoadWatch
 
     watch = LoadWatch()
     with watch:
