@@ -50,8 +50,13 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from benchmarks.trust import PROBE_SHAPE, TOLERANCE, LoadWatch, SpeedProbe, self_check, spread
+if TYPE_CHECKING:
+    from benchmarks.trust import SpeedProbe
+
+# This file is also the OGBench worker's script (``--jax-worker``), run by the JAX interpreter, where neither torch
+# nor Mango's packages are importable: only the standard library at the top, the rest inside functions.
 
 PAIRS = {"gcbc": "gcmbc", "gcivl": "igcivl", "hiql": "ihiql", "crl": "icrl"}  # OGBench agent → Mango algorithm
 SIZES = {"small": (256, (256, 256)), "large": (1024, (512, 512, 512))}
@@ -249,6 +254,8 @@ def solo_mango(args: argparse.Namespace) -> None:
     data = datasets(args.workdir, [factorization], args.episodes)
     config = MangoConfig(algo, factorization, size, precision, mode == "compiled", data[factorization],
                          args.workdir / "runs-solo", {}, args.seconds)  # fmt: skip
+    from benchmarks.trust import SpeedProbe
+
     probe, ms, probe_ms = SpeedProbe(), [], []
     for _ in range(args.rounds):
         probe_ms.append(probe())
@@ -393,6 +400,8 @@ def harness(args: argparse.Namespace) -> dict:
     pin(args.threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
+
+    from benchmarks.trust import PROBE_SHAPE, TOLERANCE, LoadWatch, SpeedProbe, self_check, spread
 
     torch.set_num_threads(args.threads)
     algos, sizes = args.algos.split(","), args.sizes.split(",")

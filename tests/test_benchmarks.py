@@ -150,6 +150,19 @@ def test_side_by_side_times_the_speed_probe_before_every_round_on_both_sides_of_
     assert out["trusted"] == (not out["untrusted_because"])
 
 
+def test_side_by_side_script_starts_with_the_standard_library_alone(tmp_path):
+    """The OGBench worker runs this file with the JAX interpreter, which has neither torch nor Mango: ``-S`` leaves
+    out every site-package, ``-I`` the checkout (a top-level ``from benchmarks…`` import broke the worker once)."""
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "side_by_side.py"
+    done = subprocess.run([sys.executable, "-I", "-S", str(script), "--help"], capture_output=True, text=True,
+                          cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "--jax-python" in done.stdout
+
+
 def test_side_by_side_sees_another_process_on_its_cpus():
     import os
     import subprocess
