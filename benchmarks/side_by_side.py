@@ -29,8 +29,8 @@ step), and its median is compared with the harness's. While the rounds run, the 
 CPUs is read from ``/proc/stat`` (all work there less this process's and the JAX worker's own), and before every
 timed round, on either side and alone, a fixed matmul is timed (the speed probe, ``benchmarks/trust.py``): a
 virtual machine's own speed can move with its host's load while nothing in the guest is busy. Where a figure and
-its solo figure differ by more than ``TOLERANCE`` (10 %), other processes took more than ``TOLERANCE`` of the
-pinned CPUs, or the probe ranged more than ``TOLERANCE`` over the run, the run says so, marks its JSON
+its solo figure differ by more than ``TOLERANCE`` (10 %), or other processes took more than ``TOLERANCE`` of
+the pinned CPUs, the run says so (naming the probe beside a figure and beside its solo figure), marks its JSON
 ``"trusted": false`` and writes no table (``--table FILE``: a Markdown table of the rows, written only when
 trusted). Every row names the CPU (model and ISA) and the thread count.
 ``--threads 1,2`` runs each thread count in a fresh process of its own and merges their rows.
@@ -487,7 +487,7 @@ def harness(args: argparse.Namespace) -> dict:
     probe_medians = {key: (round(statistics.median(probes[key]), 3), round(statistics.median(solo_probes[key]), 3))
                      for key in solo_probes}  # fmt: skip
     every_probe = [ms for values in (*probes.values(), *solo_probes.values()) for ms in values]
-    untrusted = self_check(median, solo, watch.share, not args.no_self_check, probe_medians, spread(every_probe))
+    untrusted = self_check(median, solo, watch.share, not args.no_self_check, probe_medians)
     if watch.share > TOLERANCE:
         untrusted = [why + (f" (load average {' '.join(loadavg_before)} before)" if why.startswith("other") else "")
                      for why in untrusted]  # fmt: skip

@@ -7,14 +7,17 @@ Three things can make a figure wrong while every step still runs correctly, and 
 - **The two sides disturbing each other** (an idle XLA thread pool that spins, one process's memory or caches): each
   configuration is timed again alone in a fresh process and its median compared with the harness's.
 - **The machine's own speed moving** (``SpeedProbe``): a virtual machine's vCPUs share their host's cores, caches and
-  memory bandwidth with other guests, so the same code can run at half speed for minutes while nothing inside the
-  guest is busy and ``/proc/stat`` shows no steal (measured on the 2-core AMD EPYC guest, 2026-12-24: one fixed
+  memory bandwidth with other guests, so the same code can run at half speed for seconds to minutes while nothing
+  inside the guest is busy and ``/proc/stat`` shows no steal (the 2-core AMD EPYC guest, 2026-12-24: one fixed
   [1024, 512] × [512, 512] matmul took 6.2 to 13.7 ms within four minutes, one thread, nothing else running). A
-  fixed matmul is timed before every timed round, on either side and alone; when its spread over the run is above
-  ``TOLERANCE`` figures measured at different moments do not compare, and the run says so, naming the probe's own
-  figures, so that a solo mismatch can be told from a real one.
+  fixed matmul is timed before every timed round, on either side and alone, and kept in the JSON; a figure that is
+  off from its solo figure is reported with the probe's median beside each, so that the machine's drift can be
+  told from a real difference. The probe informs and does not judge: its median over five samples moved by up to
+  30 % between the harness and the solo rounds where the figures themselves agreed within 4 % (two threads, same
+  guest), so as a criterion it would refuse runs on its own noise.
 
-Any of them above ``TOLERANCE`` (10 %) and the run is not trusted: its JSON says why, and no table is written.
+Either of the first two above ``TOLERANCE`` (10 %) and the run is not trusted: its JSON says why, and no table is
+written.
 """
 
 from __future__ import annotations
@@ -25,10 +28,10 @@ import statistics
 import time
 from pathlib import Path
 
-TOLERANCE = 0.10  # largest allowed solo-vs-harness difference, share of the pinned CPUs for other processes, and
-# spread of the speed probe over a run
+TOLERANCE = 0.10  # largest allowed solo-vs-harness difference, and share of the pinned CPUs other processes may use
 PROBE_SHAPE = (1024, 512, 512)  # the speed probe's matmul: [M, K] × [K, N], fp32
-PROBE_REPEATS = 8  # matmuls per probe, after two untimed ones (about 50 ms at one thread on a 2.4 GHz AVX2 core)
+PROBE_BATCHES, PROBE_REPEATS = 5, 4  # a probe: the median of 5 timed batches of 4 matmuls (after one untimed);
+# about 130 ms at one thread on a 2.4 GHz AVX2 core, 65 ms at two
 
 
 class LoadWatch:
@@ -77,7 +80,8 @@ class LoadWatch:
 
 class SpeedProbe:
     """The machine's own speed, sampled: ms per fixed fp32 matmul (``PROBE_SHAPE``) at this process's torch thread
-    count, the mean of ``PROBE_REPEATS`` after two untimed ones. Call it right before a timed round."""
+    count, the median of ``PROBE_BATCHES`` batches of ``PROBE_REPEATS`` products each (a hiccup of the host moves
+    one batch, not the median). Call it right before a timed round."""
 
     def __init__(self) -> None:
         import torch
@@ -93,12 +97,14 @@ class SpeedProbe:
     def __call__(self) -> float:
         import torch
 
-        for _ in range(2):
-            torch.mm(self._a, self._b, out=self._out)
-        start = time.perf_counter()
-        for _ in range(PROBE_REPEATS):
-            torch.mm(self._a, self._b, out=self._out)
-        return (time.perf_counter() - start) / PROBE_REPEATS * 1e3
+        torch.mm(self._a, self._b, out=self._out)
+        batches = []
+        for _ in range(PROBE_BATCHES):
+            start = time.perf_counter()
+            for _ in range(PROBE_REPEATS):
+                torch.mm(self._a, self._b, out=self._out)
+            batches.append((time.perf_counter() - start) / PROBE_REPEATS * 1e3)
+        return statistics.median(batches)
 
 
 def spread(values: list[float]) -> float:
@@ -110,26 +116,21 @@ def spread(values: list[float]) -> float:
 
 
 def self_check(harness_ms: dict[str, float], alone_ms: dict[str, float], other_share: float,
-               checked: bool = True, probe_ms: dict[str, tuple[float, float]] | None = None,
-               probe_spread: float = 0.0) -> list[str]:  # fmt: skip
+               checked: bool = True, probe_ms: dict[str, tuple[float, float]] | None = None) -> list[str]:  # fmt: skip
     """Why a run's figures are not to be published (none: trusted): a figure more than ``TOLERANCE`` away from the
-    same configuration timed alone, other processes above ``TOLERANCE`` of the pinned CPUs, the speed probe's spread
-    above ``TOLERANCE``, or no check made. ``probe_ms``: per key, the probe's median (in the harness, alone), named
-    beside a figure that is off."""
+    same configuration timed alone, other processes above ``TOLERANCE`` of the pinned CPUs, or no check made.
+    ``probe_ms`` (per key, the speed probe's median beside the harness's rounds and beside the solo rounds) is named
+    beside a figure that is off, to tell the machine's own drift from a real difference; it is not a criterion."""
     why = [] if checked else ["--no-self-check: no figure was checked alone"]
+    probe_ms = probe_ms or {}
     for key, alone in alone_ms.items():
         off = abs(harness_ms[key] - alone) / alone
         if off > TOLERANCE:
             line = f"{key}: {harness_ms[key]:.2f} ms in the harness, {alone:.2f} ms alone ({off:.0%} apart)"
-            if probe_ms and key in probe_ms:
-                harness_probe, alone_probe = probe_ms[key]
-                line += f"; the speed probe {harness_probe:.2f} ms beside the one, {alone_probe:.2f} beside the other"
+            if key in probe_ms:
+                in_harness, solo = probe_ms[key]
+                line += f"; the speed probe {in_harness:.2f} ms beside the one, {solo:.2f} beside the other"
             why.append(line)
     if other_share > TOLERANCE:
         why.append(f"other processes used {other_share:.0%} of the pinned CPUs during the rounds")
-    if probe_spread > TOLERANCE:
-        m, k, n = PROBE_SHAPE
-        why.append(f"the machine's own speed moved: the speed probe (a fixed [{m}, {k}] × [{k}, {n}] fp32 matmul, "
-                   f"timed before every round) ranged {probe_spread:.0%} (10th to 90th percentile over its median), "
-                   "so figures taken at different moments do not compare")  # fmt: skip
     return why

@@ -107,7 +107,7 @@ def test_side_by_side_publishes_only_what_reproduces_on_a_quiet_machine():
                     "| 54.4 / 43.7 |")  # fmt: skip
 
 
-def test_side_by_side_refuses_a_run_whose_machine_changed_speed():
+def test_side_by_side_names_the_speed_probe_beside_a_figure_that_is_off():
     from benchmarks.trust import self_check, spread
 
     assert spread([]) == 0.0 and spread([6.5]) == 0.0 and spread([6.5, 6.5, 6.5]) == 0.0
@@ -116,14 +116,13 @@ def test_side_by_side_refuses_a_run_whose_machine_changed_speed():
     harness = {"mango/ihiql/1x8/small/fp32/eager": 30.0, "ogbench/hiql/small": 26.0}
     alone = {"mango/ihiql/1x8/small/fp32/eager": 40.0, "ogbench/hiql/small": 25.0}
     probes = {"mango/ihiql/1x8/small/fp32/eager": (6.5, 9.0), "ogbench/hiql/small": (6.6, 6.4)}
-    assert self_check(harness, alone, 0.0, True, probes, 0.38) == [
+    assert self_check(harness, alone, 0.0, True, probes) == [
         "mango/ihiql/1x8/small/fp32/eager: 30.00 ms in the harness, 40.00 ms alone (25% apart); the speed probe "
-        "6.50 ms beside the one, 9.00 beside the other",
-        "the machine's own speed moved: the speed probe (a fixed [1024, 512] × [512, 512] fp32 matmul, timed before "
-        "every round) ranged 38% (10th to 90th percentile over its median), so figures taken at different moments "
-        "do not compare",
+        "6.50 ms beside the one, 9.00 beside the other"
     ]
-    assert self_check(harness, {"ogbench/hiql/small": 25.0}, 0.0, True, probes, 0.09) == []
+    # the probe is named, not judged: figures that agree pass however the probe moved
+    agreeing = {"mango/ihiql/1x8/small/fp32/eager": 30.5, "ogbench/hiql/small": 25.0}
+    assert self_check(harness, agreeing, 0.0, True, probes) == []
 
 
 def test_side_by_side_times_the_speed_probe_before_every_round_on_both_sides_of_its_check(tmp_path):
