@@ -13,7 +13,7 @@ Three things can make a figure wrong while every step still runs correctly, and 
   fixed matmul is timed before every timed round, on either side and alone, and kept in the JSON; a figure that is
   off from its solo figure is reported with the probe's median beside each, so that the machine's drift can be
   told from a real difference. The probe informs and does not judge: its median over five samples moved by up to
-  30 % between the harness and the solo rounds where the figures themselves agreed within 4 % (two threads, same
+  32 % between the harness and the solo rounds where the figures themselves agreed within 7 % (two threads, same
   guest), so as a criterion it would refuse runs on its own noise.
 
 Either of the first two above ``TOLERANCE`` (10 %) and the run is not trusted: its JSON says why, and no table is
