@@ -401,7 +401,7 @@ def harness(args: argparse.Namespace) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
-    from benchmarks.trust import PROBE_SHAPE, TOLERANCE, LoadWatch, SpeedProbe, self_check, spread
+    from benchmarks.trust import PROBE_SHAPE, LoadWatch, SpeedProbe, self_check, spread
 
     torch.set_num_threads(args.threads)
     algos, sizes = args.algos.split(","), args.sizes.split(",")
@@ -487,19 +487,20 @@ def harness(args: argparse.Namespace) -> dict:
     probe_medians = {key: (round(statistics.median(probes[key]), 3), round(statistics.median(solo_probes[key]), 3))
                      for key in solo_probes}  # fmt: skip
     every_probe = [ms for values in (*probes.values(), *solo_probes.values()) for ms in values]
-    untrusted = self_check(median, solo, watch.share, not args.no_self_check, probe_medians)
-    if watch.share > TOLERANCE:
-        untrusted = [why + (f" (load average {' '.join(loadavg_before)} before)" if why.startswith("other") else "")
-                     for why in untrusted]  # fmt: skip
+    untrusted = self_check(median, solo, watch.share, not args.no_self_check, probe_medians, loadavg_before)
     return {"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
             "seconds_per_round": args.seconds, "torch": torch.__version__, "cpu": cpu, "isa": isa,
             "ogbench": ogbench_info or None, "rows": rows, "trusted": not untrusted, "untrusted_because": untrusted,
             "load": {"other_processes_share": round(watch.share, 4), "loadavg_before": loadavg_before,
                      "loadavg_after": Path("/proc/loadavg").read_text().split()[:3]},
             "speed_probe": {"matmul": list(PROBE_SHAPE), "spread": round(spread(every_probe), 4),
-                            "ms_before_rounds": {k: [round(x, 3) for x in v] for k, v in probes.items()},
-                            "ms_before_solo_rounds": {k: [round(x, 3) for x in v] for k, v in solo_probes.items()}},
-            "solo_ms": solo, "all_rounds_ms": {k: [round(x, 3) for x in v] for k, v in times.items()}}  # fmt: skip
+                            "ms_before_rounds": rounded(probes), "ms_before_solo_rounds": rounded(solo_probes)},
+            "solo_ms": solo, "all_rounds_ms": rounded(times)}  # fmt: skip
+
+
+def rounded(figures: dict[str, list[float]]) -> dict[str, list[float]]:
+    """Each key's figures to the µs (ms with 3 decimals), as the JSON keeps them."""
+    return {key: [round(ms, 3) for ms in values] for key, values in figures.items()}
 
 
 if __name__ == "__main__":

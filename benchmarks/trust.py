@@ -116,11 +116,13 @@ def spread(values: list[float]) -> float:
 
 
 def self_check(harness_ms: dict[str, float], alone_ms: dict[str, float], other_share: float,
-               checked: bool = True, probe_ms: dict[str, tuple[float, float]] | None = None) -> list[str]:  # fmt: skip
+               checked: bool = True, probe_ms: dict[str, tuple[float, float]] | None = None,
+               loadavg_before: list[str] | None = None) -> list[str]:  # fmt: skip
     """Why a run's figures are not to be published (none: trusted): a figure more than ``TOLERANCE`` away from the
     same configuration timed alone, other processes above ``TOLERANCE`` of the pinned CPUs, or no check made.
     ``probe_ms`` (per key, the speed probe's median beside the harness's rounds and beside the solo rounds) is named
-    beside a figure that is off, to tell the machine's own drift from a real difference; it is not a criterion."""
+    beside a figure that is off, to tell the machine's own drift from a real difference; it is not a criterion.
+    ``loadavg_before`` (``/proc/loadavg``'s three figures when the run began) is named beside a load that is off."""
     why = [] if checked else ["--no-self-check: no figure was checked alone"]
     probe_ms = probe_ms or {}
     for key, alone in alone_ms.items():
@@ -132,5 +134,8 @@ def self_check(harness_ms: dict[str, float], alone_ms: dict[str, float], other_s
                 line += f"; the speed probe {in_harness:.2f} ms beside the one, {solo:.2f} beside the other"
             why.append(line)
     if other_share > TOLERANCE:
-        why.append(f"other processes used {other_share:.0%} of the pinned CPUs during the rounds")
+        line = f"other processes used {other_share:.0%} of the pinned CPUs during the rounds"
+        if loadavg_before:
+            line += f" (load average {' '.join(loadavg_before)} before)"
+        why.append(line)
     return why

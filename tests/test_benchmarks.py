@@ -98,6 +98,10 @@ def test_side_by_side_publishes_only_what_reproduces_on_a_quiet_machine():
     why = self_check(harness, {"mango/ihiql/1x8/small/fp32/eager": 24.0, "ogbench/hiql/small": 25.0}, 0.02)
     assert why == ["mango/ihiql/1x8/small/fp32/eager: 30.00 ms in the harness, 24.00 ms alone (25% apart)"]
     assert self_check(harness, {}, 0.35) == ["other processes used 35% of the pinned CPUs during the rounds"]
+    assert self_check(harness, {}, 0.35, True, None, ["1.98", "1.20", "0.90"]) == [
+        "other processes used 35% of the pinned CPUs during the rounds (load average 1.98 1.20 0.90 before)"
+    ]
+    assert self_check(harness, {}, 0.02, True, None, ["1.98", "1.20", "0.90"]) == []
     assert self_check(harness, {}, 0.0, checked=False) == ["--no-self-check: no figure was checked alone"]
     row = {"cpu": "AMD EPYC", "isa": "AVX2", "threads": 1, "ogbench": "hiql", "mango": "ihiql", "factorization": "1x8",
            "batch": 256, "hidden": [256, 256], "precision": "fp32", "mode": "eager", "ogbench_ms": 26.0,
