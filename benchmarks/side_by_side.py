@@ -486,7 +486,9 @@ def harness(args: argparse.Namespace) -> dict:
                                             else ""))  # fmt: skip
     probe_medians = {key: (round(statistics.median(probes[key]), 3), round(statistics.median(solo_probes[key]), 3))
                      for key in solo_probes}  # fmt: skip
-    every_probe = [ms for values in (*probes.values(), *solo_probes.values()) for ms in values]
+    published_probes, published_solo_probes = rounded(probes), rounded(solo_probes)
+    # the spread of the figures the JSON publishes, so that a reader recomputes the same number from them
+    every_probe = [ms for values in (*published_probes.values(), *published_solo_probes.values()) for ms in values]
     untrusted = self_check(median, solo, watch.share, not args.no_self_check, probe_medians, loadavg_before)
     return {"benchmark": "side_by_side", "threads": args.threads, "rounds": args.rounds,
             "seconds_per_round": args.seconds, "torch": torch.__version__, "cpu": cpu, "isa": isa,
@@ -494,7 +496,7 @@ def harness(args: argparse.Namespace) -> dict:
             "load": {"other_processes_share": round(watch.share, 4), "loadavg_before": loadavg_before,
                      "loadavg_after": Path("/proc/loadavg").read_text().split()[:3]},
             "speed_probe": {"matmul": list(PROBE_SHAPE), "spread": round(spread(every_probe), 4),
-                            "ms_before_rounds": rounded(probes), "ms_before_solo_rounds": rounded(solo_probes)},
+                            "ms_before_rounds": published_probes, "ms_before_solo_rounds": published_solo_probes},
             "solo_ms": solo, "all_rounds_ms": rounded(times)}  # fmt: skip
 
 
