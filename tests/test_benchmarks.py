@@ -129,6 +129,30 @@ def test_side_by_side_names_the_speed_probe_beside_a_figure_that_is_off():
     assert self_check(harness, agreeing, 0.0, True, probes) == []
 
 
+def test_side_by_side_times_the_speed_probe_before_every_round_on_both_sides_of_its_check(tmp_path):
+    """Mango's side alone (no OGBench checkout here): the probe's figures of the harness's rounds and of the fresh
+    solo process's come back in the JSON, and the published spread is theirs."""
+    import subprocess
+    import sys
+
+    from benchmarks.trust import spread
+
+    key = "mango/gcmbc/1x8/small/fp32/eager"
+    cmd = [sys.executable, "-m", "benchmarks.side_by_side", "--algos", "gcbc", "--factorizations", "1x8", "--sizes",
+           "small", "--modes", "eager", "--precisions", "fp32", "--threads", "1", "--rounds", "2", "--seconds",
+           "0.02", "--episodes", "2", "--workdir", str(tmp_path)]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parent.parent)
+    out = json.loads(done.stdout)
+    probe = out["speed_probe"]
+    assert probe["matmul"] == [1024, 512, 512]
+    assert list(probe["ms_before_rounds"]) == [key] and list(probe["ms_before_solo_rounds"]) == [key]
+    every = probe["ms_before_rounds"][key] + probe["ms_before_solo_rounds"][key]
+    assert len(every) == 4 and all(0 < ms < 1e4 for ms in every)
+    assert probe["spread"] == pytest.approx(spread(every), abs=1e-4)
+    assert list(out["solo_ms"]) == [key] and out["rows"][0]["mango_alone_ms"] == out["solo_ms"][key]
+    assert out["trusted"] == (not out["untrusted_because"])
+
+
 def test_side_by_side_script_starts_with_the_standard_library_alone(tmp_path):
     """The OGBench worker runs this file with the JAX interpreter, which has neither torch nor Mango: ``-S`` leaves
     out every site-package, ``-I`` the checkout (a top-level ``from benchmarks…`` import broke the worker once)."""
@@ -167,32 +191,6 @@ def test_side_by_side_sees_another_process_on_its_cpus():
         spinner.wait()
     assert loaded.share >= 0.7 / len(os.sched_getaffinity(0)), (quiet, loaded.share)
     assert loaded.share > quiet
-
-
-# After the load-watch test on purpose: this one writes a dataset, and the kernel's writeback of it shows in
-# /proc/stat as other processes' work, which that test's quiet baseline must not see.
-def test_side_by_side_times_the_speed_probe_before_every_round_on_both_sides_of_its_check(tmp_path):
-    """Mango's side alone (no OGBench checkout here): the probe's figures of the harness's rounds and of the fresh
-    solo process's come back in the JSON, and the published spread is theirs."""
-    import subprocess
-    import sys
-
-    from benchmarks.trust import spread
-
-    key = "mango/gcmbc/1x8/small/fp32/eager"
-    cmd = [sys.executable, "-m", "benchmarks.side_by_side", "--algos", "gcbc", "--factorizations", "1x8", "--sizes",
-           "small", "--modes", "eager", "--precisions", "fp32", "--threads", "1", "--rounds", "2", "--seconds",
-           "0.02", "--episodes", "2", "--workdir", str(tmp_path)]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parent.parent)
-    out = json.loads(done.stdout)
-    probe = out["speed_probe"]
-    assert probe["matmul"] == [1024, 512, 512]
-    assert list(probe["ms_before_rounds"]) == [key] and list(probe["ms_before_solo_rounds"]) == [key]
-    every = probe["ms_before_rounds"][key] + probe["ms_before_solo_rounds"][key]
-    assert len(every) == 4 and all(0 < ms < 1e4 for ms in every)
-    assert probe["spread"] == pytest.approx(spread(every), abs=1e-4)
-    assert list(out["solo_ms"]) == [key] and out["rows"][0]["mango_alone_ms"] == out["solo_ms"][key]
-    assert out["trusted"] == (not out["untrusted_because"])
 
 
 def test_reference_learning_reuses_one_sides_recorded_seeds(tmp_path):
